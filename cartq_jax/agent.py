@@ -1,0 +1,98 @@
+"""Tabular Q-learning: the table, ε-greedy action selection and the TD update.
+
+The table has shape (num_states, num_actions) and is float32 (the default JAX
+float; float64 under ``jax_enable_x64``). Rows past an agent's own
+``prod(bins)`` are padding and are never read or written.
+
+On CPUs with FMA instructions XLA contracts ``a + b * c`` into one fused
+multiply-add, so an update can differ from a plain-Python loop in the last bit
+(``tests/test_agent.py`` checks exact equality with FMA disabled). Runs stay
+bit-for-bit reproducible on the same machine.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from cartq_jax.env import NUM_ACTIONS
+
+
+def init_q_table(num_states: int, q_init: jax.Array = 0.0) -> jax.Array:
+    """A table filled with ``q_init``; shape (num_states, NUM_ACTIONS)."""
+    return jnp.full((num_states, NUM_ACTIONS), q_init, dtype=jnp.result_type(float))
+
+
+def greedy_action(q_row: jax.Array) -> jax.Array:
+    """``argmax`` over actions with ties to the lowest action (NumPy's rule).
+
+    Args:
+        q_row: Action values of one state, shape (num_actions,).
+    """
+    return jnp.argmax(q_row).astype(jnp.int32)
+
+
+def epsilon_greedy(key: jax.Array, q_row: jax.Array, epsilon: jax.Array) -> jax.Array:
+    """With probability ``epsilon`` a uniformly random action, else greedy.
+
+    Args:
+        key: Typed PRNG key, consumed here (one draw of two uniforms).
+        q_row: Action values of the current state, shape (num_actions,).
+        epsilon: Exploration rate in [0, 1].
+
+    Returns:
+        The action, int32 scalar.
+    """
+    explore_u, action_u = jax.random.uniform(key, (2,))
+    random_action = jnp.floor(action_u * q_row.shape[0]).astype(jnp.int32)
+    return jnp.where(explore_u < epsilon, random_action, greedy_action(q_row))
+
+
+def td_target(
+    q_next_row: jax.Array,
+    reward: jax.Array,
+    terminated: jax.Array,
+    gamma: jax.Array,
+    bootstrap_terminal: jax.Array,
+) -> jax.Array:
+    """``r + γ · max_a' Q(s', a') · (1 − terminated)``.
+
+    Truncation does not stop the bootstrap; termination does, unless
+    ``bootstrap_terminal`` (the common tutorial update that bootstraps through
+    termination as well).
+    """
+    cut = terminated & jnp.logical_not(bootstrap_terminal)
+    return reward + gamma * jnp.max(q_next_row) * (1.0 - cut.astype(q_next_row.dtype))
+
+
+def q_update(
+    q_table: jax.Array,
+    state: jax.Array,
+    action: jax.Array,
+    reward: jax.Array,
+    next_state: jax.Array,
+    terminated: jax.Array,
+    alpha: jax.Array,
+    gamma: jax.Array,
+    bootstrap_terminal: jax.Array,
+) -> jax.Array:
+    """``Q(s,a) ← Q(s,a) + α · (target − Q(s,a))`` for one transition.
+
+    Args:
+        q_table: Shape (num_states, num_actions).
+        state, action: The transition's table row and action (int scalars).
+            A ``state`` outside the table leaves it unchanged (used to freeze
+            agents that have spent their budget).
+        reward: Reward of the transition.
+        next_state: Table row of the next observation (before any reset).
+        terminated: Whether the transition ended the episode by failure.
+        alpha: Learning rate in (0, 1].
+        gamma: Discount in [0, 1].
+        bootstrap_terminal: See :func:`td_target`.
+
+    Returns:
+        The updated table, same shape.
+    """
+    target = td_target(q_table[next_state], reward, terminated, gamma, bootstrap_terminal)
+    current = q_table[state, action]
+    return q_table.at[state, action].set(current + alpha * (target - current), mode="drop")

@@ -1,0 +1,446 @@
+"""Headless GIF rendering of CartPole trajectories.
+
+This module turns a recorded trajectory (cart positions and pole angles,
+optionally with the actions taken) into an animated GIF.  It uses only
+matplotlib's object-oriented API with the Agg canvas
+(:class:`matplotlib.figure.Figure` + :class:`~matplotlib.animation.FuncAnimation`
++ :class:`~matplotlib.animation.PillowWriter`), never ``pyplot`` global state,
+so it works on machines without a display and does not touch the global
+backend.
+
+Geometry follows Gymnasium's ``CartPole-v1`` conventions:
+
+* ``x`` is the cart position in metres along the track (0 = centre);
+* ``theta`` is the pole angle in radians, 0 = upright, positive = leaning
+  clockwise (tip to the right); the pole tip is drawn at
+  ``(x + 2 L sin(theta), pivot_y + 2 L cos(theta))`` where ``L`` is the pole
+  half-length;
+* action ``0`` pushes the cart left, action ``1`` pushes it right;
+* an episode fails when ``|theta| > 12 deg`` or ``|x| > x_threshold``; frames
+  in that state draw the pole in red.
+
+Example:
+    >>> import numpy as np
+    >>> from cartq_jax.render import render_gif
+    >>> t = np.arange(200)
+    >>> render_gif("run.gif", 0.01 * t, 0.1 * np.sin(t / 20), stride=2)
+    PosixPath('run.gif')
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+import uuid
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+from PIL import Image
+
+__all__ = ["THETA_THRESHOLD_RAD", "render_gif"]
+
+#: Gymnasium CartPole pole-angle failure threshold: 12 degrees, in radians.
+THETA_THRESHOLD_RAD: float = 12.0 * 2.0 * math.pi / 360.0
+
+# Drawing constants (world units are metres unless noted).
+_CART_WIDTH = 0.4  # m (Gymnasium: 50 px at 125 px/m)
+_CART_HEIGHT = 0.24  # m (Gymnasium: 30 px at 125 px/m)
+_TRACK_Y = 0.0  # m, height of the track line
+_POLE_WIDTH_PT = 5.0  # points
+_FIG_WIDTH_IN = 7.5  # inches (600 px at the default dpi=80)
+
+_INFO_PT = 9.0  # points, overlay text size
+_INFO_LINES = 2  # lines in the overlay text
+_TITLE_PT = 11.0  # points
+_TEXT_PAD_IN = 0.05  # inches, padding above/below the text band
+_GIF_COLORS = 64  # palette size per GIF frame
+
+_COLOR_TRACK = "#444444"
+_COLOR_LIMIT = "#1f77b4"
+_COLOR_CART = "#222222"
+_COLOR_POLE = "#ca9865"  # Gymnasium's pole colour (202, 152, 101)
+_COLOR_POLE_FAIL = "#e8221b"
+_COLOR_AXLE = "#8184cb"  # Gymnasium's axle colour (129, 132, 203)
+_COLOR_ACTION = "#2ca02c"
+
+
+def _as_1d_float(name: str, values: Any) -> np.ndarray:
+    """Convert ``values`` to a finite 1-D float64 array.
+
+    Args:
+        name: Argument name used in error messages.
+        values: Anything :func:`numpy.asarray` accepts.
+
+    Returns:
+        A 1-D ``float64`` array.
+
+    Raises:
+        ValueError: If the array is not 1-D, is empty, or has non-finite entries.
+    """
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
+    if arr.size == 0:
+        raise ValueError(f"{name} is empty; need at least one step to render")
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.flatnonzero(~np.isfinite(arr))[0])
+        raise ValueError(f"{name} has a non-finite value at index {bad}")
+    return arr
+
+
+class _FastPillowWriter(PillowWriter):
+    """:class:`PillowWriter` that draws each frame once and quantizes fast.
+
+    The stock writer re-renders the figure through ``savefig`` for every frame
+    (after the animation has already drawn it) and leaves colour quantization
+    to Pillow's slow default at save time. This subclass reads the Agg buffer
+    of a single ``canvas.draw()`` and quantizes each frame immediately with
+    Pillow's fast octree method, which roughly halves the render time. The
+    figure's own ``dpi`` must equal the requested output dpi.
+    """
+
+    def grab_frame(self, **savefig_kwargs: Any) -> None:
+        """Draw the figure once and store it as a palette image.
+
+        Args:
+            **savefig_kwargs: Accepted for API compatibility; ignored.
+        """
+        canvas = self.fig.canvas
+        canvas.draw()
+        rgb = np.asarray(canvas.buffer_rgba())[..., :3]
+        frame = Image.fromarray(np.ascontiguousarray(rgb))
+        self._frames.append(
+            frame.quantize(
+                colors=_GIF_COLORS,
+                method=Image.Quantize.FASTOCTREE,
+                dither=Image.Dither.NONE,
+            )
+        )
+
+
+def _action_label(action: Any) -> tuple[str, int]:
+    """Describe one action.
+
+    Args:
+        action: An action; ``0`` means push left and ``1`` push right
+            (Gymnasium convention). Other values are shown verbatim.
+
+    Returns:
+        ``(label, direction)`` where ``direction`` is ``-1`` (left), ``+1``
+        (right) or ``0`` (unknown / no arrow).
+    """
+    try:
+        a = int(action)
+        is_int = float(action) == a
+    except (TypeError, ValueError):
+        is_int = False
+    if is_int and a == 0:
+        return "action 0 (\u2190 push left)", -1
+    if is_int and a == 1:
+        return "action 1 (push right \u2192)", 1
+    return f"action {action!s}", 0
+
+
+def render_gif(
+    path: str | os.PathLike[str],
+    x: Any,
+    theta: Any,
+    *,
+    actions: Sequence[Any] | np.ndarray | None = None,
+    tau: float = 0.02,
+    x_threshold: float = 2.4,
+    pole_half_length: float = 0.5,
+    title: str | None = None,
+    fps: float = 50,
+    stride: int = 1,
+    dpi: float = 80,
+    overwrite: bool = False,
+    theta_threshold: float = THETA_THRESHOLD_RAD,
+) -> pathlib.Path:
+    """Render a CartPole trajectory to an animated GIF.
+
+    One frame is drawn per recorded step ``k`` in ``range(0, n, stride)``, so
+    the GIF has ``ceil(n / stride)`` frames. Each frame shows the track, the
+    track limits at ``+/-x_threshold``, the cart, the pole, and a text overlay
+    with ``step k / n-1`` (0-based step index over the last index),
+    ``t = k * tau`` seconds, ``x`` in metres, ``theta`` in degrees and, if
+    given, the action with an arrow in the push direction. The pole is drawn
+    red in every frame whose state violates the failure condition
+    ``|theta| > theta_threshold or |x| > x_threshold``.
+
+    The file is written atomically: frames are rendered into a temporary
+    ``.gif`` in the same directory, which is then moved onto ``path`` with
+    :func:`os.replace`, so readers never see a partial file and a failed render
+    leaves nothing behind.
+
+    Args:
+        path: Output file; must end in ``.gif``. Its directory must exist.
+        x: Cart positions, metres, shape ``(n,)``.
+        theta: Pole angles, radians (0 = upright, positive = tip to the
+            right), shape ``(n,)``.
+        actions: Optional actions, length ``n`` (action taken at each state)
+            or ``n - 1`` (actions between consecutive states; the last frame
+            then shows none). ``0`` = push left, ``1`` = push right; other
+            values are shown as text without an arrow.
+        tau: Time between recorded steps, seconds (Gymnasium: 0.02).
+        x_threshold: Track half-length / cart position failure limit, metres.
+        pole_half_length: Pole half-length ``L``, metres; the pole is drawn
+            ``2 L`` long (Gymnasium: 0.5).
+        title: Optional title drawn at the top of every frame.
+        fps: GIF playback rate, frames per second. Real-time playback is
+            ``1 / (tau * stride)``. GIF delays have 10 ms resolution.
+        stride: Render every ``stride``-th step (``>= 1``).
+        dpi: Output resolution, pixels per inch. The figure is 7.5 in wide, so
+            the default ``dpi=80`` gives 600-pixel-wide frames.
+        overwrite: Replace ``path`` if it already exists.
+        theta_threshold: Pole-angle failure limit, radians (default 12 deg).
+
+    Returns:
+        ``path`` as a :class:`pathlib.Path`.
+
+    Raises:
+        ValueError: If ``x``/``theta`` are empty, not 1-D, non-finite, or of
+            different lengths; if ``actions`` has the wrong length; if a
+            numeric option is out of range; or if ``path`` does not end in
+            ``.gif``.
+        FileExistsError: If ``path`` exists and ``overwrite`` is false.
+        FileNotFoundError: If the directory of ``path`` does not exist.
+    """
+    out = pathlib.Path(path)
+    if out.suffix.lower() != ".gif":
+        raise ValueError(f"path must end in '.gif', got {str(out)!r}")
+
+    xs = _as_1d_float("x", x)
+    thetas = _as_1d_float("theta", theta)
+    if xs.shape != thetas.shape:
+        raise ValueError(
+            f"x and theta must have equal lengths, got len(x)={xs.size} and len(theta)={thetas.size}"
+        )
+    n = int(xs.size)
+
+    acts: list[Any] | None = None
+    if actions is not None:
+        act_arr = np.asarray(actions)
+        if act_arr.ndim != 1 or act_arr.size not in (n, n - 1):
+            raise ValueError(
+                f"actions must be 1-D with length n={n} or n-1={n - 1}, got shape {act_arr.shape}"
+            )
+        acts = act_arr.tolist()
+
+    if not (isinstance(stride, (int, np.integer)) and stride >= 1):
+        raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+    for name, value in (
+        ("tau", tau),
+        ("x_threshold", x_threshold),
+        ("pole_half_length", pole_half_length),
+        ("fps", fps),
+        ("dpi", dpi),
+        ("theta_threshold", theta_threshold),
+    ):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"refusing to overwrite existing file {str(out)!r}; pass overwrite=True")
+
+    frames = list(range(0, n, int(stride)))
+    _fig, anim = _build_figure(
+        xs,
+        thetas,
+        acts,
+        frames,
+        tau=float(tau),
+        x_threshold=float(x_threshold),
+        pole_half_length=float(pole_half_length),
+        theta_threshold=float(theta_threshold),
+        title=title,
+        dpi=float(dpi),
+    )
+    # Unique hidden sibling; created by Pillow itself so it gets the normal
+    # umask-derived permissions (mkstemp would leave the final file 0600).
+    tmp_name = out.parent / f".{out.stem}.{os.getpid()}.{uuid.uuid4().hex}.tmp.gif"
+    try:
+        anim.save(tmp_name, writer=_FastPillowWriter(fps=fps), dpi=dpi)
+        os.replace(tmp_name, out)
+    except BaseException:
+        tmp_name.unlink(missing_ok=True)
+        raise
+    return out
+
+
+def _build_figure(
+    xs: np.ndarray,
+    thetas: np.ndarray,
+    acts: list[Any] | None,
+    frames: list[int],
+    *,
+    tau: float,
+    x_threshold: float,
+    pole_half_length: float,
+    theta_threshold: float,
+    title: str | None,
+    dpi: float,
+) -> tuple[Figure, FuncAnimation]:
+    """Create the figure, its artists and the animation that updates them.
+
+    Args:
+        xs: Cart positions, metres, shape ``(n,)``.
+        thetas: Pole angles, radians, shape ``(n,)``.
+        acts: Actions (length ``n`` or ``n - 1``) or ``None``.
+        frames: Step indices to draw, in order.
+        tau: Time per step, seconds.
+        x_threshold: Track limit, metres.
+        pole_half_length: Pole half-length, metres.
+        theta_threshold: Angle failure limit, radians.
+        title: Optional title text.
+        dpi: Figure resolution, pixels per inch.
+
+    Returns:
+        ``(figure, animation)``: a :class:`Figure` on an Agg canvas and the
+        :class:`FuncAnimation` driving it (call its ``save`` to render).
+    """
+    n = xs.size
+    pole_len = 2.0 * pole_half_length
+    pivot_y = _TRACK_Y + _CART_HEIGHT
+
+    # World extent: whole track plus margin, widened if the cart leaves it.
+    # Axes span the whole figure with equal metres-per-inch in x and y; a
+    # band above the pole's highest reach holds the text so it never covers
+    # the scene.
+    half_w = max(x_threshold, float(np.max(np.abs(xs)))) + pole_len * 0.6 + 0.3
+    in_per_m = _FIG_WIDTH_IN / (2.0 * half_w)
+    y_lo = _TRACK_Y - 0.35
+    scene_top = pivot_y + pole_len + 0.1
+    title_in = (_TITLE_PT * 1.3 / 72.0) if title else 0.0
+    info_in = _INFO_LINES * _INFO_PT * 1.25 / 72.0
+    band_in = _TEXT_PAD_IN + title_in + info_in + _TEXT_PAD_IN
+    fig_h = max((scene_top - y_lo) * in_per_m + band_in, band_in + 0.8)
+    y_hi = y_lo + fig_h / in_per_m
+
+    fig = Figure(figsize=(_FIG_WIDTH_IN, fig_h), dpi=dpi, facecolor="white")
+    canvas = FigureCanvasAgg(fig)
+    # FuncAnimation asks for a redraw after every update and the writer draws
+    # again to grab the frame; make the former a no-op so each frame is drawn
+    # exactly once (this canvas is private to this call).
+    canvas.draw_idle = lambda *args, **kwargs: None  # type: ignore[method-assign]
+    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
+    ax.set_xlim(-half_w, half_w)
+    ax.set_ylim(y_lo, y_hi)
+    ax.set_axis_off()
+
+    # Static artists.
+    ax.axhline(_TRACK_Y, color=_COLOR_TRACK, lw=1.5, zorder=1)
+    for sx in (-x_threshold, x_threshold):
+        ax.plot(
+            [sx, sx],
+            [_TRACK_Y - 0.12, _TRACK_Y + 0.45],
+            color=_COLOR_LIMIT,
+            lw=2.0,
+            ls="--",
+            zorder=1,
+        )
+        ax.text(
+            sx,
+            _TRACK_Y - 0.15,
+            f"{sx:+.1f} m",
+            ha="center",
+            va="top",
+            fontsize=8,
+            color=_COLOR_LIMIT,
+        )
+    if title:
+        fig.text(
+            0.5,
+            1.0 - _TEXT_PAD_IN / fig_h,
+            title,
+            ha="center",
+            va="top",
+            fontsize=_TITLE_PT,
+            weight="bold",
+        )
+
+    # Dynamic artists, created once and updated in place.
+    cart = Rectangle((0.0, 0.0), _CART_WIDTH, _CART_HEIGHT, color=_COLOR_CART, zorder=3)
+    ax.add_patch(cart)
+    (pole,) = ax.plot(
+        [],
+        [],
+        color=_COLOR_POLE,
+        lw=_POLE_WIDTH_PT,
+        solid_capstyle="round",
+        zorder=4,
+    )
+    (axle,) = ax.plot([], [], "o", color=_COLOR_AXLE, markersize=_POLE_WIDTH_PT * 0.9, zorder=5)
+    info = fig.text(
+        0.01,
+        1.0 - (_TEXT_PAD_IN + title_in) / fig_h,
+        "",
+        ha="left",
+        va="top",
+        fontsize=_INFO_PT,
+        family="monospace",
+        linespacing=1.15,
+        zorder=6,
+    )
+    arrow = None
+    if acts is not None:
+        arrow = ax.annotate(
+            "",
+            xy=(0.0, 0.0),
+            xytext=(0.0, 0.0),
+            arrowprops={"arrowstyle": "-|>", "color": _COLOR_ACTION, "lw": 2.5},
+            zorder=6,
+        )
+
+    last = n - 1
+    arrow_y = _TRACK_Y + 0.5 * _CART_HEIGHT
+
+    def update(k: int) -> tuple[Any, ...]:
+        cx = float(xs[k])
+        th = float(thetas[k])
+        cart.set_xy((cx - 0.5 * _CART_WIDTH, _TRACK_Y))
+        tip_x = cx + pole_len * math.sin(th)
+        tip_y = pivot_y + pole_len * math.cos(th)
+        pole.set_data([cx, tip_x], [pivot_y, tip_y])
+        axle.set_data([cx], [pivot_y])
+        failed = abs(th) > theta_threshold or abs(cx) > x_threshold
+        pole.set_color(_COLOR_POLE_FAIL if failed else _COLOR_POLE)
+        head = f"step {k} / {last}   t = {k * tau:.2f} s"
+        state = f"x = {cx:+.3f} m   \u03b8 = {math.degrees(th):+.2f}\u00b0"
+        if failed:
+            state += "   FAILED"
+        artists: list[Any] = [cart, pole, axle, info]
+        if acts is not None and arrow is not None:
+            if k < len(acts):
+                label, direction = _action_label(acts[k])
+            else:
+                label, direction = "action -", 0
+            head += f"   {label}"
+            if direction:
+                start = cx + direction * 0.5 * _CART_WIDTH
+                arrow.set_position((start, arrow_y))
+                arrow.xy = (start + direction * 0.35, arrow_y)
+                arrow.set_visible(True)
+            else:
+                arrow.set_visible(False)
+            artists.append(arrow)
+        lines = [head, state]
+        info.set_text("\n".join(lines))
+        return tuple(artists)
+
+    anim = FuncAnimation(
+        fig,
+        update,
+        frames=frames,
+        init_func=lambda: (),
+        blit=False,
+        repeat=False,
+        cache_frame_data=False,
+    )
+    return fig, anim

@@ -1,0 +1,377 @@
+"""Across-seed statistics for learning curves and final performance.
+
+Follows Agarwal et al. 2021, "Deep Reinforcement Learning at the Edge of the
+Statistical Precipice" (the ``rliable`` library): point estimates of the
+interquartile mean (IQM), mean, median and success rate, each with a
+stratified percentile-bootstrap confidence interval.
+
+Pure numpy; no jax and no I/O, so it can be used on saved results anywhere.
+
+Conventions:
+    * A score vector of shape ``(seeds,)`` is one *stratum* (one configuration
+      or task). A score matrix of shape ``(seeds, tasks)`` has one stratum per
+      column; stratified bootstrap resamples seeds with replacement
+      independently within each column, exactly as rliable's
+      ``StratifiedBootstrap`` does with its ``(runs, tasks)`` matrices.
+    * Confidence intervals use the percentile method: the
+      ``(1 - confidence) / 2`` and ``(1 + confidence) / 2`` quantiles (numpy's
+      default linear interpolation) of the bootstrap distribution.
+    * All randomness comes from an explicit ``numpy.random.Generator`` (or an
+      integer ``seed``), so every result is deterministic.
+
+NaN policy (NaN means "missing", never "bad value"):
+    * :func:`iqm` propagates NaN like ``scipy.stats.trim_mean`` (any NaN in a
+      reduced slice gives NaN); an empty slice gives NaN.
+    * :func:`bootstrap_ci` rejects NaN input with ``ValueError``: callers
+      decide what missing means before bootstrapping.
+    * :func:`summarize`: ``episodes_to_threshold`` uses NaN for "this seed
+      never reached the threshold". That is treated as a *censored* outcome,
+      not as a number: the success rate (fraction of non-NaN seeds) carries
+      the information about failures, while the ``episodes_*`` statistics and
+      their CIs are conditional on success, i.e. computed over the successful
+      seeds only (resampling only among them). With zero successes all
+      ``episodes_*`` entries are NaN. ``final_scores`` must be NaN-free.
+      (Treating failures as +inf would make means infinite and the median
+      depend on the run budget; conditioning keeps every number finite and
+      interpretable as long as it is read together with the success rate.)
+    * :func:`iqm_curve`: NaN marks episodes a seed did not run (e.g. past its
+      last episode). Each episode is its own stratum and statistics use only
+      the seeds valid at that episode; an episode with no valid seed is NaN.
+    * :func:`rolling_mean`: NaN entries are skipped inside each window and
+      stay NaN in the output.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "bootstrap_ci",
+    "iqm",
+    "iqm_curve",
+    "rolling_mean",
+    "summarize",
+]
+
+# iqm_curve evaluates at most this many bootstrap statistics at once, so memory
+# stays bounded (~64 MB of float64) for long curves.
+_MAX_CHUNK_ELEMENTS = 8_000_000
+
+Axis = int | Sequence[int] | None
+
+
+def _trim_count(n: int) -> int:
+    """Number of elements cut from *each* end, as scipy.stats.trim_mean does."""
+    return int(0.25 * n)
+
+
+def iqm(scores: ArrayLike, axis: Axis = None) -> float | NDArray[np.float64]:
+    """Interquartile mean: the 25%-trimmed mean, as used by rliable.
+
+    Sorts along ``axis`` and averages the sorted values after cutting
+    ``int(0.25 * n)`` values from each end (``n`` = number of values reduced),
+    i.e. ``scipy.stats.trim_mean(scores, 0.25, axis=axis)`` semantics.
+
+    Args:
+        scores: Array of any shape, real values.
+        axis: Axis or tuple of axes to reduce; ``None`` reduces all of them
+            (the rliable aggregate IQM over a flattened ``(runs, tasks)``
+            matrix). Negative axes are allowed.
+
+    Returns:
+        A Python float when every axis is reduced, otherwise an array of
+        ``scores.shape`` with the reduced axes removed. NaN for an empty
+        slice or a slice containing NaN.
+    """
+    x = np.asarray(scores, dtype=np.float64)
+    if axis is None:
+        x = x.reshape(-1)
+        ax: tuple[int, ...] = (0,)
+    elif isinstance(axis, (int, np.integer)):
+        ax = (int(axis),)
+    else:
+        ax = tuple(int(a) for a in axis)
+    if any(not -x.ndim <= a < x.ndim for a in ax):
+        raise ValueError(f"axis {axis} out of range for shape {x.shape}")
+    ax = tuple(a % x.ndim for a in ax)
+    if len(set(ax)) != len(ax):
+        raise ValueError(f"repeated axis in {axis}")
+    # Move reduced axes to the end and flatten them into one.
+    x = np.moveaxis(x, ax, tuple(range(-len(ax), 0)))
+    lead = x.shape[: x.ndim - len(ax)]
+    n = int(np.prod(x.shape[x.ndim - len(ax) :], dtype=np.int64))
+    x = x.reshape(*lead, n)
+    if n == 0:
+        out = np.full(lead, np.nan)
+    else:
+        k = _trim_count(n)
+        srt = np.sort(x, axis=-1)  # NaN sorts to the end
+        out = srt[..., k : n - k].mean(axis=-1)
+        out = np.where(np.isnan(x).any(axis=-1), np.nan, out)
+    if out.ndim == 0:
+        return float(out)
+    return out
+
+
+def _percentile_interval(boot: NDArray[np.float64], confidence: float, axis: int = 0) -> tuple[Any, Any]:
+    alpha = (1.0 - confidence) / 2.0
+    low, high = np.quantile(boot, [alpha, 1.0 - alpha], axis=axis)
+    return low, high
+
+
+def _check_confidence(confidence: float, reps: int) -> None:
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    if int(reps) != reps or reps < 1:
+        raise ValueError(f"reps must be a positive integer, got {reps}")
+
+
+def bootstrap_ci(
+    scores: ArrayLike,
+    statistic: Callable[..., Any],
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+) -> tuple[float, float]:
+    """Stratified percentile-bootstrap confidence interval of a statistic.
+
+    All ``reps`` resamples are drawn at once as an index array and the
+    statistic is evaluated on them in one vectorised call (no Python loop
+    over replicates).
+
+    Args:
+        scores: Shape ``(n,)`` (one stratum, e.g. the seeds of one
+            configuration) or ``(n, tasks)`` (one stratum per column; seeds are
+            resampled with replacement independently within each column).
+            Must not contain NaN.
+        statistic: Vectorised statistic called as ``statistic(x, axis=axis)``.
+            For 1-D ``scores``, ``x`` has shape ``(m, n)`` and ``axis=-1``; for
+            2-D ``scores``, ``x`` has shape ``(m, n, tasks)`` and
+            ``axis=(-2, -1)`` (it must reduce each ``(n, tasks)`` matrix to a
+            scalar, e.g. ``np.mean``, ``np.median``, :func:`iqm`, or
+            ``lambda x, axis: np.median(x.mean(-2), -1)`` for rliable's
+            median of per-task means). It is called exactly once, with
+            ``m = reps``, and must return shape ``(reps,)``.
+        reps: Number of bootstrap resamples, >= 1.
+        confidence: Coverage of the two-sided interval, in (0, 1).
+        rng: Source of randomness; the result is a deterministic function of
+            its state.
+
+    Returns:
+        ``(low, high)`` as floats with ``low <= high``. With ``n == 1`` (or
+        every column constant) each resample equals the data, so the interval
+        collapses to the point estimate. With ``n == 0`` both are NaN.
+
+    Raises:
+        ValueError: On NaN input, ``ndim`` not in {1, 2}, or bad
+            ``reps``/``confidence``.
+    """
+    _check_confidence(confidence, reps)
+    x = np.asarray(scores, dtype=np.float64)
+    if x.ndim not in (1, 2):
+        raise ValueError(f"scores must be 1-D or 2-D, got shape {x.shape}")
+    if np.isnan(x).any():
+        raise ValueError("scores contain NaN; drop or impute missing values first")
+    n = x.shape[0]
+    if x.size == 0:
+        return float("nan"), float("nan")
+    if x.ndim == 1:
+        idx = rng.integers(0, n, size=(reps, n))
+        boot = statistic(x[idx], axis=-1)
+    else:
+        tasks = x.shape[1]
+        idx = rng.integers(0, n, size=(reps, n, tasks))
+        boot = statistic(x[idx, np.arange(tasks)], axis=(-2, -1))
+    boot = np.asarray(boot, dtype=np.float64).reshape(reps)
+    low, high = _percentile_interval(boot, confidence)
+    return float(low), float(high)
+
+
+def _point(x: NDArray[np.float64], statistic: Callable[..., Any]) -> float:
+    return float(np.asarray(statistic(x[None, :], axis=-1)).reshape(()))
+
+
+def summarize(
+    final_scores: ArrayLike,
+    episodes_to_threshold: ArrayLike,
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Point estimates and bootstrap CIs for one configuration.
+
+    Args:
+        final_scores: Shape ``(seeds,)``: final performance of each seed
+            (e.g. mean return of the last evaluation). Must be NaN-free.
+        episodes_to_threshold: Shape ``(seeds,)``, float: episodes each seed
+            needed to reach the success threshold, NaN if it never did.
+        reps: Bootstrap resamples per statistic.
+        confidence: CI coverage in (0, 1).
+        seed: Seed for the bootstrap. Each statistic gets its own child
+            stream of ``numpy.random.SeedSequence(seed)`` (in a fixed order),
+            so results are deterministic and the statistics' resamples are
+            mutually independent.
+
+    Returns:
+        Flat dict of floats (counts too, so the dict is homogeneous):
+        ``n_seeds``, ``n_success``; ``success_rate`` in [0, 1] (fraction of
+        seeds with non-NaN episodes); ``final_{mean,median,iqm}``; and
+        ``episodes_{mean,median,iqm}`` computed over the successful seeds only
+        (NaN when none succeeded). Every statistic ``s`` (all but the counts)
+        also has ``s_ci_low`` and ``s_ci_high``. The success-rate CI is the
+        bootstrap of the 0/1 success indicators and therefore collapses to
+        (0, 0) or (1, 1) when all seeds fail or all succeed.
+
+    Raises:
+        ValueError: If the inputs are not 1-D of equal length, or
+            ``final_scores`` contains NaN.
+    """
+    _check_confidence(confidence, reps)
+    final = np.asarray(final_scores, dtype=np.float64)
+    eps = np.asarray(episodes_to_threshold, dtype=np.float64)
+    if final.ndim != 1 or eps.ndim != 1 or final.shape != eps.shape:
+        raise ValueError(
+            "final_scores and episodes_to_threshold must be 1-D of equal length, "
+            f"got {final.shape} and {eps.shape}"
+        )
+    if np.isnan(final).any():
+        raise ValueError("final_scores contain NaN")
+    reached = ~np.isnan(eps)
+    successes = eps[reached]
+    stats: dict[str, Callable[..., Any]] = {
+        "mean": np.mean,
+        "median": np.median,
+        "iqm": iqm,
+    }
+    streams = iter(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7))
+    out: dict[str, float] = {
+        "n_seeds": float(final.size),
+        "n_success": float(reached.sum()),
+    }
+
+    def add(name: str, data: NDArray[np.float64], fn: Callable[..., Any]) -> None:
+        rng = next(streams)
+        if data.size == 0:
+            out[name] = out[f"{name}_ci_low"] = out[f"{name}_ci_high"] = float("nan")
+            return
+        out[name] = _point(data, fn)
+        lo, hi = bootstrap_ci(data, fn, reps=reps, confidence=confidence, rng=rng)
+        out[f"{name}_ci_low"], out[f"{name}_ci_high"] = lo, hi
+
+    add("success_rate", reached.astype(np.float64), np.mean)
+    for key, fn in stats.items():
+        add(f"final_{key}", final, fn)
+    for key, fn in stats.items():
+        add(f"episodes_{key}", successes, fn)
+    return out
+
+
+def iqm_curve(
+    curves: ArrayLike,
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Pointwise IQM across seeds with a per-episode bootstrap CI.
+
+    Each episode (column) is its own stratum: at episode ``t`` the ``m_t``
+    seeds with a non-NaN value are resampled with replacement (``m_t`` draws)
+    and each resample's IQM uses ``int(0.25 * m_t)`` trimming, exactly as
+    ``bootstrap_ci(valid_values, iqm, ...)`` would do for that column alone.
+
+    Vectorisation: columns are sorted once and grouped by ``m_t``. Within a
+    group, one set of ``reps`` sorted resample patterns (indices into the
+    sorted column) is drawn and shared by all its columns, so the bootstrap
+    IQMs of the whole group are one ``(reps, m) @ (m, columns)`` matrix
+    product. Sharing resamples across episodes is the common-random-numbers
+    scheme rliable uses for sample-efficiency curves (runs are resampled once
+    for all frames); each episode's marginal bootstrap distribution is exact,
+    and the Monte Carlo noise of the band is smooth across episodes.
+
+    Args:
+        curves: Shape ``(seeds, episodes)`` (1-D is treated as one seed). NaN
+            marks missing entries, e.g. episodes after a seed stopped.
+        reps: Bootstrap resamples per episode, >= 1.
+        confidence: CI coverage in (0, 1).
+        seed: Seed for ``numpy.random.default_rng``; deterministic output.
+
+    Returns:
+        ``(iqm, low, high)``, each of shape ``(episodes,)``. All three are NaN
+        where an episode has no valid seed; ``low == iqm == high`` where it
+        has exactly one.
+    """
+    _check_confidence(confidence, reps)
+    x = np.asarray(curves, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[None, :]
+    if x.ndim != 2:
+        raise ValueError(f"curves must be (seeds, episodes), got shape {x.shape}")
+    rng = np.random.default_rng(seed)
+    n_ep = x.shape[1]
+    srt = np.sort(x, axis=0)  # per column: valid values ascending, then NaN
+    counts = (~np.isnan(x)).sum(axis=0)
+    point = np.full(n_ep, np.nan)
+    low = np.full(n_ep, np.nan)
+    high = np.full(n_ep, np.nan)
+    step = max(1, _MAX_CHUNK_ELEMENTS // reps)  # columns per chunk
+    for m in (int(v) for v in np.unique(counts)):
+        if m == 0:
+            continue
+        cols = np.flatnonzero(counts == m)
+        k = _trim_count(m)
+        vals = srt[:m, cols]  # (m, ncols)
+        point[cols] = vals[k : m - k].mean(axis=0)
+        # Sorted resample indices -> the ranks that survive trimming -> a
+        # weight on each sorted position: the resample IQM is weights @ vals.
+        idx = np.sort(rng.integers(0, m, size=(reps, m)), axis=-1)[:, k : m - k]
+        weights = (idx[:, :, None] == np.arange(m)).sum(axis=1) / (m - 2 * k)
+        for start in range(0, cols.size, step):
+            boot = weights @ vals[:, start : start + step]  # (reps, chunk)
+            lo, hi = _percentile_interval(boot, confidence, axis=0)
+            sel = cols[start : start + step]
+            low[sel], high[sel] = lo, hi
+        if m == 1:  # exact collapse (avoid 1-ulp matmul/quantile noise)
+            low[cols] = high[cols] = point[cols]
+    return point, low, high
+
+
+def rolling_mean(returns: ArrayLike, window: int = 100) -> NDArray[np.float64]:
+    """Trailing NaN-aware moving average along the last axis.
+
+    Output ``t`` is the mean of the non-NaN values among inputs
+    ``t - window + 1 .. t``. For the first ``window - 1`` episodes the window
+    is truncated at the start, i.e. it is the mean over the episodes
+    available so far (no zero padding, no NaN warm-up). Wherever the input is
+    NaN (e.g. after an agent stopped) the output is NaN too.
+
+    Args:
+        returns: Shape ``(..., episodes)``, e.g. ``(episodes,)`` or
+            ``(seeds, episodes)``.
+        window: Window length in episodes, >= 1.
+
+    Returns:
+        Float64 array of the same shape as ``returns``.
+    """
+    if int(window) != window or window < 1:
+        raise ValueError(f"window must be a positive integer, got {window}")
+    window = int(window)
+    x = np.asarray(returns, dtype=np.float64)
+    if x.ndim == 0:
+        raise ValueError("returns must have at least one axis")
+    valid = ~np.isnan(x)
+    csum = np.cumsum(np.where(valid, x, 0.0), axis=-1)
+    ccnt = np.cumsum(valid, axis=-1)
+    if window < x.shape[-1]:
+        csum[..., window:] = csum[..., window:] - csum[..., :-window]
+        ccnt[..., window:] = ccnt[..., window:] - ccnt[..., :-window]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = csum / ccnt
+    out[~valid] = np.nan
+    return out

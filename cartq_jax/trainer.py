@@ -1,0 +1,249 @@
+"""The trainer: one pure function trains one agent; vmap it over a batch.
+
+``train(key, hparams, shapes, num_steps)`` is a step-major ``lax.scan`` over
+environment steps with automatic reset; :func:`init_batch` / :func:`run_batch`
+are the same functions under ``jax.jit(jax.vmap(...))`` for a struct-of-arrays
+batch of agents, each with its own key and :class:`~cartq_jax.hparams.HParams`.
+Time can be cut into chunks (``run_batch`` called repeatedly) without changing
+any result: every random draw comes from ``fold_in(agent_key, step)``.
+
+An agent runs until it spends its episode or step budget, or (with
+``stop_on_threshold``) reaches its threshold; from then on it is frozen (its
+state no longer changes) while the rest of the batch continues.
+
+Memory per agent, bounded and independent of the run length: the padded
+Q-table (``shapes.num_states * 2`` floats), the per-episode records
+(``shapes.max_episodes`` returns and lengths), and the ``shapes.window``-long
+ring of recent returns.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cartq_jax import agent, env, schedules
+from cartq_jax._struct import pytree_dataclass
+from cartq_jax.discretize import Discretizer, make_discretizer, state_index
+from cartq_jax.hparams import HParams, Shapes
+from cartq_jax.hparams import validate as validate_hparams
+
+
+@pytree_dataclass
+class TrainState:
+    """One agent's training state (leading agent axis when batched).
+
+    Attributes:
+        q_table: Action values, shape (num_states, 2).
+        env_state: The environment's current state.
+        state_row: Table row of the current observation, int32.
+        key: The agent's typed key; step ``t`` draws from ``fold_in(key, t)``.
+        step: Environment steps taken, int32.
+        episode: Episodes finished, int32.
+        episode_return: Return of the running episode so far.
+        returns: Return of episode ``k`` at index ``k``, NaN until recorded;
+            shape (max_episodes,).
+        lengths: Length (steps) of episode ``k``, 0 until recorded; shape
+            (max_episodes,), int32.
+        recent: Ring buffer of the last ``window`` returns, shape (window,).
+        recent_sum: Sum of ``recent``.
+        episodes_to_threshold: Episodes finished when the mean of the last
+            ``window`` returns first reached ``threshold``; -1 if never.
+        steps_to_threshold: Environment steps taken at that moment; -1 if never.
+    """
+
+    q_table: jax.Array  # (num_states, 2)
+    env_state: env.EnvState
+    state_row: jax.Array
+    key: jax.Array
+    step: jax.Array
+    episode: jax.Array
+    episode_return: jax.Array
+    returns: jax.Array  # (max_episodes,)
+    lengths: jax.Array  # (max_episodes,)
+    recent: jax.Array  # (window,)
+    recent_sum: jax.Array
+    episodes_to_threshold: jax.Array
+    steps_to_threshold: jax.Array
+
+
+def discretizer(hparams: HParams, shapes: Shapes) -> Discretizer:
+    """The agent's discretizer, padded to the batch's static shapes."""
+    return make_discretizer(hparams.bins, hparams.bounds, shapes.max_edges)
+
+
+def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
+    """A fresh agent: table at ``q_init``, first episode reset.
+
+    Args:
+        key: The agent's typed PRNG key (``jax.random.key``); split here into
+            the first reset's key and the stream for all later steps.
+        hparams: The agent's hyperparameters (unbatched).
+        shapes: Static array sizes of the batch.
+    """
+    reset_key, stream_key = jax.random.split(key)
+    obs, env_state = env.reset(reset_key, hparams.env)
+    float_dtype = jnp.result_type(float)
+    return TrainState(
+        q_table=agent.init_q_table(shapes.num_states, hparams.q_init),
+        env_state=env_state,
+        state_row=state_index(discretizer(hparams, shapes), obs),
+        key=stream_key,
+        step=jnp.int32(0),
+        episode=jnp.int32(0),
+        episode_return=jnp.zeros((), float_dtype),
+        returns=jnp.full((shapes.max_episodes,), jnp.nan, float_dtype),
+        lengths=jnp.zeros((shapes.max_episodes,), jnp.int32),
+        recent=jnp.zeros((shapes.window,), float_dtype),
+        recent_sum=jnp.zeros((), float_dtype),
+        episodes_to_threshold=jnp.int32(-1),
+        steps_to_threshold=jnp.int32(-1),
+    )
+
+
+def is_active(state: TrainState, hparams: HParams) -> jax.Array:
+    """Whether the agent still trains: budget left and not stopped at threshold."""
+    stopped = hparams.stop_on_threshold & (state.episodes_to_threshold >= 0)
+    return (
+        (state.episode < hparams.max_episodes) & (state.step < hparams.total_steps) & jnp.logical_not(stopped)
+    )
+
+
+def _step(state: TrainState, hparams: HParams, disc: Discretizer, shapes: Shapes) -> TrainState:
+    active = is_active(state, hparams)
+    action_key, env_key = jax.random.split(jax.random.fold_in(state.key, state.step))
+    episode = state.episode
+    epsilon = schedules.value(hparams.epsilon, episode)
+    alpha = schedules.value(hparams.alpha, episode)
+
+    action = agent.epsilon_greedy(action_key, state.q_table[state.state_row], epsilon)
+    obs, env_state, reward, terminated, truncated, info = env.step(
+        env_key, state.env_state, action, hparams.env
+    )
+    next_row = state_index(disc, info["final_observation"])
+    # Frozen agents write out of bounds, which every update below drops.
+    row = jnp.where(active, state.state_row, shapes.num_states)
+    q_table = agent.q_update(
+        state.q_table,
+        row,
+        action,
+        reward,
+        next_row,
+        terminated,
+        alpha,
+        hparams.gamma,
+        hparams.bootstrap_terminal,
+    )
+
+    done = (terminated | truncated) & active
+    episode_return = state.episode_return + reward
+    record = jnp.where(done, episode, shapes.max_episodes)
+    slot = episode % shapes.window
+    recent_sum = jnp.where(done, state.recent_sum + episode_return - state.recent[slot], state.recent_sum)
+    finished = episode + done.astype(jnp.int32)
+    reached = (
+        done
+        & (finished >= shapes.window)
+        & (recent_sum >= hparams.threshold * shapes.window)
+        & (state.episodes_to_threshold < 0)
+    )
+
+    def keep(new, old):
+        return jnp.where(active, new, old)
+
+    return TrainState(
+        q_table=q_table,
+        env_state=jax.tree.map(keep, env_state, state.env_state),
+        state_row=keep(jnp.where(done, state_index(disc, obs), next_row), state.state_row),
+        key=state.key,
+        step=state.step + active.astype(jnp.int32),
+        episode=finished,
+        episode_return=keep(jnp.where(done, 0.0, episode_return), state.episode_return),
+        returns=state.returns.at[record].set(episode_return, mode="drop"),
+        lengths=state.lengths.at[record].set(state.env_state.time + 1, mode="drop"),
+        recent=state.recent.at[jnp.where(done, slot, shapes.window)].set(episode_return, mode="drop"),
+        recent_sum=recent_sum,
+        episodes_to_threshold=jnp.where(reached, finished, state.episodes_to_threshold),
+        steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),
+    )
+
+
+def run(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int) -> TrainState:
+    """Advance one agent by ``num_steps`` environment steps (fewer if it
+    finishes its budget: later steps leave the state unchanged)."""
+    disc = discretizer(hparams, shapes)
+
+    def body(carry: TrainState, _) -> tuple[TrainState, None]:
+        return _step(carry, hparams, disc, shapes), None
+
+    state, _ = jax.lax.scan(body, state, None, length=num_steps)
+    return state
+
+
+def train(key: jax.Array, hparams: HParams, shapes: Shapes, num_steps: int) -> TrainState:
+    """Train one agent for ``num_steps`` steps from ``key``; pure, vmappable."""
+    return run(init(key, hparams, shapes), hparams, shapes, num_steps)
+
+
+@functools.partial(jax.jit, static_argnames=("shapes",))
+def init_batch(keys: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
+    """:func:`init` for a batch: ``keys`` shape (agents,), batched ``hparams``."""
+    return jax.vmap(init, in_axes=(0, 0, None))(keys, hparams, shapes)
+
+
+@functools.partial(jax.jit, static_argnames=("shapes", "num_steps"), donate_argnames=("state",))
+def run_batch(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int) -> TrainState:
+    """:func:`run` for a batch, in one compiled program. ``state`` is donated:
+    its buffers (the tables above all) are reused for the result."""
+    return jax.vmap(run, in_axes=(0, 0, None, None))(state, hparams, shapes, num_steps)
+
+
+@jax.jit
+def active_batch(state: TrainState, hparams: HParams) -> jax.Array:
+    """:func:`is_active` per agent, shape (agents,)."""
+    return jax.vmap(is_active)(state, hparams)
+
+
+def rolling_mean(state: TrainState, window: int) -> jax.Array:
+    """Mean return of the last ``min(window, episodes)`` episodes (NaN before
+    the first episode ends), per agent."""
+    count = jnp.minimum(state.episode, window)
+    return jnp.where(count > 0, state.recent_sum / jnp.maximum(count, 1), jnp.nan)
+
+
+def train_batch(
+    keys: jax.Array,
+    hparams: HParams,
+    *,
+    shapes: Shapes | None = None,
+    chunk_steps: int = 10_000,
+    validate: bool = True,
+) -> TrainState:
+    """Train a whole batch until every agent has spent its budget.
+
+    A convenience loop for notebooks and scripts: chunks of ``chunk_steps``
+    steps of :func:`run_batch`, stopping once no agent is active. The result
+    does not depend on ``chunk_steps``.
+
+    Args:
+        keys: Typed keys, shape (agents,), e.g. ``jax.random.split(jax.random.key(0), n)``.
+        hparams: Batched hyperparameters (see :func:`cartq_jax.hparams.stack`).
+        shapes: Static sizes; by default the smallest that fit the batch.
+        chunk_steps: Steps per compiled chunk, >= 1.
+        validate: Check ``hparams`` first (:func:`cartq_jax.hparams.validate`).
+
+    Returns:
+        The final batched :class:`TrainState`.
+    """
+    if validate:
+        validate_hparams(hparams)
+    if chunk_steps < 1:
+        raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+    shapes = shapes or Shapes.for_batch(hparams)
+    state = init_batch(keys, hparams, shapes)
+    while bool(np.any(active_batch(state, hparams))):
+        state = run_batch(state, hparams, shapes, chunk_steps)
+    return state

@@ -84,9 +84,8 @@ def evaluate_batch(
     (agents, num_states, 2), batched hparams; ``env_params`` unbatched and
     shared by all agents (None: each agent's own rules). Returns arrays of
     shape (agents, num_episodes)."""
-    return jax.vmap(evaluate, in_axes=(0, 0, 0, None, None, None))(
-        keys, q_tables, hparams, shapes, num_episodes, env_params
-    )
+    one = functools.partial(evaluate, shapes=shapes, num_episodes=num_episodes, env_params=env_params)
+    return jax.vmap(one)(keys, q_tables, hparams)
 
 
 @functools.partial(jax.jit, static_argnames=("shapes", "max_steps"))

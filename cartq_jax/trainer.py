@@ -191,14 +191,14 @@ def train(key: jax.Array, hparams: HParams, shapes: Shapes, num_steps: int) -> T
 @functools.partial(jax.jit, static_argnames=("shapes",))
 def init_batch(keys: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
     """:func:`init` for a batch: ``keys`` shape (agents,), batched ``hparams``."""
-    return jax.vmap(init, in_axes=(0, 0, None))(keys, hparams, shapes)
+    return jax.vmap(functools.partial(init, shapes=shapes))(keys, hparams)
 
 
 @functools.partial(jax.jit, static_argnames=("shapes", "num_steps"), donate_argnames=("state",))
 def run_batch(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int) -> TrainState:
     """:func:`run` for a batch, in one compiled program. ``state`` is donated:
     its buffers (the tables above all) are reused for the result."""
-    return jax.vmap(run, in_axes=(0, 0, None, None))(state, hparams, shapes, num_steps)
+    return jax.vmap(functools.partial(run, shapes=shapes, num_steps=num_steps))(state, hparams)
 
 
 @jax.jit

@@ -1,0 +1,270 @@
+"""Write a sweep's results folder: results.nc, summary.csv, stats.csv, plots,
+Q-tables and metadata, each file atomically."""
+
+from __future__ import annotations
+
+import csv
+import io as _io
+import json
+import platform
+import subprocess
+from collections.abc import Sequence
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cartq_jax import stats
+from experiments import io, plots
+from experiments.config import PARAMS, RunConfig
+from experiments.runner import AgentResults, Timings
+
+
+def coordinate_values(configs: Sequence[dict[str, Any]]) -> dict[str, list]:
+    """Per-configuration hyperparameter values as plain columns: numbers and
+    flags as such, schedules, bins and bounds as short strings."""
+    columns: dict[str, list] = {}
+    for key in PARAMS:
+        values = [c[key] for c in configs]
+        if isinstance(values[0], (dict, tuple, list)):
+            values = [plots.describe_value(key, v) for v in values]
+        columns[key] = values
+    return columns
+
+
+def _csv_text(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    buffer = _io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    for row in rows:
+        writer.writerow(["" if isinstance(v, (float, np.floating)) and np.isnan(v) else _fmt(v) for v in row])
+    return buffer.getvalue()
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value)).lower()
+    if isinstance(value, np.floating):
+        return str(value)  # shortest repr in the value's own precision
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def _by_config(values: np.ndarray, num_configs: int, seeds: int) -> np.ndarray:
+    return values.reshape(num_configs, seeds, *values.shape[1:])
+
+
+def episodes_to_threshold(results: AgentResults) -> np.ndarray:
+    """Episodes to threshold as float, NaN where never reached; (agents,)."""
+    return np.where(results.episodes_to_threshold >= 0, results.episodes_to_threshold, np.nan)
+
+
+def write_summary(path: Path, configs, results: AgentResults, seeds: int) -> Path:
+    """``summary.csv``: one row per configuration x seed."""
+    columns = coordinate_values(configs)
+    header = ["config", *PARAMS, "seed", "episodes_to_threshold", "steps_to_threshold", "final_mean"]
+    header += ["eval_mean", "eval_std", "episodes", "steps"]
+    ett = episodes_to_threshold(results)
+    stt = np.where(results.steps_to_threshold >= 0, results.steps_to_threshold, np.nan)
+    rows = []
+    for c in range(len(configs)):
+        for s in range(seeds):
+            a = c * seeds + s
+            rows.append(
+                [c, *(columns[k][c] for k in PARAMS), s]
+                + [_int_or_nan(ett[a]), _int_or_nan(stt[a]), results.final_mean[a]]
+                + [results.eval_mean[a], results.eval_std[a]]
+                + [int(results.episodes[a]), int(results.steps[a])]
+            )
+    return io.write_text(path, _csv_text(header, rows))
+
+
+def _int_or_nan(x: float) -> Any:
+    return float("nan") if np.isnan(x) else int(x)
+
+
+def config_stats(configs, results: AgentResults, seeds: int, *, seed: int = 0) -> list[dict[str, float]]:
+    """Per-configuration statistics across seeds (:func:`cartq_jax.stats.summarize`)."""
+    final = _by_config(results.final_mean, len(configs), seeds)
+    ett = _by_config(episodes_to_threshold(results), len(configs), seeds)
+    return [stats.summarize(final[c], ett[c], seed=seed) for c in range(len(configs))]
+
+
+def write_stats(path: Path, configs, per_config: list[dict[str, float]]) -> Path:
+    """``stats.csv``: one row per configuration."""
+    columns = coordinate_values(configs)
+    names = list(per_config[0])
+    counts = ("n_seeds", "n_success")
+    rows = [
+        [c, *(columns[k][c] for k in PARAMS), *(int(row[n]) if n in counts else row[n] for n in names)]
+        for c, row in enumerate(per_config)
+    ]
+    return io.write_text(path, _csv_text(["config", *PARAMS, *names], rows))
+
+
+def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, attrs: dict) -> Path:
+    """``results.nc``: an xarray Dataset with dims (config, seed, episode)."""
+    import xarray as xr
+
+    n, seeds = len(configs), run.seeds
+    episode_vars = {
+        "episode_return": (("config", "seed", "episode"), _by_config(results.returns, n, seeds)),
+        "episode_length": (("config", "seed", "episode"), _by_config(results.lengths, n, seeds)),
+    }
+    agent_vars = {
+        name: (("config", "seed"), _by_config(np.asarray(getattr(results, name)), n, seeds))
+        for name in (
+            "episodes",
+            "steps",
+            "episodes_to_threshold",
+            "steps_to_threshold",
+            "final_mean",
+            "eval_mean",
+            "eval_std",
+        )
+    }
+    coords = {
+        "config": np.arange(n),
+        "seed": np.arange(seeds),
+        "episode": np.arange(results.returns.shape[1]),
+    }
+    coords.update({k: ("config", np.asarray(v)) for k, v in coordinate_values(configs).items()})
+    ds = xr.Dataset({**episode_vars, **agent_vars}, coords=coords)
+    ds["episode_return"].attrs["description"] = (
+        "Return of each training episode; NaN past an agent's last episode"
+    )
+    ds["episode_length"].attrs["description"] = "Length (steps) of each training episode; 0 past the last"
+    ds["episodes_to_threshold"].attrs["description"] = (
+        f"Episodes trained when the {run.window}-episode mean first reached {run.threshold}; -1 if never"
+    )
+    ds["final_mean"].attrs["description"] = f"Mean return of the last {run.window} training episodes"
+    ds["eval_mean"].attrs["description"] = (
+        f"Greedy return under the official CartPole-v1 rules, mean over {run.eval_episodes} episodes"
+    )
+    ds.attrs.update(
+        {k: json.dumps(v) if not isinstance(v, (str, int, float)) else v for k, v in attrs.items()}
+    )
+    with io.atomic_path(path) as tmp:
+        ds.to_netcdf(tmp, engine="h5netcdf")
+    return path
+
+
+def write_q_tables(path: Path, configs, results: AgentResults, seeds: int) -> Path:
+    """``q_tables.npz``: ``q_<c>`` of shape (seeds, prod(bins_c), 2) per
+    configuration ``c`` and ``bins_<c>``; loads with ``allow_pickle=False``."""
+    arrays = {}
+    tables = _by_config(results.q_tables, len(configs), seeds)
+    for c, config in enumerate(configs):
+        rows = int(np.prod(config["bins"]))
+        arrays[f"q_{c}"] = tables[c, :, :rows]
+        arrays[f"bins_{c}"] = np.asarray(config["bins"], dtype=np.int32)
+        arrays[f"bounds_{c}"] = np.asarray(config["bounds"], dtype=np.float64)
+    return io.write_npz(path, arrays)
+
+
+def write_plots(
+    out: Path, configs, varied: Sequence[str], results: AgentResults, run: RunConfig
+) -> list[Path]:
+    """Learning curves, sensitivity heatmap and episodes-to-threshold plots."""
+    n, seeds = len(configs), run.seeds
+    axes = list(varied) or ["alpha"]
+    labels = [plots.short_label(c, axes) for c in configs]
+    folder = out / "plots"
+    paths = [
+        plots.plot_learning_curves(
+            folder / "learning_curves.png",
+            _by_config(results.returns, n, seeds),
+            labels,
+            window=run.window,
+            threshold=run.threshold,
+            title=f"Learning curves: {n} configurations x {seeds} seeds",
+        ),
+        plots.plot_episodes_to_threshold(
+            folder / "episodes_to_threshold.png",
+            _by_config(episodes_to_threshold(results), n, seeds),
+            labels,
+            max_episodes=run.max_episodes,
+            threshold=run.threshold,
+        ),
+    ]
+    heat_axes = [a for a in axes if a != "bounds"][:2]
+    if heat_axes:
+        columns = coordinate_values(configs)
+        x_axis, y_axis = heat_axes[0], heat_axes[-1]
+        paths.append(
+            plots.plot_sensitivity(
+                folder / "sensitivity.png",
+                _by_config(results.final_mean, n, seeds),
+                {k: [str(v) for v in columns[k]] for k in heat_axes},
+                x_axis,
+                y_axis,
+                title=f"Final {run.window}-episode mean return (IQM over seeds and other axes)",
+            )
+        )
+    return paths
+
+
+def package_versions() -> dict[str, str]:
+    names = (
+        "cartq_jax",
+        "jax",
+        "jaxlib",
+        "numpy",
+        "optax",
+        "matplotlib",
+        "xarray",
+        "h5netcdf",
+        "scipy",
+        "tyro",
+    )
+    versions = {}
+    for name in names:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    versions["python"] = platform.python_version()
+    return versions
+
+
+def git_commit(root: Path) -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+        )
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True)
+        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def metadata(run: RunConfig, timings: Timings, devices: list, num_configs: int, extra: dict) -> dict:
+    import jax
+
+    return {
+        "packages": package_versions(),
+        "git_commit": git_commit(Path(__file__).resolve().parents[1]),
+        "devices": [str(d) for d in devices],
+        "device_count": len(devices),
+        "platform": platform.platform(),
+        "master_seed": run.seed,
+        "configurations": num_configs,
+        "seeds": run.seeds,
+        "agents": num_configs * run.seeds,
+        "batches": timings.batches,
+        "batch_size": timings.batch_size,
+        "resumed": timings.resumed,
+        "timings_s": {
+            "compile": round(timings.compile_s, 3),
+            "train": round(timings.train_s, 3),
+            "eval": round(timings.eval_s, 3),
+        },
+        "agent_steps": timings.agent_steps,
+        "agent_steps_per_s": round(timings.agent_steps_per_s, 1),
+        "jax_backend": jax.default_backend(),
+        **extra,
+    }

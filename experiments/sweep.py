@@ -1,0 +1,256 @@
+"""``python -m experiments.sweep``: a hyperparameter grid x seeds of tabular
+Q-learning agents on CartPole, trained as one compiled program per batch.
+
+With no arguments it runs the embedded default grid
+(``experiments/configs/default.toml``) and writes a results folder that it
+names on screen. ``--help`` documents every option; ``--run.FIELD`` overrides
+any ``[run]`` field of the grid file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import tyro
+
+from experiments import config as config_lib
+from experiments import io
+from experiments.config import ConfigError, RunConfig, SweepConfig
+
+EXIT_BAD_INPUT = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Run a sweep of tabular Q-learning agents on CartPole (grid x seeds)."""
+
+    config: Path | None = None
+    """TOML grid file; default: the embedded experiments/configs/default.toml."""
+    out: Path | None = None
+    """Results folder; default: results/<grid name>-<UTC date-time>."""
+    seeds: int | None = None
+    """Seeds per configuration (shortcut for --run.seeds)."""
+    resume: bool = False
+    """Continue the run in --out from its last checkpoint (its saved config.toml is used)."""
+    overwrite: bool = False
+    """Replace the results already in --out."""
+    memory_budget_mb: float = 2048.0
+    """Device memory for one batch's training state, MiB; larger sweeps run in several batches."""
+    devices: int | None = None
+    """CPU devices to shard agents over; default: one per core (ignored on GPU hosts)."""
+    progress: bool = True
+    """Show a progress bar on stderr."""
+    run: RunConfig = RunConfig()
+    """[run] settings; defaults come from the grid file."""
+
+
+class BadInput(Exception):
+    """Input that stops the run with one line and exit code 2."""
+
+
+def _preparse_config(argv: list[str]) -> Path | None:
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--config", type=Path, default=None)
+    known, _ = parser.parse_known_args(argv)
+    return known.config
+
+
+def parse_args(argv: list[str]) -> tuple[Args, SweepConfig]:
+    """Parse the command line; the grid file supplies the ``--run.*`` defaults."""
+    path = _preparse_config(argv)
+    file_config = config_lib.load_config(path) if path else config_lib.load_preset("default")
+    args = tyro.cli(
+        Args,
+        args=argv,
+        default=Args(config=path, run=file_config.run),
+        description=__doc__,
+    )
+    overrides = dataclasses.asdict(args.run)
+    if args.seeds is not None:
+        overrides["seeds"] = args.seeds
+    return args, config_lib.with_run_overrides(file_config, **overrides)
+
+
+def _holds_results(out: Path) -> bool:
+    return out.exists() and any((out / n).exists() for n in (*io.RESULT_FILES, io.CHECKPOINT_DIR))
+
+
+def prepare_output(args: Args, config: SweepConfig, name: str) -> tuple[Path, SweepConfig]:
+    """Choose, check and initialise the results folder (never clobbering)."""
+    if args.resume:
+        if args.out is None:
+            raise BadInput("--resume needs --out DIR, the results folder of the run to continue")
+        saved = args.out / "config.toml"
+        if not saved.exists():
+            raise BadInput(f"{args.out}: nothing to resume (no config.toml)")
+        return args.out, config_lib.load_config(saved)
+    out = args.out or Path("results") / f"{name}-{datetime.datetime.now(datetime.UTC):%Y%m%d-%H%M%S}"
+    if _holds_results(out):
+        if not args.overwrite:
+            raise BadInput(
+                f"{out}: already holds results; pass --resume to continue or --overwrite to replace"
+            )
+        for fname in io.RESULT_FILES:
+            (out / fname).unlink(missing_ok=True)
+        for folder in ("plots", io.CHECKPOINT_DIR):
+            shutil.rmtree(out / folder, ignore_errors=True)
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"{out}: exists and is not a folder")
+    io.write_text(out / "config.toml", config_lib.to_toml(config))
+    return out, config
+
+
+def _set_device_count(devices: int | None) -> None:
+    count = devices or os.cpu_count() or 1
+    if count < 1:
+        raise BadInput(f"--devices must be >= 1, got {count}")
+    if "jax" in sys.modules:
+        return  # already initialised (e.g. called from Python); use its devices
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
+def build_agents(config: SweepConfig, memory_budget_bytes: int):
+    """Expanded configurations and per-agent hyperparameters, validated with
+    errors that name the grid axis and entry."""
+    import cartq_jax as cq
+    from experiments.runner import hparams_for
+
+    configs = config_lib.expand(config)
+    limit = min(cq.hparams.MAX_TABLE_BYTES, memory_budget_bytes)
+    per_config = []
+    for c in configs:
+        hp = hparams_for(c, config.run)
+        try:
+            cq.validate(hp, max_table_bytes=limit)
+        except ValueError as exc:
+            raise BadInput(f"{config.source}: {_locate(config, c, str(exc))}") from None
+        per_config.append(hp)
+    agents = [hp for hp in per_config for _ in range(config.run.seeds)]
+    return configs, agents
+
+
+def _locate(config: SweepConfig, values: dict, message: str) -> str:
+    field = message.split(" ", 1)[0].split(".")
+    axis = field[1] if field[0] == "env" and len(field) > 1 else field[0]
+    if axis in ("bins", "bounds"):
+        axis, value = "discretizer", {"bins": values["bins"], "bounds": values["bounds"]}
+    elif axis in config.grid:
+        value = values[axis]
+    else:
+        return message
+    index = config.grid[axis].index(value) if value in config.grid[axis] else 0
+    return f"grid.{axis}[{index}]: {message}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args, config = parse_args(argv)
+        # Before anything imports jax: expose the CPU cores as devices.
+        _set_device_count(args.devices)
+        name = args.config.stem if args.config else "default"
+        if args.memory_budget_mb <= 0:
+            raise BadInput(f"--memory-budget-mb must be > 0, got {args.memory_budget_mb}")
+        budget = int(args.memory_budget_mb * 2**20)
+        out, config = prepare_output(args, config, name)
+        configs, agents = build_agents(config, budget)
+    except (ConfigError, BadInput) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return _run(args, config, out, configs, agents, budget)
+
+
+def _run(args: Args, config: SweepConfig, out: Path, configs, agents, budget: int) -> int:
+    import jax
+
+    from experiments import results as results_lib
+    from experiments import runner
+
+    run = config.run
+    print(
+        f"cartq_jax sweep: {len(configs)} configurations x {run.seeds} seeds = {len(agents)} agents "
+        f"on {jax.device_count()} {jax.default_backend()} device(s) -> {out}",
+        file=sys.stderr,
+    )
+    bar = None
+    if args.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(agents) * run.max_episodes, unit="ep", desc="training", file=sys.stderr)
+
+    def on_progress(done: int, total: int, active: int, rate: float) -> None:
+        if bar is not None:
+            bar.update(done - bar.n)
+            bar.set_postfix_str(f"agents active {active}/{len(agents)}, {rate / 1e6:.2f}M agent-steps/s")
+
+    started = time.perf_counter()
+    try:
+        results, timings, shapes = runner.run_agents(
+            agents,
+            run,
+            out,
+            num_configs=len(configs),
+            memory_budget_bytes=budget,
+            resume=args.resume,
+            on_progress=on_progress,
+        )
+    except runner.BudgetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    finally:
+        if bar is not None:
+            bar.close()
+    per_config = results_lib.config_stats(configs, results, run.seeds, seed=run.seed)
+    results_lib.write_summary(out / "summary.csv", configs, results, run.seeds)
+    results_lib.write_stats(out / "stats.csv", configs, per_config)
+    meta = results_lib.metadata(
+        run,
+        timings,
+        jax.devices(),
+        len(configs),
+        {"wall_s": round(time.perf_counter() - started, 3), "table_rows": shapes.num_states},
+    )
+    results_lib.write_dataset(
+        out / "results.nc", configs, results, run, {"master_seed": run.seed, "source": config.source}
+    )
+    if run.save_q_tables:
+        results_lib.write_q_tables(out / "q_tables.npz", configs, results, run.seeds)
+    results_lib.write_plots(out, configs, config.varied, results, run)
+    io.write_json(out / "metadata.json", meta)
+    runner.remove_checkpoint(out)
+    _print_best(configs, config.varied, per_config, run, timings)
+    print(f"results: {out}", file=sys.stderr)
+    return 0
+
+
+def _print_best(configs, varied, per_config, run: RunConfig, timings) -> None:
+    from experiments.plots import short_label
+
+    order = sorted(range(len(configs)), key=lambda c: -per_config[c]["final_iqm"])
+    print(
+        f"trained {timings.agent_steps:,} agent-steps in {timings.train_s:.1f} s "
+        f"({timings.agent_steps_per_s / 1e6:.2f}M/s, compile {timings.compile_s:.1f} s)",
+        file=sys.stderr,
+    )
+    print(
+        f"best configurations (IQM of the final {run.window}-episode mean, success = reached {run.threshold}):"
+    )
+    for c in order[:5]:
+        s = per_config[c]
+        print(
+            f"  [{c:3d}] IQM {s['final_iqm']:7.1f} [{s['final_iqm_ci_low']:.1f}, {s['final_iqm_ci_high']:.1f}]"
+            f"  success {s['success_rate']:.0%}  {short_label(configs[c], list(varied) or ['alpha'])}"
+        )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

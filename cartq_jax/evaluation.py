@@ -12,16 +12,24 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from cartq_jax import agent, env
+from cartq_jax import agent as agent_lib
+from cartq_jax import env
 from cartq_jax.discretize import Discretizer, state_index
 from cartq_jax.hparams import HParams, Shapes
 from cartq_jax.trainer import discretizer
 
 
 def greedy_episode(
-    key: jax.Array, q_table: jax.Array, disc: Discretizer, env_params: env.EnvParams
+    key: jax.Array, q_tables: jax.Array, agent: jax.Array, disc: Discretizer, env_params: env.EnvParams
 ) -> tuple[jax.Array, jax.Array]:
-    """Play one greedy episode until termination or truncation.
+    """Play one greedy episode of agent ``agent`` until termination or truncation.
+
+    Args:
+        key: Typed key for the start state.
+        q_tables: Tables of all agents, shape (agents, num_states, 2).
+        agent: Which table to play, int scalar.
+        disc: That agent's discretizer.
+        env_params: Rules to play under.
 
     Returns:
         ``(return, length)`` scalars.
@@ -33,42 +41,13 @@ def greedy_episode(
 
     def body(carry):
         state, total, _ = carry
-        action = agent.greedy_action(q_table[state_index(disc, env.observation(state))])
+        row = state_index(disc, env.observation(state))
+        action = agent_lib.greedy_action(q_tables[agent, row])
         _, state, reward, terminated, truncated = env.step_env(state, action, env_params)
         return state, total + reward, terminated | truncated
 
-    state, total, _ = jax.lax.while_loop(
-        cond, body, (state, jnp.zeros((), jnp.result_type(float)), jnp.bool_(False))
-    )
+    state, total, _ = jax.lax.while_loop(cond, body, (state, jnp.zeros((), jnp.result_type(float)), jnp.bool_(False)))
     return total, state.time
-
-
-def evaluate(
-    key: jax.Array,
-    q_table: jax.Array,
-    hparams: HParams,
-    shapes: Shapes,
-    num_episodes: int,
-    env_params: env.EnvParams | None = None,
-) -> tuple[jax.Array, jax.Array]:
-    """Greedy returns of one agent's table over ``num_episodes`` episodes.
-
-    Args:
-        key: Typed key, split into one key per episode.
-        q_table: Shape (num_states, 2).
-        hparams: The agent's hyperparameters (its discretizer, and its
-            environment unless ``env_params`` is given).
-        shapes: The static shapes the table was trained with.
-        num_episodes: Evaluation episodes, >= 1 (static).
-        env_params: Rules to evaluate under; default the training rules.
-
-    Returns:
-        ``(returns, lengths)``, each shape (num_episodes,).
-    """
-    params = hparams.env if env_params is None else env_params
-    keys = jax.random.split(key, num_episodes)
-    disc = discretizer(hparams, shapes)
-    return jax.vmap(greedy_episode, in_axes=(0, None, None, None))(keys, q_table, disc, params)
 
 
 @functools.partial(jax.jit, static_argnames=("shapes", "num_episodes"))
@@ -80,12 +59,65 @@ def evaluate_batch(
     num_episodes: int,
     env_params: env.EnvParams | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """:func:`evaluate` for a batch of agents: keys (agents,), tables
-    (agents, num_states, 2), batched hparams; ``env_params`` unbatched and
-    shared by all agents (None: each agent's own rules). Returns arrays of
-    shape (agents, num_episodes)."""
-    one = functools.partial(evaluate, shapes=shapes, num_episodes=num_episodes, env_params=env_params)
-    return jax.vmap(one)(keys, q_tables, hparams)
+    """Greedy returns of a batch of trained tables.
+
+    Every (agent, episode) pair is one element of a single flat vmap, so an
+    agent's evaluation is bit-identical whatever else is in the batch and
+    however the batch is sharded.
+
+    Args:
+        keys: Typed keys, shape (agents,); each is split into one key per
+            episode.
+        q_tables: Shape (agents, num_states, 2).
+        hparams: Batched hyperparameters (discretizers, and the rules unless
+            ``env_params`` is given).
+        shapes: The static shapes the tables were trained with.
+        num_episodes: Evaluation episodes per agent, >= 1 (static).
+        env_params: Unbatched rules shared by every agent (e.g. the official
+            ``EnvParams()``); None: each agent's own training rules.
+
+    Returns:
+        ``(returns, lengths)``, each shape (agents, num_episodes).
+    """
+    num_agents = q_tables.shape[0]
+    episode_keys = jax.vmap(lambda k: jax.random.split(k, num_episodes))(keys).reshape(-1)
+    agents = jnp.repeat(jnp.arange(num_agents), num_episodes)  # (agents * num_episodes,)
+    discs = jax.vmap(lambda h: discretizer(h, shapes))(hparams)
+
+    def one(key, agent):
+        disc = jax.tree.map(lambda leaf: leaf[agent], discs)
+        params = jax.tree.map(lambda leaf: leaf[agent], hparams.env) if env_params is None else env_params
+        return greedy_episode(key, q_tables, agent, disc, params)
+
+    returns, lengths = jax.vmap(one)(episode_keys, agents)
+    return returns.reshape(num_agents, num_episodes), lengths.reshape(num_agents, num_episodes)
+
+
+def evaluate(
+    key: jax.Array,
+    q_table: jax.Array,
+    hparams: HParams,
+    shapes: Shapes,
+    num_episodes: int,
+    env_params: env.EnvParams | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """Greedy returns of one agent's table over ``num_episodes`` episodes:
+    :func:`evaluate_batch` for a batch of one (identical results).
+
+    Args:
+        key: Typed key, split into one key per episode.
+        q_table: Shape (num_states, 2).
+        hparams: The agent's (unbatched) hyperparameters.
+        shapes: The static shapes the table was trained with.
+        num_episodes: Evaluation episodes, >= 1.
+        env_params: Rules to evaluate under; default the training rules.
+
+    Returns:
+        ``(returns, lengths)``, each shape (num_episodes,).
+    """
+    batch = jax.tree.map(lambda leaf: jnp.asarray(leaf)[None], hparams)
+    returns, lengths = evaluate_batch(key[None], q_table[None], batch, shapes, num_episodes, env_params)
+    return returns[0], lengths[0]
 
 
 @functools.partial(jax.jit, static_argnames=("shapes", "max_steps"))
@@ -112,7 +144,7 @@ def rollout(
 
     def body(carry, _):
         state, done = carry
-        action = agent.greedy_action(q_table[state_index(disc, env.observation(state))])
+        action = agent_lib.greedy_action(q_table[state_index(disc, env.observation(state))])
         _, nxt, _, terminated, truncated = env.step_env(state, action, params)
         out = {"x": state.x, "theta": state.theta, "action": action, "alive": jnp.logical_not(done)}
         nxt = jax.tree.map(lambda a, b: jnp.where(done, b, a), nxt, state)

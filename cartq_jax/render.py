@@ -219,18 +219,14 @@ def render_gif(
     xs = _as_1d_float("x", x)
     thetas = _as_1d_float("theta", theta)
     if xs.shape != thetas.shape:
-        raise ValueError(
-            f"x and theta must have equal lengths, got len(x)={xs.size} and len(theta)={thetas.size}"
-        )
+        raise ValueError(f"x and theta must have equal lengths, got len(x)={xs.size} and len(theta)={thetas.size}")
     n = int(xs.size)
 
     acts: list[Any] | None = None
     if actions is not None:
         act_arr = np.asarray(actions)
         if act_arr.ndim != 1 or act_arr.size not in (n, n - 1):
-            raise ValueError(
-                f"actions must be 1-D with length n={n} or n-1={n - 1}, got shape {act_arr.shape}"
-            )
+            raise ValueError(f"actions must be 1-D with length n={n} or n-1={n - 1}, got shape {act_arr.shape}")
         acts = act_arr.tolist()
 
     if not (isinstance(stride, (int, np.integer)) and stride >= 1):

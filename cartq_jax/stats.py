@@ -237,8 +237,7 @@ def summarize(
     eps = np.asarray(episodes_to_threshold, dtype=np.float64)
     if final.ndim != 1 or eps.ndim != 1 or final.shape != eps.shape:
         raise ValueError(
-            "final_scores and episodes_to_threshold must be 1-D of equal length, "
-            f"got {final.shape} and {eps.shape}"
+            f"final_scores and episodes_to_threshold must be 1-D of equal length, got {final.shape} and {eps.shape}"
         )
     if np.isnan(final).any():
         raise ValueError("final_scores contain NaN")

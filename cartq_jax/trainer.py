@@ -107,9 +107,7 @@ def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
 def is_active(state: TrainState, hparams: HParams) -> jax.Array:
     """Whether the agent still trains: budget left and not stopped at threshold."""
     stopped = hparams.stop_on_threshold & (state.episodes_to_threshold >= 0)
-    return (
-        (state.episode < hparams.max_episodes) & (state.step < hparams.total_steps) & jnp.logical_not(stopped)
-    )
+    return (state.episode < hparams.max_episodes) & (state.step < hparams.total_steps) & jnp.logical_not(stopped)
 
 
 def _step(state: TrainState, hparams: HParams, disc: Discretizer, shapes: Shapes) -> TrainState:
@@ -120,9 +118,7 @@ def _step(state: TrainState, hparams: HParams, disc: Discretizer, shapes: Shapes
     alpha = schedules.value(hparams.alpha, episode)
 
     action = agent.epsilon_greedy(action_key, state.q_table[state.state_row], epsilon)
-    obs, env_state, reward, terminated, truncated, info = env.step(
-        env_key, state.env_state, action, hparams.env
-    )
+    obs, env_state, reward, terminated, truncated, info = env.step(env_key, state.env_state, action, hparams.env)
     next_row = state_index(disc, info["final_observation"])
     # Frozen agents write out of bounds, which every update below drops.
     row = jnp.where(active, state.state_row, shapes.num_states)

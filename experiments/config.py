@@ -330,13 +330,9 @@ def _as_schedule(value: Any, where: str) -> dict[str, Any]:
     if _is_number(value):
         return {"schedule": "constant", "value": _as_float(value, where)}
     if not isinstance(value, dict):
-        raise _Invalid(
-            f"{where}: expected a number or a schedule table {{schedule = ..., ...}}, got {_show(value)}"
-        )
+        raise _Invalid(f"{where}: expected a number or a schedule table {{schedule = ..., ...}}, got {_show(value)}")
     if "schedule" not in value:
-        raise _Invalid(
-            f"{where}: schedule table has no 'schedule' key; valid schedules: {names}; got {_show(value)}"
-        )
+        raise _Invalid(f"{where}: schedule table has no 'schedule' key; valid schedules: {names}; got {_show(value)}")
     name = value["schedule"]
     if not isinstance(name, str) or name not in SCHEDULES:
         hint = _suggest(name, SCHEDULES) if isinstance(name, str) else ""
@@ -346,8 +342,7 @@ def _as_schedule(value: Any, where: str) -> dict[str, Any]:
     for key in value:
         if key != "schedule" and key not in params:
             raise _Invalid(
-                f"{where}: schedule '{name}' has unknown key '{key}'"
-                f"{_suggest(key, params)}; keys for '{name}': {keys}"
+                f"{where}: schedule '{name}' has unknown key '{key}'{_suggest(key, params)}; keys for '{name}': {keys}"
             )
     missing = [p for p in params if p not in value]
     if missing:
@@ -397,9 +392,7 @@ def _as_discretizer(value: Any, where: str) -> dict[str, Any]:
         raise _Invalid(f"{where}: expected a table {{bins = [...], bounds = [...]}}, got {_show(value)}")
     for key in value:
         if key not in ("bins", "bounds"):
-            raise _Invalid(
-                f"{where}: unknown key '{key}'{_suggest(key, ('bins', 'bounds'))}; valid keys: bins, bounds"
-            )
+            raise _Invalid(f"{where}: unknown key '{key}'{_suggest(key, ('bins', 'bounds'))}; valid keys: bins, bounds")
     for key in ("bins", "bounds"):
         if key not in value:
             raise _Invalid(f"{where}: missing key '{key}'; a discretizer needs bins and bounds")
@@ -535,8 +528,7 @@ def parse_config(text: str, source: str = "<string>") -> SweepConfig:
     for key, value in run_raw.items():
         if key not in _RUN_RULES:
             raise reader.error(
-                f"[run] unknown key '{key}'{_suggest(key, _RUN_FIELDS)}; "
-                f"valid keys: {', '.join(_RUN_FIELDS)}",
+                f"[run] unknown key '{key}'{_suggest(key, _RUN_FIELDS)}; valid keys: {', '.join(_RUN_FIELDS)}",
                 f"run.{key}",
             )
         try:
@@ -634,8 +626,7 @@ def load_preset(name: str) -> SweepConfig:
     names = preset_names()
     if name not in names:
         raise ConfigError(
-            f"{PRESETS_DIR}: unknown preset '{name}'{_suggest(name, names)}; "
-            f"valid presets: {', '.join(names)}"
+            f"{PRESETS_DIR}: unknown preset '{name}'{_suggest(name, names)}; valid presets: {', '.join(names)}"
         )
     return load_config(PRESETS_DIR / f"{name}.toml")
 

@@ -251,9 +251,7 @@ def numba_kernels() -> SimpleNamespace:
         x_dot = x_dot + tau * xacc
         theta = theta + tau * theta_dot
         theta_dot = theta_dot + tau * thetaacc
-        terminated = (
-            x < -x_threshold or x > x_threshold or theta < -theta_threshold or theta > theta_threshold
-        )
+        terminated = x < -x_threshold or x > x_threshold or theta < -theta_threshold or theta > theta_threshold
         return x, x_dot, theta, theta_dot, terminated
 
     @numba.njit(inline="always")

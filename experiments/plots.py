@@ -211,8 +211,13 @@ def short_label(config: Mapping[str, Any], axes: Sequence[str]) -> str:
 
 
 def _wrap(text: str, width: int) -> str:
-    """Greedy line wrap that may break after spaces, commas, ``·`` and ``|``."""
-    tokens = [t for t in re.split(r"(?<=[ ,·|])", text) if t]
+    """Greedy line wrap that may break after spaces, commas, ``·`` and ``|``.
+
+    Pieces longer than ``width`` without such a break are cut every ``width``
+    characters.
+    """
+    pieces = [t for t in re.split(r"(?<=[ ,·|])", text) if t]
+    tokens = [p[i : i + width] for p in pieces for i in range(0, len(p), max(width, 1))]
     lines: list[str] = []
     line = ""
     for tok in tokens:
@@ -293,9 +298,7 @@ def _curve_with_ci(
     return mean_curve(curves, reps=reps, confidence=0.95, seed=seed)
 
 
-def statistic_curves(
-    returns: ArrayLike, window: int = 100, statistic: Statistic = "iqm"
-) -> NDArray[np.float64]:
+def statistic_curves(returns: ArrayLike, window: int = 100, statistic: Statistic = "iqm") -> NDArray[np.float64]:
     """Per configuration, the across-seed statistic of the per-seed rolling mean.
 
     Args:
@@ -492,7 +495,11 @@ def plot_learning_curves(
         color = _HIGHLIGHT_COLORS[rank % len(_HIGHLIGHT_COLORS)]
         if last[c] < 0:
             (h,) = ax.plot(
-                [], [], color=color, lw=2, label=f"#{rank + 1}  no recorded episodes:  {labels[c]}"
+                [],
+                [],
+                color=color,
+                lw=2,
+                label=f"#{rank + 1}  no recorded episodes:  {_wrap(str(labels[c]), 100)}",
             )
             handles.append(h)
             continue
@@ -506,7 +513,7 @@ def plot_learning_curves(
             color=color,
             lw=2,
             zorder=20 - rank,
-            label=f"#{rank + 1}  final {_fmt(final[c])}{ci}:  {labels[c]}",
+            label=f"#{rank + 1}  final {_fmt(final[c])}{ci}:  {_wrap(str(labels[c]), 100)}",
         )
         ax.plot(episodes[j], point[j], "o", color=color, ms=5, zorder=30)
         handles.append(h)
@@ -515,16 +522,14 @@ def plot_learning_curves(
         h = ax.axhline(threshold, color="black", ls="--", lw=1, zorder=25, label=f"threshold {threshold:g}")
         handles.append(h)
     if not np.isfinite(curves).any():
-        ax.text(
-            0.5, 0.5, "no recorded episodes", transform=ax.transAxes, ha="center", va="center", color="0.4"
-        )
+        ax.text(0.5, 0.5, "no recorded episodes", transform=ax.transAxes, ha="center", va="center", color="0.4")
     ax.set_xlim(1, max(n_ep, 2))
     drawn = curves[best + grey][:, idx]
     if np.isfinite(drawn).any():  # headroom so the threshold line is not on the frame
         top = max(float(np.nanmax(drawn)), threshold if threshold is not None else -np.inf)
         bottom = min(float(np.nanmin(drawn)), threshold if threshold is not None else np.inf)
         pad = 0.05 * max(top - bottom, 1.0)
-        ax.set_ylim(min(0.0, bottom - pad), top + pad)
+        ax.set_ylim(min(0.0, bottom) - 0.5 * pad, top + pad)
     ax.set_xlabel("episode")
     ax.set_ylabel(f"return, {statistic.upper()} over seeds of the {window}-episode mean")
     ax.grid(True, alpha=0.3)
@@ -533,16 +538,20 @@ def plot_learning_curves(
         title = f"Learning curves: {configs_text} × {n_seeds} seed{'s' * (n_seeds != 1)}"
     ax.set_title(title)
     band = "; CI and shaded band: 95% bootstrap confidence interval over seeds" if n_seeds > 1 else ""
-    legend_title = (
-        f"In colour: the best {len(best)} of {n_cfg} configurations, ranked by their final "
-        f"{statistic.upper()} (the value at the last recorded episode, dot){band}"
-    )
+    if best:
+        legend_title = (
+            f"In colour: the best {len(best)} of {n_cfg} configurations, ranked by their final "
+            f"{statistic.upper()} (the value at the last recorded episode, dot){band}"
+        )
+    else:
+        legend_title = f"{n_cfg} configurations, none highlighted"
+
     fig.legend(
         handles=handles,
         loc="outside lower center",
         ncols=1,
         fontsize=8,
-        title=legend_title,
+        title=_wrap(legend_title, 140),
         title_fontsize=8,
         frameon=False,
         alignment="left",
@@ -657,17 +666,17 @@ def plot_sensitivity(
     Returns:
         ``Path(path)``.
     """
-    x_values, y_values, table, counts = sensitivity_table(
-        final_scores, axis_values, x_axis, y_axis, statistic
-    )
+    x_values, y_values, table, counts = sensitivity_table(final_scores, axis_values, x_axis, y_axis, statistic)
     ny, nx = table.shape
     one_row = y_axis == x_axis
     x_ticks = [_wrap(v, 16) for v in x_values]
     y_ticks = [_wrap(v, 22) for v in y_values]
     longest_x = max((len(line) for t in x_ticks for line in t.split("\n")), default=1)
-    rotate = nx * max(longest_x, 4) * 0.075 > 1.45 * nx  # tick labels wider than their cells
-    width = min(max(6.0, 1.5 * nx + 3.5), 20.0)
-    height = min(max(3.6, 0.8 * ny + 2.6), 16.0)
+    width = min(max(6.0, 1.05 * nx + 4.0), 18.0)
+    rotate = longest_x * 0.085 > 0.95 * (width - 3.5) / nx  # tick labels wider than their cells
+    if rotate:  # rotated labels read better on one line
+        x_ticks = [_wrap(v, 40) for v in x_values]
+    height = min(max(3.6, 0.62 * ny + 2.6), 14.0)
     fig = _new_figure(width, height)
     ax = fig.add_subplot()
     finite = table[np.isfinite(table)]
@@ -682,7 +691,7 @@ def plot_sensitivity(
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
     norm = Normalize(lo, hi)
     image = ax.imshow(np.ma.masked_invalid(table), cmap=cmap, norm=norm, aspect="auto")
-    fs = 10 if nx * ny <= 36 else 8
+    fs = 10 if max(nx, ny) <= 6 else 9
     for r in range(ny):
         for c in range(nx):
             value = table[r, c]
@@ -730,8 +739,7 @@ def plot_sensitivity(
         title = f"Sensitivity of the {score_label} to {pair}"
     what = "that value" if one_row or min(nx, ny) == 1 else "those values"
     caption = (
-        f"each cell: {statistic.upper()} over all seeds of the configurations with {what}, "
-        "pooled over the other axes"
+        f"each cell: {statistic.upper()} over all seeds of the configurations with {what}, pooled over the other axes"
     )
     ax.set_title(title, fontsize=11, loc="left")
     fig.supxlabel(_wrap(caption, int(width * 17)), fontsize=8, color="0.3")
@@ -842,16 +850,12 @@ def plot_episodes_to_threshold(
         )
     ax.set_ylim(n_cfg - 0.5, -0.5)
     ax.set_xlim(0, max_episodes * 1.02)
-    ax.set_yticks(
-        list(rows), [_wrap(str(labels[c]), wrap_at) for c in order], fontsize=8 if n_cfg > 12 else 9
-    )
+    ax.set_yticks(list(rows), [_wrap(str(labels[c]), wrap_at) for c in order], fontsize=8 if n_cfg > 12 else 9)
     right = ax.secondary_yaxis("right")
     right.set_yticks(list(rows), [f"{k[c]}/{n_seeds} reached" for c in order], fontsize=8)
     right.tick_params(length=0)
     ax.axvline(max_episodes, color="0.3", ls=":", lw=1)
-    ax.set_xlabel(
-        f"episodes until the threshold {threshold:g} was first reached (budget: {max_episodes} episodes)"
-    )
+    ax.set_xlabel(f"episodes until the threshold {threshold:g} was first reached (budget: {max_episodes} episodes)")
     ax.grid(True, axis="x", alpha=0.3)
     for row in rows[1::2]:
         ax.axhspan(row - 0.5, row + 0.5, color="0.95", zorder=0, lw=0)

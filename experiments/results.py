@@ -75,10 +75,18 @@ def write_summary(path: Path, configs, results: AgentResults, seeds: int) -> Pat
         for s in range(seeds):
             a = c * seeds + s
             rows.append(
-                [c, *(columns[k][c] for k in PARAMS), s]
-                + [_int_or_nan(ett[a]), _int_or_nan(stt[a]), results.final_mean[a]]
-                + [results.eval_mean[a], results.eval_std[a]]
-                + [int(results.episodes[a]), int(results.steps[a])]
+                [
+                    c,
+                    *(columns[k][c] for k in PARAMS),
+                    s,
+                    _int_or_nan(ett[a]),
+                    _int_or_nan(stt[a]),
+                    results.final_mean[a],
+                    results.eval_mean[a],
+                    results.eval_std[a],
+                    int(results.episodes[a]),
+                    int(results.steps[a]),
+                ]
             )
     return io.write_text(path, _csv_text(header, rows))
 
@@ -134,9 +142,7 @@ def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, at
     }
     coords.update({k: ("config", np.asarray(v)) for k, v in coordinate_values(configs).items()})
     ds = xr.Dataset({**episode_vars, **agent_vars}, coords=coords)
-    ds["episode_return"].attrs["description"] = (
-        "Return of each training episode; NaN past an agent's last episode"
-    )
+    ds["episode_return"].attrs["description"] = "Return of each training episode; NaN past an agent's last episode"
     ds["episode_length"].attrs["description"] = "Length (steps) of each training episode; 0 past the last"
     ds["episodes_to_threshold"].attrs["description"] = (
         f"Episodes trained when the {run.window}-episode mean first reached {run.threshold}; -1 if never"
@@ -145,9 +151,7 @@ def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, at
     ds["eval_mean"].attrs["description"] = (
         f"Greedy return under the official CartPole-v1 rules, mean over {run.eval_episodes} episodes"
     )
-    ds.attrs.update(
-        {k: json.dumps(v) if not isinstance(v, (str, int, float)) else v for k, v in attrs.items()}
-    )
+    ds.attrs.update({k: json.dumps(v) if not isinstance(v, (str, int, float)) else v for k, v in attrs.items()})
     with io.atomic_path(path) as tmp:
         ds.to_netcdf(tmp, engine="h5netcdf")
     return path
@@ -166,9 +170,7 @@ def write_q_tables(path: Path, configs, results: AgentResults, seeds: int) -> Pa
     return io.write_npz(path, arrays)
 
 
-def write_plots(
-    out: Path, configs, varied: Sequence[str], results: AgentResults, run: RunConfig
-) -> list[Path]:
+def write_plots(out: Path, configs, varied: Sequence[str], results: AgentResults, run: RunConfig) -> list[Path]:
     """Learning curves, sensitivity heatmap and episodes-to-threshold plots."""
     n, seeds = len(configs), run.seeds
     axes = list(varied) or ["alpha"]

@@ -13,6 +13,7 @@ never change them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -27,8 +28,8 @@ import cartq_jax as cq
 from cartq_jax import trainer
 from cartq_jax.hparams import take
 from experiments import io
-from experiments.io import CHECKPOINT_DIR
 from experiments.config import ENV_PARAMS, RunConfig
+from experiments.io import CHECKPOINT_DIR
 
 
 class BudgetError(ValueError):
@@ -129,8 +130,8 @@ def plan_batch_size(num_agents: int, bytes_per_agent: int, budget_bytes: int, de
     fit = budget_bytes // max(bytes_per_agent, 1)
     if fit < 1:
         raise BudgetError(
-            f"one agent needs {bytes_per_agent / 2**20:.1f} MiB, more than the memory budget of "
-            f"{budget_bytes / 2**20:.0f} MiB (raise --memory-budget-mb or use fewer bins / episodes)"
+            f"one agent needs {bytes_per_agent / 2**20:.3g} MiB, more than the memory budget of "
+            f"{budget_bytes / 2**20:.3g} MiB (raise --memory-budget-mb or use fewer bins / episodes)"
         )
     padded_all = -(-num_agents // devices) * devices
     return int(min(padded_all, max(devices, fit // devices * devices)))
@@ -158,9 +159,7 @@ def _is_key(x: Any) -> bool:
 
 def _state_to_arrays(state: trainer.TrainState) -> dict[str, np.ndarray]:
     leaves = jax.tree.leaves(state)
-    return {
-        f"leaf_{i:02d}": np.asarray(jax.random.key_data(x) if _is_key(x) else x) for i, x in enumerate(leaves)
-    }
+    return {f"leaf_{i:02d}": np.asarray(jax.random.key_data(x) if _is_key(x) else x) for i, x in enumerate(leaves)}
 
 
 def _state_from_arrays(arrays: dict[str, np.ndarray], like: trainer.TrainState) -> trainer.TrainState:
@@ -215,6 +214,30 @@ def run_agents(
     starts = list(range(0, num_agents, batch_size))
     timings.batches = len(starts)
     compiled = {}
+    # Every device runs the single-device program on its own agents (no
+    # cross-device gathers), so results cannot depend on the device count.
+    agents_spec = PartitionSpec("agents")
+    per_device_chunk = jax.jit(
+        jax.shard_map(
+            functools.partial(trainer.run_batch, shapes=shapes, num_steps=run.chunk_steps),
+            mesh=mesh,
+            in_specs=(agents_spec, agents_spec),
+            out_specs=agents_spec,
+            check_vma=False,
+        ),
+        donate_argnums=0,
+    )
+    per_device_eval = jax.jit(
+        jax.shard_map(
+            functools.partial(
+                cq.evaluate_batch, shapes=shapes, num_episodes=max(run.eval_episodes, 1), env_params=official
+            ),
+            mesh=mesh,
+            in_specs=(agents_spec, agents_spec, agents_spec),
+            out_specs=(agents_spec, agents_spec),
+            check_vma=False,
+        )
+    )
 
     for b, start in enumerate(starts):
         stop = min(start + batch_size, num_agents)
@@ -242,9 +265,7 @@ def run_agents(
                 timings.resumed = True
         if size not in compiled:
             t0 = time.perf_counter()
-            compiled[size] = trainer.run_batch.lower(
-                state, hp, shapes=shapes, num_steps=run.chunk_steps
-            ).compile()
+            compiled[size] = per_device_chunk.lower(state, hp).compile()
             timings.compile_s += time.perf_counter() - t0
         run_chunk = compiled[size]
         steps_before = int(np.asarray(state.step).sum())
@@ -258,7 +279,7 @@ def run_agents(
             if not active.any():
                 break
             t0 = time.perf_counter()
-            state = jax.device_put(run_chunk(state, hp), sharding)  # a no-op unless layouts drift
+            state = run_chunk(state, hp)
             steps_after = int(np.asarray(state.step).sum())  # waits for the chunk
             timings.train_s += time.perf_counter() - t0
             timings.agent_steps += steps_after - steps_before
@@ -271,7 +292,7 @@ def run_agents(
         n = stop - start
         if run.eval_episodes > 0:
             ekeys = jax.device_put(_pad(eval_keys[start:stop], size), sharding)
-            eval_returns, _ = cq.evaluate_batch(ekeys, state.q_table, hp, shapes, run.eval_episodes, official)
+            eval_returns, _ = per_device_eval(ekeys, state.q_table, hp)
             eval_returns = np.asarray(eval_returns)[:n]
             eval_mean, eval_std = eval_returns.mean(axis=1), eval_returns.std(axis=1)
         else:

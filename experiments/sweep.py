@@ -47,7 +47,7 @@ class Args:
     """CPU devices to shard agents over; default: one per core (ignored on GPU hosts)."""
     progress: bool = True
     """Show a progress bar on stderr."""
-    run: RunConfig = RunConfig()
+    run: RunConfig = dataclasses.field(default_factory=RunConfig)
     """[run] settings; defaults come from the grid file."""
 
 
@@ -82,8 +82,8 @@ def _holds_results(out: Path) -> bool:
     return out.exists() and any((out / n).exists() for n in (*io.RESULT_FILES, io.CHECKPOINT_DIR))
 
 
-def prepare_output(args: Args, config: SweepConfig, name: str) -> tuple[Path, SweepConfig]:
-    """Choose, check and initialise the results folder (never clobbering)."""
+def resolve_output(args: Args, config: SweepConfig, name: str) -> tuple[Path, SweepConfig]:
+    """Choose and check the results folder (writes nothing)."""
     if args.resume:
         if args.out is None:
             raise BadInput("--resume needs --out DIR, the results folder of the run to continue")
@@ -92,19 +92,22 @@ def prepare_output(args: Args, config: SweepConfig, name: str) -> tuple[Path, Sw
             raise BadInput(f"{args.out}: nothing to resume (no config.toml)")
         return args.out, config_lib.load_config(saved)
     out = args.out or Path("results") / f"{name}-{datetime.datetime.now(datetime.UTC):%Y%m%d-%H%M%S}"
-    if _holds_results(out):
-        if not args.overwrite:
-            raise BadInput(
-                f"{out}: already holds results; pass --resume to continue or --overwrite to replace"
-            )
-        for fname in io.RESULT_FILES:
-            (out / fname).unlink(missing_ok=True)
-        for folder in ("plots", io.CHECKPOINT_DIR):
-            shutil.rmtree(out / folder, ignore_errors=True)
     if out.exists() and not out.is_dir():
         raise BadInput(f"{out}: exists and is not a folder")
-    io.write_text(out / "config.toml", config_lib.to_toml(config))
+    if _holds_results(out) and not args.overwrite:
+        raise BadInput(f"{out}: already holds results; pass --resume to continue or --overwrite to replace")
     return out, config
+
+
+def init_output(args: Args, out: Path, config: SweepConfig) -> None:
+    """Clear replaced results (``--overwrite``) and save the resolved config."""
+    if args.resume:
+        return
+    for fname in io.RESULT_FILES:
+        (out / fname).unlink(missing_ok=True)
+    for folder in ("plots", io.CHECKPOINT_DIR):
+        shutil.rmtree(out / folder, ignore_errors=True)
+    io.write_text(out / "config.toml", config_lib.to_toml(config))
 
 
 def _set_device_count(devices: int | None) -> None:
@@ -121,8 +124,10 @@ def _set_device_count(devices: int | None) -> None:
 def build_agents(config: SweepConfig, memory_budget_bytes: int):
     """Expanded configurations and per-agent hyperparameters, validated with
     errors that name the grid axis and entry."""
+    import jax
+
     import cartq_jax as cq
-    from experiments.runner import hparams_for
+    from experiments.runner import BudgetError, hparams_for, plan_batch_size
 
     configs = config_lib.expand(config)
     limit = min(cq.hparams.MAX_TABLE_BYTES, memory_budget_bytes)
@@ -135,6 +140,11 @@ def build_agents(config: SweepConfig, memory_budget_bytes: int):
             raise BadInput(f"{config.source}: {_locate(config, c, str(exc))}") from None
         per_config.append(hp)
     agents = [hp for hp in per_config for _ in range(config.run.seeds)]
+    shapes = cq.Shapes.for_batch(cq.stack(per_config), window=config.run.window)
+    try:
+        plan_batch_size(len(agents), shapes.bytes_per_agent(), memory_budget_bytes, jax.device_count())
+    except BudgetError as exc:
+        raise BadInput(str(exc)) from None
     return configs, agents
 
 
@@ -161,8 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.memory_budget_mb <= 0:
             raise BadInput(f"--memory-budget-mb must be > 0, got {args.memory_budget_mb}")
         budget = int(args.memory_budget_mb * 2**20)
-        out, config = prepare_output(args, config, name)
+        out, config = resolve_output(args, config, name)
         configs, agents = build_agents(config, budget)
+        init_output(args, out, config)
     except (ConfigError, BadInput) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -241,15 +252,12 @@ def _print_best(configs, varied, per_config, run: RunConfig, timings) -> None:
         f"({timings.agent_steps_per_s / 1e6:.2f}M/s, compile {timings.compile_s:.1f} s)",
         file=sys.stderr,
     )
-    print(
-        f"best configurations (IQM of the final {run.window}-episode mean, success = reached {run.threshold}):"
-    )
+    print(f"best configurations (IQM of the final {run.window}-episode mean; success: reached {run.threshold}):")
     for c in order[:5]:
         s = per_config[c]
-        print(
-            f"  [{c:3d}] IQM {s['final_iqm']:7.1f} [{s['final_iqm_ci_low']:.1f}, {s['final_iqm_ci_high']:.1f}]"
-            f"  success {s['success_rate']:.0%}  {short_label(configs[c], list(varied) or ['alpha'])}"
-        )
+        ci = f"[{s['final_iqm_ci_low']:.1f}, {s['final_iqm_ci_high']:.1f}]"
+        label = short_label(configs[c], list(varied) or ["alpha"])
+        print(f"  [{c:3d}] IQM {s['final_iqm']:7.1f} {ci}  success {s['success_rate']:.0%}  {label}")
 
 
 if __name__ == "__main__":

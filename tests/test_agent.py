@@ -60,9 +60,7 @@ def test_update_equals_python_loop_exactly_in_float64():
     # is the plain loop's, so the tables must be identical.
     env = {**os.environ, "XLA_FLAGS": "--xla_cpu_max_isa=AVX", "JAX_PLATFORMS": "cpu"}
     root = pathlib.Path(__file__).resolve().parents[1]
-    out = subprocess.run(
-        [sys.executable, "-c", _EXACT_SCRIPT], env=env, cwd=root, capture_output=True, text=True
-    )
+    out = subprocess.run([sys.executable, "-c", _EXACT_SCRIPT], env=env, cwd=root, capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == "exact", out.stderr[-2000:]
 
 

@@ -44,9 +44,7 @@ def test_whole_trajectories_match_gymnasium_in_float64(semi_implicit, sutton_bar
             start_vec = np.asarray(gym.unwrapped.state, dtype=np.float64)
             start = env.EnvState(*(jnp.float64(v) for v in start_vec), time=jnp.int32(0))
             actions = rng.integers(0, 2, size=max_steps)
-            states, rewards, terminated, truncated = map(
-                np.asarray, trajectory(start, jnp.asarray(actions), params)
-            )
+            states, rewards, terminated, truncated = map(np.asarray, trajectory(start, jnp.asarray(actions), params))
             for t, action in enumerate(actions):
                 _, gym_reward, gym_term, gym_trunc, _ = gym.step(int(action))
                 np.testing.assert_allclose(states[t], gym.unwrapped.state, rtol=0, atol=1e-9)

@@ -89,10 +89,7 @@ def test_short_label():
         "q_init": 0.0,
     }
     axes = ("alpha", "gamma", "epsilon", "bins", "bootstrap_terminal")
-    assert (
-        plots.short_label(config, axes)
-        == "α=log(0.1,25) γ=0.99 ε=linear(1,0,1e-05) bins=11·11·11·11 boot_term=T"
-    )
+    assert plots.short_label(config, axes) == "α=log(0.1,25) γ=0.99 ε=linear(1,0,1e-05) bins=11·11·11·11 boot_term=T"
     config["alpha"] = {"schedule": "constant", "value": 0.1}
     assert plots.short_label(config, ["alpha"]) == "α=0.1"
     assert plots.short_label(config, ["q_init", "bounds"]) == "Q0=0 bounds=±2.4,±4,±0.2095,±4"
@@ -113,6 +110,7 @@ def test_wrap():
     wrapped = plots._wrap("α=0.1 ε=linear(1,0,1e-05) γ=0.99", 12)
     assert all(len(line) <= 18 for line in wrapped.split("\n"))
     assert wrapped.replace("\n", "").replace(" ", "") == "α=0.1ε=linear(1,0,1e-05)γ=0.99"
+    assert plots._wrap("abcdefghij", 4) == "abcd\nefgh\nij"  # no break point: hard cut
 
 
 # ----------------------------------------------------------------- statistics
@@ -265,9 +263,7 @@ def test_learning_curves_edge_shapes(tmp_path, shape):
 def test_learning_curves_all_nan_and_no_highlight(tmp_path):
     x = np.full((2, 3, 20), np.nan)
     _check_png(plots.plot_learning_curves(tmp_path / "a.png", x, ["a", "b"], threshold=1.0))
-    _check_png(
-        plots.plot_learning_curves(tmp_path / "b.png", _curves(3, 2, 20), ["a", "b", "c"], highlight=0)
-    )
+    _check_png(plots.plot_learning_curves(tmp_path / "b.png", _curves(3, 2, 20), ["a", "b", "c"], highlight=0))
 
 
 def test_learning_curves_validation(tmp_path):
@@ -300,12 +296,8 @@ def test_output_is_deterministic_and_overwrites(tmp_path):
     s2 = plots.plot_sensitivity(tmp_path / "s2.png", final, av, "k", "j").read_bytes()
     assert s1 == s2
     eps = np.where(final > 300, 100.0, np.nan)
-    e1 = plots.plot_episodes_to_threshold(
-        tmp_path / "e1.png", eps, list("abcd"), max_episodes=200, threshold=3
-    )
-    e2 = plots.plot_episodes_to_threshold(
-        tmp_path / "e2.png", eps, list("abcd"), max_episodes=200, threshold=3
-    )
+    e1 = plots.plot_episodes_to_threshold(tmp_path / "e1.png", eps, list("abcd"), max_episodes=200, threshold=3)
+    e2 = plots.plot_episodes_to_threshold(tmp_path / "e2.png", eps, list("abcd"), max_episodes=200, threshold=3)
     assert e1.read_bytes() == e2.read_bytes()
 
 
@@ -322,16 +314,10 @@ def test_sensitivity_png(tmp_path):
     _check_png(plots.plot_sensitivity(tmp_path / "same.png", scores, av, "alpha", "alpha"), (500, 250))
     _check_png(plots.plot_sensitivity(tmp_path / "single.png", scores, av, "gamma", "alpha"), (400, 250))
     _check_png(
-        plots.plot_sensitivity(
-            tmp_path / "m.png", scores, av, "alpha", "epsilon", statistic="mean", vmin=0, vmax=500
-        )
+        plots.plot_sensitivity(tmp_path / "m.png", scores, av, "alpha", "epsilon", statistic="mean", vmin=0, vmax=500)
     )
-    _check_png(
-        plots.plot_sensitivity(tmp_path / "one.png", scores[:1, :1], {"a": ["x"]}, "a", "a"), (400, 250)
-    )
-    _check_png(
-        plots.plot_sensitivity(tmp_path / "nan.png", np.full((2, 2), np.nan), {"a": ["x", "y"]}, "a", "a")
-    )
+    _check_png(plots.plot_sensitivity(tmp_path / "one.png", scores[:1, :1], {"a": ["x"]}, "a", "a"), (400, 250))
+    _check_png(plots.plot_sensitivity(tmp_path / "nan.png", np.full((2, 2), np.nan), {"a": ["x", "y"]}, "a", "a"))
 
 
 def test_episodes_to_threshold_png(tmp_path):
@@ -345,9 +331,7 @@ def test_episodes_to_threshold_png(tmp_path):
         plots.plot_episodes_to_threshold(tmp_path / "e.png", eps, labels, max_episodes=1000, threshold=475)
     )
     _, h8 = _check_png(
-        plots.plot_episodes_to_threshold(
-            tmp_path / "e8.png", eps[:8], labels[:8], max_episodes=1000, threshold=475
-        )
+        plots.plot_episodes_to_threshold(tmp_path / "e8.png", eps[:8], labels[:8], max_episodes=1000, threshold=475)
     )
     assert h > 2 * h8  # height grows with the number of configs
     assert h / n >= 30  # about 0.3 in (36 px) per row at dpi 120

@@ -154,9 +154,7 @@ def test_validation_names_the_field_and_range():
         (dict(bins=(200, 200, 200, 200)), "Q-table of 12207.0 MiB"),
     ]
     for kwargs, message in cases:
-        with pytest.raises(
-            ValueError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")
-        ):
+        with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):
             cq.validate(cq.make_hparams(**kwargs))
     batch = cq.stack([cq.make_hparams(), cq.make_hparams(gamma=2.0)])
     with pytest.raises(ValueError, match=r"gamma must be in \[0, 1\], got 2.0 \(agent 1\)"):

@@ -1,0 +1,217 @@
+"""End-to-end tests of ``python -m experiments.sweep``, run as a subprocess."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.stats
+import xarray as xr
+from PIL import Image
+
+from experiments.config import load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Coarse bins learn within tens of episodes; a low threshold makes some seeds reach it.
+GRID = """
+[run]
+seed = 7
+seeds = 3
+max_episodes = 120
+window = 10
+threshold = 70.0
+eval_episodes = 4
+chunk_steps = {chunk}
+save_q_tables = true
+
+[grid]
+alpha = [{{schedule = "log", minimum = 0.1, divisor = 25}}, 0.5]
+epsilon = [{{schedule = "log", minimum = 0.1, divisor = 25}}]
+gamma = [1.0]
+bootstrap_terminal = [true]
+discretizer = [
+    {{bins = [1, 1, 6, 12], bounds = [[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]}},
+    {{bins = [3, 3, 6, 6], bounds = [[-2.4, 2.4], [-2, 2], [-0.2095, 0.2095], [-2, 2]]}},
+]
+"""
+
+
+def sweep(*args, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        **kwargs,
+    )
+
+
+def _grid(tmp_path: Path, chunk: int = 500, name: str = "grid.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(GRID.format(chunk=chunk))
+    return path
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("sweep")
+    out = tmp / "results"
+    result = sweep("--config", _grid(tmp), "--out", out, "--devices", 2)
+    assert result.returncode == 0, result.stderr
+    assert str(out) in result.stderr  # the folder is named on screen
+    return out
+
+
+def test_every_output_file_is_written_and_consistent(finished):
+    out = finished
+    for name in ("config.toml", "metadata.json", "results.nc", "summary.csv", "stats.csv", "q_tables.npz"):
+        assert (out / name).stat().st_size > 0, name
+    assert not (out / "checkpoint").exists()
+    for png in ("learning_curves.png", "sensitivity.png", "episodes_to_threshold.png"):
+        with Image.open(out / "plots" / png) as img:
+            assert img.format == "PNG" and img.size[0] > 300
+    resolved = load_config(out / "config.toml")
+    assert resolved.run.seeds == 3 and resolved.run.threshold == 70.0
+
+    summary, stats = _rows(out / "summary.csv"), _rows(out / "stats.csv")
+    assert len(summary) == 4 * 3 and len(stats) == 4
+    ds = xr.open_dataset(out / "results.nc")
+    assert dict(ds.sizes) == {"config": 4, "seed": 3, "episode": 120}
+    assert list(ds["alpha"].values) == ["log(0.1,25)", "log(0.1,25)", "0.5", "0.5"]
+    for row in summary:
+        c, s = int(row["config"]), int(row["seed"])
+        agent = ds.isel(config=c, seed=s)
+        assert float(row["final_mean"]) == pytest.approx(float(agent.final_mean), rel=1e-6)
+        returns = agent.episode_return.values
+        assert float(agent.final_mean) == pytest.approx(np.nanmean(returns[-10:]), rel=1e-6)
+        ett = int(agent.episodes_to_threshold)
+        assert row["episodes_to_threshold"] == ("" if ett < 0 else str(ett))
+        if ett > 0:
+            assert returns[ett - 10 : ett].mean() >= 70.0
+        assert int(row["episodes"]) == 120
+    reached = [r["episodes_to_threshold"] != "" for r in summary]
+    assert 0 < sum(reached) < len(reached)  # both outcomes occur, so both code paths are checked
+    for c, row in enumerate(stats):
+        finals = np.array([float(r["final_mean"]) for r in summary if int(r["config"]) == c])
+        succ = [r["episodes_to_threshold"] for r in summary if int(r["config"]) == c]
+        assert float(row["success_rate"]) == pytest.approx(np.mean([x != "" for x in succ]))
+        assert float(row["final_mean"]) == pytest.approx(finals.mean(), rel=1e-6)
+        assert float(row["final_iqm"]) == pytest.approx(scipy.stats.trim_mean(finals, 0.25), rel=1e-6)
+        assert float(row["final_iqm_ci_low"]) <= float(row["final_iqm"]) <= float(row["final_iqm_ci_high"])
+    with np.load(out / "q_tables.npz", allow_pickle=False) as tables:
+        assert tables["q_0"].shape == (3, 72, 2) and tables["q_1"].shape == (3, 324, 2)
+        assert np.abs(tables["q_0"]).sum() > 0
+
+
+def test_results_do_not_depend_on_devices_or_chunk_size(finished, tmp_path):
+    out = tmp_path / "one-device"
+    result = sweep("--config", _grid(tmp_path, chunk=173), "--out", out, "--devices", 1)
+    assert result.returncode == 0, result.stderr
+    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
+        assert (out / name).read_bytes() == (finished / name).read_bytes(), name
+    a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(finished / "results.nc")
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+
+
+def test_existing_results_are_never_overwritten_without_a_flag(finished, tmp_path):
+    before = (finished / "summary.csv").read_bytes()
+    result = sweep("--config", _grid(tmp_path), "--out", finished)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "already holds results" in result.stderr
+    assert (finished / "summary.csv").read_bytes() == before
+
+
+def test_overwrite_flag_replaces(tmp_path):
+    out = tmp_path / "r"
+    grid = _grid(tmp_path)
+    assert sweep("--config", grid, "--out", out, "--run.max-episodes", 20).returncode == 0
+    result = sweep("--config", grid, "--out", out, "--run.max-episodes", 25, "--overwrite")
+    assert result.returncode == 0, result.stderr
+    assert xr.open_dataset(out / "results.nc").sizes["episode"] == 25
+
+
+def test_resume_after_kill_9_gives_identical_results(tmp_path):
+    grid = _grid(tmp_path, chunk=100)
+    reference = tmp_path / "reference"
+    assert sweep("--config", grid, "--out", reference).returncode == 0
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "experiments.sweep",
+            "--no-progress",
+            "--config",
+            str(grid),
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    state = out / "checkpoint" / "state.npz"
+    deadline = time.time() + 120
+    while not state.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    assert not (out / "summary.csv").exists()
+    result = sweep("--resume", "--out", out)
+    assert result.returncode == 0, result.stderr
+    for name in ("summary.csv", "stats.csv", "q_tables.npz", "config.toml"):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+    assert '"resumed": true' in (out / "metadata.json").read_text()
+
+
+@pytest.mark.parametrize(
+    ("text", "extra", "expected"),
+    [
+        ("[run]\nseeds = 2\n[grid]\nalpha = [0.1,\n", (), "grid.toml:4:14: TOML syntax error"),
+        ("[grid]\nalpah = [0.1]\n", (), "unknown key 'alpah'"),
+        ("[grid]\nalpha = [0.1, 1.5]\n", (), "grid.alpha[1]: alpha must be in (0, 1], got 1.5"),
+        ("[grid]\ngamma = []\n", (), "grid.gamma is empty"),
+        ("[run]\nseeds = 0\n", (), "run.seeds must be >= 1"),
+        (
+            "[grid]\nbins = [[1, 1, 6, 12]]\n",
+            ("--memory-budget-mb", "0.2", "--run.max-episodes", "100000"),
+            "more than the memory budget of 0.2 MiB",
+        ),
+        (
+            "[grid]\nbins = [[40, 40, 40, 40]]\n",
+            ("--memory-budget-mb", "1"),
+            "grid.discretizer[0]: bins give a Q-table",
+        ),
+    ],
+)
+def test_bad_input_gets_one_line_and_exit_2(tmp_path, text, extra, expected):
+    grid = tmp_path / "grid.toml"
+    grid.write_text(text)
+    out = tmp_path / "out"
+    result = sweep("--config", grid, "--out", out, *extra)
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
+    assert not (out / "summary.csv").exists()
+
+
+def test_missing_config_file(tmp_path):
+    result = sweep("--config", tmp_path / "nope.toml", "--out", tmp_path / "o")
+    assert result.returncode == 2 and "nope.toml" in result.stderr and "Traceback" not in result.stderr

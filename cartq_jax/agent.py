@@ -44,6 +44,14 @@ def epsilon_greedy(key: jax.Array, q_row: jax.Array, epsilon: jax.Array) -> jax.
         The action, int32 scalar.
     """
     explore_u, action_u = jax.random.uniform(key, (2,))
+    return epsilon_greedy_from_uniform(explore_u, action_u, q_row, epsilon)
+
+
+def epsilon_greedy_from_uniform(
+    explore_u: jax.Array, action_u: jax.Array, q_row: jax.Array, epsilon: jax.Array
+) -> jax.Array:
+    """:func:`epsilon_greedy` from two given uniform draws in [0, 1): explore
+    if ``explore_u < epsilon``, then take action ``floor(action_u * actions)``."""
     random_action = jnp.floor(action_u * q_row.shape[0]).astype(jnp.int32)
     return jnp.where(explore_u < epsilon, random_action, greedy_action(q_row))
 

@@ -101,9 +101,27 @@ def reset(key: jax.Array, params: EnvParams = EnvParams()) -> tuple[jax.Array, E
         ``(obs, state)`` with ``obs`` of shape (4,).
     """
     del params
-    x, x_dot, theta, theta_dot = jax.random.uniform(key, (OBS_DIM,), minval=-0.05, maxval=0.05)
+    return start_from_uniform(jax.random.uniform(key, (OBS_DIM,)))
+
+
+def start_from_uniform(u: jax.Array) -> tuple[jax.Array, EnvState]:
+    """The start state for four uniform draws ``u`` in [0, 1): each state
+    variable ``0.1 * u - 0.05``, i.e. uniform in [-0.05, 0.05) as Gymnasium.
+
+    Returns:
+        ``(obs, state)`` with ``obs`` of shape (4,).
+    """
+    x, x_dot, theta, theta_dot = u * 0.1 - 0.05
     state = EnvState(x=x, x_dot=x_dot, theta=theta, theta_dot=theta_dot, time=jnp.int32(0))
     return observation(state), state
+
+
+def auto_reset(
+    done: jax.Array, obs_step: jax.Array, state_step: EnvState, obs_reset: jax.Array, state_reset: EnvState
+) -> tuple[jax.Array, EnvState]:
+    """Branchless auto-reset: the reset observation and state where ``done``."""
+    state = jax.tree.map(lambda r, s: jnp.where(done, r, s), state_reset, state_step)
+    return jnp.where(done, obs_reset, obs_step), state
 
 
 def step_env(
@@ -176,7 +194,5 @@ def step(
     """
     obs_step, state_step, reward, terminated, truncated = step_env(state, action, params)
     obs_reset, state_reset = reset(key, params)
-    done = terminated | truncated
-    state_next = jax.tree.map(lambda r, s: jnp.where(done, r, s), state_reset, state_step)
-    obs_next = jnp.where(done, obs_reset, obs_step)
+    obs_next, state_next = auto_reset(terminated | truncated, obs_step, state_step, obs_reset, state_reset)
     return obs_next, state_next, reward, terminated, truncated, {"final_observation": obs_step}

@@ -94,8 +94,8 @@ class Shapes:
 
     def bytes_per_agent(self) -> int:
         """Device memory of one agent's training state, bytes (float32 table,
-        per-episode return and length records, rolling window)."""
-        return 4 * (self.num_states * NUM_ACTIONS + 2 * self.max_episodes + self.window) + 256
+        per-episode return and length records, scalars)."""
+        return 4 * (self.num_states * NUM_ACTIONS + 2 * self.max_episodes) + 256
 
 
 def _float(v) -> np.ndarray:

@@ -19,6 +19,9 @@ Geometry follows Gymnasium's ``CartPole-v1`` conventions:
 * an episode fails when ``|theta| > 12 deg`` or ``|x| > x_threshold``; frames
   in that state draw the pole in red.
 
+:func:`render_policy` plays one greedy episode of a Q-table (the bot) with
+:func:`cartq_jax.rollout` and renders it with :func:`render_gif`.
+
 Example:
     >>> import numpy as np
     >>> from cartq_jax.render import render_gif
@@ -36,6 +39,8 @@ import uuid
 from collections.abc import Sequence
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -43,7 +48,12 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from PIL import Image
 
-__all__ = ["THETA_THRESHOLD_RAD", "render_gif"]
+from cartq_jax import env as env_lib
+from cartq_jax._struct import replace
+from cartq_jax.evaluation import rollout
+from cartq_jax.hparams import Shapes, make_hparams, validate
+
+__all__ = ["THETA_THRESHOLD_RAD", "render_gif", "render_policy"]
 
 #: Gymnasium CartPole pole-angle failure threshold: 12 degrees, in radians.
 THETA_THRESHOLD_RAD: float = 12.0 * 2.0 * math.pi / 360.0
@@ -440,3 +450,128 @@ def _build_figure(
         cache_frame_data=False,
     )
     return fig, anim
+
+
+def render_policy(
+    path: str | os.PathLike[str],
+    q_table: Any,
+    *,
+    bins: Sequence[int],
+    bounds: Sequence[Sequence[float]],
+    key: Any = None,
+    seed: int = 0,
+    env_params: env_lib.EnvParams | None = None,
+    max_steps: int = 500,
+    stride: int = 1,
+    title: str | None = None,
+    overwrite: bool = False,
+    **gif_kwargs: Any,
+) -> tuple[pathlib.Path, int]:
+    """Play one greedy episode of a Q-table and render it to an animated GIF.
+
+    The table's discretizer is rebuilt from ``bins`` and ``bounds``, one
+    episode is played with :func:`cartq_jax.rollout` (greedy, no exploration)
+    and the frames of that episode are kept: the ``length`` states the agent
+    acted in plus the final state (drawn with a red pole if the episode
+    failed), ``length + 1`` frames, of which every ``stride``-th is drawn.
+    The title names the episode length and whether the pole fell or the
+    episode reached its step limit.
+
+    Args:
+        path: Output ``.gif`` file; its directory must exist.
+        q_table: Action values, shape ``(rows, 2)`` with ``rows >= prod(bins)``
+            (a padded table is fine; only the first ``prod(bins)`` rows are
+            visited).
+        bins: Bin count per observation dimension, 4 ints ``>= 1``.
+        bounds: ``(low, high)`` per dimension, 4 pairs.
+        key: Typed PRNG key for the start state; default
+            ``jax.random.key(seed)``.
+        seed: Start-state seed, used only when ``key`` is None.
+        env_params: Rules to play under (unbatched); default Gymnasium's
+            ``CartPole-v1`` physics with the step limit set to ``max_steps``.
+            Given rules are capped at
+            ``min(env_params.max_steps_in_episode, max_steps)`` steps.
+        max_steps: Longest episode to play and draw, steps, ``>= 1``.
+        stride: Draw every ``stride``-th frame (``>= 1``).
+        title: Title prefix; default ``"Greedy Q-table policy"``. The episode
+            length is appended.
+        overwrite: Replace ``path`` if it exists.
+        **gif_kwargs: Passed on to :func:`render_gif` (``fps``, ``dpi``, ...).
+            By default ``tau``, ``x_threshold``, ``theta_threshold`` and
+            ``pole_half_length`` come from the rules, and ``fps`` is real time,
+            ``1 / (tau * stride)``.
+
+    Returns:
+        ``(path, episode_length)``: the GIF as a :class:`pathlib.Path` and the
+        number of steps the pole stayed up.
+
+    Raises:
+        ValueError: If the table, bins or bounds are malformed or disagree, or
+            an option is out of range (see also :func:`render_gif`).
+        FileExistsError: If ``path`` exists and ``overwrite`` is false.
+        FileNotFoundError: If the directory of ``path`` does not exist.
+    """
+    out = pathlib.Path(path)
+    if out.suffix.lower() != ".gif":
+        raise ValueError(f"path must end in '.gif', got {str(out)!r}")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"refusing to overwrite existing file {str(out)!r}; pass overwrite=True")
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"folder {str(out.parent)!r} does not exist")
+    if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    if not (isinstance(stride, (int, np.integer)) and stride >= 1):
+        raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+
+    bins_arr = np.asarray(bins)
+    bounds_arr = np.asarray(bounds, dtype=np.float64)
+    if bins_arr.shape != (4,) or not np.issubdtype(bins_arr.dtype, np.integer):
+        raise ValueError(f"bins must be 4 integers, got {bins_arr.tolist()!r}")
+    if bounds_arr.shape != (4, 2):
+        raise ValueError(f"bounds must be 4 (low, high) pairs, got shape {bounds_arr.shape}")
+    hparams = make_hparams(bins=tuple(int(b) for b in bins_arr), bounds=bounds_arr.tolist())
+    validate(hparams)  # bins >= 1, finite bounds with low < high
+    rows = int(np.prod(bins_arr.astype(np.int64)))
+    table = np.asarray(q_table)
+    if table.ndim != 2 or table.shape[1] != env_lib.NUM_ACTIONS or table.shape[0] < rows:
+        raise ValueError(
+            f"q_table must have shape (>= prod(bins) = {rows}, {env_lib.NUM_ACTIONS}), got {table.shape} "
+            f"for bins {bins_arr.tolist()}"
+        )
+
+    params = env_lib.EnvParams(max_steps_in_episode=int(max_steps)) if env_params is None else env_params
+    cap = min(int(np.asarray(params.max_steps_in_episode)), int(max_steps))
+    params = replace(params, max_steps_in_episode=np.int32(cap))
+    shapes = Shapes(num_states=int(table.shape[0]), max_edges=int(bins_arr.max()) - 1, max_episodes=1)
+    if key is None:
+        key = jax.random.key(seed)
+    frames = rollout(key, jnp.asarray(table, dtype=jnp.result_type(float)), hparams, shapes, cap, params)
+    length = int(frames["length"])
+    xs = np.asarray(frames["x"])[: length + 1]
+    thetas = np.asarray(frames["theta"])[: length + 1]
+    actions = np.asarray(frames["action"])[:length]
+
+    x_threshold = float(np.asarray(params.x_threshold))
+    theta_threshold = float(np.asarray(params.theta_threshold_radians))
+    fell = abs(float(xs[-1])) > x_threshold or abs(float(thetas[-1])) > theta_threshold
+    outcome = f"fell after {length} steps" if fell else f"balanced {length} steps (limit {cap})"
+    tau = float(np.asarray(params.tau))
+    options: dict[str, Any] = {
+        "tau": tau,
+        "x_threshold": x_threshold,
+        "theta_threshold": theta_threshold,
+        "pole_half_length": float(np.asarray(params.length)),
+        "fps": 1.0 / (tau * int(stride)),
+    }
+    options.update(gif_kwargs)
+    written = render_gif(
+        out,
+        xs,
+        thetas,
+        actions=actions,
+        title=f"{title or 'Greedy Q-table policy'}: {outcome}",
+        stride=int(stride),
+        overwrite=overwrite,
+        **options,
+    )
+    return written, length

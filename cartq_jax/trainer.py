@@ -13,8 +13,8 @@ state no longer changes) while the rest of the batch continues.
 
 Memory per agent, bounded and independent of the run length: the padded
 Q-table (``shapes.num_states * 2`` floats), the per-episode records
-(``shapes.max_episodes`` returns and lengths), and the ``shapes.window``-long
-ring of recent returns.
+(``shapes.max_episodes`` returns and lengths); the rolling mean over the last
+``shapes.window`` episodes is kept as a running sum over those records.
 """
 
 from __future__ import annotations
@@ -48,8 +48,7 @@ class TrainState:
             shape (max_episodes,).
         lengths: Length (steps) of episode ``k``, 0 until recorded; shape
             (max_episodes,), int32.
-        recent: Ring buffer of the last ``window`` returns, shape (window,).
-        recent_sum: Sum of ``recent``.
+        recent_sum: Sum of the last ``min(window, episode)`` recorded returns.
         episodes_to_threshold: Episodes finished when the mean of the last
             ``window`` returns first reached ``threshold``; -1 if never.
         steps_to_threshold: Environment steps taken at that moment; -1 if never.
@@ -64,7 +63,6 @@ class TrainState:
     episode_return: jax.Array
     returns: jax.Array  # (max_episodes,)
     lengths: jax.Array  # (max_episodes,)
-    recent: jax.Array  # (window,)
     recent_sum: jax.Array
     episodes_to_threshold: jax.Array
     steps_to_threshold: jax.Array
@@ -97,7 +95,6 @@ def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
         episode_return=jnp.zeros((), float_dtype),
         returns=jnp.full((shapes.max_episodes,), jnp.nan, float_dtype),
         lengths=jnp.zeros((shapes.max_episodes,), jnp.int32),
-        recent=jnp.zeros((shapes.window,), float_dtype),
         recent_sum=jnp.zeros((), float_dtype),
         episodes_to_threshold=jnp.int32(-1),
         steps_to_threshold=jnp.int32(-1),
@@ -110,16 +107,24 @@ def is_active(state: TrainState, hparams: HParams) -> jax.Array:
     return (state.episode < hparams.max_episodes) & (state.step < hparams.total_steps) & jnp.logical_not(stopped)
 
 
+def _uniform(bits: jax.Array) -> jax.Array:
+    """Uniform floats in [0, 1) from uint32 bits (23 mantissa bits, as
+    ``jax.random.uniform`` builds them)."""
+    one_to_two = jax.lax.bitcast_convert_type((bits >> 9) | jnp.uint32(0x3F800000), jnp.float32)
+    return (one_to_two - 1.0).astype(jnp.result_type(float))
+
+
 def _step(state: TrainState, hparams: HParams, disc: Discretizer, shapes: Shapes) -> TrainState:
     active = is_active(state, hparams)
-    action_key, env_key = jax.random.split(jax.random.fold_in(state.key, state.step))
+    # One draw per step: exploration, random action, and the next start state.
+    u = _uniform(jax.random.bits(jax.random.fold_in(state.key, state.step), (2 + env.OBS_DIM,)))
     episode = state.episode
     epsilon = schedules.value(hparams.epsilon, episode)
     alpha = schedules.value(hparams.alpha, episode)
 
-    action = agent.epsilon_greedy(action_key, state.q_table[state.state_row], epsilon)
-    obs, env_state, reward, terminated, truncated, info = env.step(env_key, state.env_state, action, hparams.env)
-    next_row = state_index(disc, info["final_observation"])
+    action = agent.epsilon_greedy_from_uniform(u[0], u[1], state.q_table[state.state_row], epsilon)
+    obs_step, state_step, reward, terminated, truncated = env.step_env(state.env_state, action, hparams.env)
+    next_row = state_index(disc, obs_step)
     # Frozen agents write out of bounds, which every update below drops.
     row = jnp.where(active, state.state_row, shapes.num_states)
     q_table = agent.q_update(
@@ -134,11 +139,19 @@ def _step(state: TrainState, hparams: HParams, disc: Discretizer, shapes: Shapes
         hparams.bootstrap_terminal,
     )
 
-    done = (terminated | truncated) & active
+    ended = terminated | truncated
+    obs_reset, state_reset = env.start_from_uniform(u[2:])
+    _, env_state = env.auto_reset(ended, obs_step, state_step, obs_reset, state_reset)
+    done = ended & active
     episode_return = state.episode_return + reward
     record = jnp.where(done, episode, shapes.max_episodes)
-    slot = episode % shapes.window
-    recent_sum = jnp.where(done, state.recent_sum + episode_return - state.recent[slot], state.recent_sum)
+    # The return leaving the window is still in the records (0 before it fills).
+    leaving = jnp.where(episode >= shapes.window, state.returns[episode - shapes.window], 0.0)
+    # The record write below must visibly depend on this read, or XLA copies
+    # the whole record array every step to keep the read safe: ``leaving * 0``
+    # is exactly 0 (leaving is finite) and makes the write wait for the read.
+    recorded = episode_return + leaving * 0.0
+    recent_sum = jnp.where(done, state.recent_sum + episode_return - leaving, state.recent_sum)
     finished = episode + done.astype(jnp.int32)
     reached = (
         done
@@ -153,14 +166,13 @@ def _step(state: TrainState, hparams: HParams, disc: Discretizer, shapes: Shapes
     return TrainState(
         q_table=q_table,
         env_state=jax.tree.map(keep, env_state, state.env_state),
-        state_row=keep(jnp.where(done, state_index(disc, obs), next_row), state.state_row),
+        state_row=keep(jnp.where(ended, state_index(disc, obs_reset), next_row), state.state_row),
         key=state.key,
         step=state.step + active.astype(jnp.int32),
         episode=finished,
-        episode_return=keep(jnp.where(done, 0.0, episode_return), state.episode_return),
-        returns=state.returns.at[record].set(episode_return, mode="drop"),
-        lengths=state.lengths.at[record].set(state.env_state.time + 1, mode="drop"),
-        recent=state.recent.at[jnp.where(done, slot, shapes.window)].set(episode_return, mode="drop"),
+        episode_return=keep(jnp.where(ended, 0.0, episode_return), state.episode_return),
+        returns=state.returns.at[record].set(recorded, mode="drop"),
+        lengths=state.lengths.at[record].set(state_step.time, mode="drop"),
         recent_sum=recent_sum,
         episodes_to_threshold=jnp.where(reached, finished, state.episodes_to_threshold),
         steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),

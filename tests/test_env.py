@@ -103,7 +103,8 @@ def test_step_auto_resets_and_reports_the_final_observation():
     assert int(nxt.time) == 0
     np.testing.assert_array_equal(np.abs(np.asarray(obs)) <= 0.05, True)
     reset_obs, _ = env.reset(jax.random.key(3), params)
-    np.testing.assert_array_equal(np.asarray(obs), np.asarray(reset_obs))
+    # Equal up to a fused multiply-add in the compiled step.
+    np.testing.assert_allclose(np.asarray(obs), np.asarray(reset_obs), rtol=0, atol=1e-8)
 
 
 def test_truncation_at_step_limit_without_termination():

@@ -12,10 +12,13 @@ never change them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import os
 import shutil
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -171,133 +174,164 @@ def _state_from_arrays(arrays: dict[str, np.ndarray], like: trainer.TrainState) 
     return jax.tree.unflatten(treedef, restored)
 
 
-def run_agents(
-    hparams: Sequence[cq.HParams],
-    run: RunConfig,
-    out_dir: Path,
-    *,
-    num_configs: int,
-    memory_budget_bytes: int,
-    resume: bool,
-    on_progress: Callable[[int, int, int, float], None] | None = None,
-) -> tuple[AgentResults, Timings, cq.Shapes]:
-    """Train, evaluate and collect every agent of a sweep.
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How a sweep's agents are cut into batches.
 
-    Args:
-        hparams: Per-agent hyperparameters, configuration-major, length
-            ``num_configs * run.seeds``.
-        run: The sweep's run settings (seeds, budgets, chunk size, ...).
-        out_dir: Results folder; checkpoints go to ``out_dir / "checkpoint"``.
-        num_configs: Configurations in the sweep.
-        memory_budget_bytes: Device memory allowed for one batch's training state.
-        resume: Continue from the checkpoint in ``out_dir`` if there is one.
-        on_progress: Called after every chunk with ``(episodes_done,
-            episodes_total, active_agents, agent_steps_per_s)``.
-
-    Returns:
-        ``(results, timings, shapes)``.
+    Attributes:
+        batches: Agent indices of each batch; agents are dealt out in turn
+            (agent ``i`` goes to batch ``i % len(batches)``), so every batch
+            holds a mix of configurations and the batches take similar time.
+        shapes: Static array sizes shared by every batch.
+        batch_size: Upper bound on agents per batch (before device padding).
     """
-    num_agents = len(hparams)
-    devices = jax.devices()
-    mesh = Mesh(np.asarray(devices), ("agents",))
-    sharding = NamedSharding(mesh, PartitionSpec("agents"))
-    batch_all = cq.stack(hparams)
-    shapes = cq.Shapes.for_batch(batch_all, window=run.window)
-    batch_size = plan_batch_size(num_agents, shapes.bytes_per_agent(), memory_budget_bytes, len(devices))
-    train_keys, eval_keys = agent_keys(run.seed, num_configs, run.seeds)
-    official = cq.EnvParams()
-    checkpoint = out_dir / CHECKPOINT_DIR
-    timings = Timings(batch_size=batch_size)
-    episodes_total = num_agents * run.max_episodes
-    episodes_before = 0
-    parts: list[AgentResults] = []
-    starts = list(range(0, num_agents, batch_size))
-    timings.batches = len(starts)
-    compiled = {}
-    # Every device runs the single-device program on its own agents (no
-    # cross-device gathers), so results cannot depend on the device count.
-    agents_spec = PartitionSpec("agents")
-    per_device_chunk = jax.jit(
-        jax.shard_map(
-            functools.partial(trainer.run_batch, shapes=shapes, num_steps=run.chunk_steps),
-            mesh=mesh,
-            in_specs=(agents_spec, agents_spec),
-            out_specs=agents_spec,
-            check_vma=False,
-        ),
-        donate_argnums=0,
-    )
-    per_device_eval = jax.jit(
-        jax.shard_map(
-            functools.partial(
-                cq.evaluate_batch, shapes=shapes, num_episodes=max(run.eval_episodes, 1), env_params=official
-            ),
-            mesh=mesh,
-            in_specs=(agents_spec, agents_spec, agents_spec),
-            out_specs=(agents_spec, agents_spec),
-            check_vma=False,
-        )
-    )
 
-    for b, start in enumerate(starts):
-        stop = min(start + batch_size, num_agents)
-        done_file = checkpoint / f"batch-{b:04d}.npz"
-        if resume and done_file.exists():
-            parts.append(AgentResults(**io.read_npz(done_file)))
-            episodes_before += (stop - start) * run.max_episodes
-            timings.resumed = True
-            continue
-        size = -(-(stop - start) // len(devices)) * len(devices)
-        hp = take(batch_all, slice(start, stop))
-        # Padding agents have a one-step budget: they freeze at once.
-        hp = _pad(hp, size)
-        hp = dataclasses.replace(
-            hp, total_steps=np.where(np.arange(size) < stop - start, hp.total_steps, 1).astype(np.int32)
+    batches: tuple[np.ndarray, ...]
+    shapes: cq.Shapes
+    batch_size: int
+
+
+def make_plan(
+    hparams: Sequence[cq.HParams], run: RunConfig, memory_budget_bytes: int, devices: int, workers: int
+) -> Plan:
+    """Batches that fit the memory budget, at least one per worker process."""
+    num_agents = len(hparams)
+    shapes = cq.Shapes.for_batch(cq.stack(hparams), window=run.window)
+    fit = plan_batch_size(num_agents, shapes.bytes_per_agent(), memory_budget_bytes, devices)
+    batch_size = min(fit, -(-num_agents // max(workers, 1)))
+    num_batches = -(-num_agents // batch_size)
+    batches = tuple(np.arange(b, num_agents, num_batches) for b in range(num_batches))
+    return Plan(batches=batches, shapes=shapes, batch_size=batch_size)
+
+
+class _BatchTrainer:
+    """Trains batches on this process's devices: one compiled chunk program
+    per padded batch size, every device running it on its own agents."""
+
+    def __init__(self, run: RunConfig, shapes: cq.Shapes):
+        self.run, self.shapes = run, shapes
+        self.devices = jax.devices()
+        self.mesh = Mesh(np.asarray(self.devices), ("agents",))
+        self.sharding = NamedSharding(self.mesh, PartitionSpec("agents"))
+        spec = PartitionSpec("agents")
+        # Every device runs the single-device program on its own agents (no
+        # cross-device gathers), so results cannot depend on the device count.
+        self.chunk = jax.jit(
+            jax.shard_map(
+                functools.partial(trainer.run_batch, shapes=shapes, num_steps=run.chunk_steps),
+                mesh=self.mesh,
+                in_specs=(spec, spec),
+                out_specs=spec,
+                check_vma=False,
+            ),
+            donate_argnums=0,
         )
-        hp = jax.device_put(hp, sharding)
-        keys = jax.device_put(_pad(train_keys[start:stop], size), sharding)
-        state = jax.device_put(trainer.init_batch(keys, hp, shapes), sharding)
-        state_file = checkpoint / "state.npz"
+        self.evaluate = jax.jit(
+            jax.shard_map(
+                functools.partial(
+                    cq.evaluate_batch, shapes=shapes, num_episodes=max(run.eval_episodes, 1), env_params=cq.EnvParams()
+                ),
+                mesh=self.mesh,
+                in_specs=(spec, spec, spec),
+                out_specs=(spec, spec),
+                check_vma=False,
+            )
+        )
+        self.compiled: dict[int, Any] = {}
+        self.like = jax.eval_shape(lambda k, h: trainer.init(k, h, shapes), jax.random.key(0), cq.make_hparams())
+        paths = [jax.tree_util.keystr(p) for p, _ in jax.tree.leaves_with_path(self.like)]
+        self.step_leaf = f"leaf_{paths.index('.step'):02d}"
+        self.episode_leaf = f"leaf_{paths.index('.episode'):02d}"
+
+    def _bucket(self, active: int, batch: int) -> int:
+        """Agents to compile for: ``batch`` (padded to the devices) divided by
+        4 until ``active`` would no longer fit, so a batch compiles at most a
+        handful of programs as its agents finish."""
+        devices = len(self.devices)
+        size = -(-batch // devices) * devices
+        while size // 4 >= active and size // 4 >= devices:
+            size = -(-(size // 4) // devices) * devices
+        return size
+
+    def _like(self, host: dict[str, np.ndarray], rows: np.ndarray) -> trainer.TrainState:
+        """The training state of agents ``rows`` from its host arrays."""
+        return _state_from_arrays({k: v[rows] for k, v in host.items()}, self.like)
+
+    def _episodes(self, host: dict[str, np.ndarray], active: np.ndarray) -> int:
+        """Episodes done in the batch, finished agents counted as complete."""
+        episodes = np.full(host[self.step_leaf].shape[0], self.run.max_episodes)
+        episodes[active] = host[self.episode_leaf][active]
+        return int(episodes.sum())
+
+    def train(
+        self,
+        b: int,
+        agents: np.ndarray,
+        hparams: cq.HParams,
+        train_keys: np.ndarray,
+        eval_keys: np.ndarray,
+        out_dir: Path,
+        resume: bool,
+        report: Callable[[int, int, int, int, float, float], None],
+    ) -> AgentResults:
+        """Train batch ``b`` (agents ``agents`` of the stacked ``hparams``),
+        checkpointing after every chunk; returns its results and writes them to
+        ``checkpoint/batch-<b>.npz``."""
+        run, shapes, n = self.run, self.shapes, len(agents)
+        hp = take(hparams, agents)
+        state_file = out_dir / CHECKPOINT_DIR / f"state-{b:04d}.npz"
         if resume and state_file.exists():
-            saved = io.read_npz(state_file)
-            if int(saved["batch"]) == b:
-                state = jax.device_put(_state_from_arrays(saved, state), sharding)
-                timings.resumed = True
-        if size not in compiled:
-            t0 = time.perf_counter()
-            compiled[size] = per_device_chunk.lower(state, hp).compile()
-            timings.compile_s += time.perf_counter() - t0
-        run_chunk = compiled[size]
-        steps_before = int(np.asarray(state.step).sum())
+            host = io.read_npz(state_file)
+        else:
+            keys = jax.random.wrap_key_data(train_keys[agents])
+            host = _state_to_arrays(trainer.init_batch(keys, hp, shapes))
+        host = {name: np.array(leaf) for name, leaf in host.items()}  # writable copies
+        compile_s = train_s = 0.0
+        steps_start = int(host[self.step_leaf].sum())
         while True:
-            active = np.asarray(trainer.active_batch(state, hp))
-            if on_progress is not None:
-                episodes = np.asarray(state.episode)[: stop - start]
-                done = np.where(active[: stop - start], episodes, run.max_episodes).sum()
-                rate = timings.agent_steps_per_s
-                on_progress(episodes_before + int(done), episodes_total, int(active.sum()), rate)
-            if not active.any():
+            active = np.flatnonzero(np.asarray(trainer.active_batch(self._like(host, np.arange(n)), hp)))
+            steps = int(host[self.step_leaf].sum()) - steps_start
+            report(b, self._episodes(host, active), len(active), steps, train_s, compile_s)
+            if not len(active):
                 break
-            t0 = time.perf_counter()
-            state = run_chunk(state, hp)
-            steps_after = int(np.asarray(state.step).sum())  # waits for the chunk
-            timings.train_s += time.perf_counter() - t0
-            timings.agent_steps += steps_after - steps_before
-            steps_before = steps_after
-            arrays = _state_to_arrays(state)
-            arrays["batch"] = np.int64(b)
-            io.write_npz(checkpoint / "state.npz", arrays)
+            # Train only the agents still active, in the smallest bucket that
+            # holds them (duplicates of the last one pad it; they compute the
+            # same values, written back twice). Frozen agents cost nothing.
+            size = self._bucket(len(active), n)
+            chosen = np.concatenate([active, np.full(size - len(active), active[-1])])
+            state = jax.device_put(self._like(host, chosen), self.sharding)
+            hp_dev = jax.device_put(take(hp, chosen), self.sharding)
+            if size not in self.compiled:
+                t0 = time.perf_counter()
+                self.compiled[size] = self.chunk.lower(state, hp_dev).compile()
+                compile_s += time.perf_counter() - t0
+            run_chunk = self.compiled[size]
+            while True:
+                t0 = time.perf_counter()
+                state = run_chunk(state, hp_dev)
+                still = int(np.asarray(trainer.active_batch(state, hp_dev)).sum())
+                train_s += time.perf_counter() - t0
+                for name, leaf in _state_to_arrays(state).items():
+                    host[name][chosen] = leaf
+                io.write_npz(state_file, host)
+                if still == 0 or self._bucket(still, n) < size:
+                    break
+                steps = int(host[self.step_leaf].sum()) - steps_start
+                report(b, self._episodes(host, active), still, steps, train_s, compile_s)
+        state = self._like(host, np.arange(n))
+        size = -(-n // len(self.devices)) * len(self.devices)
+        hp = _pad(hp, size)
+        state = jax.device_put(_pad(state, size), self.sharding)
+        hp = jax.device_put(hp, self.sharding)
 
         t0 = time.perf_counter()
-        n = stop - start
         if run.eval_episodes > 0:
-            ekeys = jax.device_put(_pad(eval_keys[start:stop], size), sharding)
-            eval_returns, _ = per_device_eval(ekeys, state.q_table, hp)
-            eval_returns = np.asarray(eval_returns)[:n]
+            ekeys = jax.device_put(_pad(jax.random.wrap_key_data(eval_keys[agents]), size), self.sharding)
+            eval_returns = np.asarray(self.evaluate(ekeys, state.q_table, hp)[0])[:n]
             eval_mean, eval_std = eval_returns.mean(axis=1), eval_returns.std(axis=1)
         else:
             eval_mean = eval_std = np.full(n, np.nan)
-        timings.eval_s += time.perf_counter() - t0
+        eval_s = time.perf_counter() - t0
         part = AgentResults(
             returns=np.asarray(state.returns)[:n],
             lengths=np.asarray(state.lengths)[:n],
@@ -310,10 +344,183 @@ def run_agents(
             eval_std=eval_std,
             q_tables=np.asarray(state.q_table)[:n] if run.save_q_tables else None,
         )
-        io.write_npz(done_file, part.to_arrays())
+        arrays = part.to_arrays()
+        arrays["timings"] = np.array([compile_s, train_s, eval_s])
+        io.write_npz(out_dir / CHECKPOINT_DIR / f"batch-{b:04d}.npz", arrays)
+        state_file.unlink(missing_ok=True)
+        return part
+
+
+def _load_batch(path: Path) -> tuple[AgentResults, np.ndarray]:
+    arrays = io.read_npz(path)
+    timings = arrays.pop("timings")
+    return AgentResults(**arrays), timings
+
+
+def _train_batches(
+    worker: int,
+    workers: int,
+    plan: Plan,
+    hparams: cq.HParams,
+    keys: tuple[np.ndarray, np.ndarray],
+    run: RunConfig,
+    out_dir: Path,
+    resume: bool,
+    report: Callable[..., None],
+) -> None:
+    """Train this worker's share of the plan's batches (batch ``b`` goes to
+    worker ``b % workers``), skipping batches already finished."""
+    batch_trainer = _BatchTrainer(run, plan.shapes)
+    for b, agents in enumerate(plan.batches):
+        if b % workers != worker:
+            continue
+        done = out_dir / CHECKPOINT_DIR / f"batch-{b:04d}.npz"
+        if resume and done.exists():
+            report(b, len(agents) * run.max_episodes, 0, 0, 0.0, 0.0)
+            continue
+        batch_trainer.train(b, agents, hparams, keys[0], keys[1], out_dir, resume, report)
+
+
+def _worker_main(worker, workers, core, plan, hparams, keys, run, out_dir, resume, queue) -> None:
+    """Entry point of a worker process: pinned to one core, one CPU device."""
+    import ctypes
+    import signal
+
+    # Die with the parent (e.g. on kill -9), never train on as an orphan.
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if core is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {core})
+    try:
+
+        def report(*message):
+            queue.put(("progress", *message))
+
+        _train_batches(worker, workers, plan, hparams, keys, run, out_dir, resume, report)
+        queue.put(("done", worker))
+    except BaseException:
+        queue.put(("error", worker, traceback.format_exc()))
+        raise
+
+
+def run_agents(
+    hparams: Sequence[cq.HParams],
+    run: RunConfig,
+    out_dir: Path,
+    *,
+    num_configs: int,
+    memory_budget_bytes: int,
+    resume: bool,
+    workers: int = 1,
+    on_progress: Callable[[int, int, int, float], None] | None = None,
+) -> tuple[AgentResults, Timings, cq.Shapes]:
+    """Train, evaluate and collect every agent of a sweep.
+
+    With ``workers == 1`` batches train in this process, sharded over all its
+    JAX devices. With ``workers > 1`` each batch trains in one of ``workers``
+    child processes, each pinned to its own CPU core with one CPU device: on
+    XLA:CPU this is about twice as fast per core as sharing one process (its
+    runtime hands the hot loop's many small kernels between cores). Results
+    are identical either way.
+
+    Args:
+        hparams: Per-agent hyperparameters, configuration-major, length
+            ``num_configs * run.seeds``.
+        run: The sweep's run settings (seeds, budgets, chunk size, ...).
+        out_dir: Results folder; checkpoints go to ``out_dir / "checkpoint"``.
+        num_configs: Configurations in the sweep.
+        memory_budget_bytes: Memory allowed for one batch's training state.
+        resume: Continue from the checkpoints in ``out_dir``.
+        workers: Training processes (see above).
+        on_progress: Called after every chunk with ``(episodes_done,
+            episodes_total, active_agents, agent_steps_per_s)``.
+
+    Returns:
+        ``(results, timings, shapes)``.
+    """
+    num_agents = len(hparams)
+    devices = 1 if workers > 1 else jax.device_count()
+    plan = make_plan(hparams, run, memory_budget_bytes, devices, workers)
+    stacked = cq.stack(hparams)
+    train_keys, eval_keys = agent_keys(run.seed, num_configs, run.seeds)
+    keys = (np.asarray(jax.random.key_data(train_keys)), np.asarray(jax.random.key_data(eval_keys)))
+    timings = Timings(batch_size=plan.batch_size, batches=len(plan.batches), resumed=resume)
+    total = num_agents * run.max_episodes
+    progress: dict[int, tuple[int, int, int, float]] = {}  # batch -> episodes, active, steps, train_s
+    started = time.perf_counter()
+
+    def report(b, episodes, active, steps, train_s, compile_s):
+        progress[b] = (episodes, active, steps, train_s)
+        timings.compile_s = max(timings.compile_s, compile_s)
+        if on_progress is not None:
+            done = sum(p[0] for p in progress.values())
+            steps_total = sum(p[2] for p in progress.values())
+            elapsed = time.perf_counter() - started - timings.compile_s
+            rate = steps_total / elapsed if elapsed > 0 else float("nan")
+            on_progress(done, total, sum(p[1] for p in progress.values()), rate)
+
+    if workers <= 1:
+        _train_batches(0, 1, plan, stacked, keys, run, out_dir, resume, report)
+    else:
+        _run_workers(workers, plan, stacked, keys, run, out_dir, resume, report)
+
+    parts, per_batch = [], []
+    for b in range(len(plan.batches)):
+        part, batch_timings = _load_batch(out_dir / CHECKPOINT_DIR / f"batch-{b:04d}.npz")
         parts.append(part)
-        episodes_before += n * run.max_episodes
-    return AgentResults.concatenate(parts), timings, shapes
+        per_batch.append(batch_timings)
+    results = AgentResults.concatenate(parts)
+    order = np.argsort(np.concatenate(plan.batches), kind="stable")
+    results = AgentResults(**{k: None if v is None else v[order] for k, v in dataclasses.asdict(results).items()})
+    per_batch = np.asarray(per_batch)  # (batches, [compile, train, eval])
+    worker_of = np.arange(len(plan.batches)) % max(workers, 1)
+    per_worker = np.array([per_batch[worker_of == w].sum(axis=0) for w in range(max(workers, 1))])
+    # Workers run concurrently: the sweep took as long as its slowest worker.
+    timings.compile_s, timings.train_s, timings.eval_s = per_worker.max(axis=0)
+    timings.agent_steps = int(results.steps.sum())
+    return results, timings, plan.shapes
+
+
+def _run_workers(workers, plan, hparams, keys, run, out_dir, resume, report) -> None:
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    # Children get one CPU device each, whatever the parent was given.
+    env_flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = " ".join(f for f in env_flags.split() if "host_platform_device_count" not in f)
+    try:
+        procs = []
+        for w in range(workers):
+            core = cores[w % len(cores)] if cores else None
+            args = (w, workers, core, plan, hparams, keys, run, out_dir, resume, queue)
+            procs.append(context.Process(target=_worker_main, args=args, daemon=True))
+        for p in procs:
+            p.start()
+    finally:
+        os.environ["XLA_FLAGS"] = env_flags
+    finished = 0
+    try:
+        while finished < workers:
+            try:
+                message = queue.get(timeout=1.0)
+            except Exception:
+                dead = [p for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
+                if dead:
+                    raise RuntimeError(f"training worker exited with code {dead[0].exitcode}") from None
+                continue
+            if message[0] == "progress":
+                report(*message[1:])
+            elif message[0] == "done":
+                finished += 1
+            else:
+                raise RuntimeError(f"training worker {message[1]} failed:\n{message[2]}")
+    finally:
+        for p in procs:
+            if p.is_alive() and finished < workers:
+                p.kill()
+            p.join()
 
 
 def remove_checkpoint(out_dir: Path) -> None:

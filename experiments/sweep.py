@@ -43,8 +43,10 @@ class Args:
     """Replace the results already in --out."""
     memory_budget_mb: float = 2048.0
     """Device memory for one batch's training state, MiB; larger sweeps run in several batches."""
+    workers: int | None = None
+    """Training processes, each pinned to its own CPU core; default: one per core on a CPU host, 1 elsewhere."""
     devices: int | None = None
-    """CPU devices to shard agents over; default: one per core (ignored on GPU hosts)."""
+    """CPU devices per training process, agents sharded over them with jax.sharding; default 1."""
     progress: bool = True
     """Show a progress bar on stderr."""
     run: RunConfig = dataclasses.field(default_factory=RunConfig)
@@ -111,7 +113,7 @@ def init_output(args: Args, out: Path, config: SweepConfig) -> None:
 
 
 def _set_device_count(devices: int | None) -> None:
-    count = devices or os.cpu_count() or 1
+    count = 1 if devices is None else devices
     if count < 1:
         raise BadInput(f"--devices must be >= 1, got {count}")
     if "jax" in sys.modules:
@@ -119,6 +121,10 @@ def _set_device_count(devices: int | None) -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def build_agents(config: SweepConfig, memory_budget_bytes: int):
@@ -168,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         # Before anything imports jax: expose the CPU cores as devices.
         _set_device_count(args.devices)
         name = args.config.stem if args.config else "default"
+        if args.workers is not None and args.workers < 1:
+            raise BadInput(f"--workers must be >= 1, got {args.workers}")
         if args.memory_budget_mb <= 0:
             raise BadInput(f"--memory-budget-mb must be > 0, got {args.memory_budget_mb}")
         budget = int(args.memory_budget_mb * 2**20)
@@ -187,9 +195,10 @@ def _run(args: Args, config: SweepConfig, out: Path, configs, agents, budget: in
     from experiments import runner
 
     run = config.run
+    workers = args.workers or (_cores() if jax.default_backend() == "cpu" else 1)
     print(
         f"cartq_jax sweep: {len(configs)} configurations x {run.seeds} seeds = {len(agents)} agents "
-        f"on {jax.device_count()} {jax.default_backend()} device(s) -> {out}",
+        f"in {workers} process(es) x {jax.device_count()} {jax.default_backend()} device(s) -> {out}",
         file=sys.stderr,
     )
     bar = None
@@ -212,6 +221,7 @@ def _run(args: Args, config: SweepConfig, out: Path, configs, agents, budget: in
             num_configs=len(configs),
             memory_budget_bytes=budget,
             resume=args.resume,
+            workers=workers,
             on_progress=on_progress,
         )
     except runner.BudgetError as exc:
@@ -228,7 +238,12 @@ def _run(args: Args, config: SweepConfig, out: Path, configs, agents, budget: in
         timings,
         jax.devices(),
         len(configs),
-        {"wall_s": round(time.perf_counter() - started, 3), "table_rows": shapes.num_states},
+        {
+            "wall_s": round(time.perf_counter() - started, 3),
+            "table_rows": shapes.num_states,
+            "workers": workers,
+            "devices_per_worker": jax.device_count() if workers == 1 else 1,
+        },
     )
     results_lib.write_dataset(
         out / "results.nc", configs, results, run, {"master_seed": run.seed, "source": config.source}

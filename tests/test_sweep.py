@@ -68,7 +68,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
 def finished(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("sweep")
     out = tmp / "results"
-    result = sweep("--config", _grid(tmp), "--out", out, "--devices", 2)
+    result = sweep("--config", _grid(tmp), "--out", out, "--workers", 1, "--devices", 2)
     assert result.returncode == 0, result.stderr
     assert str(out) in result.stderr  # the folder is named on screen
     return out
@@ -115,9 +115,13 @@ def test_every_output_file_is_written_and_consistent(finished):
         assert np.abs(tables["q_0"]).sum() > 0
 
 
-def test_results_do_not_depend_on_devices_or_chunk_size(finished, tmp_path):
-    out = tmp_path / "one-device"
-    result = sweep("--config", _grid(tmp_path, chunk=173), "--out", out, "--devices", 1)
+@pytest.mark.parametrize(
+    ("chunk", "layout"),
+    [(173, ("--workers", 1, "--devices", 1)), (1000, ("--workers", 1, "--devices", 2)), (300, ("--workers", 2))],
+)
+def test_results_do_not_depend_on_devices_processes_or_chunk_size(finished, tmp_path, chunk, layout):
+    out = tmp_path / "other-layout"
+    result = sweep("--config", _grid(tmp_path, chunk=chunk), "--out", out, *layout)
     assert result.returncode == 0, result.stderr
     for name in ("summary.csv", "stats.csv", "q_tables.npz"):
         assert (out / name).read_bytes() == (finished / name).read_bytes(), name
@@ -162,11 +166,11 @@ def test_resume_after_kill_9_gives_identical_results(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    state = out / "checkpoint" / "state.npz"
     deadline = time.time() + 120
-    while not state.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    time.sleep(0.3)
+    while not list(out.glob("checkpoint/state-*.npz")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.2)
+    assert proc.poll() is None, "the run finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"

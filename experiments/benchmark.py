@@ -31,10 +31,24 @@ subprocess: the device count has to be set through ``XLA_FLAGS`` before jax is
 imported, numba's compile time is then real, and the peak RSS
 (``getrusage(RUSAGE_SELF).ru_maxrss`` in the child) belongs to that contender
 alone (it includes the interpreter and its imports; ``import_rss_mb`` in the
-JSON is the part before any work). ``T`` is chosen per contender and ``N``
-from a short pilot run so that one timed run takes about ``--seconds``; the
-jax contenders compile the pilot and the timed program separately
-(``compile_s`` is the timed program's ``.lower(...).compile()``).
+JSON is the part before any work).
+
+``T`` is chosen per contender and ``N`` so that one timed run takes about
+``--seconds``: from a short pilot run, then, if the first timed run is more
+than 2x off the target, once or twice more from that run (fixed per-call
+costs make short pilots misjudge). The jax contenders compile the pilot and
+the timed program separately; ``compile_s`` is the timed program's
+``.lower(...).compile()``. Every timed run starts from freshly initialised
+agents. cartq_jax's ``max_episodes`` is fixed (``--max-episodes``, 20000) so
+that its per-episode records do not change with ``T``; its ``T`` is capped so
+that no agent can use up that budget (agents that did would freeze and their
+steps would not count).
+
+gymnax 1.0's ``env.step`` returns ``terminated`` and ``truncated`` (the
+500-step limit) and ``info["final_observation"]``, so the gymnax contender
+bootstraps through truncation like every other contender; with an older
+gymnax that returns ``done`` only, ``done`` is used as ``terminated`` (the time
+limit then cuts the bootstrap too).
 
 A contender whose package is missing is reported as ``skipped: <reason>``,
 not failed. ``--json FILE`` writes every result and the machine's description
@@ -88,6 +102,9 @@ DEFAULT_MAX_EPISODES = 20_000
 """cartq_jax's ``max_episodes``: it sizes the per-episode records (8 bytes per
 episode per agent) and caps T (see :func:`steps_within_episodes`)."""
 MAX_CORRECTIONS = 2
+"""Rebuilds (jax) or reruns (peers) at a corrected T when the first timed run is
+more than :data:`CORRECT_FACTOR` times off the target (the pilot misjudged)."""
+CORRECT_FACTOR = 2.0
 
 MIN_STEPS = 200
 """Fewest steps per agent of a timed run (a few episodes at least)."""
@@ -166,9 +183,9 @@ def next_pilot_steps(steps: int, elapsed: float, min_seconds: float, max_steps: 
 
 def corrected_steps(steps: int, elapsed: float, seconds: float, min_steps: int, max_steps: int) -> int | None:
     """A better ``steps`` when a run of ``steps`` steps took ``elapsed`` s, far
-    (over 2.5x) from the ``seconds`` target; None if it was close enough or the
-    correction is blocked by the step limits."""
-    if not elapsed > 0 or seconds / 2.5 <= elapsed <= seconds * 2.5:
+    (over :data:`CORRECT_FACTOR` x) from the ``seconds`` target; None if it was
+    close enough or the correction is blocked by the step limits."""
+    if not elapsed > 0 or seconds / CORRECT_FACTOR <= elapsed <= seconds * CORRECT_FACTOR:
         return None
     better = choose_steps(steps / elapsed, 1, seconds, min_steps=min_steps, max_steps=max_steps)
     return None if better == steps else better
@@ -608,13 +625,16 @@ def _measure_jax(build, agents: int, t: int, repeats: int, correct: float | None
         compile_s = time.perf_counter() - t0
         times, rates = [], []
         for _ in range(repeats):
-            state = init()
+            # One state alive at a time (the peak RSS is the contender's, not the harness's).
+            state = init() if state is None else state
             jax.block_until_ready(state)
             t0 = time.perf_counter()
-            state = run(state)
-            jax.block_until_ready(state)
+            out = run(state)  # donates state
+            state = None
+            jax.block_until_ready(out)
             dt = time.perf_counter() - t0
-            agent_steps, episodes, mean_return, exhausted = count(state)
+            agent_steps, episodes, mean_return, exhausted = count(out)
+            out = None
             times.append(dt)
             rates.append(agent_steps / dt)
             if exhausted:

@@ -64,16 +64,12 @@ def _preparse_config(argv: list[str]) -> Path | None:
     return known.config
 
 
-def parse_args(argv: list[str]) -> tuple[Args, SweepConfig]:
-    """Parse the command line; the grid file supplies the ``--run.*`` defaults."""
+def parse_args(argv: list[str], preset: str = "default", description: str = __doc__) -> tuple[Args, SweepConfig]:
+    """Parse the command line; the grid file (default: ``preset``) supplies the
+    ``--run.*`` defaults."""
     path = _preparse_config(argv)
-    file_config = config_lib.load_config(path) if path else config_lib.load_preset("default")
-    args = tyro.cli(
-        Args,
-        args=argv,
-        default=Args(config=path, run=file_config.run),
-        description=__doc__,
-    )
+    file_config = config_lib.load_config(path) if path else config_lib.load_preset(preset)
+    args = tyro.cli(Args, args=argv, default=Args(config=path, run=file_config.run), description=description)
     overrides = dataclasses.asdict(args.run)
     if args.seeds is not None:
         overrides["seeds"] = args.seeds
@@ -167,6 +163,25 @@ def _locate(config: SweepConfig, values: dict, message: str) -> str:
     return f"grid.{axis}[{index}]: {message}"
 
 
+def prepare(args: Args, config: SweepConfig, name: str):
+    """Check everything and initialise the results folder: ``(out, config,
+    configs, agents, budget)``. Raises ConfigError or BadInput."""
+    if args.workers is not None and args.workers < 1:
+        raise BadInput(f"--workers must be >= 1, got {args.workers}")
+    if args.memory_budget_mb <= 0:
+        raise BadInput(f"--memory-budget-mb must be > 0, got {args.memory_budget_mb}")
+    budget = int(args.memory_budget_mb * 2**20)
+    out, config = resolve_output(args, config, name)
+    configs, agents = build_agents(config, budget)
+    init_output(args, out, config)
+    return out, config, configs, agents, budget
+
+
+def is_complete(out: Path) -> bool:
+    """Whether a results folder holds a finished run."""
+    return (out / "metadata.json").exists() and not (out / io.CHECKPOINT_DIR).exists()
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -174,21 +189,18 @@ def main(argv: list[str] | None = None) -> int:
         # Before anything imports jax: expose the CPU cores as devices.
         _set_device_count(args.devices)
         name = args.config.stem if args.config else "default"
-        if args.workers is not None and args.workers < 1:
-            raise BadInput(f"--workers must be >= 1, got {args.workers}")
-        if args.memory_budget_mb <= 0:
-            raise BadInput(f"--memory-budget-mb must be > 0, got {args.memory_budget_mb}")
-        budget = int(args.memory_budget_mb * 2**20)
-        out, config = resolve_output(args, config, name)
-        configs, agents = build_agents(config, budget)
-        init_output(args, out, config)
+        out, config, configs, agents, budget = prepare(args, config, name)
     except (ConfigError, BadInput) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    return _run(args, config, out, configs, agents, budget)
+    if args.resume and is_complete(out):
+        print(f"{out}: already complete; nothing to resume", file=sys.stderr)
+        return 0
+    return run_sweep(args, config, out, configs, agents, budget)
 
 
-def _run(args: Args, config: SweepConfig, out: Path, configs, agents, budget: int) -> int:
+def run_sweep(args: Args, config: SweepConfig, out: Path, configs, agents, budget: int) -> int:
+    """Train, evaluate and write every output file of a prepared sweep."""
     import jax
 
     from experiments import results as results_lib

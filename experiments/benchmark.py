@@ -11,12 +11,12 @@ second (best of ``--repeats`` timed runs), the ratio to cartq_jax at the same
 
 Contenders (:data:`CONTENDERS`):
 
-* ``cartq_jax``: as a user runs it, :func:`cartq_jax.run_batch` per device
-  under ``jax.shard_map`` over all local devices (one CPU device per core,
-  like ``experiments.sweep``), ``jax.jit`` with the state donated, exactly as
-  ``experiments/runner.py`` runs a sweep. ``N`` is padded up to a multiple of
-  the device count with frozen agents (one-step budget) that are not counted.
-* ``cartq_jax-1device``: plain :func:`cartq_jax.run_batch` on one device.
+* ``cartq_jax``: as ``python -m experiments.sweep`` runs it on a CPU host:
+  one process per core, each pinned to its core with one CPU device, the
+  agents split between them (:func:`run_per_core`); the concurrent processes'
+  rates are summed.
+* ``cartq_jax-1device``: plain :func:`cartq_jax.run_batch` (``jax.jit``, state
+  donated) on one device in one unpinned process.
 * ``gymnax``: gymnax's ``CartPole-v1`` stepped by the same agent functions
   (``cartq_jax.agent``, ``cartq_jax.discretize``, ``cartq_jax.schedules``) in
   a lean step-major ``lax.scan`` of a vmapped step (no per-episode records or
@@ -59,6 +59,7 @@ asserted anywhere: the figures are whatever the machine gave.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import contextlib
 import datetime
 import importlib.metadata
@@ -794,6 +795,8 @@ def child_main(spec: dict) -> list[dict]:
 
 def _child_entry() -> int:
     spec = json.loads(sys.stdin.read())
+    if spec.get("core") is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {spec["core"]})
     import_rss = _peak_rss_mb()
     results = child_main(spec)
     for r in results:
@@ -808,8 +811,9 @@ def _child_entry() -> int:
 # --------------------------------------------------------------------------
 
 
-def run_child(contender: str, sizes: Sequence[int], args: argparse.Namespace) -> list[dict]:
-    """Run ``contender`` for ``sizes`` in a fresh Python subprocess."""
+def run_child(contender: str, sizes: Sequence[int], args: argparse.Namespace, core: int | None = None) -> list[dict]:
+    """Run ``contender`` for ``sizes`` in a fresh Python subprocess (pinned to
+    CPU ``core`` if given)."""
     spec = {
         "contender": contender,
         "sizes": list(sizes),
@@ -817,6 +821,7 @@ def run_child(contender: str, sizes: Sequence[int], args: argparse.Namespace) ->
         "seconds": args.seconds,
         "repeats": args.repeats,
         "max_episodes": args.max_episodes,
+        "core": core,
     }
     try:
         proc = subprocess.run(
@@ -837,6 +842,36 @@ def run_child(contender: str, sizes: Sequence[int], args: argparse.Namespace) ->
     tail = [ln for ln in (proc.stderr or proc.stdout).strip().splitlines() if ln.strip()]
     why = tail[-1] if tail else "no output"
     return [failed(contender, n, f"exit {proc.returncode}: {why}") for n in sizes]
+
+
+def run_per_core(n: int, args: argparse.Namespace) -> dict:
+    """cartq_jax as ``python -m experiments.sweep`` runs it on a CPU host: one
+    process per core, pinned, one device each, the agents split between them.
+    The processes run at the same time; their rates add up."""
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
+    k = min(len(cores), n)
+    shares = [n // k + (i < n % k) for i in range(k)]
+    with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
+        futures = [
+            pool.submit(run_child, "cartq_jax-1device", [share], args, core)
+            for share, core in zip(shares, cores, strict=False)
+        ]
+        rows = [f.result()[0] for f in futures]
+    bad = [r for r in rows if r["status"] != "ok"]
+    if bad:
+        return {**bad[0], "contender": REFERENCE, "agents": n}
+    combined = dict(rows[0])
+    combined.update(
+        contender=REFERENCE,
+        agents=n,
+        agent_steps_per_s=sum(r["agent_steps_per_s"] for r in rows),
+        compile_s=max(r["compile_s"] for r in rows),
+        peak_rss_mb=sum(r["peak_rss_mb"] for r in rows),
+        agent_steps=sum(r["agent_steps"] for r in rows),
+        where=f"{len(rows)} pinned process(es) x 1 cpu device, agents split {shares} (as experiments.sweep runs)",
+        note=f"T per process: {[r['steps'] for r in rows]}; rates of concurrent processes summed",
+    )
+    return combined
 
 
 def _progress(msg: str) -> None:
@@ -872,7 +907,10 @@ def run_benchmark(args: argparse.Namespace) -> list[dict]:
         for group in groups:
             _progress(f"running {contender} N={','.join(map(str, group))} ...")
             t0 = time.perf_counter()
-            rows = run_child(contender, group, args)
+            if contender == REFERENCE:
+                rows = [run_per_core(n, args) for n in group]
+            else:
+                rows = run_child(contender, group, args)
             for r in rows:
                 _progress(f"  {contender} N={r['agents']}: {_describe(r)}  [{time.perf_counter() - t0:.1f} s]")
             results.extend(rows)

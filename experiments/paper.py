@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
         args, config = sweep.parse_args(argv, preset="paper", description=__doc__)
-        sweep._set_device_count(args.devices)
+        sweep.set_device_count(args.devices)
         config = dataclasses.replace(config, run=dataclasses.replace(config.run, save_q_tables=True))
         official_config = dataclasses.replace(
             config,
@@ -256,17 +256,24 @@ def _report(out: Path, config, ds, official_ds, paper_eval: np.ndarray) -> str:
             f"{float(row['final_iqm_ci_high']):.1f}), success rate {float(row['success_rate']):.2f}, "
             f"median episodes to solve {row['episodes_median'] or 'n/a'}.",
         ]
-    lines += [
-        "",
-        "## Reading these numbers",
-        "",
-        "With ε falling by only 0.00001 per episode, the paper's agent explores almost uniformly for tens of",
-        "thousands of episodes, so its learning curve stays near the random-policy level long after the",
-        "table itself is useful: compare the greedy evaluations above with the training curve. Whether a",
-        "seed crosses 1,000 says how long 10,000-step episodes last under the paper's rules, not whether",
-        "CartPole-v1 is solved; the official-rules sections answer that question.",
-        "",
-    ]
+    lines += ["", "## Reading these numbers", ""]
+    if reached.any():
+        k = float(np.nanmedian(ett))
+        lines += [
+            f"At the median crossing episode ({k:,.0f}) the paper's ε is {max(0.0, 1 - 1e-5 * k):.3f}: the agent",
+            "crosses 1,000 only once ε has nearly decayed, because exploration ends episodes early. Under the",
+            "paper's rules the threshold measures how long 10,000-step episodes last, not CartPole-v1's",
+            f"'solved'; under the official rules {int(solved.sum())} of {seeds} final tables balance for a mean of",
+            f"at least {OFFICIAL_THRESHOLD:g} steps, and the same agent trained on 500-step episodes solved in "
+            f"{int(official['n_success'])} of {seeds} seeds.",
+        ]
+    else:
+        lines += [
+            f"No seed crossed {run.threshold:g} within {run.max_episodes:,} episodes: with ε still at "
+            f"{eps_end:.2f}, the agent explores too often to keep 10,000-step episodes going. Raise "
+            "`--run.max-episodes` (ε reaches 0 at episode 100,000).",
+        ]
+    lines.append("")
     return "\n".join(lines)
 
 

@@ -108,7 +108,7 @@ def init_output(args: Args, out: Path, config: SweepConfig) -> None:
     io.write_text(out / "config.toml", config_lib.to_toml(config))
 
 
-def _set_device_count(devices: int | None) -> None:
+def set_device_count(devices: int | None) -> None:
     count = 1 if devices is None else devices
     if count < 1:
         raise BadInput(f"--devices must be >= 1, got {count}")
@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args, config = parse_args(argv)
         # Before anything imports jax: expose the CPU cores as devices.
-        _set_device_count(args.devices)
+        set_device_count(args.devices)
         name = args.config.stem if args.config else "default"
         out, config, configs, agents, budget = prepare(args, config, name)
     except (ConfigError, BadInput) as exc:

@@ -25,6 +25,7 @@ CELL_TIMEOUT_S = 300
 SMALL_PARAMETERS: dict[str, dict[str, object]] = {
     "01_quickstart.ipynb": {"EPISODES": 30, "SEEDS": 2, "EVAL_EPISODES": 3, "OUT": "quickstart_out"},
     "02_sweep_analysis.ipynb": {"RESULTS": None, "TINY_OUT": "tiny_sweep"},
+    "03_paper_reproduction.ipynb": {"RESULTS": None, "SEEDS": 2, "MAX_EPISODES": 150, "OUT": "paper_small"},
 }
 
 
@@ -43,9 +44,21 @@ def _check_sweep_analysis(nb, cwd: Path) -> None:
     assert "cross-check OK" in text, text
 
 
+def _check_paper_reproduction(nb, cwd: Path) -> None:
+    lines = (cwd / "paper_small" / "paper.csv").read_text().splitlines()
+    assert lines[0].startswith("seed,episodes_to_threshold,") and len(lines) == 1 + 2, lines
+    assert (cwd / "paper_small" / "official" / "results.nc").exists()
+    (figure,) = _tagged(nb, "paper-figure")
+    assert any(o.get("data", {}).get("image/png") for o in figure.outputs), "the figure cell drew no image"
+    (cell,) = _tagged(nb, "conclusion")
+    text = "".join(o.get("text", "") for o in cell.outputs if o.output_type == "stream")
+    assert "of 2 seeds crossed" in text, text
+
+
 CHECKS: dict[str, Callable[[nbformat.NotebookNode, Path], None]] = {
     "01_quickstart.ipynb": _check_quickstart,
     "02_sweep_analysis.ipynb": _check_sweep_analysis,
+    "03_paper_reproduction.ipynb": _check_paper_reproduction,
 }
 
 

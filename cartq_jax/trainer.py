@@ -215,10 +215,10 @@ def active_batch(state: TrainState, hparams: HParams) -> jax.Array:
     return jax.vmap(is_active)(state, hparams)
 
 
-def rolling_mean(state: TrainState, window: int) -> jax.Array:
-    """Mean return of the last ``min(window, episodes)`` episodes (NaN before
-    the first episode ends), per agent."""
-    count = jnp.minimum(state.episode, window)
+def rolling_mean(state: TrainState, shapes: Shapes) -> jax.Array:
+    """Mean return of the last ``min(shapes.window, episodes)`` episodes (NaN
+    before the first episode ends), per agent."""
+    count = jnp.minimum(state.episode, shapes.window)
     return jnp.where(count > 0, state.recent_sum / jnp.maximum(count, 1), jnp.nan)
 
 

@@ -339,7 +339,7 @@ class _BatchTrainer:
             steps=np.asarray(state.step)[:n],
             episodes_to_threshold=np.asarray(state.episodes_to_threshold)[:n],
             steps_to_threshold=np.asarray(state.steps_to_threshold)[:n],
-            final_mean=np.asarray(trainer.rolling_mean(state, run.window))[:n],
+            final_mean=np.asarray(trainer.rolling_mean(state, shapes))[:n],
             eval_mean=eval_mean,
             eval_std=eval_std,
             q_tables=np.asarray(state.q_table)[:n] if run.save_q_tables else None,

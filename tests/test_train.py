@@ -118,9 +118,8 @@ def test_budgets_and_records():
     assert lengths[1].sum() <= 300
     np.testing.assert_array_equal(returns[0, :12], lengths[0, :12])  # reward 1 per step
     assert np.isnan(returns[0, 12:]).all() and (lengths[0, 12:] == 0).all()
-    window = 100
-    n = int(state.episode[0])
-    assert float(train_lib.rolling_mean(state, window)[0]) == pytest.approx(returns[0, :n].mean())
+    n = int(state.episode[0])  # 12 < window: the mean over all episodes so far
+    assert float(train_lib.rolling_mean(state, cq.Shapes.for_batch(hp))[0]) == pytest.approx(returns[0, :n].mean())
 
 
 def test_stop_on_threshold_freezes_the_agent_and_records_when():

@@ -271,14 +271,11 @@ def summarize(
     return out
 
 
-def iqm_curve(
-    curves: ArrayLike,
-    *,
-    reps: int = 2000,
-    confidence: float = 0.95,
-    seed: int = 0,
+def _trimmed_mean_curve(
+    curves: ArrayLike, proportion: float, reps: int, confidence: float, seed: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Pointwise IQM across seeds with a per-episode bootstrap CI.
+    """Pointwise trimmed mean across seeds (``proportion`` of the values cut
+    from each end: 0.25 is the IQM, 0 the mean) with a per-episode bootstrap CI.
 
     Each episode (column) is its own stratum: at episode ``t`` the ``m_t``
     seeds with a non-NaN value are resampled with replacement (``m_t`` draws)
@@ -324,7 +321,7 @@ def iqm_curve(
         if m == 0:
             continue
         cols = np.flatnonzero(counts == m)
-        k = _trim_count(m)
+        k = int(proportion * m)
         vals = srt[:m, cols]  # (m, ncols)
         point[cols] = vals[k : m - k].mean(axis=0)
         # Sorted resample indices -> the ranks that survive trimming -> a
@@ -339,6 +336,30 @@ def iqm_curve(
         if m == 1:  # exact collapse (avoid 1-ulp matmul/quantile noise)
             low[cols] = high[cols] = point[cols]
     return point, low, high
+
+
+def iqm_curve(
+    curves: ArrayLike,
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Pointwise IQM across seeds with a per-episode bootstrap CI; see
+    :func:`_trimmed_mean_curve` for the method (25% trimmed each side)."""
+    return _trimmed_mean_curve(curves, 0.25, reps, confidence, seed)
+
+
+def mean_curve(
+    curves: ArrayLike,
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Pointwise mean across seeds with a per-episode bootstrap CI: the same
+    method as :func:`iqm_curve`, untrimmed."""
+    return _trimmed_mean_curve(curves, 0.0, reps, confidence, seed)
 
 
 def rolling_mean(returns: ArrayLike, window: int = 100) -> NDArray[np.float64]:

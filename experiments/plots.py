@@ -18,8 +18,7 @@ long configuration labels are wrapped.
   (``α=log(0.1,25) γ=0.99 bins=11·11·11·11 boot_term=T``) and single values.
 
 The pure helpers behind the figures are public and tested on their own:
-:func:`statistic_curves`, :func:`rank_configs`, :func:`sensitivity_table`,
-:func:`mean_curve`.
+:func:`statistic_curves`, :func:`rank_configs`, :func:`sensitivity_table`.
 
 Rendering uses matplotlib's Agg canvas through :class:`matplotlib.figure.Figure`
 (no ``pyplot`` and no global state, so it is safe in threads and in headless
@@ -59,7 +58,6 @@ __all__ = [
     "AXIS_NAMES",
     "AXIS_SYMBOLS",
     "describe_value",
-    "mean_curve",
     "plot_episodes_to_threshold",
     "plot_learning_curves",
     "plot_sensitivity",
@@ -238,64 +236,12 @@ def _check_statistic(statistic: str) -> None:
         raise ValueError(f"statistic must be 'iqm' or 'mean', got {statistic!r}")
 
 
-def mean_curve(
-    curves: ArrayLike, *, reps: int = 1000, confidence: float = 0.95, seed: int = 0
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Pointwise mean across seeds with a per-episode percentile-bootstrap CI.
-
-    The mean-statistic twin of :func:`cartq_jax.stats.iqm_curve`, with the same
-    NaN handling and vectorisation: at each episode the ``m_t`` seeds with a
-    value are resampled with replacement (``m_t`` draws), episodes with the
-    same ``m_t`` share resample patterns (common random numbers), and the
-    bootstrap means of a group are one matrix product.
-
-    Args:
-        curves: Shape ``(seeds, episodes)`` (1-D is one seed); NaN = missing.
-        reps: Bootstrap resamples per episode, >= 1.
-        confidence: CI coverage in (0, 1).
-        seed: Seed of ``numpy.random.default_rng``; deterministic output.
-
-    Returns:
-        ``(mean, low, high)``, each of shape ``(episodes,)``; NaN where an
-        episode has no valid seed, ``low == mean == high`` where it has one.
-    """
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    if int(reps) != reps or reps < 1:
-        raise ValueError(f"reps must be a positive integer, got {reps}")
-    x = np.asarray(curves, dtype=np.float64)
-    if x.ndim == 1:
-        x = x[None, :]
-    if x.ndim != 2:
-        raise ValueError(f"curves must be (seeds, episodes), got shape {x.shape}")
-    rng = np.random.default_rng(seed)
-    n_ep = x.shape[1]
-    srt = np.sort(x, axis=0)  # valid values first, NaN last
-    counts = (~np.isnan(x)).sum(axis=0)
-    point, low, high = (np.full(n_ep, np.nan) for _ in range(3))
-    alpha = (1.0 - confidence) / 2.0
-    for m in (int(v) for v in np.unique(counts)):
-        if m == 0:
-            continue
-        cols = np.flatnonzero(counts == m)
-        vals = srt[:m, cols]
-        point[cols] = vals.mean(axis=0)
-        if m == 1:
-            low[cols] = high[cols] = point[cols]
-            continue
-        idx = rng.integers(0, m, size=(int(reps), m))
-        weights = (idx[:, :, None] == np.arange(m)).sum(axis=1) / m  # (reps, m)
-        boot = weights @ vals  # (reps, ncols)
-        low[cols], high[cols] = np.quantile(boot, [alpha, 1.0 - alpha], axis=0)
-    return point, low, high
-
-
 def _curve_with_ci(
     curves: NDArray[np.float64], statistic: str, reps: int, seed: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     if statistic == "iqm":
         return stats.iqm_curve(curves, reps=reps, confidence=0.95, seed=seed)
-    return mean_curve(curves, reps=reps, confidence=0.95, seed=seed)
+    return stats.mean_curve(curves, reps=reps, confidence=0.95, seed=seed)
 
 
 def statistic_curves(returns: ArrayLike, window: int = 100, statistic: Statistic = "iqm") -> NDArray[np.float64]:
@@ -435,7 +381,7 @@ def plot_learning_curves(
 
     For each configuration: the per-seed trailing mean over ``window``
     episodes (:func:`cartq_jax.stats.rolling_mean`), then across seeds the IQM
-    (:func:`cartq_jax.stats.iqm_curve`) or the mean (:func:`mean_curve`) with
+    (:func:`cartq_jax.stats.iqm_curve`) or the mean (:func:`cartq_jax.stats.mean_curve`) with
     a 95% percentile-bootstrap band. Configurations are ranked by
     :func:`rank_configs`; the ``highlight`` best are drawn in colour with
     bands and listed in the legend (rank, label, final value and its CI). Of

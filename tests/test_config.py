@@ -99,7 +99,7 @@ def test_default_preset():
 def test_paper_preset():
     config = load_preset("paper")
     run = config.run
-    assert (run.seeds, run.max_episodes, run.max_episode_steps) == (32, 20000, 10000)
+    assert (run.seeds, run.max_episodes, run.max_episode_steps) == (32, 100000, 10000)
     assert (run.threshold, run.stop_on_threshold) == (1000.0, True)
     (params,) = expand(config)
     assert params["bins"] == FINE["bins"] and params["bounds"] == FINE["bounds"]

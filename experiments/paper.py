@@ -133,15 +133,22 @@ def write_paper_outputs(out: Path, config) -> None:
         "solved_official",
     ]
     io.write_text(out / "paper.csv", "\n".join(",".join(map(str, r)) for r in [header, *rows]) + "\n")
+    # A seed stops when it crosses; hold it at its final 100-episode mean after
+    # that, so the curve is not the mean of the seeds that have not crossed yet.
+    returns = ds.episode_return.values  # (seeds, episodes)
+    held = np.where(np.isnan(returns), ds.final_mean.values[:, None], returns)
     plots.plot_learning_curves(
         out / "plots" / "paper_figure.png",
-        ds.episode_return.values[None],
+        held[None],
         ["the paper's agent (11^4 bins, α=0.1, γ=0.99, ε: 1 - 1e-5·episode)"],
         window=run.window,
         threshold=run.threshold,
         statistic="mean",
         highlight=1,
-        title=f"Mean reward over the last {run.window} episodes ({seeds} seeds, 95% CI), paper's rules",
+        title=(
+            f"Mean reward over the last {run.window} episodes ({seeds} seeds, 95% CI), paper's rules;\n"
+            "a seed that has crossed the threshold is held at its final value"
+        ),
     )
     io.write_text(out / "report.md", _report(out, config, ds, official_ds, paper_eval))
 

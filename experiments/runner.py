@@ -1,6 +1,8 @@
 """Train a sweep's agents: batches that fit a memory budget, each one compiled
-``jit(vmap)`` program sharded over every local device, run in time chunks with
-an atomic checkpoint after each chunk so ``--resume`` continues a killed run.
+``jit(vmap)`` program sharded over its process's devices (one process per CPU
+core by default, see :func:`run_agents`), run in time chunks with an atomic
+checkpoint after each chunk so ``--resume`` continues a killed run. Agents that
+finish are compacted out of the compiled batch.
 
 Agents are ordered configuration-major (agent ``c * seeds + s`` is seed ``s``
 of configuration ``c``). Seed ``s`` has the key ``fold_in(key(master), s)`` in

@@ -142,22 +142,6 @@ def plan_batch_size(num_agents: int, bytes_per_agent: int, budget_bytes: int, de
     return int(min(padded_all, max(devices, fit // devices * devices)))
 
 
-def _pad(tree: Any, size: int) -> Any:
-    """Pad every leaf's leading axis to ``size`` by repeating the last entry."""
-
-    def pad(leaf):
-        leaf = np.asarray(leaf) if not _is_key(leaf) else leaf
-        missing = size - leaf.shape[0]
-        if missing == 0:
-            return leaf
-        tail = leaf[-1:]
-        reps = (missing,) + (1,) * (leaf.ndim - 1)
-        filler = jax.numpy.tile(tail, reps) if _is_key(leaf) else np.tile(tail, reps)
-        return jax.numpy.concatenate([leaf, filler]) if _is_key(leaf) else np.concatenate([leaf, filler])
-
-    return jax.tree.map(pad, tree)
-
-
 def _is_key(x: Any) -> bool:
     return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
@@ -320,15 +304,15 @@ class _BatchTrainer:
                     break
                 steps = int(host[self.step_leaf].sum()) - steps_start
                 report(b, self._episodes(host, active), still, steps, train_s, compile_s)
-        state = self._like(host, np.arange(n))
+        # Evaluate all agents, padded to the devices by repeating the last one.
         size = -(-n // len(self.devices)) * len(self.devices)
-        hp = _pad(hp, size)
-        state = jax.device_put(_pad(state, size), self.sharding)
-        hp = jax.device_put(hp, self.sharding)
+        rows = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
+        state = jax.device_put(self._like(host, rows), self.sharding)
+        hp = jax.device_put(take(hp, rows), self.sharding)
 
         t0 = time.perf_counter()
         if run.eval_episodes > 0:
-            ekeys = jax.device_put(_pad(jax.random.wrap_key_data(eval_keys[agents]), size), self.sharding)
+            ekeys = jax.device_put(jax.random.wrap_key_data(eval_keys[agents][rows]), self.sharding)
             eval_returns = np.asarray(self.evaluate(ekeys, state.q_table, hp)[0])[:n]
             eval_mean, eval_std = eval_returns.mean(axis=1), eval_returns.std(axis=1)
         else:

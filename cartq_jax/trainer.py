@@ -47,14 +47,11 @@ class TrainState:
     Attributes:
         q_table: Action values, shape (num_states, 2).
         env_state: The environment's current state.
-        next_start: The state the environment restarts from if this step ends
-            the episode: drawn from this step's counter, but one step ahead
-            (at the end of the previous step), so that its draw reaches the
-            step as a stored value; computed in place, XLA would hash it once
-            for each use.
         state_row: Table row of the current observation, int32.
         key: The agent's typed key, never changed; step ``t`` draws
-            ``counter_rng.step_bits(key, t, 6)``.
+            ``counter_rng.step_bits(key, t, 6)``: lane 0 for exploration and
+            the random action, lanes 1-2 for the start state if step ``t``
+            ends the episode.
         step: Environment steps taken, int32.
         episode: Episodes finished, int32.
         episode_return: Return of the running episode so far.
@@ -68,11 +65,14 @@ class TrainState:
         episodes_to_threshold: Episodes finished when the mean of the last
             ``window`` returns first reached ``threshold``; -1 if never.
         steps_to_threshold: Environment steps taken at that moment; -1 if never.
+        epsilon: The exploration rate of the running episode,
+            ``schedules.value(hparams.epsilon, episode)``, in [0, 1].
+        alpha: The learning rate of the running episode,
+            ``schedules.value(hparams.alpha, episode)``.
     """
 
     q_table: jax.Array  # (num_states, 2)
     env_state: env.EnvState
-    next_start: env.EnvState
     state_row: jax.Array
     key: jax.Array
     step: jax.Array
@@ -82,6 +82,8 @@ class TrainState:
     recent_sum: jax.Array
     episodes_to_threshold: jax.Array
     steps_to_threshold: jax.Array
+    epsilon: jax.Array
+    alpha: jax.Array
 
     @property
     def returns(self) -> jax.Array:
@@ -108,9 +110,10 @@ def _uniforms(key_words, step: jax.Array, first_lane: int, count: int) -> list[j
     return [counter_rng.uniform_from_bits(w) for w in counter_rng.step_words(key_words, step, count, first_lane)]
 
 
-def _start(key_words, step: jax.Array) -> env.EnvState:
-    """The start state drawn at step ``step`` (taken if that step ends its episode)."""
-    return env.start_from_uniform(_uniforms(key_words, step, 1, env.OBS_DIM))[1]
+def _start_words(key_words, step: jax.Array) -> tuple[jax.Array, ...]:
+    """The four Threefry words of the start state drawn at step ``step``
+    (lanes 1-2; taken if that step ends its episode)."""
+    return counter_rng.step_words(key_words, step, env.OBS_DIM, 1)
 
 
 def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
@@ -128,7 +131,6 @@ def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
     return TrainState(
         q_table=agent.init_q_table(shapes.num_states, hparams.q_init),
         env_state=env_state,
-        next_start=_start(counter_rng.threefry_words(stream_key), jnp.int32(0)),
         state_row=state_index(discretizer(hparams, shapes), obs),
         key=stream_key,
         step=jnp.int32(0),
@@ -138,6 +140,9 @@ def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
         recent_sum=jnp.zeros((), float_dtype),
         episodes_to_threshold=jnp.int32(-1),
         steps_to_threshold=jnp.int32(-1),
+        # The same function of the same episode as _end_episodes uses later.
+        epsilon=schedules.value(schedules.unstacked(hparams.epsilon), jnp.int32(0)),
+        alpha=schedules.value(schedules.unstacked(hparams.alpha), jnp.int32(0)),
     )
 
 
@@ -147,19 +152,20 @@ def is_active(state: TrainState, hparams: HParams) -> jax.Array:
     return (state.episode < hparams.max_episodes) & (state.step < hparams.total_steps) & jnp.logical_not(stopped)
 
 
-def _step(state: TrainState, hparams: HParams, disc: Discretizer, key_words, shapes: Shapes) -> TrainState:
+def _step(
+    state: TrainState,
+    hparams: HParams,
+    disc: Discretizer,
+    key_words,
+    shapes: Shapes,
+    axis_name: str | None,
+) -> TrainState:
     # Per agent, everything here is a scalar (or a table): under vmap each value
     # is one contiguous (agents,) array and the step vectorizes across agents.
     active = is_active(state, hparams)
-    # One draw per step: exploration, random action, and (taken a step ahead,
-    # see TrainState.next_start) the start state.
     explore_u, action_u = _uniforms(key_words, state.step, 0, 2)
-    episode = state.episode
-    epsilon = schedules.value(hparams.epsilon, episode)
-    alpha = schedules.value(hparams.alpha, episode)
-
     q_row = agent.row_values(state.q_table, state.state_row)
-    action = agent.epsilon_greedy_from_uniform(explore_u, action_u, q_row, epsilon)
+    action = agent.epsilon_greedy_from_uniform(explore_u, action_u, q_row, state.epsilon)
     _, state_step, reward, terminated, truncated = env.step_env(state.env_state, action, hparams.env)
     next_row = state_index(disc, env.state_values(state_step))
     # Frozen agents write out of bounds, which every update below drops.
@@ -171,16 +177,69 @@ def _step(state: TrainState, hparams: HParams, disc: Discretizer, key_words, sha
         reward,
         next_row,
         terminated,
-        alpha,
+        state.alpha,
         hparams.gamma,
         hparams.bootstrap_terminal,
     )
 
-    ended = terminated | truncated
-    state_reset = state.next_start
-    env_state = jax.tree.map(lambda reset, stepped: jnp.where(ended, reset, stepped), state_reset, state_step)
-    done = ended & active
-    episode_return = state.episode_return + reward
+    def keep(new, old):
+        return jnp.where(active, new, old)
+
+    stepped = replace(
+        state,
+        q_table=q_table,
+        env_state=jax.tree.map(keep, state_step, state.env_state),
+        state_row=keep(next_row, state.state_row),
+        step=state.step + active.astype(jnp.int32),
+        episode_return=keep(state.episode_return + reward, state.episode_return),
+    )
+    done = (terminated | truncated) & active
+
+    def end_episodes(stepped: TrainState, start_words=None) -> TrainState:
+        if start_words is None:
+            start_words = _start_words(key_words, state.step)
+        return _end_episodes(stepped, state, done, start_words, hparams, disc, shapes)
+
+    if axis_name is None:
+        return end_episodes(stepped)
+    # Under run_batch's vmap, on CPU: most steps end no agent's episode, so
+    # the episode-end work (start-state draw and row, record write, schedules)
+    # runs only on steps where some agent of the batch needs it. Both branches
+    # give every agent the same values: results do not depend on the batch.
+    any_done = jax.lax.psum(done.astype(jnp.int32), axis_name) > 0
+
+    def end_some_episodes(stepped: TrainState) -> TrainState:
+        # XLA:CPU fuses the (integer, "cheap") Threefry hash into each of the
+        # start words' five consumers; a conditional's result is a stored
+        # buffer, so routed through one the words are hashed once.
+        words = _start_words(key_words, state.step)
+        return end_episodes(stepped, jax.lax.cond(any_done, lambda: words, lambda: words))
+
+    return jax.lax.platform_dependent(
+        stepped,
+        cpu=lambda stepped: jax.lax.cond(any_done, end_some_episodes, lambda stepped: stepped, stepped),
+        default=end_episodes,
+    )
+
+
+def _end_episodes(
+    stepped: TrainState,
+    state: TrainState,
+    done: jax.Array,
+    start_words,
+    hparams: HParams,
+    disc: Discretizer,
+    shapes: Shapes,
+) -> TrainState:
+    """``stepped`` (``state`` after this step's move and Q-update) with the
+    episode that ``done`` ended, and unchanged where ``done`` is False: the
+    environment restarts from the start state of ``start_words`` (this
+    step's, see :func:`_start_words`), the episode is recorded, the rolling
+    window and the threshold bookkeeping move on, and ε and α take their
+    values for the next episode."""
+    start = env.start_from_uniform([counter_rng.uniform_from_bits(w) for w in start_words])[1]
+    episode = state.episode
+    episode_return = stepped.episode_return
     record = jnp.where(done, episode, shapes.max_episodes)
     # The return leaving the window is still in the records (0 before it fills).
     leaving = jnp.where(episode >= shapes.window, state.records[episode - shapes.window, 0], 0.0)
@@ -188,7 +247,7 @@ def _step(state: TrainState, hparams: HParams, disc: Discretizer, key_words, sha
     # the whole record array every step to keep the read safe: ``leaving * 0``
     # is exactly 0 (leaving is finite) and makes the write wait for the read.
     recorded = episode_return + leaving * 0.0
-    length = state_step.time.astype(recorded.dtype)
+    length = stepped.env_state.time.astype(recorded.dtype)
     recent_sum = jnp.where(done, state.recent_sum + episode_return - leaving, state.recent_sum)
     finished = episode + done.astype(jnp.int32)
     reached = (
@@ -198,28 +257,35 @@ def _step(state: TrainState, hparams: HParams, disc: Discretizer, key_words, sha
         & (state.episodes_to_threshold < 0)
     )
 
-    def keep(new, old):
-        return jnp.where(active, new, old)
+    def on_done(new, old):
+        return jnp.where(done, new, old)
 
-    return TrainState(
-        q_table=q_table,
-        env_state=jax.tree.map(keep, env_state, state.env_state),
-        next_start=jax.tree.map(keep, _start(key_words, state.step + 1), state.next_start),
-        state_row=keep(jnp.where(ended, state_index(disc, env.state_values(state_reset)), next_row), state.state_row),
-        key=state.key,
-        step=state.step + active.astype(jnp.int32),
+    return replace(
+        stepped,
+        env_state=jax.tree.map(on_done, start, stepped.env_state),
+        state_row=on_done(state_index(disc, env.state_values(start)), stepped.state_row),
         episode=finished,
-        episode_return=keep(jnp.where(ended, 0.0, episode_return), state.episode_return),
+        episode_return=on_done(0.0, episode_return),
         records=state.records.at[record].set(jnp.stack([recorded, length]), mode="drop"),
         recent_sum=recent_sum,
         episodes_to_threshold=jnp.where(reached, finished, state.episodes_to_threshold),
         steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),
+        epsilon=on_done(schedules.value(hparams.epsilon, finished), state.epsilon),
+        alpha=on_done(schedules.value(hparams.alpha, finished), state.alpha),
     )
 
 
-def run(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int) -> TrainState:
+def run(
+    state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int, axis_name: str | None = None
+) -> TrainState:
     """Advance one agent by ``num_steps`` environment steps (fewer if it
-    finishes its budget: later steps leave the state unchanged)."""
+    finishes its budget: later steps leave the state unchanged).
+
+    ``axis_name``: the name of a ``vmap`` axis over agents that this call runs
+    under (as in :func:`run_batch`); on CPU each step then does the
+    episode-end work only where some agent of that axis ends an episode.
+    Results are the same either way.
+    """
     # Made once, outside the loop, as separate scalars (see discretize.unstacked).
     disc = unstacked(discretizer(hparams, shapes))
     hparams = replace(hparams, alpha=schedules.unstacked(hparams.alpha), epsilon=schedules.unstacked(hparams.epsilon))
@@ -227,7 +293,7 @@ def run(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int) -> 
     key_words = (words[0], words[1])
 
     def body(carry: TrainState, _) -> tuple[TrainState, None]:
-        return _step(carry, hparams, disc, key_words, shapes), None
+        return _step(carry, hparams, disc, key_words, shapes, axis_name), None
 
     state, _ = jax.lax.scan(body, state, None, length=num_steps)
     return state
@@ -244,11 +310,16 @@ def init_batch(keys: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
     return jax.vmap(functools.partial(init, shapes=shapes))(keys, hparams)
 
 
+_AGENTS = "cartq_jax_agents"
+"""Name of :func:`run_batch`'s ``vmap`` axis over agents."""
+
+
 @functools.partial(jax.jit, static_argnames=("shapes", "num_steps"), donate_argnames=("state",))
 def run_batch(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int) -> TrainState:
     """:func:`run` for a batch, in one compiled program. ``state`` is donated:
     its buffers (the tables above all) are reused for the result."""
-    return jax.vmap(functools.partial(run, shapes=shapes, num_steps=num_steps))(state, hparams)
+    run_agent = functools.partial(run, shapes=shapes, num_steps=num_steps, axis_name=_AGENTS)
+    return jax.vmap(run_agent, axis_name=_AGENTS)(state, hparams)
 
 
 MIN_AGENTS_PER_DEVICE = 2

@@ -40,10 +40,11 @@ than 2x off the target, once or twice more from that run (fixed per-call
 costs make short pilots misjudge). The jax contenders compile the pilot and
 the timed program separately; ``compile_s`` is the timed program's
 ``.lower(...).compile()``. Every timed run starts from freshly initialised
-agents. cartq_jax's ``max_episodes`` is fixed (``--max-episodes``, 20000) so
-that its per-episode records do not change with ``T``; its ``T`` is capped so
-that no agent can use up that budget (agents that did would freeze and their
-steps would not count).
+agents. cartq_jax's ``max_episodes`` (the capacity of its per-episode
+records) is set per ``N``, not per ``T``: by default as many episodes as
+:data:`RECORDS_BUDGET_BYTES` of records hold, and at least 20000
+(``--max-episodes`` fixes it). Its ``T`` is capped so that no agent can use up
+that budget (agents that did would freeze and their steps would not count).
 
 gymnax 1.0's ``env.step`` returns ``terminated`` and ``truncated`` (the
 500-step limit) and ``info["final_observation"]``, so the gymnax contender
@@ -101,8 +102,14 @@ DEFAULT_SECONDS = 1.5
 DEFAULT_REPEATS = 3
 PAPER_LOOP_MAX_AGENTS = 16
 DEFAULT_MAX_EPISODES = 20_000
-"""cartq_jax's ``max_episodes``: it sizes the per-episode records (8 bytes per
-episode per agent) and caps T (see :func:`steps_within_episodes`)."""
+"""cartq_jax's smallest default ``max_episodes``: it sizes the per-episode
+records (8 bytes per episode per agent) and caps T (see
+:func:`steps_within_episodes`)."""
+RECORDS_BUDGET_BYTES = 32 << 20
+"""Per-episode records a cartq_jax process may hold by default: with few
+agents, room for a ``T`` that lasts ``--seconds`` (at 20000 episodes, 16
+agents' T was capped to a run of about 50 ms, which the machine's noise
+swamps)."""
 MAX_CORRECTIONS = 2
 """Rebuilds (jax) or reruns (peers) at a corrected T when the first timed run is
 more than :data:`CORRECT_FACTOR` times off the target (the pilot misjudged)."""
@@ -191,6 +198,17 @@ def corrected_steps(steps: int, elapsed: float, seconds: float, min_steps: int, 
         return None
     better = choose_steps(steps / elapsed, 1, seconds, min_steps=min_steps, max_steps=max_steps)
     return None if better == steps else better
+
+
+def records_capacity(agents: int, max_episodes: int | None = None) -> int:
+    """cartq_jax's ``max_episodes`` for ``agents`` agents in one process:
+    ``max_episodes`` if given, else as many as :data:`RECORDS_BUDGET_BYTES`
+    hold (8 bytes per episode per agent), at least :data:`DEFAULT_MAX_EPISODES`
+    and no more than :data:`MAX_STEPS` steps need."""
+    if max_episodes is not None:
+        return max_episodes
+    fit = RECORDS_BUDGET_BYTES // (8 * max(agents, 1))
+    return int(max(DEFAULT_MAX_EPISODES, min(fit, MAX_STEPS // 6 + 32)))
 
 
 def step_limits(contender: str, max_episodes: int = DEFAULT_MAX_EPISODES) -> tuple[int, int]:
@@ -434,7 +452,7 @@ def _ok(contender, agents, steps, rates, seconds, compile_s, agent_steps, **extr
     }
 
 
-def _jax_programs(contender: str, max_episodes: int = DEFAULT_MAX_EPISODES, sweep_batches: bool = False):
+def _jax_programs(contender: str, max_episodes: int | None = None, sweep_batches: bool = False):
     """``(build, where)``: ``build(agents, steps)`` returns ``(compile, init,
     count, devices)`` for one jax contender; see :func:`_run_jax`. With
     ``sweep_batches`` the agents are cut into batches as the sweep cuts them
@@ -475,7 +493,8 @@ def _jax_programs(contender: str, max_episodes: int = DEFAULT_MAX_EPISODES, swee
             parts = -(-per_device // xla_cpu.MAX_BATCH_AGENTS) if sweep_batches and cpu else 1
             size = -(-per_device // parts) * len(devices)
             padded = size * parts
-            hp_all = cq.stack([cq.make_hparams(max_episodes=max_episodes)] * padded)
+            capacity = records_capacity(agents, max_episodes)
+            hp_all = cq.stack([cq.make_hparams(max_episodes=capacity)] * padded)
             # Padding agents get a one-step budget: they freeze at once (as in experiments.runner).
             hp_all.total_steps[np.arange(padded) >= agents] = 1
             shapes = cq.Shapes.for_batch(hp_all)
@@ -687,11 +706,10 @@ def _run_jax(
     steps: int | None,
     seconds: float,
     repeats: int,
-    max_episodes: int,
+    max_episodes: int | None,
     sweep_batches: bool = False,
 ) -> list[dict]:
     build, devices = _jax_programs(contender, max_episodes, sweep_batches)
-    limits = step_limits(contender, max_episodes)
     platform_name = devices[0].platform
     where = (
         f"{len(devices)} {platform_name} device{'s' if len(devices) > 1 else ''}"
@@ -700,6 +718,8 @@ def _run_jax(
     )
     results = []
     for agents in sizes:
+        capacity = records_capacity(agents, max_episodes)
+        limits = step_limits(contender, capacity)
         if steps is None:
             rate = _pilot_rate_jax(build, contender, agents, seconds, limits[1])
             t = choose_steps(rate, agents, seconds, min_steps=limits[0], max_steps=limits[1])
@@ -708,7 +728,7 @@ def _run_jax(
         m = _measure_jax(build, agents, t, repeats, seconds if steps is None else None, limits)
         notes = m["notes"]
         if steps is None and m["t"] >= limits[1]:
-            why = f" by --max-episodes {max_episodes}" if contender != "gymnax" else ""
+            why = f" by max_episodes {capacity}" if contender != "gymnax" else ""
             notes.append(f"T capped at {limits[1]}{why}")
         if m["padded"] != agents:
             notes.append(f"padded to {m['padded']} agents over {len(devices)} devices; {agents} counted")
@@ -726,7 +746,7 @@ def _run_jax(
                 devices=len(devices),
                 where=where,
                 note="; ".join(dict.fromkeys(notes)) or None,
-                **({} if contender == "gymnax" else {"max_episodes": max_episodes}),
+                **({} if contender == "gymnax" else {"max_episodes": capacity}),
             )
         )
     return results
@@ -808,7 +828,7 @@ def child_main(spec: dict) -> list[dict]:
     """Run one contender over ``spec["sizes"]`` in this process."""
     contender = spec["contender"]
     sizes, steps, seconds, repeats = spec["sizes"], spec["steps"], spec["seconds"], spec["repeats"]
-    max_episodes = spec.get("max_episodes", DEFAULT_MAX_EPISODES)
+    max_episodes = spec.get("max_episodes")
     if contender in PEER_CONTENDERS:
         return _run_peer(contender, sizes, steps, seconds, repeats)
     module = "gymnax" if contender == "gymnax" else "jax"
@@ -1014,8 +1034,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--max-episodes",
         type=int,
-        default=DEFAULT_MAX_EPISODES,
-        help="cartq_jax's max_episodes (per-episode record capacity); caps its T near 6x this (default %(default)s)",
+        default=None,
+        help=(
+            "cartq_jax's max_episodes (per-episode record capacity); caps its T near 6x this "
+            f"(default: what {RECORDS_BUDGET_BYTES >> 20} MiB of records per process hold, "
+            f"at least {DEFAULT_MAX_EPISODES})"
+        ),
     )
     p.add_argument(
         "--paper-loop-max-agents",
@@ -1065,7 +1089,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         errors.append("--seconds must be > 0")
     if args.devices < 1:
         errors.append("--devices must be >= 1")
-    if args.max_episodes < 1:
+    if args.max_episodes is not None and args.max_episodes < 1:
         errors.append("--max-episodes must be >= 1")
     if errors:
         p.error("; ".join(errors))

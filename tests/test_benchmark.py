@@ -154,6 +154,16 @@ def test_pilot_and_correction_steps():
     assert benchmark.corrected_steps(200, 0.01, 1.5, 1, 200) is None
 
 
+def test_records_capacity_gives_few_agents_room_for_long_runs():
+    budget = benchmark.RECORDS_BUDGET_BYTES
+    assert benchmark.records_capacity(8) == budget // 64  # room for T of about 6x that
+    assert benchmark.records_capacity(8) * 8 * 8 <= budget
+    assert benchmark.records_capacity(4096) == benchmark.DEFAULT_MAX_EPISODES  # the floor
+    assert benchmark.records_capacity(1) == benchmark.MAX_STEPS // 6 + 32  # no more than MAX_STEPS needs
+    assert benchmark.records_capacity(8, 123) == 123  # --max-episodes wins
+    assert benchmark.steps_within_episodes(benchmark.records_capacity(1)) >= benchmark.MAX_STEPS - 6 * 32
+
+
 def test_step_limits():
     # CartPole episodes from the standard start last >= ~8 steps: T stays within
     # cartq_jax's episode budget.

@@ -15,6 +15,17 @@ each is then one contiguous (agents,) array and XLA:CPU vectorizes the whole
 step across agents; a short per-agent axis (lanes, edges, actions) would be the
 innermost loop and leave the step scalar.
 
+A step has two parts. Every step acts, moves the cart and updates the table;
+the step that ends an episode also restarts the environment, writes the
+episode's record, moves the rolling window and the threshold bookkeeping on,
+and sets ε and α for the next episode (they are kept in the state).
+:func:`run_batch` names its agent axis, and on CPU does that second part only
+on steps where some agent of the batch ends an episode (a ``lax.cond`` on a
+``psum`` over that axis): with 8 agents per core and ε near 1 that skips it
+on about 70% of the steps, and one core ran 8 agents 1.35x faster. Every
+agent gets the same values either way; ``tests/test_train.py`` checks the
+batch program against :func:`train` bit for bit.
+
 An agent runs until it spends its episode or step budget, or (with
 ``stop_on_threshold``) reaches its threshold; from then on it is frozen (its
 state no longer changes) while the rest of the batch continues.

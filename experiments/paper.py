@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
                 "--config experiments/configs/paper.toml"
             )
         sweep.set_device_count(args.devices)
+        sweep.set_compile_cache(sweep.compile_cache_dir(args))
         config = dataclasses.replace(config, run=dataclasses.replace(config.run, save_q_tables=True))
         official_config = dataclasses.replace(
             config,

@@ -131,6 +131,26 @@ def test_results_do_not_depend_on_devices_processes_or_chunk_size(finished, tmp_
     xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
 
 
+def test_compile_cache_is_filled_then_loaded_with_the_same_results(finished, tmp_path):
+    cache = tmp_path / "cache"
+    for run in ("cold", "warm"):
+        out = tmp_path / run
+        result = sweep("--config", _grid(tmp_path), "--out", out, "--workers", 1, "--compile-cache", cache)
+        assert result.returncode == 0, result.stderr
+        entries = sorted(p.name for p in cache.iterdir())
+        if run == "cold":
+            assert any(name.startswith("jit_run_batch") for name in entries), entries
+            filled = entries
+        else:
+            assert entries == filled  # every program came from the cache
+        for name in ("summary.csv", "stats.csv", "q_tables.npz"):
+            assert (out / name).read_bytes() == (finished / name).read_bytes(), (run, name)
+    result = sweep("--config", _grid(tmp_path), "--out", tmp_path / "none", "--no-compile-cache",
+                   env={**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "unused")})  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert not (tmp_path / "unused").exists()
+
+
 def test_existing_results_are_never_overwritten_without_a_flag(finished, tmp_path):
     before = (finished / "summary.csv").read_bytes()
     result = sweep("--config", _grid(tmp_path), "--out", finished)
@@ -223,13 +243,14 @@ def test_resume_after_kill_9_gives_identical_results(tmp_path, resume_processes)
             ("--memory-budget-mb", "1"),
             "grid.discretizer[0]: bins give a Q-table",
         ),
+        ("[run]\nseeds = 2\n", ("--compile-cache", "{grid}"), "grid.toml: cannot be used as a folder"),
     ],
 )
 def test_bad_input_gets_one_line_and_exit_2(tmp_path, text, extra, expected):
     grid = tmp_path / "grid.toml"
     grid.write_text(text)
     out = tmp_path / "out"
-    result = sweep("--config", grid, "--out", out, *extra)
+    result = sweep("--config", grid, "--out", out, *(a.format(grid=grid) for a in extra))
     assert result.returncode == 2, result.stderr
     assert "Traceback" not in result.stderr
     lines = result.stderr.strip().splitlines()

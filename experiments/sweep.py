@@ -370,6 +370,8 @@ def run_sweep(args: Args, config: SweepConfig, out: Path, configs, agents, budge
             "workers": workers,
             "processes": jax.process_count(),
             "devices_per_worker": jax.device_count() if workers == 1 else 1,
+            # timings_s.compile is short when this cache held the programs.
+            "compile_cache": os.environ.get("JAX_COMPILATION_CACHE_DIR"),
         },
     )
     results_lib.write_dataset(

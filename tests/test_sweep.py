@@ -145,6 +145,7 @@ def test_compile_cache_is_filled_then_loaded_with_the_same_results(finished, tmp
             assert entries == filled  # every program came from the cache
         for name in ("summary.csv", "stats.csv", "q_tables.npz"):
             assert (out / name).read_bytes() == (finished / name).read_bytes(), (run, name)
+        assert json.loads((out / "metadata.json").read_text())["compile_cache"] == str(cache)
     result = sweep("--config", _grid(tmp_path), "--out", tmp_path / "none", "--no-compile-cache",
                    env={**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "unused")})  # fmt: skip
     assert result.returncode == 0, result.stderr

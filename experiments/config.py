@@ -158,6 +158,9 @@ class RunConfig:
     """Greedy evaluation episodes per agent under the official CartPole-v1 rules (>= 0)."""
     chunk_steps: int = 20000
     """Env steps per compiled chunk; progress and checkpoints happen between chunks (>= 1)."""
+    checkpoint_seconds: float = 30.0
+    """Wall-clock seconds between checkpoints, written at the end of the first chunk past them (>= 0; 0: after
+    every chunk). A killed run resumes from its last checkpoint."""
     save_q_tables: bool = False
     """Save every agent's final Q-table with the results."""
 
@@ -174,6 +177,7 @@ _RUN_RULES: dict[str, tuple[str, int | None, int | None]] = {
     "window": ("int", 1, None),
     "eval_episodes": ("int", 0, None),
     "chunk_steps": ("int", 1, None),
+    "checkpoint_seconds": ("float", 0, None),
     "save_q_tables": ("bool", None, None),
 }
 _RUN_FIELDS = tuple(f.name for f in dataclasses.fields(RunConfig))
@@ -423,7 +427,10 @@ def _check_run_field(name: str, value: Any, where: str) -> Any:
     if kind == "bool":
         return _as_bool(value, where)
     if kind == "float":
-        return _as_float(value, where)
+        number = _as_float(value, where)
+        if low is not None and not number >= low:
+            raise _Invalid(f"{where} must be >= {low}, got {number}")
+        return number
     if kind == "optional_int" and value is None:
         return None
     result = _as_int(value, where)

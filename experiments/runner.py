@@ -348,6 +348,7 @@ class _BatchTrainer:
         # Process 0's state (a checkpoint, when resuming) on every process.
         host = {name: np.array(leaf) for name, leaf in distributed.broadcast(host).items()}  # writable copies
         compile_s = train_s = 0.0
+        saved_at = time.monotonic()
         steps_start = int(host[self.step_leaf].sum())
         while True:
             active = np.flatnonzero(np.asarray(trainer.active_batch(self._like(host, np.arange(n)), hp)))
@@ -373,12 +374,21 @@ class _BatchTrainer:
                 state = run_chunk(state, hp_dev)
                 still = int(distributed.to_host(trainer.active_batch(state, hp_dev)).sum())
                 train_s += time.perf_counter() - t0
-                for name, leaf in _state_to_arrays(state).items():
-                    host[name][chosen] = leaf
-                if coordinator:
-                    io.write_npz(state_file, host)
-                if still == 0 or self._bucket(still, n) < size:
+                leaving = still == 0 or self._bucket(still, n) < size
+                # Process 0's clock decides for every process (the copy below is a collective).
+                due = distributed.agree(time.monotonic() - saved_at >= run.checkpoint_seconds)
+                if leaving or due:
+                    for name, leaf in _state_to_arrays(state).items():
+                        host[name][chosen] = leaf
+                if due:
+                    if coordinator:
+                        io.write_npz(state_file, host)
+                    saved_at = time.monotonic()
+                if leaving:
                     break
+                # Progress from the two small leaves, without copying the tables and records.
+                counts = distributed.to_host([state.step, state.episode])
+                host[self.step_leaf][chosen], host[self.episode_leaf][chosen] = counts
                 steps = int(host[self.step_leaf].sum()) - steps_start
                 report(b, self._episodes(host, active), still, steps, train_s, compile_s)
         # Evaluate all agents, padded to the devices by repeating the last one.

@@ -508,6 +508,8 @@ def test_array_of_tables_error_has_header_line():
         ("[run]\nwindow = 0\n", "run.window must be >= 1, got 0"),
         ("[run]\neval_episodes = -1\n", "run.eval_episodes must be >= 0, got -1"),
         ("[run]\nchunk_steps = 0\n", "run.chunk_steps must be >= 1, got 0"),
+        ("[run]\ncheckpoint_seconds = -1\n", "run.checkpoint_seconds must be >= 0, got -1.0"),
+        ("[run]\ncheckpoint_seconds = nan\n", "run.checkpoint_seconds: expected a finite number, got nan"),
         ("[run]\nseed = -1\n", "run.seed must be >= 0, got -1"),
         ("[run]\nthreshold = inf\n", "run.threshold: expected a finite number, got inf"),
     ],

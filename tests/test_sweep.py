@@ -30,6 +30,7 @@ window = 10
 threshold = 70.0
 eval_episodes = 4
 chunk_steps = {chunk}
+checkpoint_seconds = 0
 save_q_tables = true
 
 [grid]
@@ -119,7 +120,12 @@ def test_every_output_file_is_written_and_consistent(finished):
 
 @pytest.mark.parametrize(
     ("chunk", "layout"),
-    [(173, ("--workers", 1, "--devices", 1)), (1000, ("--workers", 1, "--devices", 2)), (300, ("--workers", 2))],
+    [
+        (173, ("--workers", 1, "--devices", 1)),
+        (1000, ("--workers", 1, "--devices", 2)),
+        (300, ("--workers", 2)),
+        (200, ("--workers", 2, "--run.checkpoint-seconds", "1e9")),  # progress without checkpoints
+    ],
 )
 def test_results_do_not_depend_on_devices_processes_or_chunk_size(finished, tmp_path, chunk, layout):
     out = tmp_path / "other-layout"

@@ -1,8 +1,9 @@
 """Train a sweep's agents: batches that fit a memory budget, each one compiled
 ``jit(vmap)`` program sharded over its process's devices (one process per CPU
 core by default, see :func:`run_agents`), run in time chunks with an atomic
-checkpoint after each chunk so ``--resume`` continues a killed run. Agents that
-finish are compacted out of the compiled batch.
+checkpoint at the end of the first chunk past every ``run.checkpoint_seconds``
+so ``--resume`` continues a killed run. Agents that finish are compacted out of
+the compiled batch.
 
 Agents are ordered configuration-major (agent ``c * seeds + s`` is seed ``s``
 of configuration ``c``). Seed ``s`` has the key ``fold_in(key(master), s)`` in
@@ -334,7 +335,7 @@ class _BatchTrainer:
         report: Callable[[int, int, int, int, float, float], None],
     ) -> AgentResults:
         """Train batch ``b`` (agents ``agents`` of the stacked ``hparams``),
-        checkpointing after every chunk; returns its results and writes them to
+        checkpointing every ``run.checkpoint_seconds``; returns its results and writes them to
         ``checkpoint/batch-<b>.npz``."""
         run, shapes, n = self.run, self.shapes, len(agents)
         hp = take(hparams, agents)

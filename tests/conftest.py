@@ -1,13 +1,22 @@
 """Test-wide settings: fail on any PRNG key reuse; one persistent compilation
 cache for the whole session (pytest-xdist workers and the CLI subprocesses
-inherit it), never the user's own."""
+inherit it), never the user's own, removed when the session ends."""
 
 import os
+import shutil
 import tempfile
 
-_cache = os.environ.setdefault("CARTQ_JAX_TEST_COMPILE_CACHE", tempfile.mkdtemp(prefix="cartq-jax-test-cache-"))
+_OWN_CACHE = "CARTQ_JAX_TEST_COMPILE_CACHE" not in os.environ  # the controller makes it, workers inherit it
+if _OWN_CACHE:
+    os.environ["CARTQ_JAX_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="cartq-jax-test-cache-")
+_cache = os.environ["CARTQ_JAX_TEST_COMPILE_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
 
 import jax  # noqa: E402  (after the cache folder is set)
 
 jax.config.update("jax_debug_key_reuse", True)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _OWN_CACHE and not hasattr(session.config, "workerinput"):
+        shutil.rmtree(_cache, ignore_errors=True)

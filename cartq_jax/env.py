@@ -126,8 +126,12 @@ def auto_reset(
     done: jax.Array, obs_step: jax.Array, state_step: EnvState, obs_reset: jax.Array, state_reset: EnvState
 ) -> tuple[jax.Array, EnvState]:
     """Branchless auto-reset: the reset observation and state where ``done``."""
-    state = jax.tree.map(lambda r, s: jnp.where(done, r, s), state_reset, state_step)
-    return jnp.where(done, obs_reset, obs_step), state
+    return jnp.where(done, obs_reset, obs_step), reset_where(done, state_reset, state_step)
+
+
+def reset_where(done: jax.Array, state_reset: EnvState, state_step: EnvState) -> EnvState:
+    """``state_reset`` where ``done``, else ``state_step`` (field by field)."""
+    return jax.tree.map(lambda r, s: jnp.where(done, r, s), state_reset, state_step)
 
 
 def step_env(

@@ -114,16 +114,15 @@ def discretizer(hparams: HParams, shapes: Shapes) -> Discretizer:
     return make_discretizer(hparams.bins, hparams.bounds, shapes.max_edges)
 
 
-def _uniforms(key_words, step: jax.Array, first_lane: int, count: int) -> list[jax.Array]:
-    """``count`` of step ``step``'s uniforms in [0, 1), from Threefry lane
-    ``first_lane``: lane 0 holds exploration and the random action, lanes 1-2
-    the start state."""
-    return [counter_rng.uniform_from_bits(w) for w in counter_rng.step_words(key_words, step, count, first_lane)]
+def _uniforms(words) -> list[jax.Array]:
+    """Uniforms in [0, 1), one per Threefry word."""
+    return [counter_rng.uniform_from_bits(w) for w in words]
 
 
 def _start_words(key_words, step: jax.Array) -> tuple[jax.Array, ...]:
     """The four Threefry words of the start state drawn at step ``step``
-    (lanes 1-2; taken if that step ends its episode)."""
+    (lanes 1-2; taken if that step ends its episode). Lane 0 holds
+    exploration and the random action."""
     return counter_rng.step_words(key_words, step, env.OBS_DIM, 1)
 
 
@@ -174,7 +173,7 @@ def _step(
     # Per agent, everything here is a scalar (or a table): under vmap each value
     # is one contiguous (agents,) array and the step vectorizes across agents.
     active = is_active(state, hparams)
-    explore_u, action_u = _uniforms(key_words, state.step, 0, 2)
+    explore_u, action_u = _uniforms(counter_rng.step_words(key_words, state.step, 2, 0))
     q_row = agent.row_values(state.q_table, state.state_row)
     action = agent.epsilon_greedy_from_uniform(explore_u, action_u, q_row, state.epsilon)
     _, state_step, reward, terminated, truncated = env.step_env(state.env_state, action, hparams.env)
@@ -206,10 +205,8 @@ def _step(
     )
     done = (terminated | truncated) & active
 
-    def end_episodes(stepped: TrainState, start_words=None) -> TrainState:
-        if start_words is None:
-            start_words = _start_words(key_words, state.step)
-        return _end_episodes(stepped, state, done, start_words, hparams, disc, shapes)
+    def end_episodes(stepped: TrainState) -> TrainState:
+        return _end_episodes(stepped, state, done, _start_words(key_words, state.step), hparams, disc, shapes)
 
     if axis_name is None:
         return end_episodes(stepped)
@@ -224,7 +221,8 @@ def _step(
         # start words' five consumers; a conditional's result is a stored
         # buffer, so routed through one the words are hashed once.
         words = _start_words(key_words, state.step)
-        return end_episodes(stepped, jax.lax.cond(any_done, lambda: words, lambda: words))
+        words = jax.lax.cond(any_done, lambda: words, lambda: words)
+        return _end_episodes(stepped, state, done, words, hparams, disc, shapes)
 
     return jax.lax.platform_dependent(
         stepped,
@@ -248,7 +246,7 @@ def _end_episodes(
     step's, see :func:`_start_words`), the episode is recorded, the rolling
     window and the threshold bookkeeping move on, and ε and α take their
     values for the next episode."""
-    start = env.start_from_uniform([counter_rng.uniform_from_bits(w) for w in start_words])[1]
+    start = env.start_from_uniform(_uniforms(start_words))[1]
     episode = state.episode
     episode_return = stepped.episode_return
     record = jnp.where(done, episode, shapes.max_episodes)
@@ -273,7 +271,7 @@ def _end_episodes(
 
     return replace(
         stepped,
-        env_state=jax.tree.map(on_done, start, stepped.env_state),
+        env_state=env.reset_where(done, start, stepped.env_state),
         state_row=on_done(state_index(disc, env.state_values(start)), stepped.state_row),
         episode=finished,
         episode_return=on_done(0.0, episode_return),

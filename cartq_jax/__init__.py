@@ -1,25 +1,33 @@
 """cartq_jax: tabular Q-learning on CartPole, jit-compiled and vmapped over
 hundreds of agents, each with its own hyperparameters, in one program.
 
-The public API (everything else is internal):
+Three layers:
 
-- Environment: :class:`EnvParams`, :class:`EnvState`, :func:`reset`,
-  :func:`step` (``cartq_jax.env``).
-- Discretizer: :func:`make_discretizer`, :func:`state_index`, the seed
-  paper's :data:`PAPER_BINS` / :data:`PAPER_BOUNDS`.
-- Hyperparameters: :class:`HParams`, :func:`make_hparams`, :func:`stack`,
-  :func:`validate`, :class:`Shapes`; schedules in ``cartq_jax.schedules``.
-- Training: :func:`train` (one agent, pure), :func:`train_batch`,
-  :func:`init_batch`, :func:`run_batch`, :class:`TrainState`.
-- Evaluation: :func:`evaluate`, :func:`evaluate_batch`, :func:`rollout`.
+- **Reference** (readable against Sutton & Barto): :class:`EnvParams`,
+  :func:`reset`, :func:`step` (``cartq_jax.env``); :func:`make_discretizer`,
+  :func:`state_index`; :class:`HParams`, :func:`make_hparams`, :func:`stack`,
+  :func:`validate`, :class:`Shapes`; ``cartq_jax.schedules``; :func:`train`
+  (one agent, one ``lax.scan``) and :class:`TrainState`.
+- **Engine** (``cartq_jax.engine``): :func:`train_batch`, :func:`init_batch`,
+  :func:`run_batch`, the same results bit for bit, at sweep speed.
+- **Sweeps** (``cartq_jax.sweep``): :func:`run_sweep` trains a grid and writes a
+  results folder, :func:`open_results` reads one back; :func:`load_config`
+  reads a grid file.
+
+Evaluation: :func:`evaluate_batch`, :func:`rollout`.
 """
 
-from cartq_jax import schedules
+from cartq_jax import (
+    engine,  # first: sets XLA:CPU's flags before JAX starts
+    schedules,
+)
 from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS, make_discretizer, state_index
+from cartq_jax.engine import init_batch, run_batch, train_batch
 from cartq_jax.env import EnvParams, EnvState, reset, step
-from cartq_jax.evaluation import evaluate, evaluate_batch, rollout
+from cartq_jax.evaluation import evaluate_batch, rollout
 from cartq_jax.hparams import HParams, Shapes, make_hparams, stack, validate
-from cartq_jax.trainer import TrainState, init_batch, run_batch, train, train_batch
+from cartq_jax.sweep import load_config, open_results, run_sweep
+from cartq_jax.trainer import TrainState, train
 
 __version__ = "0.1.0"
 
@@ -31,14 +39,17 @@ __all__ = [
     "HParams",
     "Shapes",
     "TrainState",
-    "evaluate",
+    "engine",
     "evaluate_batch",
     "init_batch",
+    "load_config",
     "make_discretizer",
     "make_hparams",
+    "open_results",
     "reset",
     "rollout",
     "run_batch",
+    "run_sweep",
     "schedules",
     "stack",
     "state_index",

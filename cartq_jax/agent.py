@@ -25,22 +25,12 @@ def init_q_table(num_states: int, q_init: jax.Array = 0.0) -> jax.Array:
     return jnp.full((num_states, NUM_ACTIONS), q_init, dtype=jnp.result_type(float))
 
 
-def row_values(q_table: jax.Array, row: jax.Array) -> tuple[jax.Array, ...]:
-    """The action values of table row ``row``, one scalar per action.
-
-    Kept as separate scalars rather than a (num_actions,) slice: under
-    ``vmap`` each is then one contiguous (agents,) array, and what follows
-    vectorizes across agents instead of looping over the short action axis.
-    """
-    return tuple(q_table[row, a] for a in range(q_table.shape[-1]))
-
-
 def greedy_action(q_row) -> jax.Array:
     """``argmax`` over actions with ties to the lowest action (NumPy's rule).
 
     Args:
         q_row: Action values of one state, shape (num_actions,), or a sequence
-            of scalars (:func:`row_values`); finite (tables never hold NaN).
+            of num_actions scalars; finite (tables never hold NaN).
 
     Returns:
         The action, int32 scalar.
@@ -82,7 +72,9 @@ def td_target(
     gamma: jax.Array,
     bootstrap_terminal: jax.Array,
 ) -> jax.Array:
-    """``r + γ · max_a' Q(s', a') · (1 − terminated)``; ``q_next_row`` as in
+    """``r + γ · max_a' Q(s', a') · (1 − terminated)``, Q-learning's target.
+
+    ``q_next_row`` holds the next state's action values, as in
     :func:`greedy_action`.
 
     Truncation does not stop the bootstrap; termination does, unless
@@ -98,30 +90,20 @@ def q_update(
     q_table: jax.Array,
     state: jax.Array,
     action: jax.Array,
-    reward: jax.Array,
-    next_state: jax.Array,
-    terminated: jax.Array,
+    target: jax.Array,
     alpha: jax.Array,
-    gamma: jax.Array,
-    bootstrap_terminal: jax.Array,
 ) -> jax.Array:
     """``Q(s,a) ← Q(s,a) + α · (target − Q(s,a))`` for one transition.
 
     Args:
         q_table: Shape (num_states, num_actions).
         state, action: The transition's table row and action (int scalars).
-            A ``state`` outside the table leaves it unchanged (used to freeze
-            agents that have spent their budget).
-        reward: Reward of the transition.
-        next_state: Table row of the next observation (before any reset).
-        terminated: Whether the transition ended the episode by failure.
+            A ``state`` outside the table leaves it unchanged.
+        target: The TD target (:func:`td_target`).
         alpha: Learning rate in (0, 1].
-        gamma: Discount in [0, 1].
-        bootstrap_terminal: See :func:`td_target`.
 
     Returns:
         The updated table, same shape.
     """
-    target = td_target(row_values(q_table, next_state), reward, terminated, gamma, bootstrap_terminal)
     current = q_table[state, action]
     return q_table.at[state, action].set(current + alpha * (target - current), mode="drop")

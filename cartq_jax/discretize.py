@@ -98,54 +98,25 @@ def make_discretizer(bins: jax.Array, bounds: jax.Array, max_edges: int) -> Disc
     )
 
 
-def unstacked(discretizer: Discretizer) -> Discretizer:
-    """The same discretizer with every edge and stride as its own scalar.
-
-    ``edges`` becomes a tuple (dims) of tuples (max_edges) of scalars and
-    ``strides`` a tuple (dims) of scalars; :func:`digitize` and
-    :func:`state_index` accept either form and give the same results. The
-    training loop uses this one: under ``vmap`` each edge is then one
-    contiguous (agents,) array and the compares vectorize across agents,
-    where a stacked (agents, dims, max_edges) array would be read with a
-    stride and compared one agent at a time.
-    """
-    edges, strides = discretizer.edges, discretizer.strides
-    dims, max_edges = edges.shape
-    return Discretizer(
-        edges=tuple(tuple(edges[d, j] for j in range(max_edges)) for d in range(dims)),
-        strides=tuple(strides[d] for d in range(dims)),
-        num_states=discretizer.num_states,
-    )
-
-
-def _bin(edges, value: jax.Array) -> jax.Array:
-    """``np.digitize(value, edges)``: the number of edges ``<= value``, int32 ()."""
-    count = jnp.int32(0)
-    for j in range(len(edges)):
-        count = count + (edges[j] <= value).astype(jnp.int32)
-    return count
-
-
-def digitize(discretizer: Discretizer, obs) -> jax.Array:
-    """Per-dimension bin indices, ``np.digitize(obs[d], edges[d])``.
+def digitize(discretizer: Discretizer, obs: jax.Array) -> jax.Array:
+    """Per-dimension bin indices, ``np.digitize(obs[d], edges[d])``: the
+    number of edges ``<= obs[d]`` (NaN padding compares false).
 
     Args:
-        discretizer: From :func:`make_discretizer` (or :func:`unstacked`).
-        obs: Observation, shape (dims,), or a sequence of dims scalars.
+        discretizer: From :func:`make_discretizer`.
+        obs: Observation, shape (dims,).
 
     Returns:
         Bin indices, shape (dims,), int32, each in ``0 .. bins[d] - 1``.
     """
-    return jnp.stack([_bin(discretizer.edges[d], obs[d]) for d in range(len(discretizer.edges))])
+    obs = jnp.asarray(obs)
+    return jnp.sum(discretizer.edges <= obs[:, None], axis=1, dtype=jnp.int32)
 
 
-def state_index(discretizer: Discretizer, obs) -> jax.Array:
-    """Flat table row of ``obs`` (shape (dims,), or a sequence of dims
-    scalars): the C-order index of its bin tuple, int32 ()."""
-    row = jnp.int32(0)
-    for d in range(len(discretizer.edges)):
-        row = row + _bin(discretizer.edges[d], obs[d]) * discretizer.strides[d]
-    return row
+def state_index(discretizer: Discretizer, obs: jax.Array) -> jax.Array:
+    """Flat table row of ``obs`` (shape (dims,)): the C-order index of its
+    bin tuple, int32 ()."""
+    return jnp.sum(digitize(discretizer, obs) * discretizer.strides, dtype=jnp.int32)
 
 
 def num_states(bins) -> int:

@@ -93,33 +93,6 @@ def evaluate_batch(
     return returns.reshape(num_agents, num_episodes), lengths.reshape(num_agents, num_episodes)
 
 
-def evaluate(
-    key: jax.Array,
-    q_table: jax.Array,
-    hparams: HParams,
-    shapes: Shapes,
-    num_episodes: int,
-    env_params: env.EnvParams | None = None,
-) -> tuple[jax.Array, jax.Array]:
-    """Greedy returns of one agent's table over ``num_episodes`` episodes:
-    :func:`evaluate_batch` for a batch of one (identical results).
-
-    Args:
-        key: Typed key, split into one key per episode.
-        q_table: Shape (num_states, 2).
-        hparams: The agent's (unbatched) hyperparameters.
-        shapes: The static shapes the table was trained with.
-        num_episodes: Evaluation episodes, >= 1.
-        env_params: Rules to evaluate under; default the training rules.
-
-    Returns:
-        ``(returns, lengths)``, each shape (num_episodes,).
-    """
-    batch = jax.tree.map(lambda leaf: jnp.asarray(leaf)[None], hparams)
-    returns, lengths = evaluate_batch(key[None], q_table[None], batch, shapes, num_episodes, env_params)
-    return returns[0], lengths[0]
-
-
 @functools.partial(jax.jit, static_argnames=("shapes", "max_steps"))
 def rollout(
     key: jax.Array,

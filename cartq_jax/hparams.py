@@ -169,15 +169,23 @@ def stack(agents: Sequence[HParams]) -> HParams:
     return jax.tree.map(lambda *leaves: np.stack(leaves), *agents)
 
 
-def num_agents(hparams: HParams) -> int:
-    """Agents in a batch (1 for an unbatched :class:`HParams`)."""
-    gamma = np.shape(hparams.gamma)
-    return int(gamma[0]) if gamma else 1
-
-
 def take(hparams: HParams, index) -> HParams:
     """Agent(s) ``index`` of a batch, as NumPy leaves."""
     return jax.tree.map(lambda leaf: np.asarray(leaf)[index], hparams)
+
+
+class HParamsError(ValueError):
+    """An invalid hyperparameter, with where it is as data.
+
+    Attributes:
+        field: The dotted field name, e.g. ``"gamma"``, ``"alpha.step"``,
+            ``"env.length"``, ``"bins"``.
+        agent: The agent's index in the batch, or None for a single agent.
+    """
+
+    def __init__(self, field: str, agent: int | None, message: str):
+        super().__init__(message)
+        self.field, self.agent = field, agent
 
 
 def _check(name: str, values, ok, allowed: str) -> None:
@@ -185,9 +193,10 @@ def _check(name: str, values, ok, allowed: str) -> None:
     bad = ~ok(values)
     if np.any(bad):
         where = np.argwhere(bad)[0]
-        agent = f" (agent {int(where[0])})" if values.ndim >= 1 and bad.ndim >= 1 else ""
+        agent = int(where[0]) if values.ndim >= 1 and bad.ndim >= 1 else None
         got = values[tuple(where)] if values.ndim else values
-        raise ValueError(f"{name} must be {allowed}, got {got.item()!r}{agent}")
+        suffix = "" if agent is None else f" (agent {agent})"
+        raise HParamsError(name, agent, f"{name} must be {allowed}, got {got.item()!r}{suffix}")
 
 
 def _check_schedule(name: str, s: Schedule, lo_open: bool) -> None:
@@ -213,7 +222,7 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
     """Check a concrete (single or batched) :class:`HParams` before tracing.
 
     Raises:
-        ValueError: naming the first offending field, its allowed range, the
+        HParamsError: naming the first offending field, its allowed range, the
             value and (for a batch) the agent index.
     """
     _check_schedule("alpha", hparams.alpha, lo_open=True)
@@ -221,11 +230,11 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
     _check("gamma", hparams.gamma, lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
     bins = np.asarray(hparams.bins)
     if bins.shape[-1:] != (4,):
-        raise ValueError(f"bins must have 4 entries (one per observation), got shape {bins.shape}")
+        raise HParamsError("bins", None, f"bins must have 4 entries (one per observation), got shape {bins.shape}")
     _check("bins", bins.reshape(-1, 4).min(axis=1), lambda v: v >= 1, ">= 1 in every dimension")
     bounds = np.asarray(hparams.bounds)
     if bounds.shape[-2:] != (4, 2):
-        raise ValueError(f"bounds must be 4 (low, high) pairs, got shape {bounds.shape}")
+        raise HParamsError("bounds", None, f"bounds must be 4 (low, high) pairs, got shape {bounds.shape}")
     gap = (bounds[..., 1] - bounds[..., 0]).reshape(-1, 4)
     finite = np.isfinite(bounds).reshape(-1, 8).all(axis=1)
     _check("bounds", np.where(finite, gap.min(axis=1), -1.0), lambda v: v > 0, "finite with low < high")
@@ -246,9 +255,11 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
     limit = f"<= {max_table_bytes / 2**20:.3g} MiB"
     if np.any(table_bytes > max_table_bytes):
         agent = int(np.argmax(table_bytes > max_table_bytes))
-        raise ValueError(
+        raise HParamsError(
+            "bins",
+            agent,
             f"bins give a Q-table of {table_bytes[agent] / 2**20:.1f} MiB, must be {limit} "
-            f"(bins {bins.reshape(-1, 4)[agent].tolist()}, agent {agent})"
+            f"(bins {bins.reshape(-1, 4)[agent].tolist()}, agent {agent})",
         )
     for name in ("q_init", "threshold"):
         _check(name, getattr(hparams, name), lambda v: ~np.isnan(v), "a number")

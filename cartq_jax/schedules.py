@@ -83,29 +83,26 @@ def from_spec(spec: float | dict) -> Schedule:
     return _make(KIND_NAMES.index(kind), *(float(spec[name]) for name in PARAM_NAMES[kind]))
 
 
-def unstacked(schedule: Schedule) -> Schedule:
-    """The same schedule with ``p`` as a tuple of three scalars; :func:`value`
-    takes either form. Under ``vmap`` each parameter is then one contiguous
-    (agents,) array rather than a strided column (see
-    :func:`cartq_jax.discretize.unstacked`)."""
-    return Schedule(kind=schedule.kind, p=tuple(schedule.p[i] for i in range(3)))
-
-
 def value(schedule: Schedule, episode: jax.Array) -> jax.Array:
-    """The schedule's value at episode ``episode`` (traced int), a float scalar.
+    """The schedule's value at episode ``episode`` (traced int), a float scalar."""
+    return evaluate(schedule.kind, schedule.p[0], schedule.p[1], schedule.p[2], episode)
 
-    ``c**k`` is computed as ``exp(k * log(c))``: XLA:CPU vectorizes ``exp``
-    and ``log`` across agents but calls libm's ``powf`` one value at a time.
-    The exponential schedule then agrees with optax to about ``k * 6e-8``
-    relative in float32 (``tests/test_schedules.py``).
+
+def evaluate(kind: jax.Array, a: jax.Array, b: jax.Array, c: jax.Array, episode: jax.Array) -> jax.Array:
+    """Every schedule's formula: kind ``kind`` with parameters ``p = (a, b, c)``
+    (in :data:`PARAM_NAMES` order) at episode ``episode``.
+
+    ``c**k`` is computed as ``exp(k * log(c))``, which XLA vectorizes across
+    agents (``pow`` is a scalar libm call on CPU); the exponential schedule
+    then agrees with optax to about ``k * 6e-8`` relative in float32
+    (``tests/test_schedules.py``).
     """
-    a, b, c = schedule.p[0], schedule.p[1], schedule.p[2]
     k = jnp.asarray(episode).astype(jnp.result_type(a))
     decayed = a * jnp.exp(k * jnp.log(c))
     # Elementwise, not a stacked (kinds,) array indexed by kind: under vmap that
     # would put the short kind axis innermost and compute one agent at a time.
     return jax.lax.select_n(
-        schedule.kind,
+        kind,
         optax.constant_schedule(a)(k),
         jnp.maximum(b, a - c * k),
         jnp.where(c < 1, jnp.maximum(decayed, b), jnp.minimum(decayed, b)),

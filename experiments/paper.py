@@ -27,62 +27,87 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import io, sweep
-from experiments.config import ConfigError
+from cartq_jax import _files
+from cartq_jax._errors import InputError
+from cartq_jax.engine import distributed
+from experiments import _cli, sweep
 
 OFFICIAL_STEPS = 500
 OFFICIAL_THRESHOLD = 475.0
 PAPER_EVAL_STEPS = 10_000
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    try:
-        args, config = sweep.parse_args(argv, preset="paper", description=__doc__)
-        if sweep.cluster_of(args).multi_process:
-            raise sweep.BadInput(
-                "experiments.paper runs in one process; for several, run experiments.sweep "
-                "--config experiments/configs/paper.toml"
-            )
-        sweep.set_device_count(args.devices)
-        sweep.set_compile_cache(sweep.compile_cache_dir(args))
-        config = dataclasses.replace(config, run=dataclasses.replace(config.run, save_q_tables=True))
-        official_config = dataclasses.replace(
-            config,
-            run=dataclasses.replace(
-                config.run, max_episode_steps=OFFICIAL_STEPS, threshold=OFFICIAL_THRESHOLD, stop_on_threshold=True
-            ),
+@dataclasses.dataclass(frozen=True)
+class Args(sweep.Args):
+    """Reproduce the seed paper's experiment with many seeds, beside the official CartPole-v1 rules."""
+
+    compare: Path | None = None
+    """A default sweep's results folder to compare the paper's agent with in report.md; default: the newest
+    results/default-* folder, if any."""
+
+
+def _official(config):
+    """The paper's config under the official rules: 500-step episodes, stop at a mean of 475."""
+    run = dataclasses.replace(
+        config.run, max_episode_steps=OFFICIAL_STEPS, threshold=OFFICIAL_THRESHOLD, stop_on_threshold=True
+    )
+    return dataclasses.replace(config, run=run)
+
+
+@_cli.entry_point
+def main(argv: list[str]) -> int:
+    from cartq_jax.sweep import run as run_lib
+
+    args, config = sweep.parse_args(argv, preset="paper", description=__doc__, args_type=Args)
+    if distributed.resolve(args.coordinator_address, args.num_processes, args.process_id).multi_process:
+        raise InputError(
+            "experiments.paper runs in one process; for several, run experiments.sweep "
+            "--config experiments/configs/paper.toml"
         )
-        out, config, configs, agents, budget = sweep.prepare(args, config, "paper")
-        official_args = dataclasses.replace(args, out=out / "official", overwrite=args.overwrite or not args.resume)
-        official = sweep.prepare(official_args, official_config, "official")
-    except (ConfigError, sweep.BadInput) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return sweep.EXIT_BAD_INPUT
-    for run_args, (folder, cfg, cfgs, agts, bud) in [
-        (args, (out, config, configs, agents, budget)),
-        (official_args, official),
-    ]:
-        if run_args.resume and sweep.is_complete(folder):
-            continue
-        code = sweep.run_sweep(run_args, cfg, folder, cfgs, agts, bud)
-        if code:
-            return code
-    write_paper_outputs(out, config)
-    print(f"report: {out / 'report.md'}", file=sys.stderr)
+    if args.compare is not None and not (args.compare / "stats.csv").is_file():
+        raise InputError(f"--compare {args.compare}: not a results folder (no stats.csv)")
+    sweep.start_process(args)
+    config = dataclasses.replace(config, run=dataclasses.replace(config.run, save_q_tables=True))
+    paper = run_lib.prepare(
+        config,
+        args.out,
+        name="paper",
+        resume=args.resume,
+        overwrite=args.overwrite,
+        memory_budget_mb=args.memory_budget_mb,
+    )
+    official_args = dataclasses.replace(args, out=paper.out / "official", overwrite=args.overwrite or not args.resume)
+    official = run_lib.prepare(
+        _official(config),
+        official_args.out,
+        name="official",
+        resume=args.resume,
+        overwrite=official_args.overwrite,
+        memory_budget_mb=args.memory_budget_mb,
+    )
+    for run_args, prepared in [(args, paper), (official_args, official)]:
+        if not (run_args.resume and run_lib.is_complete(prepared.out)):
+            sweep.train(run_args, prepared)
+    write_paper_outputs(paper.out, args.compare or newest_default_sweep())
+    print(f"report: {paper.out / 'report.md'}", file=sys.stderr)
     return 0
 
 
-def _evaluate_tables(out: Path, config, env_params, seed: int, episodes: int) -> np.ndarray:
+def newest_default_sweep(root: Path = Path("results")) -> Path | None:
+    """The newest ``results/default-*`` folder with a ``stats.csv``, if any."""
+    candidates = sorted(root.glob("default-*/stats.csv"), key=lambda p: p.stat().st_mtime)
+    return candidates[-1].parent if candidates else None
+
+
+def _evaluate_tables(results, env_params, seed: int, episodes: int) -> np.ndarray:
     """Greedy returns of every saved table of configuration 0: (seeds, episodes)."""
     import jax
 
     import cartq_jax as cq
-    from experiments.runner import hparams_for
+    from cartq_jax.sweep.agents import hparams_for
 
-    hp = hparams_for(sweep.config_lib.expand(config)[0], config.run)
-    with np.load(out / "q_tables.npz", allow_pickle=False) as tables:
-        q = tables["q_0"]
+    hp = hparams_for(results.expanded()[0], results.config.run)
+    q = results.q_tables(0).q
     shapes = cq.Shapes(num_states=q.shape[1], max_edges=int(np.max(hp.bins)) - 1, max_episodes=1)
     batch = cq.stack([hp] * q.shape[0])
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(seed), s))(np.arange(q.shape[0]))
@@ -90,23 +115,19 @@ def _evaluate_tables(out: Path, config, env_params, seed: int, episodes: int) ->
     return np.asarray(returns)
 
 
-def write_paper_outputs(out: Path, config) -> None:
-    """``paper.csv``, ``plots/paper_figure.png`` and ``report.md``."""
-    import xarray as xr
-
+def epsilon_at(results, episode: float) -> float:
+    """The paper agent's ε at ``episode``, from its configured schedule."""
     import cartq_jax as cq
-    from experiments import plots
 
-    run = config.run
-    episodes = max(run.eval_episodes, 1)
-    paper_rules = cq.EnvParams(max_steps_in_episode=PAPER_EVAL_STEPS)
-    # A key stream of its own (1 << 20 + seed), apart from training and the sweep's evaluation.
-    paper_eval = _evaluate_tables(out, config, paper_rules, (1 << 20) + run.seed, episodes)
-    ds = xr.open_dataset(out / "results.nc").isel(config=0)
-    official_ds = xr.open_dataset(out / "official" / "results.nc").isel(config=0)
-    seeds = ds.sizes["seed"]
+    spec = results.expanded()[0]["epsilon"]
+    return float(cq.schedules.value(cq.schedules.from_spec(spec), int(episode)))
+
+
+def paper_rows(results, paper_eval: np.ndarray) -> tuple[list[str], list[list]]:
+    """``paper.csv``'s header and one row per seed."""
+    ds = results.dataset.isel(config=0)
     rows = []
-    for s in range(seeds):
+    for s in range(ds.sizes["seed"]):
         agent = ds.isel(seed=s)
         ett, stt = int(agent.episodes_to_threshold), int(agent.steps_to_threshold)
         official_mean = float(agent.eval_mean)
@@ -138,25 +159,45 @@ def write_paper_outputs(out: Path, config) -> None:
         "eval_official_std",
         "solved_official",
     ]
-    io.write_text(out / "paper.csv", "\n".join(",".join(map(str, r)) for r in [header, *rows]) + "\n")
+    return header, rows
+
+
+def write_paper_outputs(out: Path, compare: Path | None = None) -> None:
+    """``paper.csv``, ``plots/paper_figure.png`` and ``report.md`` of a
+    finished paper run in ``out`` (and its ``official/`` run)."""
+    import cartq_jax as cq
+    from cartq_jax.sweep import plots
+
+    results = cq.open_results(out)
+    official = cq.open_results(out / "official")
+    run = results.config.run
+    episodes = max(run.eval_episodes, 1)
+    paper_rules = cq.EnvParams(max_steps_in_episode=PAPER_EVAL_STEPS)
+    # A key stream of its own (1 << 20 + seed), apart from training and the sweep's evaluation.
+    paper_eval = _evaluate_tables(results, paper_rules, (1 << 20) + run.seed, episodes)
+    header, rows = paper_rows(results, paper_eval)
+    _files.write_text(out / "paper.csv", "\n".join(",".join(map(str, r)) for r in [header, *rows]) + "\n")
+    ds = results.dataset.isel(config=0)
     # A seed stops when it crosses; hold it at its final 100-episode mean after
     # that, so the curve is not the mean of the seeds that have not crossed yet.
     returns = ds.episode_return.values  # (seeds, episodes)
     held = np.where(np.isnan(returns), ds.final_mean.values[:, None], returns)
+    label = plots.short_label(results.expanded()[0], ["bins", "alpha", "gamma", "epsilon"])
     plots.plot_learning_curves(
         out / "plots" / "paper_figure.png",
         held[None],
-        ["the paper's agent (11^4 bins, α=0.1, γ=0.99, ε: 1 - 1e-5·episode)"],
+        [f"the paper's agent ({label})"],
         window=run.window,
         threshold=run.threshold,
         statistic="mean",
         highlight=1,
         title=(
-            f"Mean reward over the last {run.window} episodes ({seeds} seeds, 95% CI), paper's rules;\n"
+            f"Mean reward over the last {run.window} episodes ({ds.sizes['seed']} seeds, 95% CI), paper's rules;\n"
             "a seed that has crossed the threshold is held at its final value"
         ),
     )
-    io.write_text(out / "report.md", _report(out, config, ds, official_ds, paper_eval))
+    comparison = cq.open_results(compare) if compare is not None else None
+    _files.write_text(out / "report.md", _report(results, official, paper_eval, comparison))
 
 
 def _fmt_ci(summary: dict, key: str, digits: int = 0) -> str:
@@ -172,37 +213,28 @@ def _steps_text(steps: np.ndarray, reached: np.ndarray) -> str:
     return f"median {np.nanmedian(steps):,.0f}, range {np.nanmin(steps):,.0f}–{np.nanmax(steps):,.0f}."
 
 
-def _best_sweep_row(out: Path) -> tuple[Path, dict] | None:
-    """The best configuration of the newest default sweep under ``results/``."""
-    import csv
-
-    candidates = sorted(Path("results").glob("default-*/stats.csv"), key=lambda p: p.stat().st_mtime)
-    if not candidates:
-        return None
-    with open(candidates[-1], newline="") as f:
-        rows = list(csv.DictReader(f))
-    best = max(rows, key=lambda r: float(r["final_iqm"] or "nan"))
-    return candidates[-1].parent, best
+def _count(value) -> str:
+    return "n/a" if value == "" or np.isnan(float(value)) else f"{float(value):,.0f}"
 
 
-def _report(out: Path, config, ds, official_ds, paper_eval: np.ndarray) -> str:
+def _report(results, official_results, paper_eval: np.ndarray, comparison) -> str:
     from cartq_jax import stats
+    from cartq_jax.sweep.results import episodes_or_nan
 
-    run = config.run
+    run = results.config.run
+    ds = results.dataset.isel(config=0)
+    official_ds = official_results.dataset.isel(config=0)
     seeds = ds.sizes["seed"]
-    ett = ds.episodes_to_threshold.values.astype(float)
-    stt = ds.steps_to_threshold.values.astype(float)
-    reached = ett >= 0
-    ett[~reached] = np.nan
-    stt[~reached] = np.nan
+    ett = episodes_or_nan(ds.episodes_to_threshold.values)
+    stt = episodes_or_nan(ds.steps_to_threshold.values)
+    reached = ~np.isnan(ett)
     paper = stats.summarize(ds.final_mean.values, ett, seed=run.seed)
-    off_ett = official_ds.episodes_to_threshold.values.astype(float)
-    off_ett[off_ett < 0] = np.nan
+    off_ett = episodes_or_nan(official_ds.episodes_to_threshold.values)
     official = stats.summarize(official_ds.final_mean.values, off_ett, seed=run.seed)
     greedy_official = ds.eval_mean.values
     greedy_paper = paper_eval.mean(axis=1)
     solved = greedy_official >= OFFICIAL_THRESHOLD
-    eps_end = max(0.0, 1.0 - 1e-5 * run.max_episodes)
+    eps_end = epsilon_at(results, run.max_episodes)
     lines = [
         "# The seed paper's experiment, reproduced",
         "",
@@ -255,25 +287,25 @@ def _report(out: Path, config, ds, official_ds, paper_eval: np.ndarray) -> str:
         "## Compared with the best configuration of the default sweep",
         "",
     ]
-    best = _best_sweep_row(out)
+    best = None if comparison is None else comparison.best_config()
     if best is None:
-        lines.append("No default sweep found under `results/`; run `python -m experiments.sweep` and rerun with")
-        lines.append("`--resume` to add this comparison.")
+        lines.append("No default sweep to compare with: run `python -m experiments.sweep`, then")
+        lines.append("`python -m experiments.paper --resume --out <this folder> --compare <its results folder>`.")
     else:
-        folder, row = best
+        folder, row = comparison.path, comparison.configs.loc[best].fillna("")
         keys = ("alpha", "epsilon", "gamma", "bins", "bounds", "bootstrap_terminal")
         lines += [
             f"The best configuration of `{folder}` (by IQM of the final 100-episode mean, official rules):",
             "`" + ", ".join(f"{k}={row[k]}" for k in keys) + "`:",
             f"final IQM {float(row['final_iqm']):.1f} (95% CI {float(row['final_iqm_ci_low']):.1f}–"
             f"{float(row['final_iqm_ci_high']):.1f}), success rate {float(row['success_rate']):.2f}, "
-            f"median episodes to solve {row['episodes_median'] or 'n/a'}.",
+            f"median episodes to solve {_count(row['episodes_median'])}.",
         ]
     lines += ["", "## Reading these numbers", ""]
     if reached.any():
         k = float(np.nanmedian(ett))
         lines += [
-            f"At the median crossing episode ({k:,.0f}) the paper's ε is {max(0.0, 1 - 1e-5 * k):.3f}: the agent",
+            f"At the median crossing episode ({k:,.0f}) the paper's ε is {epsilon_at(results, k):.3f}: the agent",
             "crosses 1,000 only once ε has nearly decayed, because exploration ends episodes early. Under the",
             "paper's rules the threshold measures how long 10,000-step episodes last, not CartPole-v1's",
             f"'solved'; under the official rules {int(solved.sum())} of {seeds} final tables balance for a mean of",
@@ -284,7 +316,7 @@ def _report(out: Path, config, ds, official_ds, paper_eval: np.ndarray) -> str:
         lines += [
             f"No seed crossed {run.threshold:g} within {run.max_episodes:,} episodes: with ε still at "
             f"{eps_end:.2f}, the agent explores too often to keep 10,000-step episodes going. Raise "
-            "`--run.max-episodes` (ε reaches 0 at episode 100,000).",
+            "`--run.max-episodes`.",
         ]
     lines.append("")
     return "\n".join(lines)

@@ -31,13 +31,19 @@ def _reference(transitions, num_states, alpha, gamma, bootstrap_terminal):
     return np.array(q)
 
 
+def _learn(q, s, a, r, s_next, terminated, alpha, gamma, bootstrap_terminal):
+    """One Q-learning update: the TD target from the next row, then the table write."""
+    target = agent.td_target(q[s_next], r, terminated, gamma, bootstrap_terminal)
+    return agent.q_update(q, s, a, target, alpha)
+
+
 def _jax_updates(transitions, num_states, alpha, gamma, bootstrap_terminal):
     with jax.enable_x64(True):
         columns = [jnp.asarray(c) for c in zip(*transitions, strict=True)]
 
         def body(q, t):
             s, a, r, s_next, terminated = t
-            return agent.q_update(q, s, a, r, s_next, terminated, alpha, gamma, bootstrap_terminal), None
+            return _learn(q, s, a, r, s_next, terminated, alpha, gamma, bootstrap_terminal), None
 
         q, _ = jax.lax.scan(body, agent.init_q_table(num_states), columns)
         assert q.dtype == jnp.float64
@@ -73,9 +79,9 @@ def test_update_equals_python_loop_to_rounding_with_fma(bootstrap_terminal):
 
 def test_truncation_bootstraps_but_termination_does_not():
     q = jnp.array([[0.0, 0.0], [2.0, 5.0]])
-    no_cut = agent.q_update(q, 0, 1, 1.0, 1, False, 1.0, 0.5, False)
-    cut = agent.q_update(q, 0, 1, 1.0, 1, True, 1.0, 0.5, False)
-    tutorial = agent.q_update(q, 0, 1, 1.0, 1, True, 1.0, 0.5, True)
+    no_cut = _learn(q, 0, 1, 1.0, 1, False, 1.0, 0.5, False)
+    cut = _learn(q, 0, 1, 1.0, 1, True, 1.0, 0.5, False)
+    tutorial = _learn(q, 0, 1, 1.0, 1, True, 1.0, 0.5, True)
     assert float(no_cut[0, 1]) == 1.0 + 0.5 * 5.0
     assert float(cut[0, 1]) == 1.0
     assert float(tutorial[0, 1]) == 1.0 + 0.5 * 5.0
@@ -83,7 +89,7 @@ def test_truncation_bootstraps_but_termination_does_not():
 
 def test_out_of_table_row_leaves_the_table_unchanged():
     q = jnp.arange(6.0).reshape(3, 2)
-    np.testing.assert_array_equal(agent.q_update(q, 3, 0, 1.0, 1, False, 0.5, 0.9, False), q)
+    np.testing.assert_array_equal(_learn(q, 3, 0, 1.0, 1, False, 0.5, 0.9, False), q)
 
 
 def test_greedy_ties_go_to_the_lowest_action():
@@ -94,7 +100,7 @@ def test_greedy_ties_go_to_the_lowest_action():
     np.testing.assert_array_equal(jax.vmap(agent.greedy_action)(rows), want)
     # As scalars from the table (the training loop's form), the same actions.
     table = rows
-    picked = jax.vmap(lambda r: agent.greedy_action(agent.row_values(table, r)))(jnp.arange(4))
+    picked = jax.vmap(lambda r: agent.greedy_action(tuple(table[r, a] for a in range(2))))(jnp.arange(4))
     np.testing.assert_array_equal(picked, want)
 
 

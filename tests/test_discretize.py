@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS, digitize, make_discretizer, state_index, unstacked
+from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS, digitize, make_discretizer, state_index
 
 MAX_BINS = 16
 
@@ -81,20 +81,3 @@ def test_one_bin_ignores_the_dimension_and_padding_is_never_counted():
     idx = digitize(disc, jnp.array([1e6, -1e6, 1e6, 1e6]))
     assert idx.tolist() == [0, 0, 5, 11]
     assert int(disc.num_states) == 72
-
-
-def test_unstacked_form_gives_the_same_bins():
-    # The training loop's form: every edge a scalar, the observation as four scalars.
-    disc = make_discretizer(jnp.asarray([11, 1, 6, 12]), jnp.asarray(PAPER_BOUNDS), 15)
-    obs = np.random.default_rng(0).normal(0.0, 2.0, size=(2000, 4)).astype(np.float32)
-    obs[:50, 0] = np.asarray(disc.edges)[0, :10].repeat(5)  # exactly on edges too
-
-    @jax.jit
-    def both(o):
-        loose = unstacked(disc)
-        return digitize(disc, o), state_index(disc, o), digitize(loose, tuple(o)), state_index(loose, tuple(o))
-
-    bins, row, loose_bins, loose_row = (np.asarray(x) for x in jax.vmap(both)(jnp.asarray(obs)))
-    np.testing.assert_array_equal(loose_bins, bins)
-    np.testing.assert_array_equal(loose_row, row)
-    assert len(np.unique(row)) > 100

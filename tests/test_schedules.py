@@ -53,9 +53,6 @@ def test_mixed_kinds_in_one_vmapped_batch():
 
     got = np.asarray(jax.vmap(schedules.value, in_axes=(0, None))(batch, 10))
     assert got[3] == 1.0  # clipped
-    # The training loop's form, parameters as separate scalars, gives the same values.
-    loose = np.asarray(jax.vmap(lambda s, k: schedules.value(schedules.unstacked(s), k), in_axes=(0, None))(batch, 10))
-    np.testing.assert_array_equal(loose, got)
     np.testing.assert_allclose(got, [0.3, 0.9, 0.5**10, min(1.0, 1 - np.log10(11 / 25))], rtol=1e-6)
 
 

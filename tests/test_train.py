@@ -88,7 +88,7 @@ def test_changing_hyperparameter_values_does_not_recompile():
     shapes = cq.Shapes.for_batch(hp)
     state = cq.init_batch(_keys([0, 1, 2, 3]), hp, shapes)
     cq.run_batch(state, hp, shapes, 64)
-    compiled = train_lib.run_batch._cache_size()
+    compiled = cq.run_batch._cache_size()
     other = cq.stack(
         [
             cq.make_hparams(bins=(2, 3, 4, 5), alpha=0.9, gamma=0.5, max_episodes=10),
@@ -99,28 +99,7 @@ def test_changing_hyperparameter_values_does_not_recompile():
     )
     state = cq.init_batch(_keys([5, 6, 7, 8]), other, shapes)
     cq.run_batch(state, other, shapes, 64)
-    assert train_lib.run_batch._cache_size() == compiled
-
-
-def test_batch_program_equals_the_one_agent_function():
-    # run_batch does the episode-end work in a branch taken only when some
-    # agent of the batch ends an episode; train (one agent, vmapped here or
-    # called alone) does it every step. Same numbers, bit for bit, either way.
-    agents = _mixed_batch()
-    hp = cq.stack(agents)
-    shapes = cq.Shapes.for_batch(hp)
-    seeds, steps = [7, 8, 9, 10], 900
-    batched = cq.run_batch(cq.init_batch(_keys(seeds), hp, shapes), hp, shapes, steps)
-    per_agent = jax.jit(jax.vmap(train_lib.train, in_axes=(0, 0, None, None)), static_argnums=(2, 3))(
-        _keys(seeds), hp, shapes, steps
-    )
-    one = jax.tree.map(lambda x: x[2], hp)
-    alone = jax.jit(train_lib.train, static_argnums=(2, 3))(_keys(seeds)[2], one, shapes, steps)
-    assert int(np.asarray(batched.episode).min()) >= 10  # many episode ends, at different steps
-    for a, b, c in zip(jax.tree.leaves(batched), jax.tree.leaves(per_agent), jax.tree.leaves(alone), strict=True):
-        a, b, c = (np.asarray(jax.random.key_data(x) if _is_key(x) else x) for x in (a, b, c))
-        np.testing.assert_array_equal(a, b)
-        np.testing.assert_array_equal(a[2], c)
+    assert cq.run_batch._cache_size() == compiled
 
 
 def test_budgets_and_records():

@@ -23,12 +23,14 @@ from typing import Any
 
 import numpy as np
 
+from cartq_jax._errors import InputError
+
 ENV_COORDINATOR = "JAX_COORDINATOR_ADDRESS"
 ENV_NUM_PROCESSES = "JAX_NUM_PROCESSES"
 ENV_PROCESS_ID = "JAX_PROCESS_ID"
 
 
-class DistributedError(ValueError):
+class DistributedError(InputError):
     """Inconsistent multi-process settings."""
 
 
@@ -88,16 +90,24 @@ def resolve(coordinator_address: str | None, num_processes: int | None, process_
 
 
 def initialize(cluster: Cluster) -> None:
-    """Join the cluster (``jax.distributed.initialize``); nothing for one process."""
+    """Join the cluster (``jax.distributed.initialize``); nothing for one process.
+
+    Raises:
+        DistributedError: if the join fails, with JAX's reason in one line.
+    """
     if not cluster.multi_process:
         return
     import jax
 
-    jax.distributed.initialize(
-        coordinator_address=cluster.coordinator_address,
-        num_processes=cluster.num_processes,
-        process_id=cluster.process_id,
-    )
+    try:
+        jax.distributed.initialize(
+            coordinator_address=cluster.coordinator_address,
+            num_processes=cluster.num_processes,
+            process_id=cluster.process_id,
+        )
+    except Exception as exc:  # JAX raises several types here; report one line
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DistributedError(f"cannot join the run at {cluster.coordinator_address}: {reason}") from None
 
 
 def process_index() -> int:

@@ -1,24 +1,42 @@
-"""Write a sweep's results folder: results.nc, summary.csv, stats.csv, plots,
-Q-tables and metadata, each file atomically."""
+"""A sweep's results folder: written once by :func:`cartq_jax.sweep.run_sweep`,
+read back by :func:`open_results`.
+
+Files (each written atomically): ``config.toml`` (the resolved grid),
+``metadata.json``, ``results.nc`` (xarray, dims config x seed x episode),
+``summary.csv`` (one row per agent), ``stats.csv`` (one row per
+configuration), ``plots/`` and, when kept, ``q_tables.npz``. Episodes to
+threshold are stored as -1 for "never" in ``results.nc`` and as empty cells in
+the CSVs; :func:`episodes_or_nan` is the one conversion to NaN.
+"""
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io as _io
 import json
 import platform
 import subprocess
+import zipfile
 from collections.abc import Sequence
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from cartq_jax import stats
-from experiments import io, plots
-from experiments.config import PARAMS, RunConfig
-from experiments.runner import AgentResults, Timings
+from cartq_jax import _files, stats
+from cartq_jax._errors import InputError
+from cartq_jax.engine.batches import AgentResults, Timings
+from cartq_jax.sweep import plots
+from cartq_jax.sweep.config import PARAMS, RunConfig, SweepConfig, load_config
+
+RESULT_FILES = ("config.toml", "metadata.json", "results.nc", "summary.csv", "stats.csv", "q_tables.npz")
+"""Files a results folder may hold, besides the ``plots/`` and ``checkpoint/`` folders."""
+
+CHECKPOINT_DIR = "checkpoint"
+"""Sub-folder of a results folder that holds the resumable training state."""
 
 
 def coordinate_values(configs: Sequence[dict[str, Any]]) -> dict[str, list]:
@@ -58,9 +76,11 @@ def _by_config(values: np.ndarray, num_configs: int, seeds: int) -> np.ndarray:
     return values.reshape(num_configs, seeds, *values.shape[1:])
 
 
-def episodes_to_threshold(results: AgentResults) -> np.ndarray:
-    """Episodes to threshold as float, NaN where never reached; (agents,)."""
-    return np.where(results.episodes_to_threshold >= 0, results.episodes_to_threshold, np.nan)
+def episodes_or_nan(values: ArrayLike) -> np.ndarray:
+    """Episodes (or steps) to threshold as floats, NaN where never reached
+    (stored as -1); any shape."""
+    values = np.asarray(values, dtype=np.float64)
+    return np.where(values >= 0, values, np.nan)
 
 
 def write_summary(path: Path, configs, results: AgentResults, seeds: int) -> Path:
@@ -68,8 +88,8 @@ def write_summary(path: Path, configs, results: AgentResults, seeds: int) -> Pat
     columns = coordinate_values(configs)
     header = ["config", *PARAMS, "seed", "episodes_to_threshold", "steps_to_threshold", "final_mean"]
     header += ["eval_mean", "eval_std", "episodes", "steps"]
-    ett = episodes_to_threshold(results)
-    stt = np.where(results.steps_to_threshold >= 0, results.steps_to_threshold, np.nan)
+    ett = episodes_or_nan(results.episodes_to_threshold)
+    stt = episodes_or_nan(results.steps_to_threshold)
     rows = []
     for c in range(len(configs)):
         for s in range(seeds):
@@ -88,7 +108,7 @@ def write_summary(path: Path, configs, results: AgentResults, seeds: int) -> Pat
                     int(results.steps[a]),
                 ]
             )
-    return io.write_text(path, _csv_text(header, rows))
+    return _files.write_text(path, _csv_text(header, rows))
 
 
 def _int_or_nan(x: float) -> Any:
@@ -98,7 +118,7 @@ def _int_or_nan(x: float) -> Any:
 def config_stats(configs, results: AgentResults, seeds: int, *, seed: int = 0) -> list[dict[str, float]]:
     """Per-configuration statistics across seeds (:func:`cartq_jax.stats.summarize`)."""
     final = _by_config(results.final_mean, len(configs), seeds)
-    ett = _by_config(episodes_to_threshold(results), len(configs), seeds)
+    ett = _by_config(episodes_or_nan(results.episodes_to_threshold), len(configs), seeds)
     return [stats.summarize(final[c], ett[c], seed=seed) for c in range(len(configs))]
 
 
@@ -111,7 +131,7 @@ def write_stats(path: Path, configs, per_config: list[dict[str, float]]) -> Path
         [c, *(columns[k][c] for k in PARAMS), *(int(row[n]) if n in counts else row[n] for n in names)]
         for c, row in enumerate(per_config)
     ]
-    return io.write_text(path, _csv_text(["config", *PARAMS, *names], rows))
+    return _files.write_text(path, _csv_text(["config", *PARAMS, *names], rows))
 
 
 def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, attrs: dict) -> Path:
@@ -152,7 +172,7 @@ def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, at
         f"Greedy return under the official CartPole-v1 rules, mean over {run.eval_episodes} episodes"
     )
     ds.attrs.update({k: json.dumps(v) if not isinstance(v, (str, int, float)) else v for k, v in attrs.items()})
-    with io.atomic_path(path) as tmp:
+    with _files.atomic_path(path) as tmp:
         ds.to_netcdf(tmp, engine="h5netcdf")
     return path
 
@@ -167,7 +187,7 @@ def write_q_tables(path: Path, configs, results: AgentResults, seeds: int) -> Pa
         arrays[f"q_{c}"] = tables[c, :, :rows]
         arrays[f"bins_{c}"] = np.asarray(config["bins"], dtype=np.int32)
         arrays[f"bounds_{c}"] = np.asarray(config["bounds"], dtype=np.float64)
-    return io.write_npz(path, arrays)
+    return _files.write_npz(path, arrays)
 
 
 def write_plots(out: Path, configs, varied: Sequence[str], results: AgentResults, run: RunConfig) -> list[Path]:
@@ -187,7 +207,7 @@ def write_plots(out: Path, configs, varied: Sequence[str], results: AgentResults
         ),
         plots.plot_episodes_to_threshold(
             folder / "episodes_to_threshold.png",
-            _by_config(episodes_to_threshold(results), n, seeds),
+            _by_config(episodes_or_nan(results.episodes_to_threshold), n, seeds),
             labels,
             max_episodes=run.max_episodes,
             threshold=run.threshold,
@@ -249,7 +269,7 @@ def metadata(run: RunConfig, timings: Timings, devices: list, num_configs: int, 
 
     return {
         "packages": package_versions(),
-        "git_commit": git_commit(Path(__file__).resolve().parents[1]),
+        "git_commit": git_commit(Path(__file__).resolve().parents[2]),
         "devices": [str(d) for d in devices],
         "device_count": len(devices),
         "platform": platform.platform(),
@@ -270,3 +290,132 @@ def metadata(run: RunConfig, timings: Timings, devices: list, num_configs: int, 
         "jax_backend": jax.default_backend(),
         **extra,
     }
+
+
+# ---------------------------------------------------------------------- reading
+
+
+class ResultsError(InputError):
+    """A folder that is not a readable, finished results folder."""
+
+
+@dataclasses.dataclass(frozen=True)
+class QTables:
+    """One configuration's saved final tables.
+
+    Attributes:
+        q: Shape (seeds, prod(bins), 2).
+        bins: Bin counts, shape (4,).
+        bounds: ``(low, high)`` per dimension, shape (4, 2).
+    """
+
+    q: np.ndarray
+    bins: np.ndarray
+    bounds: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class Results:
+    """A finished sweep's results folder, read back.
+
+    Attributes:
+        path: The folder.
+        config: The resolved grid it ran (``config.toml``).
+        dataset: ``results.nc`` as an xarray Dataset, dims (config, seed,
+            episode), hyperparameters as ``config`` coordinates.
+        agents: ``summary.csv`` as a DataFrame, one row per configuration x
+            seed; never-reached thresholds as NaN.
+        configs: ``stats.csv`` as a DataFrame indexed by configuration.
+        metadata: ``metadata.json``.
+    """
+
+    path: Path
+    config: SweepConfig
+    dataset: Any
+    agents: Any
+    configs: Any
+    metadata: dict[str, Any]
+
+    @property
+    def varied(self) -> tuple[str, ...]:
+        """The hyperparameters that differ between configurations."""
+        return self.config.varied
+
+    def labels(self) -> list[str]:
+        """A short label per configuration, naming its varied hyperparameters."""
+        axes = list(self.varied) or ["alpha"]
+        return [plots.short_label(c, axes) for c in self.expanded()]
+
+    def expanded(self) -> list[dict[str, Any]]:
+        """Each configuration's hyperparameters (``cartq_jax.sweep.config.expand``)."""
+        from cartq_jax.sweep.config import expand
+
+        return expand(self.config)
+
+    def best_config(self, column: str = "final_iqm") -> int | None:
+        """The configuration with the largest finite ``column`` of
+        :attr:`configs` (the first on ties); None if no configuration has one."""
+        values = self.configs[column].to_numpy(dtype=np.float64)
+        if not np.isfinite(values).any():
+            return None
+        return int(self.configs.index[int(np.nanargmax(np.where(np.isfinite(values), values, -np.inf)))])
+
+    def best_seed(self, config: int, column: str = "eval_mean") -> int | None:
+        """The seed of configuration ``config`` with the largest finite
+        ``column`` of :attr:`agents` (the first on ties)."""
+        rows = self.agents[self.agents["config"] == config]
+        values = rows[column].to_numpy(dtype=np.float64)
+        if not np.isfinite(values).any():
+            return None
+        return int(rows["seed"].to_numpy()[int(np.nanargmax(np.where(np.isfinite(values), values, -np.inf)))])
+
+    def episodes_to_threshold(self) -> np.ndarray:
+        """Episodes to threshold per agent, NaN if never; (configs, seeds)."""
+        return episodes_or_nan(self.dataset["episodes_to_threshold"].values)
+
+    def q_tables(self, config: int) -> QTables:
+        """Configuration ``config``'s final tables (a sweep run with ``save_q_tables``).
+
+        Raises:
+            ResultsError: if the folder has no such tables.
+        """
+        path = self.path / "q_tables.npz"
+        if not path.exists():
+            raise ResultsError(f"{self.path}: no q_tables.npz (run the sweep with --run.save-q-tables)")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if f"q_{config}" not in data.files:
+                    raise ResultsError(f"{path}: no tables of configuration {config}")
+                return QTables(q=data[f"q_{config}"], bins=data[f"bins_{config}"], bounds=data[f"bounds_{config}"])
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            if isinstance(exc, ResultsError):
+                raise
+            raise ResultsError(f"{path}: not a readable .npz file ({exc})") from None
+
+
+def open_results(path: str | Path) -> Results:
+    """Read a finished results folder.
+
+    Raises:
+        ResultsError: naming the folder and the missing or unreadable file.
+    """
+    import pandas as pd
+    import xarray as xr
+
+    path = Path(path)
+    if not path.is_dir():
+        raise ResultsError(f"{path}: not a results folder")
+    for name in ("config.toml", "metadata.json", "results.nc", "summary.csv", "stats.csv"):
+        if not (path / name).is_file():
+            raise ResultsError(f"{path}: no {name} (not a finished results folder)")
+    as_text = dict.fromkeys(PARAMS, str)
+    try:
+        config = load_config(path / "config.toml")
+        dataset = xr.load_dataset(path / "results.nc", engine="h5netcdf")
+        agents = pd.read_csv(path / "summary.csv", dtype=as_text)
+        configs = pd.read_csv(path / "stats.csv", dtype=as_text).set_index("config")
+        metadata = json.loads((path / "metadata.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError, KeyError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ResultsError(f"{path}: cannot read ({reason})") from None
+    return Results(path=path, config=config, dataset=dataset, agents=agents, configs=configs, metadata=metadata)

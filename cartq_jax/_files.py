@@ -1,7 +1,8 @@
 """Atomic file writes: write to a temporary name in the same folder, then rename.
 
 A reader (or a run resumed after ``kill -9``) sees either the old file or the
-complete new one, never a half-written file.
+complete new one, never a half-written file. Every file cartq_jax writes goes
+through :func:`atomic_path`.
 """
 
 from __future__ import annotations
@@ -16,19 +17,14 @@ from typing import Any
 
 import numpy as np
 
-RESULT_FILES = ("config.toml", "metadata.json", "results.nc", "summary.csv", "stats.csv", "q_tables.npz")
-"""Files a results folder may hold, besides the ``plots/`` and ``checkpoint/`` folders."""
-
-CHECKPOINT_DIR = "checkpoint"
-"""Sub-folder of a results folder that holds the resumable training state."""
-
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``.
 
     The temporary file keeps ``path``'s suffix so writers that infer a format
-    from it (matplotlib, numpy) behave. On error it is removed.
+    from it (matplotlib, numpy, pillow) behave. On error it is removed and
+    ``path`` is left as it was.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

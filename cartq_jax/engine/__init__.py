@@ -1,0 +1,41 @@
+"""The fast batched engine: the reference trainer's results, at sweep speed.
+
+Everything here computes exactly what :mod:`cartq_jax.trainer` computes (tested
+bit for bit) and holds every device-specific choice: the per-agent scalar
+layout and the on-demand episode-end branch of the step (:mod:`.step`),
+XLA:CPU compiler settings applied by the engine itself (:mod:`.xla_cpu`),
+batching, compaction, checkpoints and worker processes (:mod:`.batches`), and
+multi-process runs (:mod:`.distributed`).
+
+Importing this package adds XLA:CPU's small-loop flag to ``XLA_FLAGS`` if JAX
+has not started yet (:func:`.xla_cpu.ensure_small_loops`), so
+:func:`train_batch` is the fast path with no set-up.
+"""
+
+from cartq_jax.engine import xla_cpu
+
+xla_cpu.ensure_small_loops()
+
+from cartq_jax.engine.step import (  # noqa: E402  (after the flag is set)
+    AGENT_AXIS,
+    MIN_AGENTS_PER_DEVICE,
+    active_batch,
+    chunk_program,
+    compile_chunk,
+    init_batch,
+    run,
+    run_batch,
+    train_batch,
+)
+
+__all__ = [
+    "AGENT_AXIS",
+    "MIN_AGENTS_PER_DEVICE",
+    "active_batch",
+    "chunk_program",
+    "compile_chunk",
+    "init_batch",
+    "run",
+    "run_batch",
+    "train_batch",
+]

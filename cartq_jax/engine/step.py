@@ -1,0 +1,344 @@
+"""The fast training step: :func:`cartq_jax.trainer.step`, laid out for XLA:CPU.
+
+Every value here equals the reference trainer's, bit for bit
+(``tests/test_engine.py``); only the layout and the control flow differ:
+
+* **Per-agent scalars.** The Threefry words, each bin edge, each action value
+  and each schedule parameter is its own scalar (:class:`ScalarDiscretizer`,
+  :class:`ScalarSchedule`, :func:`row_values`), so under ``vmap`` each is one
+  contiguous (agents,) array and XLA:CPU vectorizes the step across agents. A
+  short per-agent axis (lanes, edges, actions) would be the innermost loop and
+  leave the step scalar.
+* **Episode-end work on demand.** :func:`run_batch` names its agent axis, and on
+  CPU runs the episode-end part of a step (the start-state draw and its row,
+  the record write, the rolling window, the schedules) in a ``lax.cond`` on a
+  ``psum`` over that axis, so it runs only on steps where some agent of the
+  batch ends an episode. Both branches give every agent the same values.
+* **Stored, not refused.** Two XLA:CPU fusion habits are steered: the start
+  words pass through a conditional (a stored buffer) so they are hashed once
+  rather than in each of their consumers, and the record write is made to
+  depend visibly on the read of the return leaving the window, or XLA copies
+  the whole record array every step to keep that read safe.
+
+``docs/performance.md`` explains each choice and what it measured.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cartq_jax import agent, counter_rng, env, schedules
+from cartq_jax._struct import replace
+from cartq_jax.discretize import Discretizer
+from cartq_jax.engine import xla_cpu
+from cartq_jax.hparams import HParams, Shapes
+from cartq_jax.hparams import validate as validate_hparams
+from cartq_jax.trainer import TrainState, discretizer, init, is_active
+
+
+class ScalarDiscretizer(NamedTuple):
+    """One agent's discretizer with every edge and stride its own scalar.
+
+    Attributes:
+        edges: ``edges[d][j]``, the ``j``-th edge of dimension ``d`` (NaN
+            padding past ``bins[d] - 1``); dims tuples of max_edges scalars.
+        strides: C-order mixed-radix strides, dims int32 scalars.
+    """
+
+    edges: tuple[tuple[jax.Array, ...], ...]
+    strides: tuple[jax.Array, ...]
+
+    @classmethod
+    def of(cls, disc: Discretizer) -> ScalarDiscretizer:
+        dims, max_edges = disc.edges.shape
+        return cls(
+            edges=tuple(tuple(disc.edges[d, j] for j in range(max_edges)) for d in range(dims)),
+            strides=tuple(disc.strides[d] for d in range(dims)),
+        )
+
+    def row(self, obs: tuple[jax.Array, ...]) -> jax.Array:
+        """:func:`cartq_jax.discretize.state_index` of the observation scalars ``obs``."""
+        row = jnp.int32(0)
+        for edges, stride, value in zip(self.edges, self.strides, obs, strict=True):
+            count = jnp.int32(0)
+            for edge in edges:
+                count = count + (edge <= value).astype(jnp.int32)
+            row = row + count * stride
+        return row
+
+
+class ScalarSchedule(NamedTuple):
+    """A :class:`~cartq_jax.schedules.Schedule` with its parameters as scalars."""
+
+    kind: jax.Array
+    a: jax.Array
+    b: jax.Array
+    c: jax.Array
+
+    @classmethod
+    def of(cls, schedule: schedules.Schedule) -> ScalarSchedule:
+        return cls(schedule.kind, schedule.p[0], schedule.p[1], schedule.p[2])
+
+    def value(self, episode: jax.Array) -> jax.Array:
+        """:func:`cartq_jax.schedules.value` at ``episode``."""
+        return schedules.evaluate(self.kind, self.a, self.b, self.c, episode)
+
+
+class _Loop(NamedTuple):
+    """What every step of one agent reads and never changes."""
+
+    hparams: HParams
+    disc: ScalarDiscretizer
+    alpha: ScalarSchedule
+    epsilon: ScalarSchedule
+    key_words: tuple[jax.Array, jax.Array]
+    shapes: Shapes
+
+
+def row_values(q_table: jax.Array, row: jax.Array) -> tuple[jax.Array, ...]:
+    """The action values of table row ``row``, one scalar per action."""
+    return tuple(q_table[row, a] for a in range(q_table.shape[-1]))
+
+
+def _uniforms(words) -> list[jax.Array]:
+    """Uniforms in [0, 1), one per Threefry word."""
+    return [counter_rng.uniform_from_bits(w) for w in words]
+
+
+def _start_words(key_words, step: jax.Array) -> tuple[jax.Array, ...]:
+    """The four words of the start state drawn at step ``step`` (lanes 1-2)."""
+    return counter_rng.step_words(key_words, step, env.OBS_DIM, 1)
+
+
+def _step(state: TrainState, loop: _Loop, axis_name: str | None) -> TrainState:
+    hparams, shapes = loop.hparams, loop.shapes
+    active = is_active(state, hparams)
+    explore_u, action_u = _uniforms(counter_rng.step_words(loop.key_words, state.step, 2, 0))
+    q_row = row_values(state.q_table, state.state_row)
+    action = agent.epsilon_greedy_from_uniform(explore_u, action_u, q_row, state.epsilon)
+    _, state_step, reward, terminated, truncated = env.step_env(state.env_state, action, hparams.env)
+    next_row = loop.disc.row(env.state_values(state_step))
+    target = agent.td_target(
+        row_values(state.q_table, next_row), reward, terminated, hparams.gamma, hparams.bootstrap_terminal
+    )
+    # Frozen agents write out of bounds, which the update drops.
+    row = jnp.where(active, state.state_row, shapes.num_states)
+    q_table = agent.q_update(state.q_table, row, action, target, state.alpha)
+
+    def keep(new, old):
+        return jnp.where(active, new, old)
+
+    stepped = replace(
+        state,
+        q_table=q_table,
+        env_state=jax.tree.map(keep, state_step, state.env_state),
+        state_row=keep(next_row, state.state_row),
+        step=state.step + active.astype(jnp.int32),
+        episode_return=keep(state.episode_return + reward, state.episode_return),
+    )
+    done = (terminated | truncated) & active
+
+    def end_episodes(stepped: TrainState) -> TrainState:
+        return _end_episodes(stepped, state, done, _start_words(loop.key_words, state.step), loop)
+
+    if axis_name is None:
+        return end_episodes(stepped)
+    any_done = jax.lax.psum(done.astype(jnp.int32), axis_name) > 0
+
+    def end_some_episodes(stepped: TrainState) -> TrainState:
+        # A conditional's result is a stored buffer: routed through one, the
+        # words are hashed once instead of in each of their five consumers.
+        words = _start_words(loop.key_words, state.step)
+        words = jax.lax.cond(any_done, lambda: words, lambda: words)
+        return _end_episodes(stepped, state, done, words, loop)
+
+    return jax.lax.platform_dependent(
+        stepped,
+        cpu=lambda stepped: jax.lax.cond(any_done, end_some_episodes, lambda stepped: stepped, stepped),
+        default=end_episodes,
+    )
+
+
+def _end_episodes(stepped: TrainState, state: TrainState, done: jax.Array, start_words, loop: _Loop) -> TrainState:
+    """``stepped`` with the episode that ``done`` ended (unchanged where
+    ``done`` is False): restart, record, roll the window, next ε and α."""
+    hparams, shapes = loop.hparams, loop.shapes
+    start = env.start_from_uniform(_uniforms(start_words))[1]
+    episode = state.episode
+    episode_return = stepped.episode_return
+    record = jnp.where(done, episode, shapes.max_episodes)
+    leaving = jnp.where(episode >= shapes.window, state.records[episode - shapes.window, 0], 0.0)
+    # ``leaving * 0`` is exactly 0 (leaving is finite); it makes the record
+    # write wait for the read above, so XLA does not copy the records.
+    recorded = episode_return + leaving * 0.0
+    length = stepped.env_state.time.astype(recorded.dtype)
+    recent_sum = jnp.where(done, state.recent_sum + episode_return - leaving, state.recent_sum)
+    finished = episode + done.astype(jnp.int32)
+    reached = (
+        done
+        & (finished >= shapes.window)
+        & (recent_sum >= hparams.threshold * shapes.window)
+        & (state.episodes_to_threshold < 0)
+    )
+
+    def on_done(new, old):
+        return jnp.where(done, new, old)
+
+    return replace(
+        stepped,
+        env_state=env.reset_where(done, start, stepped.env_state),
+        state_row=on_done(loop.disc.row(env.state_values(start)), stepped.state_row),
+        episode=finished,
+        episode_return=on_done(0.0, episode_return),
+        records=state.records.at[record].set(jnp.stack([recorded, length]), mode="drop"),
+        recent_sum=recent_sum,
+        episodes_to_threshold=jnp.where(reached, finished, state.episodes_to_threshold),
+        steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),
+        epsilon=on_done(loop.epsilon.value(finished), state.epsilon),
+        alpha=on_done(loop.alpha.value(finished), state.alpha),
+    )
+
+
+def run(
+    state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int, axis_name: str | None = None
+) -> TrainState:
+    """:func:`cartq_jax.trainer.run` (same result), with the fast step.
+
+    ``axis_name``: the name of a ``vmap`` axis over agents that this call runs
+    under (as in :func:`run_batch`); on CPU each step then does the
+    episode-end work only where some agent of that axis ends an episode.
+    """
+    words = counter_rng.threefry_words(state.key)
+    loop = _Loop(
+        hparams=hparams,
+        disc=ScalarDiscretizer.of(discretizer(hparams, shapes)),
+        alpha=ScalarSchedule.of(hparams.alpha),
+        epsilon=ScalarSchedule.of(hparams.epsilon),
+        key_words=(words[0], words[1]),
+        shapes=shapes,
+    )
+
+    def body(carry: TrainState, _) -> tuple[TrainState, None]:
+        return _step(carry, loop, axis_name), None
+
+    state, _ = jax.lax.scan(body, state, None, length=num_steps)
+    return state
+
+
+@functools.partial(jax.jit, static_argnames=("shapes",))
+def init_batch(keys: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
+    """:func:`cartq_jax.trainer.init` for a batch: ``keys`` shape (agents,),
+    batched ``hparams``."""
+    return jax.vmap(functools.partial(init, shapes=shapes))(keys, hparams)
+
+
+AGENT_AXIS = "cartq_jax_agents"
+"""Name of :func:`run_batch`'s ``vmap`` axis over agents."""
+
+
+def run_batch_fn(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int) -> TrainState:
+    """The un-jitted body of :func:`run_batch`, for callers that wrap it
+    (``shard_map``) before compiling."""
+    run_agent = functools.partial(run, shapes=shapes, num_steps=num_steps, axis_name=AGENT_AXIS)
+    return jax.vmap(run_agent, axis_name=AGENT_AXIS)(state, hparams)
+
+
+run_batch = jax.jit(run_batch_fn, static_argnames=("shapes", "num_steps"), donate_argnames=("state",))
+""":func:`run` for a batch, in one compiled program (``jit(vmap)``). ``state``
+is donated: its buffers (the tables above all) are reused for the result.
+Compile it through :func:`compile_chunk` to get the CPU fast path."""
+
+
+MIN_AGENTS_PER_DEVICE = 8
+"""Fewest agents per device a chunk is compiled for; smaller batches are padded
+with copies of an agent. With one agent XLA rewrites the record scatter into a
+dynamic-update-slice that copies the whole record array every step; with
+exactly two, the chunk compiled as one native loop gave the second agent other
+results than the reference (``tests/test_engine.py`` pins this); and a step
+costs about the same for 2 agents as for 8."""
+
+
+@jax.jit
+def active_batch(state: TrainState, hparams: HParams) -> jax.Array:
+    """:func:`~cartq_jax.trainer.is_active` per agent, shape (agents,)."""
+    return jax.vmap(is_active)(state, hparams)
+
+
+@functools.cache
+def chunk_program(shapes: Shapes, num_steps: int):
+    """:func:`run_batch` with its static arguments bound, jitted (state donated)."""
+    return jax.jit(functools.partial(run_batch_fn, shapes=shapes, num_steps=num_steps), donate_argnums=0)
+
+
+def compile_chunk(program, state: TrainState, hparams: HParams, agents_per_device: int):
+    """``program`` (a jitted chunk such as :func:`chunk_program`) compiled for
+    ``state`` and ``hparams`` with the engine's compiler options
+    (:func:`cartq_jax.engine.xla_cpu.chunk_compiler_options`)."""
+    backend = jax.default_backend()
+    if backend == "cpu":
+        _warn_once()
+    options = xla_cpu.chunk_compiler_options(agents_per_device, backend)
+    return program.lower(state, hparams).compile(compiler_options=options)
+
+
+@functools.cache
+def _warn_once() -> None:
+    xla_cpu.warn_if_slow()
+
+
+_COMPILED: dict = {}
+
+
+def _compiled_chunk(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int):
+    """:func:`compile_chunk` of :func:`chunk_program`, kept per signature."""
+    leaves = jax.tree.leaves((state, hparams))
+    signature = (shapes, num_steps, jax.tree.structure((state, hparams)), *((x.shape, x.dtype) for x in leaves))
+    if signature not in _COMPILED:
+        _COMPILED[signature] = compile_chunk(chunk_program(shapes, num_steps), state, hparams, state.step.shape[0])
+    return _COMPILED[signature]
+
+
+def train_batch(
+    keys: jax.Array,
+    hparams: HParams,
+    *,
+    shapes: Shapes | None = None,
+    chunk_steps: int = 10_000,
+    validate: bool = True,
+) -> TrainState:
+    """Train a whole batch until every agent has spent its budget, on the fast path.
+
+    Chunks of ``chunk_steps`` steps of :func:`run_batch`, compiled once with
+    the engine's compiler options, stopping once no agent is active. The
+    result does not depend on ``chunk_steps`` and equals
+    ``jax.vmap(cartq_jax.trainer.train)`` bit for bit.
+
+    Args:
+        keys: Typed keys, shape (agents,), e.g. ``jax.random.split(jax.random.key(0), n)``.
+        hparams: Batched hyperparameters (see :func:`cartq_jax.hparams.stack`).
+        shapes: Static sizes; by default the smallest that fit the batch.
+        chunk_steps: Steps per compiled chunk, >= 1.
+        validate: Check ``hparams`` first (:func:`cartq_jax.hparams.validate`).
+
+    Returns:
+        The final batched :class:`~cartq_jax.trainer.TrainState`.
+    """
+    if validate:
+        validate_hparams(hparams)
+    if chunk_steps < 1:
+        raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+    shapes = shapes or Shapes.for_batch(hparams)
+    num_agents = keys.shape[0]
+    if num_agents < MIN_AGENTS_PER_DEVICE:  # agents are independent: train copies alongside
+        rows = np.minimum(np.arange(MIN_AGENTS_PER_DEVICE), num_agents - 1)
+        keys, hparams = keys[rows], jax.tree.map(lambda x: np.asarray(x)[rows], hparams)
+    state = init_batch(keys, hparams, shapes)
+    hparams = jax.device_put(hparams)
+    while bool(np.any(active_batch(state, hparams))):
+        state = _compiled_chunk(state, hparams, shapes, chunk_steps)(state, hparams)
+    return jax.tree.map(lambda x: x[:num_agents], state)

@@ -1,0 +1,101 @@
+"""XLA:CPU settings that compile a training chunk as one native loop.
+
+XLA:CPU's runtime executes a ``while`` loop as a sequence of small kernels
+("thunks") dispatched one by one on every iteration, a fixed cost per training
+step whatever the batch size. XLA can instead compile a whole loop into one
+function (its "small while loop" call) when the loop holds no scatter emitted
+by the new fusion emitters and its size is under a byte threshold. So the
+engine
+
+* raises that threshold for the process through ``XLA_FLAGS``
+  (:func:`ensure_small_loops`, called when :mod:`cartq_jax.engine` is
+  imported, before JAX starts its backends: XLA reads the flag once), and
+* compiles each chunk of at most :data:`MAX_SMALL_LOOP_AGENTS` agents per
+  device with the fusion emitters off, which emits the table update so that
+  the loop qualifies, and for 512-bit vectors on AVX-512 hosts
+  (:func:`chunk_compiler_options`).
+
+Results are bit-identical with and without these settings
+(``tests/test_engine.py``); ``docs/performance.md`` has the measurements.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import warnings
+from typing import Any
+
+SMALL_LOOP_BYTES = 1 << 62
+"""Byte threshold under which XLA:CPU compiles a loop into one function."""
+
+SMALL_LOOP_FLAG = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
+"""The ``XLA_FLAGS`` entry that sets :data:`SMALL_LOOP_BYTES`."""
+
+MAX_SMALL_LOOP_AGENTS = 256
+"""Most agents per device for which a chunk is compiled as one native loop."""
+
+MAX_BATCH_AGENTS = 128
+"""Most agents per CPU device in one batch of a sweep; more train as further
+batches, one after another, each compiled as one native loop."""
+
+
+def with_small_loops(flags: str) -> str:
+    """``XLA_FLAGS`` with :data:`SMALL_LOOP_FLAG` added, unless the user already
+    passes backend extra options (theirs are kept as they are)."""
+    if "xla_backend_extra_options" in flags:
+        return flags
+    return f"{flags} {SMALL_LOOP_FLAG}".strip()
+
+
+def ensure_small_loops() -> bool:
+    """Add :data:`SMALL_LOOP_FLAG` to ``XLA_FLAGS`` if JAX has not started its
+    backends yet; returns whether the flag is in effect. Once the backends are
+    up XLA no longer reads the flag: training is then slower with few agents
+    per device, never different."""
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if xla_bridge.backends_are_initialized():
+        return SMALL_LOOP_FLAG in flags
+    os.environ["XLA_FLAGS"] = with_small_loops(flags)
+    return True
+
+
+@functools.cache
+def host_has_avx512() -> bool:
+    """Whether this (Linux) host's CPU reports AVX-512F; False where unknown."""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            return " avx512f" in cpuinfo.read()
+    except OSError:
+        return False
+
+
+def chunk_compiler_options(agents_per_device: int, backend: str) -> dict[str, Any]:
+    """``compiler_options`` for a training chunk of ``agents_per_device``
+    agents on each device of ``backend`` (empty off CPU or above
+    :data:`MAX_SMALL_LOOP_AGENTS`).
+
+    On CPUs with AVX-512 the chunk is compiled for 512-bit vectors (XLA
+    prefers 256): the step is vectorized across agents. Results are identical
+    (elementwise code, no reassociation).
+    """
+    if backend != "cpu" or agents_per_device > MAX_SMALL_LOOP_AGENTS:
+        return {}
+    options: dict[str, Any] = {"xla_cpu_use_fusion_emitters": False}
+    if host_has_avx512():
+        options["xla_cpu_prefer_vector_width"] = 512
+    return options
+
+
+def warn_if_slow() -> None:
+    """Warn once if the small-loop flag could not be applied (JAX was used
+    before cartq_jax was imported)."""
+    if not ensure_small_loops():
+        warnings.warn(
+            "cartq_jax: JAX's backends started before cartq_jax was imported, so training chunks run on "
+            "XLA:CPU's thunk runtime (slower with few agents per device; results identical). Import "
+            "cartq_jax first for the fast path.",
+            stacklevel=3,
+        )

@@ -1,0 +1,48 @@
+"""Sweeps as a library: grids of configurations x seeds, trained by the
+engine, written to a results folder and read back.
+
+- :func:`run_sweep` trains a grid (a TOML file or a :class:`SweepConfig`)
+  and returns its :class:`Results`.
+- :func:`open_results` reopens any results folder: the xarray Dataset, the
+  per-agent and per-configuration tables (pandas), the resolved config and
+  the Q-tables.
+- :func:`load_config` / :func:`parse_config` read grid files
+  (:mod:`cartq_jax.sweep.config`).
+
+Heavy dependencies (xarray, pandas, matplotlib) load on first use.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from cartq_jax.sweep.config import ConfigError, RunConfig, SweepConfig, expand, load_config, parse_config
+
+if TYPE_CHECKING:
+    from cartq_jax.sweep.results import Results
+
+
+def run_sweep(*args, **kwargs) -> Results | None:
+    """See :func:`cartq_jax.sweep.run.run_sweep`."""
+    from cartq_jax.sweep.run import run_sweep as run
+
+    return run(*args, **kwargs)
+
+
+def open_results(path) -> Results:
+    """See :func:`cartq_jax.sweep.results.open_results`."""
+    from cartq_jax.sweep.results import open_results as open_
+
+    return open_(path)
+
+
+__all__ = [
+    "ConfigError",
+    "RunConfig",
+    "SweepConfig",
+    "expand",
+    "load_config",
+    "open_results",
+    "parse_config",
+    "run_sweep",
+]

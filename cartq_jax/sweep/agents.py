@@ -1,0 +1,76 @@
+"""From a sweep configuration to agents: hyperparameters, keys, validation.
+
+Agents are ordered configuration-major: agent ``c * seeds + s`` is seed ``s``
+of configuration ``c``. Seed ``s`` has the key ``fold_in(key(master_seed), s)``
+in every configuration (common random numbers across configurations), split
+once into a training key and an evaluation key. An agent's results depend only
+on that key and its own hyperparameters.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import numpy as np
+
+from cartq_jax import hparams as hparams_lib
+from cartq_jax._errors import InputError
+from cartq_jax.env import EnvParams
+from cartq_jax.hparams import HParams
+from cartq_jax.sweep import config as config_lib
+from cartq_jax.sweep.config import RunConfig, SweepConfig
+
+
+def hparams_for(config: dict[str, Any], run: RunConfig) -> HParams:
+    """One agent's hyperparameters from an expanded configuration dict."""
+    env = EnvParams(**{k: config[k] for k in config_lib.ENV_PARAMS}, max_steps_in_episode=run.max_episode_steps)
+    return hparams_lib.make_hparams(
+        alpha=config["alpha"],
+        epsilon=config["epsilon"],
+        gamma=config["gamma"],
+        bins=config["bins"],
+        bounds=config["bounds"],
+        bootstrap_terminal=config["bootstrap_terminal"],
+        q_init=config["q_init"],
+        env=env,
+        max_episodes=run.max_episodes,
+        total_steps=run.total_steps,
+        threshold=run.threshold,
+        stop_on_threshold=run.stop_on_threshold,
+    )
+
+
+def agent_keys(master_seed: int, num_configs: int, seeds: int) -> tuple[jax.Array, jax.Array]:
+    """Training and evaluation keys per agent, each shape (configs * seeds,)."""
+    per_seed = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(master_seed), s))(np.arange(seeds))
+    train_key, eval_key = jax.vmap(jax.random.split, out_axes=1)(per_seed)
+    return jax.numpy.tile(train_key, num_configs), jax.numpy.tile(eval_key, num_configs)
+
+
+def key_data(master_seed: int, num_configs: int, seeds: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`agent_keys` as key data, each (agents, 2) uint32."""
+    train, evaluation = agent_keys(master_seed, num_configs, seeds)
+    return np.asarray(jax.random.key_data(train)), np.asarray(jax.random.key_data(evaluation))
+
+
+def build_agents(config: SweepConfig, max_table_bytes: int) -> tuple[list[dict[str, Any]], list[HParams]]:
+    """Expanded configurations and per-agent hyperparameters (configuration-major).
+
+    Raises:
+        InputError: for an invalid configuration, naming the file and the grid
+            entry (``grid.gamma[1]: gamma must be in [0, 1], got 1.5``).
+    """
+    configs = config_lib.expand(config)
+    limit = min(hparams_lib.MAX_TABLE_BYTES, max_table_bytes)
+    per_config = []
+    for values in configs:
+        hp = hparams_for(values, config.run)
+        try:
+            hparams_lib.validate(hp, max_table_bytes=limit)
+        except hparams_lib.HParamsError as exc:
+            entry = config_lib.grid_entry(config, exc.field, values)
+            where = f"{entry}: " if entry else ""
+            raise InputError(f"{config.source}: {where}{exc}") from None
+        per_config.append(hp)
+    return configs, [hp for hp in per_config for _ in range(config.run.seeds)]

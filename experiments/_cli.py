@@ -1,0 +1,82 @@
+"""What every command-line entry point shares: one bad-input path (one
+``error:`` line, exit code 2), and the process set-up that must happen before
+JAX starts (CPU devices, the compilation cache, joining a cluster)."""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from cartq_jax._errors import InputError
+
+EXIT_BAD_INPUT = 2
+
+
+def entry_point(main: Callable[[list[str]], int]) -> Callable[[list[str] | None], int]:
+    """Wrap ``main(argv) -> exit code`` so that bad input (:class:`InputError`,
+    raised anywhere below it) prints one ``error:`` line and returns 2."""
+
+    @functools.wraps(main)
+    def wrapped(argv: list[str] | None = None) -> int:
+        try:
+            return main(sys.argv[1:] if argv is None else argv)
+        except InputError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+
+    return wrapped
+
+
+def set_device_count(devices: int | None) -> None:
+    """Set ``XLA_FLAGS`` before JAX starts: ``devices`` CPU devices (default 1)."""
+    count = 1 if devices is None else devices
+    if count < 1:
+        raise InputError(f"--devices must be >= 1, got {count}")
+    if "jax" in sys.modules:
+        return  # already initialised (e.g. called from Python); use its devices
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
+def compile_cache_dir(folder: Path | None, disabled: bool, environ=os.environ) -> Path | None:
+    """The persistent compilation cache folder to use (None: no cache):
+    ``folder``, else ``$JAX_COMPILATION_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/cartq_jax/jax`` (``~/.cache/cartq_jax/jax``)."""
+    if disabled:
+        return None
+    if folder is not None:
+        return folder
+    if environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return Path(environ["JAX_COMPILATION_CACHE_DIR"])
+    cache_home = Path(environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache_home / "cartq_jax" / "jax"
+
+
+def set_compile_cache(folder: Path | None) -> None:
+    """Point JAX's persistent compilation cache at ``folder`` (None: off) for
+    this process and the training processes it starts. Cached programs are the
+    same executables (the key covers the program, the compiler options and
+    ``XLA_FLAGS``), so results do not change."""
+    if folder is None:
+        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+    else:
+        folder = folder.expanduser()
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise InputError(f"--compile-cache {folder}: cannot be used as a folder ({e.strerror})") from None
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
+        # Training chunks compile in a second or two, JAX's default floor for caching.
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    if "jax" in sys.modules:  # already initialised (e.g. called from Python)
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ.get("JAX_COMPILATION_CACHE_DIR"))
+        jax.config.update(
+            "jax_persistent_cache_min_compile_time_secs",
+            float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")),
+        )

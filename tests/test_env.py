@@ -1,5 +1,7 @@
 """CartPole parity with Gymnasium: whole trajectories in float64, one step in float32."""
 
+from typing import NamedTuple
+
 import gymnasium
 import jax
 import jax.numpy as jnp
@@ -11,10 +13,28 @@ from gymnasium.wrappers import TimeLimit
 from cartq_jax import env
 from cartq_jax._struct import replace
 
+_HORIZON = 500
+"""Every trajectory is scanned over this many actions (padded past the episode's
+end), so one compiled scan serves every whole-trajectory test: the parameters are
+traced, only their structure and the action count key the jit cache."""
 
-def _gym_env(semi_implicit: bool, sutton_barto: bool, max_steps: int) -> gymnasium.Env:
+_PARITY_ATOL = 1e-9
+"""Float64 states must agree with Gymnasium to this, at every step of an episode."""
+
+_IGNORED_ATOL = 1e-6
+"""A JAX env ignoring a parameter must miss Gymnasium by more than this (1000x the
+parity tolerance) for the parameter's test to have teeth."""
+
+
+def _gym_env(semi_implicit: bool, sutton_barto: bool, max_steps: int, **physics: float) -> gymnasium.Env:
     raw = CartPoleEnv(sutton_barto_reward=sutton_barto)
     raw.kinematics_integrator = "semi-implicit" if semi_implicit else "euler"
+    for name, value in physics.items():
+        assert hasattr(raw, name), name
+        setattr(raw, name, value)
+    # Gymnasium derives these once in __init__; recompute them (gymnax forgets to).
+    raw.total_mass = raw.masspole + raw.masscart
+    raw.polemass_length = raw.masspole * raw.length
     return TimeLimit(raw, max_episode_steps=max_steps)
 
 
@@ -27,33 +47,169 @@ def _trajectory(start: env.EnvState, actions: jax.Array, params: env.EnvParams):
     return jax.lax.scan(body, start, actions)[1]
 
 
+_jit_trajectory = jax.jit(_trajectory)
+
+
+class _Episode(NamedTuple):
+    """One Gymnasium episode: its start, the actions taken and, per step, the
+    next state, reward, terminated and truncated."""
+
+    start: np.ndarray
+    actions: np.ndarray
+    states: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+
+def _random_policy(rng: np.random.Generator):
+    return lambda state: rng.integers(2)
+
+
+def _leaning_policy(rng: np.random.Generator, lean: float):
+    """Holds the pole near ``lean`` rad (one action in ten random), so the cart
+    accelerates steadily that way and, within ~100 steps, can leave a short track."""
+
+    def act(state):
+        if rng.random() < 0.1:
+            return rng.integers(2)
+        _, _, theta, theta_dot = state
+        return theta + 0.5 * theta_dot > lean
+
+    return act
+
+
+def _gym_episode(gym: gymnasium.Env, seed: int, policy) -> _Episode:
+    gym.reset(seed=seed)
+    start = np.array(gym.unwrapped.state, dtype=np.float64)
+    actions, steps = [], []
+    while True:
+        action = int(policy(gym.unwrapped.state))
+        _, reward, terminated, truncated, _ = gym.step(action)
+        actions.append(action)
+        steps.append((np.array(gym.unwrapped.state, dtype=np.float64), reward, terminated, truncated))
+        if terminated or truncated:
+            break
+        assert len(actions) < _HORIZON, "episode did not end within its time limit"
+    states, rewards, terminated, truncated = (np.array(column) for column in zip(*steps, strict=True))
+    return _Episode(start, np.array(actions), states, rewards, terminated, truncated)
+
+
+def _jax_episode(episode: _Episode, params: env.EnvParams) -> _Episode:
+    """JAX from the same start under the same actions, cut to the episode's length.
+
+    Call inside ``jax.enable_x64(True)``.
+    """
+    n = len(episode.actions)
+    actions = np.zeros(_HORIZON, dtype=np.int32)
+    actions[:n] = episode.actions
+    start = env.EnvState(*(jnp.float64(v) for v in episode.start), time=jnp.int32(0))
+    out = (np.asarray(a)[:n] for a in _jit_trajectory(start, jnp.asarray(actions), params))
+    return _Episode(episode.start, episode.actions, *out)
+
+
+def _assert_same_episode(ours: _Episode, gym: _Episode, atol: float, label: str) -> None:
+    np.testing.assert_allclose(ours.states, gym.states, rtol=0, atol=atol, err_msg=label)
+    np.testing.assert_array_equal(ours.rewards, gym.rewards, err_msg=label)
+    np.testing.assert_array_equal(ours.terminated, gym.terminated, err_msg=label)
+    np.testing.assert_array_equal(ours.truncated, gym.truncated, err_msg=label)
+
+
+def _same_episode(ours: _Episode, gym: _Episode, atol: float) -> bool:
+    try:
+        _assert_same_episode(ours, gym, atol, "")
+    except AssertionError:
+        return False
+    return True
+
+
 @pytest.mark.parametrize("semi_implicit", [False, True])
 @pytest.mark.parametrize("sutton_barto", [False, True])
 def test_whole_trajectories_match_gymnasium_in_float64(semi_implicit, sutton_barto):
     rng = np.random.default_rng(1234)
     with jax.enable_x64(True):
-        trajectory = jax.jit(_trajectory)
         for episode in range(60):
             # Every fifth episode has a short time limit so truncation is exercised too.
             max_steps = 15 if episode % 5 == 0 else 500
             params = env.EnvParams(
                 semi_implicit=semi_implicit, sutton_barto_reward=sutton_barto, max_steps_in_episode=max_steps
             )
-            gym = _gym_env(semi_implicit, sutton_barto, max_steps)
-            gym.reset(seed=episode)
-            start_vec = np.asarray(gym.unwrapped.state, dtype=np.float64)
-            start = env.EnvState(*(jnp.float64(v) for v in start_vec), time=jnp.int32(0))
-            actions = rng.integers(0, 2, size=max_steps)
-            states, rewards, terminated, truncated = map(np.asarray, trajectory(start, jnp.asarray(actions), params))
-            for t, action in enumerate(actions):
-                _, gym_reward, gym_term, gym_trunc, _ = gym.step(int(action))
-                np.testing.assert_allclose(states[t], gym.unwrapped.state, rtol=0, atol=1e-9)
-                assert rewards[t] == gym_reward
-                assert (terminated[t], truncated[t]) == (gym_term, gym_trunc), (episode, t)
-                if gym_term or gym_trunc:
-                    break
+            gym = _gym_episode(_gym_env(semi_implicit, sutton_barto, max_steps), episode, _random_policy(rng))
+            _assert_same_episode(_jax_episode(gym, params), gym, _PARITY_ATOL, f"episode {episode}")
+
+
+_THRESHOLDS = ("theta_threshold_radians", "x_threshold")
+"""Parameters that change only when an episode ends, not the dynamics."""
+
+_PHYSICS_AWAY_FROM_DEFAULTS = [
+    pytest.param({"gravity": 12.0}, id="gravity=12"),
+    pytest.param({"gravity": 3.7}, id="gravity=3.7"),
+    pytest.param({"masscart": 2.5}, id="masscart=2.5"),
+    pytest.param({"masspole": 0.5}, id="masspole=0.5"),
+    pytest.param({"length": 0.25}, id="length=0.25"),
+    pytest.param({"length": 1.0}, id="length=1"),
+    pytest.param({"force_mag": 5.0}, id="force_mag=5"),
+    pytest.param({"force_mag": 20.0}, id="force_mag=20"),
+    pytest.param({"tau": 0.01}, id="tau=0.01"),
+    pytest.param({"tau": 0.04}, id="tau=0.04"),
+    pytest.param({"theta_threshold_radians": 0.1}, id="theta_threshold=0.1"),
+    pytest.param({"theta_threshold_radians": 0.3}, id="theta_threshold=0.3"),
+    pytest.param({"x_threshold": 1.0}, id="x_threshold=1"),
+    pytest.param(
+        {
+            "gravity": 11.0,
+            "masscart": 1.5,
+            "masspole": 0.3,
+            "length": 0.75,
+            "force_mag": 15.0,
+            "tau": 0.025,
+            "theta_threshold_radians": 0.25,
+            "x_threshold": 1.5,
+        },
+        id="all-at-once",
+    ),
+]
+
+
+@pytest.mark.parametrize("semi_implicit", [False, True])
+@pytest.mark.parametrize("physics", _PHYSICS_AWAY_FROM_DEFAULTS)
+def test_whole_trajectories_match_gymnasium_away_from_default_physics(physics, semi_implicit):
+    rng = np.random.default_rng(4321)
+    episodes, ignored_misses, left_track, fell = 20, 0, 0, 0
+    with jax.enable_x64(True):
+        for episode in range(episodes):
+            sutton_barto = episode % 3 == 0
+            if episode % 2 == 0:
+                max_steps, policy = 500, _random_policy(rng)
             else:
-                pytest.fail("episode did not end within its time limit")
+                # Short limit: an unstable plant under fixed actions amplifies ulp-level
+                # differences (sin, cos, fused multiply-adds) exponentially; over 100
+                # steps they stay far below the parity tolerance.
+                max_steps, policy = 100, _leaning_policy(rng, 0.1 if episode % 4 == 1 else -0.1)
+            base = env.EnvParams(
+                semi_implicit=semi_implicit, sutton_barto_reward=sutton_barto, max_steps_in_episode=max_steps
+            )
+            raw_gym = _gym_env(semi_implicit, sutton_barto, max_steps, **physics)
+            gym = _gym_episode(raw_gym, episode, policy)
+            label = f"{physics} episode {episode}"
+            _assert_same_episode(_jax_episode(gym, replace(base, **physics)), gym, _PARITY_ATOL, label)
+
+            # What a JAX env that ignored the parameters would have produced.
+            ignored_misses += not _same_episode(_jax_episode(gym, base), gym, _IGNORED_ATOL)
+            x, _, theta, _ = gym.states[-1]
+            if gym.terminated[-1]:
+                left_track += abs(x) > raw_gym.unwrapped.x_threshold
+                fell += abs(theta) > raw_gym.unwrapped.theta_threshold_radians
+
+    if set(physics) - set(_THRESHOLDS):
+        # Dynamics: every episode's trajectory moves away from the default one.
+        assert ignored_misses == episodes
+    else:
+        assert ignored_misses >= 3
+    if "x_threshold" in physics:
+        assert left_track >= 3
+    if "theta_threshold_radians" in physics:
+        assert fell >= 3
 
 
 @pytest.mark.parametrize("semi_implicit", [False, True])

@@ -1,8 +1,9 @@
-"""Tests for experiments.config: grid-file parsing, validation, expansion, round trip."""
+"""Tests for cartq_jax.sweep.config: grid-file parsing, validation, expansion, round trip."""
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import itertools
 import math
 import tomllib
@@ -11,24 +12,24 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from experiments.config import (
+from cartq_jax.sweep.config import (
     AXES,
     ENV_PARAMS,
     GRID_DEFAULTS,
     GRID_KEYS,
     PARAMS,
-    PRESETS_DIR,
+    SCHEDULES,
     ConfigError,
     RunConfig,
     SweepConfig,
     expand,
+    grid_entry,
     load_config,
-    load_preset,
     parse_config,
-    preset_names,
     to_toml,
     with_run_overrides,
 )
+from experiments.presets import PRESETS_DIR, load_preset, preset_names
 
 FINE = {"bins": (11, 11, 11, 11), "bounds": ((-2.4, 2.4), (-4.0, 4.0), (-0.2095, 0.2095), (-4.0, 4.0))}
 COARSE = {
@@ -136,7 +137,7 @@ def test_empty_file_is_all_defaults():
 
 def test_run_defaults():
     run = RunConfig()
-    assert (run.seed, run.seeds, run.max_episodes, run.total_steps) == (0, 16, 2000, None)
+    assert (run.seed, run.seeds, run.max_episodes, run.total_steps) == (0, 16, 1000, None)
     assert (run.max_episode_steps, run.threshold, run.stop_on_threshold) == (500, 475.0, False)
     assert (run.window, run.eval_episodes, run.chunk_steps, run.save_q_tables) == (
         100,
@@ -147,6 +148,35 @@ def test_run_defaults():
     assert dataclasses.is_dataclass(run)
     with pytest.raises(dataclasses.FrozenInstanceError):
         run.seeds = 3  # type: ignore[misc]
+
+
+def test_defaults_come_from_the_library():
+    from cartq_jax import schedules
+    from cartq_jax.env import EnvParams
+    from cartq_jax.hparams import make_hparams
+
+    signature = inspect.signature(make_hparams).parameters
+    run = RunConfig()
+    for name in ("max_episodes", "total_steps", "threshold", "stop_on_threshold"):
+        assert getattr(run, name) == signature[name].default
+    assert run.max_episode_steps == EnvParams().max_steps_in_episode
+    env = EnvParams()
+    assert tuple(f.name for f in dataclasses.fields(EnvParams) if f.name != "max_steps_in_episode") == ENV_PARAMS
+    assert all(GRID_DEFAULTS[name] == getattr(env, name) for name in ENV_PARAMS)
+    assert SCHEDULES == schedules.PARAM_NAMES and tuple(SCHEDULES) == schedules.KIND_NAMES
+    for name in ("gamma", "bins", "bounds", "bootstrap_terminal", "q_init"):
+        assert GRID_DEFAULTS[name] == signature[name].default
+    # epsilon=None in make_hparams means its own schedule; the grid default is that schedule.
+    assert signature["epsilon"].default is None
+    default, ours = make_hparams().epsilon, schedules.from_spec(GRID_DEFAULTS["epsilon"])
+    assert int(default.kind) == int(ours.kind) and default.p.tolist() == ours.p.tolist()
+    assert GRID_DEFAULTS["alpha"] == {"schedule": "constant", "value": signature["alpha"].default}
+
+
+def test_config_error_is_input_error():
+    from cartq_jax._errors import InputError
+
+    assert issubclass(ConfigError, InputError)
 
 
 def test_example_file():
@@ -292,7 +322,7 @@ def test_ints_become_floats():
     [
         ("[run]\nseeds = true\n", "run.seeds: expected an integer, got true"),
         ("[run]\nseeds = 2.0\n", "run.seeds: expected an integer, got 2.0"),
-        ("[grid]\nbins = [[11, true, 11, 11]]\n", "grid.bins[0]: expected 4 integers"),
+        ("[grid]\nbins = [[11, true, 11, 11]]\n", "grid.bins[0][1]: expected an integer, got true"),
         ("[grid]\ngamma = [true]\n", "grid.gamma[0]: expected a number, got true"),
         ("[grid]\nalpha = [false]\n", "grid.alpha[0]: expected a number or a schedule table"),
         ("[grid]\nbootstrap_terminal = [1]\n", "grid.bootstrap_terminal[0]: expected true or false"),
@@ -434,7 +464,7 @@ def test_flat_bins_hint():
             '[grid]\nbounds = [[[-1, 1], [-1, 1], [-1, "1"], [-1, 1]]]\n',
             'grid.bounds[0][2][1]: expected a number, got "1"',
         ),
-        ("[grid]\nbins = [[0, 1, 1, 1]]\n", "grid.bins[0][0]: bin count must be >= 1, got 0"),
+        ("[grid]\nbins = [[0, 1, 1, 1]]\n", "grid.bins[0][0] must be >= 1, got 0"),
         ("[grid]\ngamma = [nan]\n", "grid.gamma[0]: expected a finite number, got nan"),
         ("[grid]\ngamma = 0.99\n", "grid.gamma: expected a list of values"),
         ("[grid]\ngamma = [0.99, 0.99]\n", "grid.gamma[1]: duplicate value 0.99"),
@@ -460,12 +490,12 @@ def test_empty_grid_list():
         ("[grid]\nalpha = [{value = 0.1}]\n", "grid.alpha[0]: schedule table has no 'schedule' key"),
         (
             '[grid]\nepsilon = [{schedule = "linear", start = 1, end = 0}]\n',
-            "grid.epsilon[0]: schedule 'linear' is missing key 'step'; keys for 'linear': start, end, step",
+            "grid.epsilon[0]: schedule 'linear' is missing key 'step'; required keys: schedule, start, end, step",
         ),
         (
             '[grid]\nalpha = [{schedule = "log", min = 0.1, divisor = 25}]\n',
             "grid.alpha[0]: schedule 'log' has unknown key 'min' (did you mean 'minimum'?); "
-            "keys for 'log': minimum, divisor",
+            "valid keys: schedule, minimum, divisor",
         ),
         (
             '[grid]\nalpha = [{schedule = "constant", value = "0.1"}]\n',
@@ -505,10 +535,11 @@ def test_array_of_tables_error_has_header_line():
         ("[run]\nmax_episodes = 0\n", "run.max_episodes must be >= 1, got 0"),
         ("[run]\ntotal_steps = 0\n", "run.total_steps must be >= 1, got 0"),
         ("[run]\nmax_episode_steps = -1\n", "run.max_episode_steps must be >= 1, got -1"),
+        ("[run]\nmax_episode_steps = 16777217\n", "run.max_episode_steps must be <= 16777216, got 16777217"),
         ("[run]\nwindow = 0\n", "run.window must be >= 1, got 0"),
         ("[run]\neval_episodes = -1\n", "run.eval_episodes must be >= 0, got -1"),
         ("[run]\nchunk_steps = 0\n", "run.chunk_steps must be >= 1, got 0"),
-        ("[run]\ncheckpoint_seconds = -1\n", "run.checkpoint_seconds must be >= 0, got -1.0"),
+        ("[run]\ncheckpoint_seconds = -1\n", "run.checkpoint_seconds must be >= 0, got -1"),
         ("[run]\ncheckpoint_seconds = nan\n", "run.checkpoint_seconds: expected a finite number, got nan"),
         ("[run]\nseed = -1\n", "run.seed must be >= 0, got -1"),
         ("[run]\nthreshold = inf\n", "run.threshold: expected a finite number, got inf"),
@@ -567,7 +598,7 @@ def test_with_run_overrides():
         ({"seeds": True}, "override: run.seeds: expected an integer, got true"),
         ({"seeds": None}, "override: run.seeds: expected an integer"),
         ({"stop_on_threshold": 1}, "override: run.stop_on_threshold: expected true or false"),
-        ({"sedes": 3}, "override: unknown run field 'sedes' (did you mean 'seeds'?)"),
+        ({"sedes": 3}, "override: [run] unknown key 'sedes' (did you mean 'seeds'?); valid keys: seed, seeds"),
     ],
 )
 def test_with_run_overrides_errors(fields, needle):
@@ -577,14 +608,35 @@ def test_with_run_overrides_errors(fields, needle):
     assert "\n" not in str(info.value)
 
 
+# ---------------------------------------------------------------------- grid_entry
+
+
+def test_grid_entry():
+    text = (
+        "[grid]\ngamma = [0.9, 1.5]\nalpha = [0.1, {schedule = 'linear', start = 1, end = 0, step = -1}]\n"
+        "length = [0.5, -1]\nbins = [[2, 2, 2, 2], [3, 3, 3, 3]]\n"
+    )
+    config = parse_config(text)
+    configs = expand(config)
+    last = configs[-1]
+    assert grid_entry(config, "gamma", last) == "grid.gamma[1]"
+    assert grid_entry(config, "gamma", configs[0]) == "grid.gamma[0]"
+    assert grid_entry(config, "alpha.step", last) == "grid.alpha[1]"
+    assert grid_entry(config, "alpha.kind", configs[0]) == "grid.alpha[0]"
+    assert grid_entry(config, "env.length", last) == "grid.length[1]"
+    assert grid_entry(config, "bins", last) == "grid.discretizer[1]"
+    assert grid_entry(config, "bounds", configs[0]) == "grid.discretizer[0]"
+    for field in ("max_episodes", "total_steps", "threshold", "env.max_steps_in_episode"):
+        assert grid_entry(config, field, last) is None
+
+
 # --------------------------------------------------------------------- run docs
 
 
 def test_every_run_field_has_a_docstring():
     import ast
-    import inspect
 
-    import experiments.config as module
+    import cartq_jax.sweep.config as module
 
     tree = ast.parse(inspect.getsource(module))
     (cls,) = [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "RunConfig"]
@@ -599,3 +651,19 @@ def test_every_run_field_has_a_docstring():
         ):
             documented.add(node.target.id)  # type: ignore[union-attr]
     assert documented == {f.name for f in dataclasses.fields(RunConfig)}
+
+
+def test_run_config_is_a_tyro_argument(capsys):
+    import tyro
+
+    @dataclasses.dataclass(frozen=True)
+    class Args:
+        run: RunConfig = dataclasses.field(default_factory=RunConfig)
+
+    default = Args(run=RunConfig(seeds=3))
+    args = tyro.cli(Args, args=["--run.total-steps", "50", "--run.save-q-tables"], default=default)
+    assert args.run == RunConfig(seeds=3, total_steps=50, save_q_tables=True)
+    assert with_run_overrides(parse_config(""), **dataclasses.asdict(args.run)).run == args.run
+    with pytest.raises(SystemExit):
+        tyro.cli(Args, args=["--help"])
+    assert "Seeds (independent agents) per configuration" in capsys.readouterr().out

@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -16,7 +17,9 @@ import scipy.stats
 import xarray as xr
 from PIL import Image
 
-from experiments.config import load_config
+import cartq_jax as cq
+from cartq_jax.sweep.config import load_config
+from tests.golden.hashes import folder_hashes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -237,7 +240,7 @@ def test_resume_after_kill_9_gives_identical_results(tmp_path, resume_processes)
     [
         ("[run]\nseeds = 2\n[grid]\nalpha = [0.1,\n", (), "grid.toml:4:14: TOML syntax error"),
         ("[grid]\nalpah = [0.1]\n", (), "unknown key 'alpah'"),
-        ("[grid]\nalpha = [0.1, 1.5]\n", (), "grid.alpha[1]: alpha must be in (0, 1], got 1.5"),
+        ("[grid]\nalpha = [0.1, 1.5]\n", (), "grid.toml:2: grid.alpha[1]: alpha must be in (0, 1], got 1.5"),
         ("[grid]\ngamma = []\n", (), "grid.gamma is empty"),
         ("[run]\nseeds = 0\n", (), "run.seeds must be >= 1"),
         (
@@ -248,7 +251,7 @@ def test_resume_after_kill_9_gives_identical_results(tmp_path, resume_processes)
         (
             "[grid]\nbins = [[40, 40, 40, 40]]\n",
             ("--memory-budget-mb", "1"),
-            "grid.discretizer[0]: bins give a Q-table",
+            "grid.toml:2: grid.discretizer[0]: bins give a Q-table",
         ),
         ("[run]\nseeds = 2\n", ("--compile-cache", "{grid}"), "grid.toml: cannot be used as a folder"),
     ],
@@ -328,3 +331,141 @@ def test_bad_multi_process_flags_get_one_line_and_exit_2(tmp_path, flags, expect
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_results_equal_the_committed_golden_hashes(finished):
+    # Written by the code before the engine/reference split, on the GRID above
+    # (--workers 1 --devices 2): the refactored code must give the same files.
+    golden = json.loads((ROOT / "tests" / "golden" / "small_grid.json").read_text())
+    assert folder_hashes(finished) == golden
+
+
+LARGE_GRID = """
+[run]
+seed = 3
+seeds = 80
+max_episodes = 40
+window = 10
+eval_episodes = 2
+chunk_steps = 100
+checkpoint_seconds = 0
+save_q_tables = true
+
+[grid]
+alpha = [0.5, {schedule = "log", minimum = 0.1, divisor = 25}]
+epsilon = [{schedule = "log", minimum = 0.1, divisor = 25}]
+gamma = [1.0]
+bins = [[1, 1, 6, 12]]
+bounds = [[[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]]
+"""
+
+
+def test_large_sweep_takes_every_batch_path_and_equals_one_batch(tmp_path):
+    # 160 agents on one device: the CPU cap of 128 agents per device splits them
+    # into two batches of 80 (make_plan), each batch compacts to a bucket of 20
+    # as its agents finish and writes the compacted agents back. The files must
+    # hold what one uncompacted batch of all 160 agents gives (train_batch).
+    grid = tmp_path / "large.toml"
+    grid.write_text(LARGE_GRID)
+    out = tmp_path / "large"
+    result = sweep("--config", grid, "--out", out, "--workers", 1, "--devices", 1)
+    assert result.returncode == 0, result.stderr
+    results = cq.open_results(out)
+    assert results.metadata["batches"] == 2 and results.metadata["batch_size"] == 128  # 80 + 80, dealt in turn
+
+    import jax
+
+    from cartq_jax.sweep.agents import build_agents, key_data
+
+    config = load_config(grid)
+    _, agents = build_agents(config, 1 << 30)
+    # Seed s has the same key in both configurations (common random numbers).
+    train_keys = jax.random.wrap_key_data(key_data(config.run.seed, 2, 80)[0])
+    state = cq.train_batch(train_keys, cq.stack(agents), chunk_steps=5000)
+    steps = np.asarray(state.step)
+    assert len(np.unique(steps)) > 100  # agents finish at different steps: compaction is exercised
+    np.testing.assert_array_equal(results.dataset["episode_return"].values.reshape(160, -1), np.asarray(state.returns))
+    np.testing.assert_array_equal(results.dataset["steps"].values.reshape(160), steps)
+    for c in range(2):
+        np.testing.assert_array_equal(results.q_tables(c).q, np.asarray(state.q_table)[c * 80 : (c + 1) * 80])
+
+
+def test_default_run_with_no_arguments_names_its_folder(tmp_path):
+    # The README's first command: the embedded default grid, results/default-<UTC>.
+    done = subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    folders = list((tmp_path / "results").iterdir())
+    assert len(folders) == 1 and re.fullmatch(r"default-\d{8}-\d{6}", folders[0].name)
+    assert f"results: {Path('results') / folders[0].name}" in done.stderr
+    results = cq.open_results(folders[0])
+    assert results.dataset.sizes == {"config": 32, "seed": 16, "episode": 1000}
+    assert "best configurations" in done.stdout
+    meta = results.metadata
+    for field, kind in [
+        ("packages", dict), ("git_commit", (str, type(None))), ("devices", list), ("timings_s", dict),
+        ("agent_steps", int), ("agent_steps_per_s", float), ("workers", int), ("master_seed", int),
+        ("wall_s", float), ("compile_cache", (str, type(None))),
+    ]:  # fmt: skip
+        assert isinstance(meta[field], kind), field
+    assert meta["agent_steps"] == int(results.dataset["steps"].sum())
+    assert meta["agent_steps_per_s"] > 0 and meta["timings_s"]["train"] > 0
+    assert set(meta["timings_s"]) == {"compile", "train", "eval"}
+    ds = results.dataset
+    assert ((ds.eval_mean >= 8) & (ds.eval_mean <= 500)).all()  # CartPole-v1: 8 to 500 steps
+    assert ((ds.eval_std >= 0) & (ds.eval_std <= 250)).all()
+    never = ds.episodes_to_threshold.values < 0
+    assert never.any() and (ds.steps_to_threshold.values[never] == -1).all()
+
+
+def test_help_documents_every_option():
+    done = sweep("--help")
+    assert done.returncode == 0
+    for flag in ("--config", "--out", "--resume", "--overwrite", "--workers", "--devices", "--run.max-episodes",
+                 "--run.save-q-tables", "--compile-cache", "--coordinator-address"):  # fmt: skip
+        assert flag in done.stdout, flag
+
+
+@pytest.mark.parametrize(
+    ("args", "env", "expected"),
+    [
+        (("--resume",), {}, "--resume needs --out DIR"),
+        (("--resume", "--out", "{tmp}"), {}, "nothing to resume (no config.toml)"),
+        (("--workers", "0", "--out", "{tmp}/o"), {}, "--workers must be >= 1"),
+        (("--devices", "0", "--out", "{tmp}/o"), {}, "--devices must be >= 1"),
+        (("--memory-budget-mb", "0", "--out", "{tmp}/o"), {}, "--memory-budget-mb must be > 0"),
+        (("--out", "{tmp}/file.txt"), {}, "exists and is not a folder"),
+        (("--out", "{tmp}/o"), {"JAX_NUM_PROCESSES": "abc"}, "JAX_NUM_PROCESSES='abc' is not an integer"),
+    ],
+)
+def test_cli_input_errors_get_one_line_and_exit_2(tmp_path, args, env, expected):
+    (tmp_path / "file.txt").write_text("not a folder")
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    result = sweep(*(a.format(tmp=tmp_path) for a in args), env={**os.environ, **env})
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written
+
+
+def test_resume_of_a_finished_run_changes_nothing(finished):
+    before = {p: p.read_bytes() for p in finished.rglob("*") if p.is_file()}
+    result = sweep("--resume", "--out", finished)
+    assert result.returncode == 0 and "already complete" in result.stderr
+    assert {p: p.read_bytes() for p in finished.rglob("*") if p.is_file()} == before
+
+
+def test_saved_batches_that_do_not_cover_the_agents_are_refused(finished, tmp_path):
+    from cartq_jax.engine.batches import CHECKPOINT_FORMAT, state_layout
+
+    out = tmp_path / "partial"
+    (out / "checkpoint").mkdir(parents=True)
+    shutil.copy(finished / "config.toml", out / "config.toml")
+    shapes = cq.Shapes(num_states=324, max_edges=11, max_episodes=120, window=10)
+    plan = {"batches": [list(range(10))], "state_layout": state_layout(shapes), "format": CHECKPOINT_FORMAT}
+    (out / "checkpoint" / "plan.json").write_text(json.dumps(plan))
+    result = sweep("--resume", "--out", out)
+    assert result.returncode == 2, result.stderr
+    assert "do not cover this run's agents" in result.stderr and "Traceback" not in result.stderr

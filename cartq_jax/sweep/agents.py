@@ -71,6 +71,6 @@ def build_agents(config: SweepConfig, max_table_bytes: int) -> tuple[list[dict[s
         except hparams_lib.HParamsError as exc:
             entry = config_lib.grid_entry(config, exc.field, values)
             where = f"{entry}: " if entry else ""
-            raise InputError(f"{config.source}: {where}{exc}") from None
+            raise InputError(f"{config_lib.place(config, entry)}: {where}{exc}") from None
         per_config.append(hp)
     return configs, [hp for hp in per_config for _ in range(config.run.seeds)]

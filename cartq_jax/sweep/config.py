@@ -1,87 +1,33 @@
 """Sweep grid files: parse, validate, expand and re-emit TOML sweep configurations.
 
-This is the file layer of ``python -m experiments.sweep``. It is pure Python (no JAX):
-it reads a TOML file, checks its structure and types, fills in every default, and
-expands the grid into one plain dict of hyperparameters per configuration. Numeric
-range checks of hyperparameters (``0 < gamma <= 1`` and so on) belong to the
-training code; this module checks only what it needs to (types, shapes, ``[run]``
-ranges).
+A grid file has two optional tables, ``[run]`` (the fields of :class:`RunConfig`) and ``[grid]``
+(lists of choices whose cartesian product is swept)::
 
-File format::
+    [run]
+    seeds = 16
+    max_episodes = 2000
 
-    [run]                    # every key optional; see RunConfig for all of them
-    seed = 0                 # master seed
-    seeds = 16               # seeds per configuration
-    max_episodes = 2000      # episode budget per agent (and/or total_steps)
-    max_episode_steps = 500
-    threshold = 475.0        # on the mean of the last `window` episodes
-    stop_on_threshold = false
-
-    [grid]                   # cartesian product of every list
+    [grid]
     alpha = [0.1, {schedule = "log", minimum = 0.1, divisor = 25}]
     gamma = [0.99, 1.0]
-    epsilon = [{schedule = "linear", start = 1.0, end = 0.0, step = 1e-5}]
     bins = [[11, 11, 11, 11], [1, 1, 6, 12]]
     bounds = [[[-2.4, 2.4], [-4, 4], [-0.2095, 0.2095], [-4, 4]]]
-    bootstrap_terminal = [false, true]
 
-Every ``[grid]`` value is a non-empty list of choices; a key missing from ``[grid]``
-takes its single default value (see ``GRID_DEFAULTS``). Grid keys:
+The schema is read from the library, not copied: ``[grid]`` keys, types and defaults are the
+hyperparameters of :func:`cartq_jax.hparams.make_hparams` and the fields of :class:`cartq_jax.env.EnvParams`
+(but ``max_steps_in_episode``, which is ``[run] max_episode_steps``), and ``[run]`` shares ``make_hparams``'
+defaults. A ``[grid]`` value is a non-empty list of distinct choices; a missing key takes its default
+(``GRID_DEFAULTS``). A schedule (``alpha``, ``epsilon``) is a number (a constant) or a table
+``{schedule = KIND, ...}`` with exactly the parameters ``cartq_jax.schedules.PARAM_NAMES[KIND]``.
+``bins`` are 4 positive integers and ``bounds`` 4 ``[low, high]`` pairs, one per observation dimension;
+``discretizer = [{bins = [...], bounds = [...]}, ...]`` (or ``[[grid.discretizer]]`` tables) zips them,
+where separate ``bins`` and ``bounds`` lists pair every bins with every bounds. Internally this is one
+axis, ``SweepConfig.grid["discretizer"]``; ``expand`` and ``SweepConfig.varied`` say ``bins``/``bounds``.
 
-* ``alpha``, ``epsilon``: schedule specs (below).
-* ``gamma``, ``q_init``: numbers.
-* ``bins``: 4 positive integers (bins per observation dimension: x, x_dot, theta,
-  theta_dot); ``bounds``: 4 ``[low, high]`` pairs, the clipping range per dimension.
-* ``discretizer``: zipped ``bins`` + ``bounds`` (below).
-* ``bootstrap_terminal``: bool.
-* CartPole parameters: ``gravity``, ``masscart``, ``masspole``, ``length``,
-  ``force_mag``, ``tau``, ``theta_threshold_radians``, ``x_threshold`` (numbers) and
-  ``semi_implicit``, ``sutton_barto_reward`` (bools).
-
-Integers are accepted wherever a number is expected and become floats; booleans are
-never accepted as numbers, and floats never as integers. Non-finite floats
-(``inf``, ``nan``) are rejected. Duplicate choices within one list are rejected.
-
-Schedule specs (``alpha``, ``epsilon``), a function of the episode index ``k``:
-
-* a bare number ``x``: constant, same as ``{schedule = "constant", value = x}``;
-* ``{schedule = "linear", start, end, step}``: ``max(end, start - step * k)``;
-* ``{schedule = "exponential", start, end, rate}``: decays from ``start`` to ``end``
-  at ``rate``;
-* ``{schedule = "log", minimum, divisor}``: the logarithmic decay of the classic
-  CartPole Q-learning scripts, ``max(minimum, min(1, 1 - log10((k + 1) / divisor)))``.
-
-The formulas are implemented (and authoritative) in the training code; this module
-only normalises every spec to a canonical dict with float parameters in the order
-above, e.g. ``{"schedule": "constant", "value": 0.1}``.
-
-The zipped ``discretizer`` axis. ``bounds`` only make sense together with ``bins``
-(a coarse 1-1-6-12 grid wants wider velocity bounds than an 11-11-11-11 grid), but
-separate ``bins`` and ``bounds`` lists pair every bins with every bounds. A
-``discretizer`` list sets both together, one entry per pairing, as inline tables
-(``discretizer = [{bins = [...], bounds = [...]}, ...]``, one entry per line, as in
-``configs/default.toml``) or, equivalently, as an array of tables::
-
-    [[grid.discretizer]]
-    bins = [11, 11, 11, 11]
-    bounds = [[-2.4, 2.4], [-4, 4], [-0.2095, 0.2095], [-4, 4]]
-
-    [[grid.discretizer]]
-    bins = [1, 1, 6, 12]
-    bounds = [[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]
-
-Both keys are required in each entry. A file gives either ``discretizer`` or
-``bins``/``bounds``, never both. Internally the discretizer is always one grid axis
-(``SweepConfig.grid["discretizer"]``, values ``{"bins": ..., "bounds": ...}``):
-separate ``bins``/``bounds`` lists are shorthand for their cartesian product (bins
-varying slowest). ``expand`` flattens it back into ``bins`` and ``bounds`` keys, and
-``SweepConfig.varied`` names ``bins``/``bounds``, so downstream code never sees the
-word "discretizer".
-
-Errors raise ``ConfigError`` with a one-line message that names the file and the
-place, e.g. ``sweep.toml:3:7: TOML syntax error: ...``,
-``sweep.toml:12: grid.bins[1]: expected 4 integers, got [1, 2]`` or
-``sweep.toml:4: run.seeds must be >= 1, got 0``.
+Types are strict (booleans are not numbers, floats not integers; integers are numbers), numbers finite,
+and values normalised to floats, tuples and canonical schedule dicts (``{"schedule": "constant", "value":
+0.1}``). Errors raise :class:`ConfigError`, one line naming the file, line, field, allowed values and
+value, e.g. ``sweep.toml:12: grid.bins[1]: expected 4 integers, got [1, 2]``.
 
 Example:
     >>> cfg = parse_config("[grid]\\ngamma = [0.9, 1]\\n")
@@ -93,15 +39,37 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import inspect
 import itertools
 import json
 import math
 import re
 import tomllib
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+import typing
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+import jax
+from pydantic import (
+    AfterValidator,
+    AllowInfNan,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    Strict,
+    TypeAdapter,
+    ValidationError,
+    create_model,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from cartq_jax import schedules
+from cartq_jax._errors import InputError
+from cartq_jax.env import OBS_DIM, EnvParams
+from cartq_jax.hparams import MAX_EPISODE_STEPS, Shapes, make_hparams
 
 __all__ = [
     "AXES",
@@ -109,149 +77,278 @@ __all__ = [
     "GRID_DEFAULTS",
     "GRID_KEYS",
     "PARAMS",
-    "PRESETS_DIR",
     "SCHEDULES",
     "ConfigError",
     "RunConfig",
     "SweepConfig",
     "expand",
+    "grid_entry",
     "load_config",
-    "load_preset",
     "parse_config",
-    "preset_names",
     "to_toml",
     "with_run_overrides",
 ]
 
-PRESETS_DIR = Path(__file__).resolve().parent / "configs"
-"""Directory of the preset grid files (``default.toml``, ``paper.toml``, ``tiny.toml``)."""
 
-
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A sweep configuration that cannot be read; the message is one line."""
+
+
+# ------------------------------------------------------------- the library's facts
+
+_HPARAMS = inspect.signature(make_hparams).parameters
+_ENV = {f.name: f for f in dataclasses.fields(EnvParams)}
+_HINTS = {**typing.get_type_hints(make_hparams), **typing.get_type_hints(EnvParams)}
+
+SCHEDULES: dict[str, tuple[str, ...]] = {kind: schedules.PARAM_NAMES[kind] for kind in schedules.KIND_NAMES}
+"""Schedule kind -> its parameters, in canonical order (``cartq_jax.schedules``)."""
+
+ENV_PARAMS = tuple(name for name in _ENV if name != "max_steps_in_episode")
+"""The CartPole environment parameters among ``PARAMS`` (``EnvParams`` fields)."""
+
+
+# --------------------------------------------------------------------- validation
+
+
+def _show(value: Any, limit: int = 100) -> str:
+    """A value as (roughly) TOML text, for error messages; one line, truncated."""
+    try:
+        text = _toml_value(value, strict=False).replace("\n", " ")
+    except TypeError:  # e.g. TOML datetimes
+        text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _suggest(name: Any, valid: Iterable[str]) -> str:
+    close = difflib.get_close_matches(name, list(valid), n=1) if isinstance(name, str) else []
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _invalid(text: str, value: Any, *loc: str | int, kind: str = "invalid") -> ValidationError:
+    """An error to raise in a validator, with its text as is, at ``loc`` below the value validated."""
+    error = PydanticCustomError(kind, "{text}", {"text": text})
+    return ValidationError.from_exception_data("config", [{"type": error, "loc": loc, "input": value}])
+
+
+def _check_keys(cls: type, data: Any) -> Any:
+    """Every table's first check: unknown and missing keys, with the valid ones and a did-you-mean."""
+    if not isinstance(data, dict):
+        return data
+    if dataclasses.is_dataclass(cls):
+        fields = {f.name: f.default is f.default_factory is dataclasses.MISSING for f in dataclasses.fields(cls)}
+    else:
+        fields = {name: info.is_required() for name, info in cls.model_fields.items()}
+    title = getattr(cls, "model_config", {}).get("title")
+    for key, value in data.items():
+        if key not in fields:
+            text = f"unknown key '{key}'{_suggest(key, fields)}; valid keys: {', '.join(fields)}"
+            raise _invalid(f"{title} has {text}" if title else text, value, key, kind="unknown_key")
+    required = [name for name, needed in fields.items() if needed]
+    for key in required:
+        if key not in data:
+            text = f"missing key '{key}'; required keys: {', '.join(required)}"
+            raise _invalid(f"{title} is {text}" if title else text, data, key, kind="missing_key")
+    return data
+
+
+class _Table(BaseModel):
+    """A TOML table: no unknown keys."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _keys(cls, data: Any) -> Any:
+        return _check_keys(cls, data)
+
+
+_Int = Annotated[int, Strict()]
+_Number = Annotated[float, Strict(), AllowInfNan(False)]
+_Flag = Annotated[bool, Strict()]
+
+
+def _sized(n: int, what: str) -> BeforeValidator:
+    """Accepts only a list of ``n`` items (reported as 'expected {what}')."""
+
+    def check(value: Any) -> Any:
+        if not isinstance(value, list | tuple) or len(value) != n:
+            raise _invalid(f"expected {what}, got {_show(value)}", value)
+        return value
+
+    return BeforeValidator(check)
+
+
+def _ordered(pair: tuple[float, float]) -> tuple[float, float]:
+    if not pair[0] < pair[1]:
+        raise _invalid(f"expected low < high, got {_show(pair)}", pair)
+    return pair
+
+
+_Bins = Annotated[tuple[Annotated[_Int, Field(ge=1)], ...], _sized(OBS_DIM, f"{OBS_DIM} integers")]
+_Pair = Annotated[tuple[_Number, _Number], _sized(2, "a [low, high] pair"), AfterValidator(_ordered)]
+_Bounds = Annotated[tuple[_Pair, ...], _sized(OBS_DIM, f"{OBS_DIM} [low, high] pairs")]
+
+
+def _schedule_table(value: Any) -> Any:
+    """A bare number is a constant schedule; anything else must be a table of a known kind."""
+    kinds = ", ".join(SCHEDULES)
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return {"schedule": "constant", "value": value}
+    if not isinstance(value, dict):
+        raise _invalid(f"expected a number or a schedule table {{schedule = ..., ...}}, got {_show(value)}", value)
+    if "schedule" not in value:
+        raise _invalid(f"schedule table has no 'schedule' key; valid schedules: {kinds}; got {_show(value)}", value)
+    kind = value["schedule"]
+    if not isinstance(kind, str) or kind not in SCHEDULES:
+        raise _invalid(f"unknown schedule {_show(kind)}{_suggest(kind, SCHEDULES)}; valid schedules: {kinds}", value)
+    return value
+
+
+_SCHEDULE_MODELS = tuple(
+    create_model(
+        f"{kind.capitalize()}Schedule",
+        __base__=_Table,
+        __cls_kwargs__={"title": f"schedule '{kind}'"},
+        schedule=(Literal[kind], ...),
+        **{name: (_Number, ...) for name in params},
+    )
+    for kind, params in SCHEDULES.items()
+)
+_Schedule = Annotated[
+    typing.Union[_SCHEDULE_MODELS],  # noqa: UP007 - a union of a tuple of classes
+    Field(discriminator="schedule"),
+    BeforeValidator(_schedule_table),
+    AfterValidator(BaseModel.model_dump),
+]
+
+
+class _Discretizer(_Table):
+    """One entry of the zipped ``discretizer`` axis."""
+
+    bins: _Bins
+    bounds: _Bounds
+
+
+_AXIS_TYPES: dict[str, Any] = {
+    "alpha": _Schedule,
+    "epsilon": _Schedule,
+    "bins": _Bins,
+    "bounds": _Bounds,
+    "discretizer": Annotated[_Discretizer, AfterValidator(BaseModel.model_dump)],
+}
+"""Types of the grid values that are not plain numbers or flags."""
+
+
+def _axis_type(name: str) -> Any:
+    return _AXIS_TYPES.get(name) or {float: _Number, bool: _Flag}[_HINTS[name]]
+
+
+def _distinct(key: str) -> AfterValidator:
+    """A ``[grid]`` list's check: not empty, no value twice; makes it a tuple."""
+
+    def check(values: list[Any]) -> tuple[Any, ...]:
+        if not values:
+            raise _invalid("is empty; give at least one value", values)
+        for j, value in enumerate(values):
+            if value in values[:j]:
+                same = f"grid.{key}[{values.index(value)}]"
+                raise _invalid(f"duplicate value {_show(value)} (same as {same})", value, j)
+        return tuple(values)
+
+    return AfterValidator(check)
 
 
 # --------------------------------------------------------------------------- [run]
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """How each configuration of a sweep is run (the ``[run]`` table)."""
+    """How each configuration of a sweep is run (the ``[run]`` table).
 
-    seed: int = 0
+    A plain frozen dataclass (a nested tyro argument of the CLIs) whose field types carry pydantic
+    constraints: ``parse_config`` and ``with_run_overrides`` validate it, constructing it does not.
+    """
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    seed: Annotated[_Int, Field(ge=0, le=2**32 - 1)] = 0
     """Master seed; every agent's key is derived from it (0 <= seed < 2**32)."""
-    seeds: int = 16
+    seeds: Annotated[_Int, Field(ge=1)] = 16
     """Seeds (independent agents) per configuration (>= 1)."""
-    max_episodes: int = 2000
+    max_episodes: Annotated[_Int, Field(ge=1)] = _HPARAMS["max_episodes"].default
     """Episode budget per agent (>= 1); also sizes the per-episode record arrays."""
-    total_steps: int | None = None
+    total_steps: Annotated[_Int, Field(ge=1)] | None = _HPARAMS["total_steps"].default
     """Optional env-step budget per agent (>= 1); None means no step budget."""
-    max_episode_steps: int = 500
-    """Episode truncation length in env steps (>= 1)."""
-    threshold: float = 475.0
+    max_episode_steps: Annotated[_Int, Field(ge=1, le=MAX_EPISODE_STEPS)] = _ENV["max_steps_in_episode"].default
+    """Episode truncation length in env steps (1 to 2**24)."""
+    threshold: _Number = _HPARAMS["threshold"].default
     """Solved threshold on the rolling mean return over the last `window` episodes."""
-    stop_on_threshold: bool = False
+    stop_on_threshold: _Flag = _HPARAMS["stop_on_threshold"].default
     """Stop an agent's training once it reaches the threshold."""
-    window: int = 100
+    window: Annotated[_Int, Field(ge=1)] = inspect.signature(Shapes).parameters["window"].default
     """Rolling-mean window in episodes (>= 1)."""
-    eval_episodes: int = 100
+    eval_episodes: Annotated[_Int, Field(ge=0)] = 100
     """Greedy evaluation episodes per agent under the official CartPole-v1 rules (>= 0)."""
-    chunk_steps: int = 20000
+    chunk_steps: Annotated[_Int, Field(ge=1)] = 20000
     """Env steps per compiled chunk; progress and checkpoints happen between chunks (>= 1)."""
-    checkpoint_seconds: float = 30.0
+    checkpoint_seconds: Annotated[_Number, Field(ge=0)] = 30.0
     """Wall-clock seconds between checkpoints, written at the end of the first chunk past them (>= 0; 0: after
     every chunk). A killed run resumes from its last checkpoint."""
-    save_q_tables: bool = False
+    save_q_tables: _Flag = False
     """Save every agent's final Q-table with the results."""
 
+    @model_validator(mode="before")
+    @classmethod
+    def _keys(cls, data: Any) -> Any:
+        return _check_keys(cls, data)
 
-# name -> (kind, minimum, maximum); kinds: int, optional_int, float, bool.
-_RUN_RULES: dict[str, tuple[str, int | None, int | None]] = {
-    "seed": ("int", 0, 2**32 - 1),
-    "seeds": ("int", 1, None),
-    "max_episodes": ("int", 1, None),
-    "total_steps": ("optional_int", 1, None),
-    "max_episode_steps": ("int", 1, None),
-    "threshold": ("float", None, None),
-    "stop_on_threshold": ("bool", None, None),
-    "window": ("int", 1, None),
-    "eval_episodes": ("int", 0, None),
-    "chunk_steps": ("int", 1, None),
-    "checkpoint_seconds": ("float", 0, None),
-    "save_q_tables": ("bool", None, None),
-}
+
 _RUN_FIELDS = tuple(f.name for f in dataclasses.fields(RunConfig))
-assert tuple(_RUN_RULES) == _RUN_FIELDS
-
+_RUN = TypeAdapter(RunConfig)
 
 # --------------------------------------------------------------------------- [grid]
 
-SCHEDULES: dict[str, tuple[str, ...]] = {
-    "constant": ("value",),
-    "linear": ("start", "end", "step"),
-    "exponential": ("start", "end", "rate"),
-    "log": ("minimum", "divisor"),
-}
-"""Schedule name -> its parameters, in canonical order."""
-
-ENV_PARAMS = (
-    "gravity",
-    "masscart",
-    "masspole",
-    "length",
-    "force_mag",
-    "tau",
-    "theta_threshold_radians",
-    "x_threshold",
-    "semi_implicit",
-    "sutton_barto_reward",
-)
-"""The CartPole environment parameters among ``PARAMS``."""
-
-PARAMS = (
-    "alpha",
-    "epsilon",
-    "gamma",
-    "bins",
-    "bounds",
-    "bootstrap_terminal",
-    "q_init",
-    *ENV_PARAMS,
-)
-"""Keys of every dict returned by ``expand``, in this order."""
+PARAMS = (*(name for name in _HPARAMS if name != "env" and name not in _RUN_FIELDS), *ENV_PARAMS)
+"""Keys of every dict returned by ``expand``, in this order (``make_hparams`` order, then ``EnvParams``)."""
 
 AXES = tuple("discretizer" if p == "bins" else p for p in PARAMS if p != "bounds")
 """Keys of ``SweepConfig.grid``, in canonical order (``expand``'s first varies slowest)."""
 
-GRID_KEYS = (*PARAMS[:5], "discretizer", *PARAMS[5:])
+GRID_KEYS = tuple(key for p in PARAMS for key in ((p, "discretizer") if p == "bounds" else (p,)))
 """Keys allowed in a file's ``[grid]`` table."""
 
-_DEFAULT_BOUNDS = ((-2.4, 2.4), (-4.0, 4.0), (-0.2095, 0.2095), (-4.0, 4.0))
+_Grid = create_model(
+    "Grid",
+    __base__=_Table,
+    **{key: (Annotated[list[_axis_type(key)], _distinct(key)] | None, None) for key in GRID_KEYS},
+)
 
-GRID_DEFAULTS: dict[str, Any] = {
-    "alpha": {"schedule": "constant", "value": 0.1},
-    "epsilon": {"schedule": "linear", "start": 1.0, "end": 0.0, "step": 1e-5},
-    "gamma": 0.99,
-    "bins": (11, 11, 11, 11),
-    "bounds": _DEFAULT_BOUNDS,
-    "bootstrap_terminal": False,
-    "q_init": 0.0,
-    "gravity": 9.8,
-    "masscart": 1.0,
-    "masspole": 0.1,
-    "length": 0.5,
-    "force_mag": 10.0,
-    "tau": 0.02,
-    "theta_threshold_radians": 12 * 2 * math.pi / 360,
-    "x_threshold": 2.4,
-    "semi_implicit": False,
-    "sutton_barto_reward": False,
-}
+
+class _File(BaseModel):
+    run: RunConfig = Field(default_factory=RunConfig)
+    grid: _Grid = Field(default_factory=_Grid)  # type: ignore[valid-type]
+
+
+def _library_default(name: str) -> Any:
+    """``EnvParams``' or ``make_hparams``' default for grid key ``name`` (normalised below)."""
+    default = _ENV[name].default if name in ENV_PARAMS else _HPARAMS[name].default
+    if default is None:  # make_hparams fills it in (epsilon): read it off a default agent, at full precision
+        with jax.enable_x64(True):
+            schedule = getattr(make_hparams(), name)
+        kind = schedules.KIND_NAMES[int(schedule.kind)]
+        default = {"schedule": kind, **dict(zip(SCHEDULES[kind], schedule.p.tolist(), strict=False))}
+    return default
+
+
+_defaults = _Grid.model_validate({name: [_library_default(name)] for name in PARAMS})
+GRID_DEFAULTS: dict[str, Any] = {name: getattr(_defaults, name)[0] for name in PARAMS}
 """Default (normalised) value of every parameter missing from ``[grid]``."""
-assert tuple(GRID_DEFAULTS) == PARAMS
+del _defaults
+
+_SCHEDULE_AXES = tuple(name for name in PARAMS if _AXIS_TYPES.get(name) is _Schedule)
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class SweepConfig:
     """A parsed, validated sweep: run settings plus the grid of hyperparameters.
 
@@ -269,7 +366,7 @@ class SweepConfig:
     run: RunConfig
     grid: dict[str, tuple[Any, ...]]
     varied: tuple[str, ...]
-    source: str = field(default="<string>", compare=False)
+    source: str = dataclasses.field(default="<string>", compare=False)
 
     @property
     def num_configs(self) -> int:
@@ -282,166 +379,73 @@ class SweepConfig:
         return self.num_configs * self.run.seeds
 
 
-# ----------------------------------------------------------------- value checkers
-
-
-class _Invalid(Exception):
-    """Internal: a value error whose message starts with its dotted place."""
-
-
-def _show(value: Any, limit: int = 100) -> str:
-    """A value as (roughly) TOML text, for error messages; one line, truncated."""
-    try:
-        text = _toml_value(value, strict=False)
-    except Exception:  # pragma: no cover - defensive, e.g. TOML datetimes
-        text = repr(value)
-    text = text.replace("\n", " ")
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _as_float(value: Any, where: str) -> float:
-    if not _is_number(value):
-        raise _Invalid(f"{where}: expected a number, got {_show(value)}")
-    result = float(value)
-    if not math.isfinite(result):
-        raise _Invalid(f"{where}: expected a finite number, got {_show(value)}")
-    return result
-
-
-def _as_int(value: Any, where: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise _Invalid(f"{where}: expected an integer, got {_show(value)}")
-    return value
-
-
-def _as_bool(value: Any, where: str) -> bool:
-    if not isinstance(value, bool):
-        raise _Invalid(f"{where}: expected true or false, got {_show(value)}")
-    return value
-
-
-def _suggest(name: str, valid: Iterable[str]) -> str:
-    close = difflib.get_close_matches(name, list(valid), n=1)
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
-def _as_schedule(value: Any, where: str) -> dict[str, Any]:
-    names = ", ".join(SCHEDULES)
-    if _is_number(value):
-        return {"schedule": "constant", "value": _as_float(value, where)}
-    if not isinstance(value, dict):
-        raise _Invalid(f"{where}: expected a number or a schedule table {{schedule = ..., ...}}, got {_show(value)}")
-    if "schedule" not in value:
-        raise _Invalid(f"{where}: schedule table has no 'schedule' key; valid schedules: {names}; got {_show(value)}")
-    name = value["schedule"]
-    if not isinstance(name, str) or name not in SCHEDULES:
-        hint = _suggest(name, SCHEDULES) if isinstance(name, str) else ""
-        raise _Invalid(f"{where}: unknown schedule {_show(name)}{hint}; valid schedules: {names}")
-    params = SCHEDULES[name]
-    keys = ", ".join(params)
-    for key in value:
-        if key != "schedule" and key not in params:
-            raise _Invalid(
-                f"{where}: schedule '{name}' has unknown key '{key}'{_suggest(key, params)}; keys for '{name}': {keys}"
-            )
-    missing = [p for p in params if p not in value]
-    if missing:
-        raise _Invalid(f"{where}: schedule '{name}' is missing key '{missing[0]}'; keys for '{name}': {keys}")
-    out: dict[str, Any] = {"schedule": name}
-    for p in params:
-        out[p] = _as_float(value[p], f"{where}.{p}")
-    return out
-
-
-def _as_bins(value: Any, where: str) -> tuple[int, ...]:
-    if (
-        not isinstance(value, list)
-        or len(value) != 4
-        or any(isinstance(b, bool) or not isinstance(b, int) for b in value)
-    ):
-        hint = ""
-        if _is_number(value):
-            hint = " (each grid value is a list of choices: write bins = [[11, 11, 11, 11]])"
-        raise _Invalid(f"{where}: expected 4 integers, got {_show(value)}{hint}")
-    for i, b in enumerate(value):
-        if b < 1:
-            raise _Invalid(f"{where}[{i}]: bin count must be >= 1, got {b}")
-    return tuple(value)
-
-
-def _as_bounds(value: Any, where: str) -> tuple[tuple[float, float], ...]:
-    if not isinstance(value, list) or len(value) != 4:
-        hint = ""
-        if isinstance(value, list) and len(value) == 2 and all(map(_is_number, value)):
-            hint = " (each grid value is a list of choices: write bounds = [[[lo, hi], ...]])"
-        raise _Invalid(f"{where}: expected 4 [low, high] pairs, got {_show(value)}{hint}")
-    pairs = []
-    for i, pair in enumerate(value):
-        if not isinstance(pair, list) or len(pair) != 2:
-            raise _Invalid(f"{where}[{i}]: expected a [low, high] pair, got {_show(pair)}")
-        low = _as_float(pair[0], f"{where}[{i}][0]")
-        high = _as_float(pair[1], f"{where}[{i}][1]")
-        if not low < high:
-            raise _Invalid(f"{where}[{i}]: expected low < high, got {_show(pair)}")
-        pairs.append((low, high))
-    return tuple(pairs)
-
-
-def _as_discretizer(value: Any, where: str) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise _Invalid(f"{where}: expected a table {{bins = [...], bounds = [...]}}, got {_show(value)}")
-    for key in value:
-        if key not in ("bins", "bounds"):
-            raise _Invalid(f"{where}: unknown key '{key}'{_suggest(key, ('bins', 'bounds'))}; valid keys: bins, bounds")
-    for key in ("bins", "bounds"):
-        if key not in value:
-            raise _Invalid(f"{where}: missing key '{key}'; a discretizer needs bins and bounds")
-    return {
-        "bins": _as_bins(value["bins"], f"{where}.bins"),
-        "bounds": _as_bounds(value["bounds"], f"{where}.bounds"),
-    }
-
-
-_SCHEDULE_AXES = ("alpha", "epsilon")
-_BOOL_AXES = ("bootstrap_terminal", "semi_implicit", "sutton_barto_reward")
-
-_CHECKERS: dict[str, Callable[[Any, str], Any]] = {
-    **dict.fromkeys(_SCHEDULE_AXES, _as_schedule),
-    **dict.fromkeys(_BOOL_AXES, _as_bool),
-    "bins": _as_bins,
-    "bounds": _as_bounds,
-    "discretizer": _as_discretizer,
-}
-
-
-def _checker(key: str) -> Callable[[Any, str], Any]:
-    return _CHECKERS.get(key, _as_float)
-
-
-def _check_run_field(name: str, value: Any, where: str) -> Any:
-    kind, low, high = _RUN_RULES[name]
-    if kind == "bool":
-        return _as_bool(value, where)
-    if kind == "float":
-        number = _as_float(value, where)
-        if low is not None and not number >= low:
-            raise _Invalid(f"{where} must be >= {low}, got {number}")
-        return number
-    if kind == "optional_int" and value is None:
+def grid_entry(config: SweepConfig, field: str, values: dict[str, Any]) -> str | None:
+    """The grid entry, e.g. ``"grid.gamma[1]"``, that gives configuration ``values`` (one dict of
+    ``expand(config)``) its ``field``: a grid axis or a dotted field of :func:`cartq_jax.hparams.validate`'s
+    errors (``"alpha.step"``, ``"env.length"``; ``"bins"`` and ``"bounds"`` are the ``discretizer``'s).
+    None for a field that is no grid axis (a ``[run]`` setting such as ``max_episodes``)."""
+    parts = field.split(".")
+    axis = parts[1] if parts[0] == "env" and len(parts) > 1 else parts[0]
+    if axis in ("bins", "bounds", "discretizer"):
+        axis, value = "discretizer", {"bins": values["bins"], "bounds": values["bounds"]}
+    elif axis in config.grid:
+        value = values[axis]
+    else:
         return None
-    result = _as_int(value, where)
-    if low is not None and result < low:
-        raise _Invalid(f"{where} must be >= {low}, got {result}")
-    if high is not None and result > high:
-        raise _Invalid(f"{where} must be <= {high}, got {result}")
-    return result
+    choices = config.grid[axis]
+    return f"grid.{axis}[{choices.index(value)}]" if value in choices else f"grid.{axis}"
+
+
+def place(config: SweepConfig, entry: str | None) -> str:
+    """``source:line`` of a grid entry such as ``"grid.gamma[1]"`` in the file
+    the config came from, or just ``source`` where the line is unknown."""
+    if entry is None:
+        return config.source
+    try:
+        text = Path(config.source).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return config.source
+    target = entry.split("[", 1)[0]
+    line = _find_line(text, target)
+    if line is None and target == "grid.discretizer":
+        line = _find_line(text, "grid.bins") or _find_line(text, "grid.bounds")
+    return f"{config.source}:{line}" if line else config.source
 
 
 # ------------------------------------------------------------------------ parsing
+
+_EXPECTED = {
+    "int_type": "expected an integer",
+    "bool_type": "expected true or false",
+    "float_type": "expected a number",
+    "finite_number": "expected a finite number",
+    "list_type": "expected a list of values",
+    "model_type": "expected a table",
+    "greater_than_equal": "must be >= {ge}",
+    "less_than_equal": "must be <= {le}",
+}
+"""What messages say for pydantic's error types; ours (made by ``_invalid``) carry their own text."""
+_KEY_ERRORS = ("unknown_key", "missing_key")
+
+
+def _describe(exc: ValidationError, *prefix: str) -> tuple[tuple[str | int, ...], str]:
+    """The first error of ``exc``: its place, and one line naming the field, allowed values and value."""
+    error = exc.errors(include_url=False)[0]
+    raw = (*prefix, *error["loc"])
+    # Without the discriminated union's tags: grid.alpha[0].value, not grid.alpha[0].constant.value.
+    loc = tuple(p for i, p in enumerate(raw) if not (i and isinstance(raw[i - 1], int) and p in SCHEDULES))
+    if error["type"] in (*_KEY_ERRORS, "invalid"):
+        text = error["msg"]
+    else:
+        template = _EXPECTED.get(error["type"])
+        ctx = {k: f"{v:g}" if isinstance(v, float) else v for k, v in error.get("ctx", {}).items()}
+        text = f"{template.format(**ctx) if template else error['msg']}, got {_show(error['input'])}"
+    place = loc[:-1] if error["type"] in _KEY_ERRORS else loc  # a key error is its table's
+    where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in place).lstrip(".")
+    if len(place) == 1 and error["type"] in _KEY_ERRORS:
+        return loc, f"[{where}] {text}"
+    return loc, where + (" " if text.startswith(("is ", "must ")) else ": ") + text
+
 
 _HEADER_RE = re.compile(r"""^\s*\[\[?\s*([A-Za-z0-9_"'][A-Za-z0-9_.\-"' ]*?)\s*\]\]?\s*(#.*)?$""")
 _KEY_RE = re.compile(r"""^\s*([A-Za-z0-9_"'][A-Za-z0-9_.\-"' ]*?)\s*=""")
@@ -474,17 +478,27 @@ def _find_line(text: str, target: str) -> int | None:
     return None
 
 
-class _Reader:
-    """Turns ``_Invalid`` into ``ConfigError`` with the file name and line."""
+def _load_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        message = str(exc).replace("\n", " ")
+        match = _SYNTAX_RE.match(message)
+        if match:
+            what, line, col = match.groups()
+            raise ConfigError(f"{source}:{line}:{col}: TOML syntax error: {what}") from None
+        if message.endswith("(at end of document)"):
+            lines = text.splitlines() or [""]
+            raise ConfigError(f"{source}:{len(lines)}:{len(lines[-1]) + 1}: TOML syntax error: {message}") from None
+        raise ConfigError(f"{source}: TOML syntax error: {message}") from None
 
-    def __init__(self, text: str, source: str) -> None:
-        self.text = text
-        self.source = source
 
-    def error(self, message: str, target: str | None = None) -> ConfigError:
-        line = _find_line(self.text, target) if target else None
-        place = f"{self.source}:{line}" if line else self.source
-        return ConfigError(f"{place}: {message}".replace("\n", " "))
+def _accepts(key: str, value: Any) -> bool:
+    try:
+        _Grid.model_validate({key: value})
+    except ValidationError:
+        return False
+    return True
 
 
 def parse_config(text: str, source: str = "<string>") -> SweepConfig:
@@ -501,91 +515,36 @@ def parse_config(text: str, source: str = "<string>") -> SweepConfig:
     Raises:
         ConfigError: with a one-line message naming ``source`` and the place.
     """
-    reader = _Reader(text, source)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        message = str(exc).replace("\n", " ")
-        match = _SYNTAX_RE.match(message)
-        if match:
-            what, line, col = match.groups()
-            raise ConfigError(f"{source}:{line}:{col}: TOML syntax error: {what}") from None
-        if message.endswith("(at end of document)"):
-            lines = text.splitlines() or [""]
-            what = message.removesuffix("(at end of document)").rstrip()
-            raise ConfigError(
-                f"{source}:{len(lines)}:{len(lines[-1]) + 1}: TOML syntax error: {what} (at end of document)"
-            ) from None
-        raise ConfigError(f"{source}: TOML syntax error: {message}") from None
+    data = _load_toml(text, source)
+
+    def error(message: str, target: str) -> ConfigError:
+        line = _find_line(text, target)
+        return ConfigError((f"{source}:{line}: {message}" if line else f"{source}: {message}").replace("\n", " "))
 
     sections = ("run", "grid")
-    valid = ", ".join(f"[{s}]" for s in sections)
     for key, value in data.items():
         if key not in sections:
             kind = "section" if isinstance(value, dict) else "top-level key"
             hint = _suggest(key, sections)
             if not hint and kind == "top-level key" and (key in _RUN_FIELDS or key in GRID_KEYS):
                 hint = f" (put it under [{'run' if key in _RUN_FIELDS else 'grid'}])"
-            raise reader.error(f"unknown {kind} '{key}'{hint}; valid sections: {valid}", key)
+            raise error(f"unknown {kind} '{key}'{hint}; valid sections: [run], [grid]", key)
         if not isinstance(value, dict):
-            raise reader.error(f"{key} must be a table [{key}], got {_show(value)}", key)
-
-    run_raw: dict[str, Any] = data.get("run", {})
-    run_values = {}
-    for key, value in run_raw.items():
-        if key not in _RUN_RULES:
-            raise reader.error(
-                f"[run] unknown key '{key}'{_suggest(key, _RUN_FIELDS)}; valid keys: {', '.join(_RUN_FIELDS)}",
-                f"run.{key}",
-            )
-        try:
-            run_values[key] = _check_run_field(key, value, f"run.{key}")
-        except _Invalid as exc:
-            raise reader.error(str(exc), f"run.{key}") from None
-    run = RunConfig(**run_values)
-
-    grid_raw: dict[str, Any] = data.get("grid", {})
-    choices: dict[str, tuple[Any, ...]] = {}
-    for key, values in grid_raw.items():
-        target = f"grid.{key}"
-        if key not in GRID_KEYS:
-            raise reader.error(
-                f"[grid] unknown key '{key}'{_suggest(key, GRID_KEYS)}; valid keys: {', '.join(GRID_KEYS)}",
-                target,
-            )
-        if key in ("bins", "bounds") and "discretizer" in grid_raw:
-            raise reader.error(
-                f"grid.{key} cannot be combined with grid.discretizer; "
-                "give bins and bounds inside each discretizer entry",
-                target,
-            )
-        if not isinstance(values, list):
-            try:
-                _checker(key)(values, key)
-                hint = f" (write {key} = [{_show(values)}] for a single value)"
-            except _Invalid:
-                hint = ""
-            raise reader.error(f"grid.{key}: expected a list of values, got {_show(values)}{hint}", target)
-        if not values:
-            raise reader.error(f"grid.{key} is empty; give at least one value", target)
-        check = _checker(key)
-        normalised: list[Any] = []
-        for i, value in enumerate(values):
-            where = f"grid.{key}[{i}]"
-            try:
-                item = check(value, where)
-            except _Invalid as exc:
-                raise reader.error(str(exc), target) from None
-            if item in normalised:
-                j = normalised.index(item)
-                raise reader.error(
-                    f"{where}: duplicate value {_show(value)} (same as grid.{key}[{j}])",
-                    target,
-                )
-            normalised.append(item)
-        choices[key] = tuple(normalised)
-
-    return _build(run, choices, source)
+            raise error(f"{key} must be a table [{key}], got {_show(value)}", key)
+    grid = data.get("grid", {})
+    for key in ("bins", "bounds"):
+        if key in grid and "discretizer" in grid:
+            advice = "give bins and bounds inside each discretizer entry"
+            raise error(f"grid.{key} cannot be combined with grid.discretizer; {advice}", f"grid.{key}")
+    try:
+        parsed = _File.model_validate(data)
+    except ValidationError as exc:
+        loc, message = _describe(exc)
+        if loc[0] == "grid" and 2 <= len(loc) <= 3 and loc[1] in GRID_KEYS and _accepts(loc[1], [grid[loc[1]]]):
+            message += f" (write {loc[1]} = [{_show(grid[loc[1]])}] for a single value)"
+        raise error(message, ".".join(map(str, loc[:2]))) from None
+    choices = {key: values for key, values in parsed.grid if values is not None}
+    return _build(parsed.run, choices, source)
 
 
 def _build(run: RunConfig, choices: dict[str, tuple[Any, ...]], source: str) -> SweepConfig:
@@ -623,21 +582,6 @@ def load_config(path: str | Path) -> SweepConfig:
     return parse_config(text, source)
 
 
-def preset_names() -> tuple[str, ...]:
-    """Names of the preset files in ``PRESETS_DIR`` (without ``.toml``), sorted."""
-    return tuple(sorted(p.stem for p in PRESETS_DIR.glob("*.toml")))
-
-
-def load_preset(name: str) -> SweepConfig:
-    """Loads the preset ``PRESETS_DIR / f"{name}.toml"`` (e.g. ``"default"``)."""
-    names = preset_names()
-    if name not in names:
-        raise ConfigError(
-            f"{PRESETS_DIR}: unknown preset '{name}'{_suggest(name, names)}; valid presets: {', '.join(names)}"
-        )
-    return load_config(PRESETS_DIR / f"{name}.toml")
-
-
 def with_run_overrides(config: SweepConfig, **fields: Any) -> SweepConfig:
     """Returns ``config`` with some ``[run]`` fields replaced (e.g. from the CLI).
 
@@ -648,18 +592,11 @@ def with_run_overrides(config: SweepConfig, **fields: Any) -> SweepConfig:
         ConfigError: for an unknown field or an invalid value, with a message
             starting ``override:``.
     """
-    values = {}
-    for name, value in fields.items():
-        if name not in _RUN_RULES:
-            raise ConfigError(
-                f"override: unknown run field '{name}'{_suggest(name, _RUN_FIELDS)}; "
-                f"valid fields: {', '.join(_RUN_FIELDS)}"
-            )
-        try:
-            values[name] = _check_run_field(name, value, f"run.{name}")
-        except _Invalid as exc:
-            raise ConfigError(f"override: {exc}") from None
-    return dataclasses.replace(config, run=dataclasses.replace(config.run, **values))
+    try:
+        run = _RUN.validate_python({**dataclasses.asdict(config.run), **fields})
+    except ValidationError as exc:
+        raise ConfigError(f"override: {_describe(exc, 'run')[1]}".replace("\n", " ")) from None
+    return dataclasses.replace(config, run=run)
 
 
 # ---------------------------------------------------------------------- expanding
@@ -677,13 +614,7 @@ def expand(config: SweepConfig) -> list[dict[str, Any]]:
     for combo in itertools.product(*config.grid.values()):
         params: dict[str, Any] = {}
         for axis, value in zip(config.grid, combo, strict=True):
-            if axis == "discretizer":
-                params["bins"] = value["bins"]
-                params["bounds"] = value["bounds"]
-            elif isinstance(value, dict):
-                params[axis] = dict(value)
-            else:
-                params[axis] = value
+            params.update(value if axis == "discretizer" else {axis: dict(value) if isinstance(value, dict) else value})
         configs.append(params)
     return configs
 
@@ -698,10 +629,8 @@ def _toml_value(value: Any, strict: bool = True) -> str:
     if isinstance(value, int):
         return str(value)
     if isinstance(value, float):
-        if not math.isfinite(value):
-            if strict:
-                raise ValueError(f"cannot write non-finite float {value!r} as TOML")
-            return repr(value)
+        if not math.isfinite(value) and strict:
+            raise ValueError(f"cannot write non-finite float {value!r} as TOML")
         return repr(value)
     if isinstance(value, str):
         return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
@@ -727,10 +656,6 @@ def _toml_choices(key: str, values: Iterable[Any], width: int = 88) -> str:
     return f"{key} = [\n" + "".join(f"    {item},\n" for item in items) + "]"
 
 
-def _emit_schedule(value: dict[str, Any]) -> Any:
-    return value["value"] if value["schedule"] == "constant" else value
-
-
 def to_toml(config: SweepConfig) -> str:
     """The resolved config as TOML text: every ``[run]`` field and every grid axis.
 
@@ -748,19 +673,15 @@ def to_toml(config: SweepConfig) -> str:
     ]
     for name in _RUN_FIELDS:
         value = getattr(config.run, name)
-        if value is None:
-            lines.append(f"# {name} is not set (no limit)")
-        else:
-            lines.append(f"{name} = {_toml_value(value)}")
+        lines.append(f"# {name} is not set (no limit)" if value is None else f"{name} = {_toml_value(value)}")
     lines += ["", "[grid]"]
     for axis, values in config.grid.items():
         if axis in _SCHEDULE_AXES:
-            lines.append(_toml_choices(axis, [_emit_schedule(v) for v in values]))
+            lines.append(_toml_choices(axis, [v["value"] if v["schedule"] == "constant" else v for v in values]))
         elif axis == "discretizer":
             bins = list(dict.fromkeys(d["bins"] for d in values))
             bounds = list(dict.fromkeys(d["bounds"] for d in values))
-            product = [{"bins": b, "bounds": d} for b, d in itertools.product(bins, bounds)]
-            if list(values) == product:
+            if list(values) == [{"bins": b, "bounds": d} for b, d in itertools.product(bins, bounds)]:
                 lines.append(_toml_choices("bins", bins))
                 lines.append(_toml_choices("bounds", bounds))
             else:

@@ -240,7 +240,8 @@ def package_versions() -> dict[str, str]:
         "matplotlib",
         "xarray",
         "h5netcdf",
-        "scipy",
+        "pydantic",
+        "pandas",
         "tyro",
     )
     versions = {}

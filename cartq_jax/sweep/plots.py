@@ -5,15 +5,18 @@ folder. Each one is meant to be understood without reading code: axes say what i
 plotted and how it was aggregated over seeds, legends sit outside the data, and
 long configuration labels are wrapped.
 
-* :func:`plot_learning_curves`: per configuration, the per-seed trailing mean over
-  ``window`` episodes, aggregated over seeds (IQM or mean) with a 95% bootstrap
-  band. The ``highlight`` best configurations (by their final value) are drawn in
-  colour and named in the legend; the others are thin grey lines for context.
-* :func:`plot_sensitivity`: a heatmap of the final score over two grid axes, each
-  cell pooling every agent (all seeds of all configurations) with that pair of
-  values, i.e. marginalising over the other axes.
-* :func:`plot_episodes_to_threshold`: per configuration, a box and strip plot of
-  the episodes each seed needed to reach the threshold, with ``k/n reached``.
+* :func:`learning_curves_figure`: per configuration, the per-seed trailing mean
+  over ``window`` episodes, aggregated over seeds (IQM or mean) with a 95%
+  bootstrap band. The ``highlight`` best configurations (by their final value)
+  are drawn in colour and named in the legend; the others are thin grey lines
+  for context.
+* :func:`sensitivity_figure`: a heatmap of the final score over two grid axes,
+  each cell pooling every agent (all seeds of all configurations) with that pair
+  of values, i.e. marginalising over the other axes.
+* :func:`episodes_to_threshold_figure`: per configuration, a box and strip plot
+  of the episodes each seed needed to reach the threshold, with ``k/n reached``.
+* :func:`plot_learning_curves`, :func:`plot_sensitivity`,
+  :func:`plot_episodes_to_threshold`: the same figures, written as PNGs.
 * :func:`short_label`, :func:`describe_value`: compact text for configurations
   (``α=log(0.1,25) γ=0.99 bins=11·11·11·11 boot_term=T``) and single values.
 
@@ -22,10 +25,12 @@ The pure helpers behind the figures are public and tested on their own:
 
 Rendering uses matplotlib's Agg canvas through :class:`matplotlib.figure.Figure`
 (no ``pyplot`` and no global state, so it is safe in threads and in headless
-runs). Output is deterministic (fixed bootstrap seeds, fixed jitter, no time
-stamps in the PNG metadata). Every file is written atomically: rendered to
-``.{stem}.tmp.png`` in the target directory, then moved into place with
-:func:`os.replace`, so a reader never sees a half-written PNG.
+runs). Each ``*_figure`` function returns its laid-out figure without writing
+anything; titles too wide for the figure are wrapped onto more lines, so none is
+cut at the figure's edge. Output is deterministic (fixed bootstrap seeds, fixed
+jitter, no time stamps in the PNG metadata). Every file is written atomically
+with :func:`cartq_jax._files.atomic_path` (a temporary file in the target
+directory, renamed into place), so a reader never sees a half-written PNG.
 
 NaN convention (as in :mod:`cartq_jax.stats`): NaN means "no record", e.g. the
 episodes after an agent stopped or past its step budget, or "never reached" for
@@ -42,26 +47,36 @@ import os
 import re
 import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import matplotlib
 import numpy as np
+from matplotlib.artist import Artist
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import Normalize
+from matplotlib.colors import Colormap, Normalize
 from matplotlib.figure import Figure
+from matplotlib.image import AxesImage
+from matplotlib.text import Text
+from matplotlib.transforms import Bbox
 from numpy.typing import ArrayLike, NDArray
 
 from cartq_jax import stats
+from cartq_jax._files import atomic_path
 
 __all__ = [
     "AXIS_NAMES",
     "AXIS_SYMBOLS",
     "describe_value",
+    "episodes_to_threshold_figure",
+    "learning_curves_figure",
     "plot_episodes_to_threshold",
     "plot_learning_curves",
     "plot_sensitivity",
     "rank_configs",
+    "sensitivity_figure",
     "sensitivity_table",
     "short_label",
     "statistic_curves",
@@ -152,7 +167,7 @@ def describe_value(axis: str, value: Any) -> str:
         axis: The parameter name (``"alpha"``, ``"bins"``, ...). It only matters
             for ``"bins"`` / ``"bounds"`` / ``"discretizer"``; values are
             otherwise described by their type.
-        value: A normalised value as produced by ``experiments.config.expand``:
+        value: A normalised value as produced by ``cartq_jax.sweep.config.expand``:
             a schedule dict, a bins tuple of ints, a bounds tuple of
             ``(low, high)`` pairs, a ``{"bins", "bounds"}`` dict, a float, a
             bool, or anything else (shown with ``str``).
@@ -186,7 +201,7 @@ def short_label(config: Mapping[str, Any], axes: Sequence[str]) -> str:
     """A compact one-line label of a configuration, naming only ``axes``.
 
     Args:
-        config: One dict of ``experiments.config.expand`` (parameter -> value).
+        config: One dict of ``cartq_jax.sweep.config.expand`` (parameter -> value).
             ``"discretizer"`` in ``axes`` is read from ``config["bins"]`` and
             ``config["bounds"]`` when the dict has no such key.
         axes: The parameters to show, in order (typically
@@ -315,19 +330,15 @@ def rank_configs(
 
 # ------------------------------------------------------------------- output
 
+_TITLE_MARGIN_PX = 4.0
+"""Least room between a title and the figure's left and right edges, in pixels."""
+
 
 def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
-    """Render ``fig`` as PNG to ``path`` atomically (temp file + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    FigureCanvasAgg(fig)
-    try:
+    """Render ``fig`` as PNG to ``path`` atomically (:func:`cartq_jax._files.atomic_path`)."""
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", metadata={"Software": None})
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return Path(path)
 
 
 def _new_figure(width: float, height: float) -> Figure:
@@ -340,6 +351,41 @@ def _fmt(x: float) -> str:
     if not math.isfinite(x):
         return "n/a"
     return f"{x:.0f}" if abs(x) >= 100 else f"{x:.3g}"
+
+
+def _title_room(figure: Bbox, title: Bbox, ha: str) -> float:
+    """Widest ``title`` (pixels) that fits in ``figure`` with the same anchor."""
+    left, right = figure.x0 + _TITLE_MARGIN_PX, figure.x1 - _TITLE_MARGIN_PX
+    if ha == "left":
+        return right - title.x0
+    if ha == "right":
+        return title.x1 - left
+    centre = 0.5 * (title.x0 + title.x1)
+    return 2.0 * min(centre - left, right - centre)
+
+
+def _fit_title(fig: Figure, title: Text) -> None:
+    """Re-wrap ``title`` (with :func:`_wrap`) so that it lies within the figure's width.
+
+    A title is anchored to its axes, so a long one runs past the figure edge,
+    where the PNG cuts it: constrained layout reserves a title's height, not
+    its width. Call this last, when everything else is in place: the axes are
+    laid out once without the title (its width does not move its anchor), then
+    the title is wrapped to ever fewer characters per line until it fits.
+    Titles that fit are left as they are; given line breaks are kept.
+    """
+    text = title.get_text()
+    title.set_text("")  # a title too wide for the figure would collapse this layout
+    fig.draw_without_rendering()
+    title.set_text(text)
+    renderer = fig.canvas.get_renderer()
+    lines = text.split("\n")
+    chars = max(len(line) for line in lines)
+    box = title.get_window_extent(renderer)
+    while box.width > (room := _title_room(fig.bbox, box, title.get_horizontalalignment())) and chars > 8:
+        chars = max(8, min(chars - 1, int(chars * room / box.width)))
+        title.set_text("\n".join(_wrap(line, chars) for line in lines))
+        box = title.get_window_extent(renderer)
 
 
 # ---------------------------------------------------------- learning curves
@@ -363,8 +409,140 @@ def _spread(items: Sequence[int], k: int) -> list[int]:
     return [items[p] for p in pos]
 
 
-def plot_learning_curves(
-    path: str | os.PathLike[str],
+@dataclass(frozen=True)
+class _Curves:
+    """What :func:`learning_curves_figure` draws, computed at full resolution."""
+
+    smoothed: NDArray[np.float64]  # (configs, seeds, episodes): per-seed trailing mean
+    curves: NDArray[np.float64]  # (configs, episodes): across-seed statistic of ``smoothed``
+    final: NDArray[np.float64]  # (configs,): last finite value of each curve, NaN if none
+    last: NDArray[np.intp]  # (configs,): episode index of ``final``, -1 if none
+    best: list[int]  # highlighted configurations, best first
+    rest: list[int]  # the other configurations, best first
+    grey: list[int]  # the ones of ``rest`` drawn in grey, best first
+    idx: NDArray[np.intp]  # (points,): drawn episode indices, 0-based, ascending
+
+    @property
+    def episodes(self) -> NDArray[np.intp]:
+        """(points,): the drawn episodes' 1-based numbers, the x data of every curve."""
+        return self.idx + 1
+
+
+def _curve_data(
+    returns: ArrayLike, n_labels: int, window: int, statistic: str, highlight: int, max_curves: int
+) -> _Curves:
+    _check_statistic(statistic)
+    x = np.asarray(returns, dtype=np.float64)  # (configs, seeds, episodes)
+    if x.ndim != 3:
+        raise ValueError(f"returns must be (configs, seeds, episodes), got shape {x.shape}")
+    n_cfg, _, n_ep = x.shape
+    if n_labels != n_cfg:
+        raise ValueError(f"{n_labels} labels for {n_cfg} configurations")
+    smoothed = stats.rolling_mean(x, window)
+    curves = _point_curves(smoothed, statistic)
+    final, last = _last_finite(curves)
+    order = [int(i) for i in _order(final)]
+    best = order[: max(0, highlight)]
+    rest = order[len(best) :]
+    grey = _spread([c for c in rest if last[c] >= 0], max(0, max_curves))
+    idx = _plot_indices(n_ep, last, MAX_POINTS)
+    return _Curves(smoothed, curves, final, last, best, rest, grey, idx)
+
+
+def _draw_grey(ax: Axes, data: _Curves) -> list[Artist]:
+    """The thin grey context curves; returns their legend entry (none without others)."""
+    for c in reversed(data.grey):
+        ax.plot(data.episodes, data.curves[c, data.idx], color="0.6", lw=0.8, alpha=0.8, zorder=1)
+    if not data.rest:
+        return []
+    empty = sum(1 for c in data.rest if data.last[c] < 0)
+    shown = f"{len(data.grey)} of {len(data.rest)} shown" if len(data.grey) < len(data.rest) else "all shown"
+    if empty:
+        shown += f"; {empty} without any recorded episode"
+    (h,) = ax.plot([], [], color="0.6", lw=0.8, label=f"other configurations ({shown})")
+    return [h]
+
+
+def _draw_highlight(
+    ax: Axes, data: _Curves, rank: int, c: int, label: str, statistic: str, reps: int, seed: int
+) -> Artist:
+    """Config ``c``, ranked ``rank`` (0 = best), in colour with its band; returns its line."""
+    color = _HIGHLIGHT_COLORS[rank % len(_HIGHLIGHT_COLORS)]
+    name = _wrap(str(label), 100)
+    if data.last[c] < 0:
+        (h,) = ax.plot([], [], color=color, lw=2, label=f"#{rank + 1}  no recorded episodes:  {name}")
+        return h
+    episodes = data.episodes
+    point, low, high = _curve_with_ci(data.smoothed[c][:, data.idx], statistic, reps, seed)  # (points,) each
+    ax.fill_between(episodes, low, high, color=color, alpha=0.18, lw=0, zorder=2 + rank)
+    j = int(np.searchsorted(data.idx, data.last[c]))  # drawn position of the final value
+    ci = f" (CI {_fmt(low[j])}–{_fmt(high[j])})" if data.smoothed.shape[1] > 1 else ""
+    label_text = f"#{rank + 1}  final {_fmt(data.final[c])}{ci}:  {name}"
+    (h,) = ax.plot(episodes, point, color=color, lw=2, zorder=20 - rank, label=label_text)
+    ax.plot(episodes[j], point[j], "o", color=color, ms=5, zorder=30)
+    return h
+
+
+def _draw_curves(
+    ax: Axes, data: _Curves, labels: Sequence[str], threshold: float | None, statistic: str, reps: int, seed: int
+) -> list[Artist]:
+    """Every curve and the threshold line; returns the legend entries, best first."""
+    handles = _draw_grey(ax, data)
+    for rank, c in reversed(list(enumerate(data.best))):  # best on top
+        handles.append(_draw_highlight(ax, data, rank, c, labels[c], statistic, reps, seed))
+    handles.reverse()
+    if threshold is not None:
+        h = ax.axhline(threshold, color="black", ls="--", lw=1, zorder=25, label=f"threshold {threshold:g}")
+        handles.append(h)
+    if not np.isfinite(data.curves).any():
+        ax.text(0.5, 0.5, "no recorded episodes", transform=ax.transAxes, ha="center", va="center", color="0.4")
+    return handles
+
+
+def _curve_limits(ax: Axes, data: _Curves, threshold: float | None) -> None:
+    ax.set_xlim(1, max(data.curves.shape[1], 2))
+    drawn = data.curves[data.best + data.grey][:, data.idx]  # (drawn configs, points)
+    if np.isfinite(drawn).any():  # headroom so the threshold line is not on the frame
+        top = max(float(np.nanmax(drawn)), threshold if threshold is not None else -np.inf)
+        bottom = min(float(np.nanmin(drawn)), threshold if threshold is not None else np.inf)
+        pad = 0.05 * max(top - bottom, 1.0)
+        ax.set_ylim(min(0.0, bottom) - 0.5 * pad, top + pad)
+
+
+def _decorate_curves(
+    fig: Figure, ax: Axes, data: _Curves, handles: list[Artist], window: int, statistic: str, title: str | None
+) -> Text:
+    """Axis labels, title and the legend below the axes; returns the title."""
+    n_cfg, n_seeds = data.smoothed.shape[:2]
+    ax.set_xlabel("episode")
+    ax.set_ylabel(f"return, {statistic.upper()} over seeds of the {window}-episode mean")
+    ax.grid(True, alpha=0.3)
+    if title is None:
+        configs_text = f"{n_cfg} configuration{'s' * (n_cfg != 1)}"
+        title = f"Learning curves: {configs_text} × {n_seeds} seed{'s' * (n_seeds != 1)}"
+    title_text = ax.set_title(title)
+    band = "; CI and shaded band: 95% bootstrap confidence interval over seeds" if n_seeds > 1 else ""
+    if data.best:
+        legend_title = (
+            f"In colour: the best {len(data.best)} of {n_cfg} configurations, ranked by their final "
+            f"{statistic.upper()} (the value at the last recorded episode, dot){band}"
+        )
+    else:
+        legend_title = f"{n_cfg} configurations, none highlighted"
+    fig.legend(
+        handles=handles,
+        loc="outside lower center",
+        ncols=1,
+        fontsize=8,
+        title=_wrap(legend_title, 140),
+        title_fontsize=8,
+        frameon=False,
+        alignment="left",
+    )
+    return title_text
+
+
+def learning_curves_figure(
     returns: ArrayLike,
     labels: Sequence[str],
     *,
@@ -376,7 +554,7 @@ def plot_learning_curves(
     seed: int = 0,
     title: str | None = None,
     max_curves: int = 12,
-) -> Path:
+) -> Figure:
     """Learning curves of a sweep, the best configurations highlighted.
 
     For each configuration: the per-seed trailing mean over ``window``
@@ -392,7 +570,6 @@ def plot_learning_curves(
     highlighted configurations.
 
     Args:
-        path: Output PNG path (parent directories are created).
         returns: Shape ``(configs, seeds, episodes)``, episode returns; NaN
             where an agent has no record.
         labels: ``configs`` strings, e.g. from :func:`short_label`.
@@ -402,105 +579,49 @@ def plot_learning_curves(
         highlight: Number of best configurations drawn in colour.
         reps: Bootstrap resamples for the bands.
         seed: Bootstrap seed (the same for every configuration).
-        title: Figure title; a default one describes the sweep.
+        title: Figure title, wrapped to the figure's width; a default one
+            describes the sweep.
         max_curves: Most grey (non-highlighted) curves drawn.
 
     Returns:
-        ``Path(path)``.
+        A 10 x 6 inch, 120 dpi figure on an Agg canvas, laid out.
     """
-    _check_statistic(statistic)
-    x = np.asarray(returns, dtype=np.float64)
-    if x.ndim != 3:
-        raise ValueError(f"returns must be (configs, seeds, episodes), got shape {x.shape}")
-    n_cfg, n_seeds, n_ep = x.shape
-    if len(labels) != n_cfg:
-        raise ValueError(f"{len(labels)} labels for {n_cfg} configurations")
-    smoothed = stats.rolling_mean(x, window)
-    curves = _point_curves(smoothed, statistic)
-    final, last = _last_finite(curves)
-    order = [int(i) for i in _order(final)]
-    best = order[: max(0, highlight)]
-    rest = order[len(best) :]
-    grey = _spread([c for c in rest if last[c] >= 0], max(0, max_curves))
-    idx = _plot_indices(n_ep, last, MAX_POINTS)
-    episodes = idx + 1  # 1-based episode numbers
-
+    data = _curve_data(returns, len(labels), window, statistic, highlight, max_curves)
     fig = _new_figure(10, 6)
     ax = fig.add_subplot()
-    for c in reversed(grey):
-        ax.plot(episodes, curves[c, idx], color="0.6", lw=0.8, alpha=0.8, zorder=1)
-    handles = []
-    empty = sum(1 for c in rest if last[c] < 0)
-    if rest:
-        shown = f"{len(grey)} of {len(rest)} shown" if len(grey) < len(rest) else "all shown"
-        if empty:
-            shown += f"; {empty} without any recorded episode"
-        (h,) = ax.plot([], [], color="0.6", lw=0.8, label=f"other configurations ({shown})")
-        handles.append(h)
-    for rank, c in reversed(list(enumerate(best))):
-        color = _HIGHLIGHT_COLORS[rank % len(_HIGHLIGHT_COLORS)]
-        if last[c] < 0:
-            (h,) = ax.plot(
-                [],
-                [],
-                color=color,
-                lw=2,
-                label=f"#{rank + 1}  no recorded episodes:  {_wrap(str(labels[c]), 100)}",
-            )
-            handles.append(h)
-            continue
-        point, low, high = _curve_with_ci(smoothed[c][:, idx], statistic, reps, seed)
-        ax.fill_between(episodes, low, high, color=color, alpha=0.18, lw=0, zorder=2 + rank)
-        j = int(np.searchsorted(idx, last[c]))
-        ci = f" (CI {_fmt(low[j])}–{_fmt(high[j])})" if n_seeds > 1 else ""
-        (h,) = ax.plot(
-            episodes,
-            point,
-            color=color,
-            lw=2,
-            zorder=20 - rank,
-            label=f"#{rank + 1}  final {_fmt(final[c])}{ci}:  {_wrap(str(labels[c]), 100)}",
-        )
-        ax.plot(episodes[j], point[j], "o", color=color, ms=5, zorder=30)
-        handles.append(h)
-    handles.reverse()  # best first
-    if threshold is not None:
-        h = ax.axhline(threshold, color="black", ls="--", lw=1, zorder=25, label=f"threshold {threshold:g}")
-        handles.append(h)
-    if not np.isfinite(curves).any():
-        ax.text(0.5, 0.5, "no recorded episodes", transform=ax.transAxes, ha="center", va="center", color="0.4")
-    ax.set_xlim(1, max(n_ep, 2))
-    drawn = curves[best + grey][:, idx]
-    if np.isfinite(drawn).any():  # headroom so the threshold line is not on the frame
-        top = max(float(np.nanmax(drawn)), threshold if threshold is not None else -np.inf)
-        bottom = min(float(np.nanmin(drawn)), threshold if threshold is not None else np.inf)
-        pad = 0.05 * max(top - bottom, 1.0)
-        ax.set_ylim(min(0.0, bottom) - 0.5 * pad, top + pad)
-    ax.set_xlabel("episode")
-    ax.set_ylabel(f"return, {statistic.upper()} over seeds of the {window}-episode mean")
-    ax.grid(True, alpha=0.3)
-    if title is None:
-        configs_text = f"{n_cfg} configuration{'s' * (n_cfg != 1)}"
-        title = f"Learning curves: {configs_text} × {n_seeds} seed{'s' * (n_seeds != 1)}"
-    ax.set_title(title)
-    band = "; CI and shaded band: 95% bootstrap confidence interval over seeds" if n_seeds > 1 else ""
-    if best:
-        legend_title = (
-            f"In colour: the best {len(best)} of {n_cfg} configurations, ranked by their final "
-            f"{statistic.upper()} (the value at the last recorded episode, dot){band}"
-        )
-    else:
-        legend_title = f"{n_cfg} configurations, none highlighted"
+    handles = _draw_curves(ax, data, labels, threshold, statistic, reps, seed)
+    _curve_limits(ax, data, threshold)
+    _fit_title(fig, _decorate_curves(fig, ax, data, handles, window, statistic, title))
+    return fig
 
-    fig.legend(
-        handles=handles,
-        loc="outside lower center",
-        ncols=1,
-        fontsize=8,
-        title=_wrap(legend_title, 140),
-        title_fontsize=8,
-        frameon=False,
-        alignment="left",
+
+def plot_learning_curves(
+    path: str | os.PathLike[str],
+    returns: ArrayLike,
+    labels: Sequence[str],
+    *,
+    window: int = 100,
+    threshold: float | None = None,
+    statistic: Statistic = "iqm",
+    highlight: int = 3,
+    reps: int = 1000,
+    seed: int = 0,
+    title: str | None = None,
+    max_curves: int = 12,
+) -> Path:
+    """Writes :func:`learning_curves_figure` as a PNG to ``path`` (parent
+    directories are created, the file is replaced atomically) and returns ``Path(path)``."""
+    fig = learning_curves_figure(
+        returns,
+        labels,
+        window=window,
+        threshold=threshold,
+        statistic=statistic,
+        highlight=highlight,
+        reps=reps,
+        seed=seed,
+        title=title,
+        max_curves=max_curves,
     )
     return _save(fig, path)
 
@@ -519,6 +640,24 @@ def _pooled_statistic(values: NDArray[np.float64], statistic: str) -> float:
     return float(stats.iqm(v)) if statistic == "iqm" else float(v.mean())
 
 
+def _scores_by_config(
+    final_scores: ArrayLike, axis_values: Mapping[str, Sequence[str]], axes: Sequence[str]
+) -> NDArray[np.float64]:
+    """``final_scores`` as (configs, seeds), checked against ``axis_values[axis]`` for ``axes``."""
+    scores = np.asarray(final_scores, dtype=np.float64)
+    if scores.ndim == 1:
+        scores = scores[:, None]
+    if scores.ndim != 2:
+        raise ValueError(f"final_scores must be (configs, seeds), got shape {scores.shape}")
+    n_cfg = scores.shape[0]
+    for axis in axes:
+        if axis not in axis_values:
+            raise KeyError(f"unknown axis {axis!r}; known: {', '.join(axis_values)}")
+        if len(axis_values[axis]) != n_cfg:
+            raise ValueError(f"axis {axis!r} has {len(axis_values[axis])} values for {n_cfg} configurations")
+    return scores
+
+
 def sensitivity_table(
     final_scores: ArrayLike,
     axis_values: Mapping[str, Sequence[str]],
@@ -526,7 +665,7 @@ def sensitivity_table(
     y_axis: str,
     statistic: Statistic = "iqm",
 ) -> tuple[list[str], list[str], NDArray[np.float64], NDArray[np.int64]]:
-    """The cells of :func:`plot_sensitivity`.
+    """The cells of :func:`sensitivity_figure`.
 
     Args:
         final_scores: Shape ``(configs, seeds)``, e.g. each agent's mean return
@@ -545,24 +684,15 @@ def sensitivity_table(
         ``(ny, nx)``, the number of configurations pooled in each cell.
     """
     _check_statistic(statistic)
-    scores = np.asarray(final_scores, dtype=np.float64)
-    if scores.ndim == 1:
-        scores = scores[:, None]
-    if scores.ndim != 2:
-        raise ValueError(f"final_scores must be (configs, seeds), got shape {scores.shape}")
+    scores = _scores_by_config(final_scores, axis_values, (x_axis, y_axis))  # (configs, seeds)
     n_cfg = scores.shape[0]
-    for axis in (x_axis, y_axis):
-        if axis not in axis_values:
-            raise KeyError(f"unknown axis {axis!r}; known: {', '.join(axis_values)}")
-        if len(axis_values[axis]) != n_cfg:
-            raise ValueError(f"axis {axis!r} has {len(axis_values[axis])} values for {n_cfg} configurations")
     xs = [str(v) for v in axis_values[x_axis]]
     ys = ["all"] * n_cfg if y_axis == x_axis else [str(v) for v in axis_values[y_axis]]
     x_values, y_values = _distinct(xs), _distinct(ys)
     table = np.full((len(y_values), len(x_values)), np.nan)
     counts = np.zeros((len(y_values), len(x_values)), dtype=np.int64)
-    xi = np.array([x_values.index(v) for v in xs], dtype=np.intp)
-    yi = np.array([y_values.index(v) for v in ys], dtype=np.intp)
+    xi = np.array([x_values.index(v) for v in xs], dtype=np.intp)  # (configs,)
+    yi = np.array([y_values.index(v) for v in ys], dtype=np.intp)  # (configs,)
     for r in range(len(y_values)):
         for c in range(len(x_values)):
             sel = (yi == r) & (xi == c)
@@ -575,6 +705,143 @@ def sensitivity_table(
 def _text_color(rgba: Sequence[float]) -> str:
     r, g, b = rgba[:3]
     return "black" if 0.299 * r + 0.587 * g + 0.114 * b > 0.5 else "white"
+
+
+@dataclass(frozen=True)
+class _HeatmapLayout:
+    """Figure size and tick labels of a ``(ny, nx)`` heatmap."""
+
+    x_ticks: list[str]
+    y_ticks: list[str]
+    rotate: bool  # x tick labels rotated (they are wider than their cells)
+    width: float  # inches
+    height: float  # inches
+
+
+def _heatmap_layout(x_values: Sequence[str], y_values: Sequence[str]) -> _HeatmapLayout:
+    nx, ny = len(x_values), len(y_values)
+    x_ticks = [_wrap(v, 16) for v in x_values]
+    longest_x = max((len(line) for t in x_ticks for line in t.split("\n")), default=1)
+    width = min(max(6.0, 1.05 * nx + 4.0), 18.0)
+    rotate = longest_x * 0.085 > 0.95 * (width - 3.5) / nx  # tick labels wider than their cells
+    if rotate:  # rotated labels read better on one line
+        x_ticks = [_wrap(v, 40) for v in x_values]
+    height = min(max(3.6, 0.62 * ny + 2.6), 14.0)
+    return _HeatmapLayout(x_ticks, [_wrap(v, 22) for v in y_values], rotate, width, height)
+
+
+def _heatmap_norm(table: NDArray[np.float64], vmin: float | None, vmax: float | None) -> Normalize:
+    """Colour scale: ``vmin``/``vmax`` where given, else the range of the finite cells."""
+    finite = table[np.isfinite(table)]
+    if finite.size:
+        lo, hi = float(finite.min()), float(finite.max())
+        if lo == hi:
+            lo, hi = lo - 1.0, hi + 1.0
+    else:
+        lo, hi = 0.0, 1.0
+    return Normalize(lo if vmin is None else float(vmin), hi if vmax is None else float(vmax))
+
+
+def _annotate_cells(
+    ax: Axes, table: NDArray[np.float64], counts: NDArray[np.int64], cmap: Colormap, norm: Normalize
+) -> None:
+    """Each cell's value (bold, above its centre) and number of configurations (below)."""
+    ny, nx = table.shape
+    fs = 10 if max(nx, ny) <= 6 else 9
+    for r in range(ny):
+        for c in range(nx):
+            value = table[r, c]
+            if np.isfinite(value):
+                color, text = _text_color(cmap(norm(value))), _fmt(value)
+            else:
+                color, text = "0.3", "no data"
+            cell: dict[str, Any] = {"textcoords": "offset points", "ha": "center", "color": color}
+            ax.annotate(text, (c, r), xytext=(0, 4), va="bottom", fontsize=fs, weight="bold", **cell)
+            n = int(counts[r, c])
+            ax.annotate(f"{n} config{'s' * (n != 1)}", (c, r), xytext=(0, -3), va="top", fontsize=fs - 2, **cell)
+
+
+def _decorate_heatmap(
+    fig: Figure,
+    ax: Axes,
+    image: AxesImage,
+    layout: _HeatmapLayout,
+    x_axis: str,
+    y_axis: str,
+    statistic: str,
+    score_label: str,
+    title: str | None,
+) -> Text:
+    """Ticks, axis labels, colorbar, title and caption; returns the title."""
+    ny, nx = image.get_array().shape
+    one_row = y_axis == x_axis
+    rotate = layout.rotate
+    ax.set_xticks(range(nx), layout.x_ticks, rotation=30 if rotate else 0, ha="right" if rotate else "center")
+    ax.set_yticks(range(ny), ["all configurations"] if one_row else layout.y_ticks)
+    ax.set_xlabel(AXIS_NAMES.get(x_axis, x_axis))
+    if not one_row:
+        ax.set_ylabel(AXIS_NAMES.get(y_axis, y_axis))
+    ax.tick_params(length=0)
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+    cbar = fig.colorbar(image, ax=ax, shrink=0.9)
+    cbar.set_label(f"{score_label}, {statistic.upper()} over agents")
+    if title is None:
+        title = f"Sensitivity of the {score_label} to {x_axis if one_row else f'{y_axis} × {x_axis}'}"
+    what = "that value" if one_row or min(nx, ny) == 1 else "those values"
+    caption = (
+        f"each cell: {statistic.upper()} over all seeds of the configurations with {what}, pooled over the other axes"
+    )
+    title_text = ax.set_title(title, fontsize=11, loc="left")
+    fig.supxlabel(_wrap(caption, int(layout.width * 17)), fontsize=8, color="0.3")
+    return title_text
+
+
+def sensitivity_figure(
+    final_scores: ArrayLike,
+    axis_values: Mapping[str, Sequence[str]],
+    x_axis: str,
+    y_axis: str,
+    *,
+    title: str | None = None,
+    statistic: Statistic = "iqm",
+    score_label: str = "final return",
+    vmin: float | None = None,
+    vmax: float | None = None,
+) -> Figure:
+    """Heatmap of the final score over two grid axes, pooled over the others.
+
+    Each cell is :func:`sensitivity_table`'s statistic over all agents whose
+    configuration has that ``x_axis`` and ``y_axis`` value, annotated with the
+    number and the count of configurations pooled. ``x_axis == y_axis`` or a
+    single-valued axis gives a one-row / one-column heatmap.
+
+    Args:
+        final_scores: Shape ``(configs, seeds)``; NaN ignored.
+        axis_values: Axis name -> ``configs`` value labels (strings).
+        x_axis, y_axis: Axes of the columns and rows.
+        title: Figure title, wrapped to the figure's width; a default one
+            names the axes.
+        statistic: ``"iqm"`` or ``"mean"`` over the pooled agents.
+        score_label: What ``final_scores`` are, for the colorbar label.
+        vmin, vmax: Colour scale limits (e.g. 0 and 500 for CartPole returns);
+            default: the range of the cells, which exaggerates small
+            differences.
+
+    Returns:
+        A 120 dpi figure on an Agg canvas, laid out, sized to the table.
+    """
+    x_values, y_values, table, counts = sensitivity_table(final_scores, axis_values, x_axis, y_axis, statistic)
+    layout = _heatmap_layout(x_values, y_values)
+    fig = _new_figure(layout.width, layout.height)
+    ax = fig.add_subplot()
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
+    norm = _heatmap_norm(table, vmin, vmax)
+    image = ax.imshow(np.ma.masked_invalid(table), cmap=cmap, norm=norm, aspect="auto")  # (ny, nx)
+    _annotate_cells(ax, table, counts, cmap, norm)
+    title_text = _decorate_heatmap(fig, ax, image, layout, x_axis, y_axis, statistic, score_label, title)
+    _fit_title(fig, title_text)
+    return fig
 
 
 def plot_sensitivity(
@@ -590,109 +857,184 @@ def plot_sensitivity(
     vmin: float | None = None,
     vmax: float | None = None,
 ) -> Path:
-    """Heatmap of the final score over two grid axes, pooled over the others.
-
-    Each cell is :func:`sensitivity_table`'s statistic over all agents whose
-    configuration has that ``x_axis`` and ``y_axis`` value, annotated with the
-    number and the count of configurations pooled. ``x_axis == y_axis`` or a
-    single-valued axis gives a one-row / one-column heatmap.
-
-    Args:
-        path: Output PNG path.
-        final_scores: Shape ``(configs, seeds)``; NaN ignored.
-        axis_values: Axis name -> ``configs`` value labels (strings).
-        x_axis, y_axis: Axes of the columns and rows.
-        title: Figure title; a default one names the axes.
-        statistic: ``"iqm"`` or ``"mean"`` over the pooled agents.
-        score_label: What ``final_scores`` are, for the colorbar label.
-        vmin, vmax: Colour scale limits (e.g. 0 and 500 for CartPole returns);
-            default: the range of the cells, which exaggerates small
-            differences.
-
-    Returns:
-        ``Path(path)``.
-    """
-    x_values, y_values, table, counts = sensitivity_table(final_scores, axis_values, x_axis, y_axis, statistic)
-    ny, nx = table.shape
-    one_row = y_axis == x_axis
-    x_ticks = [_wrap(v, 16) for v in x_values]
-    y_ticks = [_wrap(v, 22) for v in y_values]
-    longest_x = max((len(line) for t in x_ticks for line in t.split("\n")), default=1)
-    width = min(max(6.0, 1.05 * nx + 4.0), 18.0)
-    rotate = longest_x * 0.085 > 0.95 * (width - 3.5) / nx  # tick labels wider than their cells
-    if rotate:  # rotated labels read better on one line
-        x_ticks = [_wrap(v, 40) for v in x_values]
-    height = min(max(3.6, 0.62 * ny + 2.6), 14.0)
-    fig = _new_figure(width, height)
-    ax = fig.add_subplot()
-    finite = table[np.isfinite(table)]
-    if finite.size:
-        lo, hi = float(finite.min()), float(finite.max())
-        if lo == hi:
-            lo, hi = lo - 1.0, hi + 1.0
-    else:
-        lo, hi = 0.0, 1.0
-    lo = lo if vmin is None else float(vmin)
-    hi = hi if vmax is None else float(vmax)
-    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
-    norm = Normalize(lo, hi)
-    image = ax.imshow(np.ma.masked_invalid(table), cmap=cmap, norm=norm, aspect="auto")
-    fs = 10 if max(nx, ny) <= 6 else 9
-    for r in range(ny):
-        for c in range(nx):
-            value = table[r, c]
-            if np.isfinite(value):
-                color = _text_color(cmap(norm(value)))
-                text = _fmt(value)
-            else:
-                color, text = "0.3", "no data"
-            ax.annotate(
-                text,
-                (c, r),
-                xytext=(0, 4),
-                textcoords="offset points",
-                ha="center",
-                va="bottom",
-                color=color,
-                fontsize=fs,
-                weight="bold",
-            )
-            n = int(counts[r, c])
-            ax.annotate(
-                f"{n} config{'s' * (n != 1)}",
-                (c, r),
-                xytext=(0, -3),
-                textcoords="offset points",
-                ha="center",
-                va="top",
-                color=color,
-                fontsize=fs - 2,
-            )
-    ax.set_xticks(range(nx), x_ticks, rotation=30 if rotate else 0, ha="right" if rotate else "center")
-    ax.set_yticks(range(ny), y_ticks)
-    ax.set_xlabel(AXIS_NAMES.get(x_axis, x_axis))
-    if one_row:
-        ax.set_yticks(range(ny), ["all configurations"])
-    else:
-        ax.set_ylabel(AXIS_NAMES.get(y_axis, y_axis))
-    ax.tick_params(length=0)
-    for spine in ax.spines.values():
-        spine.set_visible(False)
-    cbar = fig.colorbar(image, ax=ax, shrink=0.9)
-    cbar.set_label(f"{score_label}, {statistic.upper()} over agents")
-    if title is None:
-        pair = x_axis if one_row else f"{y_axis} × {x_axis}"
-        title = f"Sensitivity of the {score_label} to {pair}"
-    what = "that value" if one_row or min(nx, ny) == 1 else "those values"
-    caption = (
-        f"each cell: {statistic.upper()} over all seeds of the configurations with {what}, pooled over the other axes"
+    """Writes :func:`sensitivity_figure` as a PNG to ``path`` (parent
+    directories are created, the file is replaced atomically) and returns ``Path(path)``."""
+    fig = sensitivity_figure(
+        final_scores,
+        axis_values,
+        x_axis,
+        y_axis,
+        title=title,
+        statistic=statistic,
+        score_label=score_label,
+        vmin=vmin,
+        vmax=vmax,
     )
-    ax.set_title(title, fontsize=11, loc="left")
-    fig.supxlabel(_wrap(caption, int(width * 17)), fontsize=8, color="0.3")
     return _save(fig, path)
 
 
 # ------------------------------------------------------- episodes to threshold
+
+
+@dataclass(frozen=True)
+class _ThresholdRows:
+    """The episodes to threshold of each configuration, in drawing order."""
+
+    eps: NDArray[np.float64]  # (configs, seeds): NaN = never reached
+    reached: NDArray[np.bool_]  # (configs, seeds)
+    k: NDArray[np.intp]  # (configs,): seeds that reached the threshold
+    order: list[int]  # (configs,): the configuration drawn in each row, top first
+
+
+def _threshold_rows(episodes: ArrayLike, n_labels: int) -> _ThresholdRows:
+    """Rows by median over the successful seeds (ties: more successes, then index), none last."""
+    eps = np.asarray(episodes, dtype=np.float64)
+    if eps.ndim == 1:
+        eps = eps[:, None]
+    if eps.ndim != 2:
+        raise ValueError(f"episodes must be (configs, seeds), got shape {eps.shape}")
+    n_cfg = eps.shape[0]
+    if n_labels != n_cfg:
+        raise ValueError(f"{n_labels} labels for {n_cfg} configurations")
+    reached = ~np.isnan(eps)
+    k = reached.sum(axis=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
+        med = np.nanmedian(eps, axis=1)
+    order = sorted(range(n_cfg), key=lambda c: (k[c] == 0, med[c] if k[c] else 0.0, -k[c], c))
+    return _ThresholdRows(eps, reached, k, order)
+
+
+def _draw_seeds(ax: Axes, rows: _ThresholdRows, max_episodes: int) -> tuple[list[NDArray[np.float64]], list[int]]:
+    """Jittered dots of the successful seeds, "never reached" elsewhere.
+
+    Returns the box plot input: per row with a success its values, and the rows.
+    """
+    rng = np.random.default_rng(0)
+    data, positions = [], []
+    for row, c in enumerate(rows.order):
+        vals = rows.eps[c][rows.reached[c]]  # (k[c],)
+        if vals.size:
+            data.append(vals)
+            positions.append(row)
+            jitter = rng.uniform(-0.22, 0.22, size=vals.size)
+            ax.scatter(vals, row + jitter, s=12, color="#1f77b4", alpha=0.6, lw=0, zorder=3)
+        elif rows.k.any():
+            never = {"va": "center", "ha": "left", "color": "0.45", "style": "italic", "fontsize": 8}
+            ax.text(0.01 * max_episodes, row, "never reached", **never)
+    return data, positions
+
+
+def _draw_boxes(ax: Axes, data: list[NDArray[np.float64]], positions: list[int]) -> None:
+    ax.boxplot(
+        data,
+        positions=positions,
+        orientation="horizontal",
+        widths=0.6,
+        whis=(0, 100),
+        showfliers=False,
+        patch_artist=True,
+        boxprops={"facecolor": "none", "edgecolor": "black", "lw": 1},
+        medianprops={"color": "#d62728", "lw": 2},
+        whiskerprops={"color": "black", "lw": 1},
+        capprops={"color": "black", "lw": 1},
+        zorder=4,
+        manage_ticks=False,
+    )
+
+
+def _draw_none_reached(ax: Axes, threshold: float, max_episodes: int) -> None:
+    ax.text(
+        0.5,
+        0.5,
+        f"No seed of any configuration reached {threshold:g}\nwithin {max_episodes} episodes",
+        transform=ax.transAxes,
+        ha="center",
+        va="center",
+        fontsize=12,
+        color="0.25",
+        bbox={"facecolor": "white", "edgecolor": "0.6"},
+        zorder=5,
+    )
+
+
+def _decorate_threshold(
+    fig: Figure,
+    ax: Axes,
+    rows: _ThresholdRows,
+    labels: Sequence[str],
+    wrap_at: int,
+    max_episodes: int,
+    threshold: float,
+    title: str | None,
+) -> Text:
+    """Limits, row labels, "k/n reached", budget line, stripes, title, caption; returns the title."""
+    n_cfg, n_seeds = rows.eps.shape
+    ax.set_ylim(n_cfg - 0.5, -0.5)
+    ax.set_xlim(0, max_episodes * 1.02)
+    row_labels = [_wrap(str(labels[c]), wrap_at) for c in rows.order]
+    ax.set_yticks(range(n_cfg), row_labels, fontsize=8 if n_cfg > 12 else 9)
+    right = ax.secondary_yaxis("right")
+    right.set_yticks(range(n_cfg), [f"{rows.k[c]}/{n_seeds} reached" for c in rows.order], fontsize=8)
+    right.tick_params(length=0)
+    ax.axvline(max_episodes, color="0.3", ls=":", lw=1)
+    ax.set_xlabel(f"episodes until the threshold {threshold:g} was first reached (budget: {max_episodes} episodes)")
+    ax.grid(True, axis="x", alpha=0.3)
+    for row in range(1, n_cfg, 2):
+        ax.axhspan(row - 0.5, row + 0.5, color="0.95", zorder=0, lw=0)
+    if title is None:
+        title = f"Episodes to reach the threshold {threshold:g}"
+    title_text = ax.set_title(title, fontsize=11, loc="left")
+    caption = (
+        "rows: fastest median first, configurations where no seed reached the threshold last; "
+        "dots: seeds; box: quartiles and median (red) of the seeds that reached it; whiskers: min to max"
+    )
+    fig.supxlabel(_wrap(caption, 150), fontsize=8, color="0.3")
+    return title_text
+
+
+def episodes_to_threshold_figure(
+    episodes: ArrayLike,
+    labels: Sequence[str],
+    *,
+    max_episodes: int,
+    threshold: float,
+    title: str | None = None,
+) -> Figure:
+    """Episodes each seed needed to reach the threshold, one row per configuration.
+
+    Rows are sorted by the median over the seeds that reached the threshold
+    (fastest on top; ties by more successes); configurations where no seed
+    reached it are at the bottom, marked "never reached". Each row has a box
+    plot of the successful seeds, the seeds themselves as deterministically
+    jittered points, and "k/n reached" on the right.
+
+    Args:
+        episodes: Shape ``(configs, seeds)``, episodes to reach the threshold;
+            NaN = never reached within the budget.
+        labels: ``configs`` strings.
+        max_episodes: The episode budget (right end of the x axis).
+        threshold: The threshold, for the axis label.
+        title: Figure title, wrapped to the figure's width; a default one
+            states the threshold.
+
+    Returns:
+        A 120 dpi figure on an Agg canvas, laid out, its height growing with
+        the number of configurations.
+    """
+    rows = _threshold_rows(episodes, len(labels))
+    n_cfg = rows.eps.shape[0]
+    longest = max((len(str(lb)) for lb in labels), default=0)
+    fig = _new_figure(12 if longest > 45 else 10, min(max(3.4, 0.32 * n_cfg + 2.1), 40.0))
+    ax = fig.add_subplot()
+    data, positions = _draw_seeds(ax, rows, max_episodes)
+    if data:
+        _draw_boxes(ax, data, positions)
+    else:
+        _draw_none_reached(ax, threshold, max_episodes)
+    wrap_at = 60 if longest > 60 else max(longest, 1)
+    _fit_title(fig, _decorate_threshold(fig, ax, rows, labels, wrap_at, max_episodes, threshold, title))
+    return fig
 
 
 def plot_episodes_to_threshold(
@@ -704,113 +1046,7 @@ def plot_episodes_to_threshold(
     threshold: float,
     title: str | None = None,
 ) -> Path:
-    """Episodes each seed needed to reach the threshold, one row per configuration.
-
-    Rows are sorted by the median over the seeds that reached the threshold
-    (fastest on top; ties by more successes); configurations where no seed
-    reached it are at the bottom, marked "never reached". Each row has a box
-    plot of the successful seeds, the seeds themselves as deterministically
-    jittered points, and "k/n reached" on the right.
-
-    Args:
-        path: Output PNG path.
-        episodes: Shape ``(configs, seeds)``, episodes to reach the threshold;
-            NaN = never reached within the budget.
-        labels: ``configs`` strings.
-        max_episodes: The episode budget (right end of the x axis).
-        threshold: The threshold, for the axis label.
-        title: Figure title; a default one states the threshold and budget.
-
-    Returns:
-        ``Path(path)``.
-    """
-    eps = np.asarray(episodes, dtype=np.float64)
-    if eps.ndim == 1:
-        eps = eps[:, None]
-    if eps.ndim != 2:
-        raise ValueError(f"episodes must be (configs, seeds), got shape {eps.shape}")
-    n_cfg, n_seeds = eps.shape
-    if len(labels) != n_cfg:
-        raise ValueError(f"{len(labels)} labels for {n_cfg} configurations")
-    reached = ~np.isnan(eps)
-    k = reached.sum(axis=1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(eps, axis=1)
-    order = sorted(range(n_cfg), key=lambda c: (k[c] == 0, med[c] if k[c] else 0.0, -k[c], c))
-
-    longest = max((len(str(lb)) for lb in labels), default=0)
-    wrap_at = 60 if longest > 60 else max(longest, 1)
-    height = min(max(3.4, 0.32 * n_cfg + 2.1), 40.0)
-    fig = _new_figure(12 if longest > 45 else 10, height)
-    ax = fig.add_subplot()
-    rng = np.random.default_rng(0)
-    rows = range(n_cfg)
-    data, positions = [], []
-    for row, c in zip(rows, order, strict=True):
-        vals = eps[c][reached[c]]
-        if vals.size:
-            data.append(vals)
-            positions.append(row)
-            jitter = rng.uniform(-0.22, 0.22, size=vals.size)
-            ax.scatter(vals, row + jitter, s=12, color="#1f77b4", alpha=0.6, lw=0, zorder=3)
-        elif k.any():
-            ax.text(
-                0.01 * max_episodes,
-                row,
-                "never reached",
-                va="center",
-                ha="left",
-                color="0.45",
-                style="italic",
-                fontsize=8,
-            )
-    if data:
-        ax.boxplot(
-            data,
-            positions=positions,
-            orientation="horizontal",
-            widths=0.6,
-            whis=(0, 100),
-            showfliers=False,
-            patch_artist=True,
-            boxprops={"facecolor": "none", "edgecolor": "black", "lw": 1},
-            medianprops={"color": "#d62728", "lw": 2},
-            whiskerprops={"color": "black", "lw": 1},
-            capprops={"color": "black", "lw": 1},
-            zorder=4,
-            manage_ticks=False,
-        )
-    else:
-        ax.text(
-            0.5,
-            0.5,
-            f"No seed of any configuration reached {threshold:g}\nwithin {max_episodes} episodes",
-            transform=ax.transAxes,
-            ha="center",
-            va="center",
-            fontsize=12,
-            color="0.25",
-            bbox={"facecolor": "white", "edgecolor": "0.6"},
-            zorder=5,
-        )
-    ax.set_ylim(n_cfg - 0.5, -0.5)
-    ax.set_xlim(0, max_episodes * 1.02)
-    ax.set_yticks(list(rows), [_wrap(str(labels[c]), wrap_at) for c in order], fontsize=8 if n_cfg > 12 else 9)
-    right = ax.secondary_yaxis("right")
-    right.set_yticks(list(rows), [f"{k[c]}/{n_seeds} reached" for c in order], fontsize=8)
-    right.tick_params(length=0)
-    ax.axvline(max_episodes, color="0.3", ls=":", lw=1)
-    ax.set_xlabel(f"episodes until the threshold {threshold:g} was first reached (budget: {max_episodes} episodes)")
-    ax.grid(True, axis="x", alpha=0.3)
-    for row in rows[1::2]:
-        ax.axhspan(row - 0.5, row + 0.5, color="0.95", zorder=0, lw=0)
-    if title is None:
-        title = f"Episodes to reach the threshold {threshold:g}"
-    ax.set_title(title, fontsize=11, loc="left")
-    caption = (
-        "rows: fastest median first, configurations where no seed reached the threshold last; "
-        "dots: seeds; box: quartiles and median (red) of the seeds that reached it; whiskers: min to max"
-    )
-    fig.supxlabel(_wrap(caption, 150), fontsize=8, color="0.3")
+    """Writes :func:`episodes_to_threshold_figure` as a PNG to ``path`` (parent
+    directories are created, the file is replaced atomically) and returns ``Path(path)``."""
+    fig = episodes_to_threshold_figure(episodes, labels, max_episodes=max_episodes, threshold=threshold, title=title)
     return _save(fig, path)

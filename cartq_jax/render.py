@@ -32,10 +32,11 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import os
 import pathlib
-import uuid
 from collections.abc import Sequence
 from typing import Any
 
@@ -43,15 +44,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
+from matplotlib.text import Annotation, Text
 from PIL import Image
 
 from cartq_jax import env as env_lib
+from cartq_jax._files import atomic_path
 from cartq_jax._struct import replace
 from cartq_jax.evaluation import rollout
-from cartq_jax.hparams import Shapes, make_hparams, validate
+from cartq_jax.hparams import HParams, Shapes, make_hparams, validate
 
 __all__ = ["THETA_THRESHOLD_RAD", "render_gif", "render_policy"]
 
@@ -157,6 +162,35 @@ def _action_label(action: Any) -> tuple[str, int]:
     return f"action {action!s}", 0
 
 
+def _check_out(path: str | os.PathLike[str], overwrite: bool) -> pathlib.Path:
+    """The output file, checked: a ``.gif`` in an existing folder, new unless
+    ``overwrite``."""
+    out = pathlib.Path(path)
+    if out.suffix.lower() != ".gif":
+        raise ValueError(f"path must end in '.gif', got {str(out)!r}")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"refusing to overwrite existing file {str(out)!r}; pass overwrite=True")
+    if not out.parent.is_dir():  # checked here: atomic_path would create it
+        raise FileNotFoundError(f"folder {str(out.parent)!r} does not exist")
+    return out
+
+
+def _check_count(name: str, value: Any) -> int:
+    if not (isinstance(value, (int, np.integer)) and value >= 1):
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _check_actions(actions: Sequence[Any] | np.ndarray | None, n: int) -> list[Any] | None:
+    """``actions`` as a list of length ``n`` or ``n - 1``, or None."""
+    if actions is None:
+        return None
+    act_arr = np.asarray(actions)
+    if act_arr.ndim != 1 or act_arr.size not in (n, n - 1):
+        raise ValueError(f"actions must be 1-D with length n={n} or n-1={n - 1}, got shape {act_arr.shape}")
+    return act_arr.tolist()
+
+
 def render_gif(
     path: str | os.PathLike[str],
     x: Any,
@@ -184,13 +218,13 @@ def render_gif(
     red in every frame whose state violates the failure condition
     ``|theta| > theta_threshold or |x| > x_threshold``.
 
-    The file is written atomically: frames are rendered into a temporary
-    ``.gif`` in the same directory, which is then moved onto ``path`` with
-    :func:`os.replace`, so readers never see a partial file and a failed render
-    leaves nothing behind.
+    The file is written atomically (:func:`cartq_jax._files.atomic_path`):
+    frames are rendered into a temporary ``.gif`` in the same folder, which is
+    then renamed onto ``path`` (mode ``0o644``), so readers never see a partial
+    file and a failed render leaves nothing behind.
 
     Args:
-        path: Output file; must end in ``.gif``. Its directory must exist.
+        path: Output file; must end in ``.gif``. Its folder must exist.
         x: Cart positions, metres, shape ``(n,)``.
         theta: Pole angles, radians (0 = upright, positive = tip to the
             right), shape ``(n,)``.
@@ -220,27 +254,15 @@ def render_gif(
             numeric option is out of range; or if ``path`` does not end in
             ``.gif``.
         FileExistsError: If ``path`` exists and ``overwrite`` is false.
-        FileNotFoundError: If the directory of ``path`` does not exist.
+        FileNotFoundError: If the folder of ``path`` does not exist.
     """
-    out = pathlib.Path(path)
-    if out.suffix.lower() != ".gif":
-        raise ValueError(f"path must end in '.gif', got {str(out)!r}")
-
+    out = _check_out(path, overwrite)
     xs = _as_1d_float("x", x)
     thetas = _as_1d_float("theta", theta)
     if xs.shape != thetas.shape:
         raise ValueError(f"x and theta must have equal lengths, got len(x)={xs.size} and len(theta)={thetas.size}")
-    n = int(xs.size)
-
-    acts: list[Any] | None = None
-    if actions is not None:
-        act_arr = np.asarray(actions)
-        if act_arr.ndim != 1 or act_arr.size not in (n, n - 1):
-            raise ValueError(f"actions must be 1-D with length n={n} or n-1={n - 1}, got shape {act_arr.shape}")
-        acts = act_arr.tolist()
-
-    if not (isinstance(stride, (int, np.integer)) and stride >= 1):
-        raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+    acts = _check_actions(actions, int(xs.size))
+    stride = _check_count("stride", stride)
     for name, value in (
         ("tau", tau),
         ("x_threshold", x_threshold),
@@ -252,197 +274,176 @@ def render_gif(
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"refusing to overwrite existing file {str(out)!r}; pass overwrite=True")
-
-    frames = list(range(0, n, int(stride)))
+    episode = _Episode(xs, thetas, acts, float(tau), float(x_threshold), float(theta_threshold))
     _fig, anim = _build_figure(
-        xs,
-        thetas,
-        acts,
-        frames,
-        tau=float(tau),
-        x_threshold=float(x_threshold),
-        pole_half_length=float(pole_half_length),
-        theta_threshold=float(theta_threshold),
-        title=title,
-        dpi=float(dpi),
+        episode, list(range(0, xs.size, stride)), pole_half_length=float(pole_half_length), title=title, dpi=float(dpi)
     )
-    # Unique hidden sibling; created by Pillow itself so it gets the normal
-    # umask-derived permissions (mkstemp would leave the final file 0600).
-    tmp_name = out.parent / f".{out.stem}.{os.getpid()}.{uuid.uuid4().hex}.tmp.gif"
-    try:
-        anim.save(tmp_name, writer=_FastPillowWriter(fps=fps), dpi=dpi)
-        os.replace(tmp_name, out)
-    except BaseException:
-        tmp_name.unlink(missing_ok=True)
-        raise
+    with atomic_path(out) as tmp:
+        anim.save(tmp, writer=_FastPillowWriter(fps=fps), dpi=dpi)
     return out
 
 
-def _build_figure(
-    xs: np.ndarray,
-    thetas: np.ndarray,
-    acts: list[Any] | None,
-    frames: list[int],
-    *,
-    tau: float,
-    x_threshold: float,
-    pole_half_length: float,
-    theta_threshold: float,
-    title: str | None,
-    dpi: float,
-) -> tuple[Figure, FuncAnimation]:
-    """Create the figure, its artists and the animation that updates them.
+# ---------------------------------------------------------------------- drawing
 
-    Args:
-        xs: Cart positions, metres, shape ``(n,)``.
-        thetas: Pole angles, radians, shape ``(n,)``.
-        acts: Actions (length ``n`` or ``n - 1``) or ``None``.
-        frames: Step indices to draw, in order.
-        tau: Time per step, seconds.
-        x_threshold: Track limit, metres.
-        pole_half_length: Pole half-length, metres.
-        theta_threshold: Angle failure limit, radians.
-        title: Optional title text.
-        dpi: Figure resolution, pixels per inch.
+
+@dataclasses.dataclass(frozen=True)
+class _Episode:
+    """A checked trajectory and the rules that say when it failed."""
+
+    xs: np.ndarray  # cart positions, metres, (n,)
+    thetas: np.ndarray  # pole angles, radians, (n,)
+    acts: list[Any] | None  # actions, length n or n - 1
+    tau: float  # seconds per step
+    x_threshold: float  # metres
+    theta_threshold: float  # radians
+
+    def failed(self, k: int) -> bool:
+        return abs(float(self.thetas[k])) > self.theta_threshold or abs(float(self.xs[k])) > self.x_threshold
+
+
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    """World extent (metres) and figure height (inches) of one animation."""
+
+    pole_len: float  # drawn pole length, 2 L
+    pivot_y: float  # height of the pole's pivot (top of the cart)
+    half_w: float  # the view spans [-half_w, half_w] in x
+    y_lo: float
+    y_hi: float
+    fig_h: float  # inches
+    title_in: float  # inches taken by the title (0 without one)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Artists:
+    """The artists that change from frame to frame."""
+
+    cart: Rectangle
+    pole: Line2D
+    axle: Line2D
+    info: Text
+    arrow: Annotation | None  # None without actions
+
+    def all(self) -> tuple[Any, ...]:
+        return (self.cart, self.pole, self.axle, self.info, *([self.arrow] if self.arrow is not None else []))
+
+
+def _layout(xs: np.ndarray, x_threshold: float, pole_half_length: float, has_title: bool) -> _Layout:
+    """The whole track plus margin, widened if the cart leaves it, with equal
+    metres-per-inch in x and y; a band above the pole's highest reach holds
+    the text so it never covers the scene."""
+    pole_len = 2.0 * pole_half_length
+    pivot_y = _TRACK_Y + _CART_HEIGHT
+    half_w = max(x_threshold, float(np.max(np.abs(xs)))) + pole_len * 0.6 + 0.3
+    in_per_m = _FIG_WIDTH_IN / (2.0 * half_w)
+    y_lo = _TRACK_Y - 0.35
+    scene_top = pivot_y + pole_len + 0.1
+    title_in = (_TITLE_PT * 1.3 / 72.0) if has_title else 0.0
+    info_in = _INFO_LINES * _INFO_PT * 1.25 / 72.0
+    band_in = _TEXT_PAD_IN + title_in + info_in + _TEXT_PAD_IN
+    fig_h = max((scene_top - y_lo) * in_per_m + band_in, band_in + 0.8)
+    return _Layout(pole_len, pivot_y, half_w, y_lo, y_lo + fig_h / in_per_m, fig_h, title_in)
+
+
+def _new_figure(layout: _Layout, dpi: float) -> tuple[Figure, Axes]:
+    """A figure on its own Agg canvas, with one borderless axes over all of it."""
+    fig = Figure(figsize=(_FIG_WIDTH_IN, layout.fig_h), dpi=dpi, facecolor="white")
+    canvas = FigureCanvasAgg(fig)
+    # FuncAnimation asks for a redraw after every update and the writer draws
+    # again to grab the frame; make the former a no-op so each frame is drawn
+    # exactly once (this canvas is private to this figure).
+    canvas.draw_idle = lambda *args, **kwargs: None  # type: ignore[method-assign]
+    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
+    ax.set_xlim(-layout.half_w, layout.half_w)
+    ax.set_ylim(layout.y_lo, layout.y_hi)
+    ax.set_axis_off()
+    return fig, ax
+
+
+def _draw_track(ax: Axes, x_threshold: float) -> None:
+    """The track line and its two limits, dashed and labelled in metres."""
+    ax.axhline(_TRACK_Y, color=_COLOR_TRACK, lw=1.5, zorder=1)
+    for sx in (-x_threshold, x_threshold):
+        ax.plot([sx, sx], [_TRACK_Y - 0.12, _TRACK_Y + 0.45], color=_COLOR_LIMIT, lw=2.0, ls="--", zorder=1)
+        ax.text(sx, _TRACK_Y - 0.15, f"{sx:+.1f} m", ha="center", va="top", fontsize=8, color=_COLOR_LIMIT)
+
+
+def _draw_title(fig: Figure, title: str, layout: _Layout) -> None:
+    y = 1.0 - _TEXT_PAD_IN / layout.fig_h
+    fig.text(0.5, y, title, ha="center", va="top", fontsize=_TITLE_PT, weight="bold")
+
+
+def _add_moving_artists(fig: Figure, ax: Axes, layout: _Layout, with_arrow: bool) -> _Artists:
+    """The cart, pole, axle, overlay text and (with actions) the push arrow,
+    created once and updated in place by :func:`_draw_frame`."""
+    cart = Rectangle((0.0, 0.0), _CART_WIDTH, _CART_HEIGHT, color=_COLOR_CART, zorder=3)
+    ax.add_patch(cart)
+    (pole,) = ax.plot([], [], color=_COLOR_POLE, lw=_POLE_WIDTH_PT, solid_capstyle="round", zorder=4)
+    (axle,) = ax.plot([], [], "o", color=_COLOR_AXLE, markersize=_POLE_WIDTH_PT * 0.9, zorder=5)
+    info_y = 1.0 - (_TEXT_PAD_IN + layout.title_in) / layout.fig_h
+    info = fig.text(
+        0.01, info_y, "", ha="left", va="top", fontsize=_INFO_PT, family="monospace", linespacing=1.15, zorder=6
+    )
+    arrow = None
+    if with_arrow:
+        arrow_props = {"arrowstyle": "-|>", "color": _COLOR_ACTION, "lw": 2.5}
+        arrow = ax.annotate("", xy=(0.0, 0.0), xytext=(0.0, 0.0), arrowprops=arrow_props, zorder=6)
+    return _Artists(cart, pole, axle, info, arrow)
+
+
+def _place_cart_and_pole(artists: _Artists, layout: _Layout, cx: float, th: float, failed: bool) -> None:
+    artists.cart.set_xy((cx - 0.5 * _CART_WIDTH, _TRACK_Y))
+    tip_x = cx + layout.pole_len * math.sin(th)
+    tip_y = layout.pivot_y + layout.pole_len * math.cos(th)
+    artists.pole.set_data([cx, tip_x], [layout.pivot_y, tip_y])
+    artists.pole.set_color(_COLOR_POLE_FAIL if failed else _COLOR_POLE)
+    artists.axle.set_data([cx], [layout.pivot_y])
+
+
+def _place_arrow(arrow: Annotation, acts: list[Any], k: int, cx: float) -> str:
+    """Point the arrow in the push direction of action ``k`` (hide it for no
+    or an unknown action); return the action's label."""
+    label, direction = _action_label(acts[k]) if k < len(acts) else ("action -", 0)
+    if direction:
+        start = cx + direction * 0.5 * _CART_WIDTH
+        y = _TRACK_Y + 0.5 * _CART_HEIGHT
+        arrow.set_position((start, y))
+        arrow.xy = (start + direction * 0.35, y)
+    arrow.set_visible(bool(direction))
+    return label
+
+
+def _draw_frame(artists: _Artists, layout: _Layout, episode: _Episode, k: int) -> tuple[Any, ...]:
+    """Update the moving artists to step ``k``; return them."""
+    cx, th = float(episode.xs[k]), float(episode.thetas[k])
+    failed = episode.failed(k)
+    _place_cart_and_pole(artists, layout, cx, th, failed)
+    head = f"step {k} / {episode.xs.size - 1}   t = {k * episode.tau:.2f} s"
+    if artists.arrow is not None and episode.acts is not None:
+        head += f"   {_place_arrow(artists.arrow, episode.acts, k, cx)}"
+    state = f"x = {cx:+.3f} m   \u03b8 = {math.degrees(th):+.2f}\u00b0" + ("   FAILED" if failed else "")
+    artists.info.set_text(f"{head}\n{state}")
+    return artists.all()
+
+
+def _build_figure(
+    episode: _Episode, frames: list[int], *, pole_half_length: float, title: str | None, dpi: float
+) -> tuple[Figure, FuncAnimation]:
+    """Create the figure, its artists and the animation that draws steps ``frames``.
 
     Returns:
         ``(figure, animation)``: a :class:`Figure` on an Agg canvas and the
         :class:`FuncAnimation` driving it (call its ``save`` to render).
     """
-    n = xs.size
-    pole_len = 2.0 * pole_half_length
-    pivot_y = _TRACK_Y + _CART_HEIGHT
-
-    # World extent: whole track plus margin, widened if the cart leaves it.
-    # Axes span the whole figure with equal metres-per-inch in x and y; a
-    # band above the pole's highest reach holds the text so it never covers
-    # the scene.
-    half_w = max(x_threshold, float(np.max(np.abs(xs)))) + pole_len * 0.6 + 0.3
-    in_per_m = _FIG_WIDTH_IN / (2.0 * half_w)
-    y_lo = _TRACK_Y - 0.35
-    scene_top = pivot_y + pole_len + 0.1
-    title_in = (_TITLE_PT * 1.3 / 72.0) if title else 0.0
-    info_in = _INFO_LINES * _INFO_PT * 1.25 / 72.0
-    band_in = _TEXT_PAD_IN + title_in + info_in + _TEXT_PAD_IN
-    fig_h = max((scene_top - y_lo) * in_per_m + band_in, band_in + 0.8)
-    y_hi = y_lo + fig_h / in_per_m
-
-    fig = Figure(figsize=(_FIG_WIDTH_IN, fig_h), dpi=dpi, facecolor="white")
-    canvas = FigureCanvasAgg(fig)
-    # FuncAnimation asks for a redraw after every update and the writer draws
-    # again to grab the frame; make the former a no-op so each frame is drawn
-    # exactly once (this canvas is private to this call).
-    canvas.draw_idle = lambda *args, **kwargs: None  # type: ignore[method-assign]
-    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
-    ax.set_xlim(-half_w, half_w)
-    ax.set_ylim(y_lo, y_hi)
-    ax.set_axis_off()
-
-    # Static artists.
-    ax.axhline(_TRACK_Y, color=_COLOR_TRACK, lw=1.5, zorder=1)
-    for sx in (-x_threshold, x_threshold):
-        ax.plot(
-            [sx, sx],
-            [_TRACK_Y - 0.12, _TRACK_Y + 0.45],
-            color=_COLOR_LIMIT,
-            lw=2.0,
-            ls="--",
-            zorder=1,
-        )
-        ax.text(
-            sx,
-            _TRACK_Y - 0.15,
-            f"{sx:+.1f} m",
-            ha="center",
-            va="top",
-            fontsize=8,
-            color=_COLOR_LIMIT,
-        )
+    layout = _layout(episode.xs, episode.x_threshold, pole_half_length, has_title=bool(title))
+    fig, ax = _new_figure(layout, dpi)
+    _draw_track(ax, episode.x_threshold)
     if title:
-        fig.text(
-            0.5,
-            1.0 - _TEXT_PAD_IN / fig_h,
-            title,
-            ha="center",
-            va="top",
-            fontsize=_TITLE_PT,
-            weight="bold",
-        )
-
-    # Dynamic artists, created once and updated in place.
-    cart = Rectangle((0.0, 0.0), _CART_WIDTH, _CART_HEIGHT, color=_COLOR_CART, zorder=3)
-    ax.add_patch(cart)
-    (pole,) = ax.plot(
-        [],
-        [],
-        color=_COLOR_POLE,
-        lw=_POLE_WIDTH_PT,
-        solid_capstyle="round",
-        zorder=4,
-    )
-    (axle,) = ax.plot([], [], "o", color=_COLOR_AXLE, markersize=_POLE_WIDTH_PT * 0.9, zorder=5)
-    info = fig.text(
-        0.01,
-        1.0 - (_TEXT_PAD_IN + title_in) / fig_h,
-        "",
-        ha="left",
-        va="top",
-        fontsize=_INFO_PT,
-        family="monospace",
-        linespacing=1.15,
-        zorder=6,
-    )
-    arrow = None
-    if acts is not None:
-        arrow = ax.annotate(
-            "",
-            xy=(0.0, 0.0),
-            xytext=(0.0, 0.0),
-            arrowprops={"arrowstyle": "-|>", "color": _COLOR_ACTION, "lw": 2.5},
-            zorder=6,
-        )
-
-    last = n - 1
-    arrow_y = _TRACK_Y + 0.5 * _CART_HEIGHT
-
-    def update(k: int) -> tuple[Any, ...]:
-        cx = float(xs[k])
-        th = float(thetas[k])
-        cart.set_xy((cx - 0.5 * _CART_WIDTH, _TRACK_Y))
-        tip_x = cx + pole_len * math.sin(th)
-        tip_y = pivot_y + pole_len * math.cos(th)
-        pole.set_data([cx, tip_x], [pivot_y, tip_y])
-        axle.set_data([cx], [pivot_y])
-        failed = abs(th) > theta_threshold or abs(cx) > x_threshold
-        pole.set_color(_COLOR_POLE_FAIL if failed else _COLOR_POLE)
-        head = f"step {k} / {last}   t = {k * tau:.2f} s"
-        state = f"x = {cx:+.3f} m   \u03b8 = {math.degrees(th):+.2f}\u00b0"
-        if failed:
-            state += "   FAILED"
-        artists: list[Any] = [cart, pole, axle, info]
-        if acts is not None and arrow is not None:
-            if k < len(acts):
-                label, direction = _action_label(acts[k])
-            else:
-                label, direction = "action -", 0
-            head += f"   {label}"
-            if direction:
-                start = cx + direction * 0.5 * _CART_WIDTH
-                arrow.set_position((start, arrow_y))
-                arrow.xy = (start + direction * 0.35, arrow_y)
-                arrow.set_visible(True)
-            else:
-                arrow.set_visible(False)
-            artists.append(arrow)
-        lines = [head, state]
-        info.set_text("\n".join(lines))
-        return tuple(artists)
-
+        _draw_title(fig, title, layout)
+    artists = _add_moving_artists(fig, ax, layout, with_arrow=episode.acts is not None)
     anim = FuncAnimation(
         fig,
-        update,
+        functools.partial(_draw_frame, artists, layout, episode),
         frames=frames,
         init_func=lambda: (),
         blit=False,
@@ -450,6 +451,48 @@ def _build_figure(
         cache_frame_data=False,
     )
     return fig, anim
+
+
+# ---------------------------------------------------------------------- policies
+
+
+def _checked_policy(q_table: Any, bins: Sequence[int], bounds: Sequence[Sequence[float]]) -> tuple[HParams, np.ndarray]:
+    """``(hparams, table)`` for a table and its discretizer, checked."""
+    bins_arr = np.asarray(bins)
+    bounds_arr = np.asarray(bounds, dtype=np.float64)
+    if bins_arr.shape != (4,) or not np.issubdtype(bins_arr.dtype, np.integer):
+        raise ValueError(f"bins must be 4 integers, got {bins_arr.tolist()!r}")
+    if bounds_arr.shape != (4, 2):
+        raise ValueError(f"bounds must be 4 (low, high) pairs, got shape {bounds_arr.shape}")
+    hparams = make_hparams(bins=tuple(int(b) for b in bins_arr), bounds=bounds_arr.tolist())
+    validate(hparams)  # bins >= 1, finite bounds with low < high
+    rows = int(np.prod(bins_arr.astype(np.int64)))
+    table = np.asarray(q_table)
+    if table.ndim != 2 or table.shape[1] != env_lib.NUM_ACTIONS or table.shape[0] < rows:
+        raise ValueError(
+            f"q_table must have shape (>= prod(bins) = {rows}, {env_lib.NUM_ACTIONS}), got {table.shape} "
+            f"for bins {bins_arr.tolist()}"
+        )
+    return hparams, table
+
+
+def _capped_rules(env_params: env_lib.EnvParams | None, max_steps: int) -> env_lib.EnvParams:
+    """``env_params`` (default CartPole-v1) with at most ``max_steps`` steps."""
+    params = env_lib.EnvParams(max_steps_in_episode=max_steps) if env_params is None else env_params
+    cap = min(int(np.asarray(params.max_steps_in_episode)), max_steps)
+    return replace(params, max_steps_in_episode=np.int32(cap))
+
+
+def _gif_options(params: env_lib.EnvParams, stride: int) -> dict[str, Any]:
+    """:func:`render_gif` options from the rules: geometry, limits, real time."""
+    tau = float(np.asarray(params.tau))
+    return {
+        "tau": tau,
+        "x_threshold": float(np.asarray(params.x_threshold)),
+        "theta_threshold": float(np.asarray(params.theta_threshold_radians)),
+        "pole_half_length": float(np.asarray(params.length)),
+        "fps": 1.0 / (tau * stride),
+    }
 
 
 def render_policy(
@@ -478,7 +521,7 @@ def render_policy(
     episode reached its step limit.
 
     Args:
-        path: Output ``.gif`` file; its directory must exist.
+        path: Output ``.gif`` file; its folder must exist.
         q_table: Action values, shape ``(rows, 2)`` with ``rows >= prod(bins)``
             (a padded table is fine; only the first ``prod(bins)`` rows are
             visited).
@@ -509,68 +552,31 @@ def render_policy(
         ValueError: If the table, bins or bounds are malformed or disagree, or
             an option is out of range (see also :func:`render_gif`).
         FileExistsError: If ``path`` exists and ``overwrite`` is false.
-        FileNotFoundError: If the directory of ``path`` does not exist.
+        FileNotFoundError: If the folder of ``path`` does not exist.
     """
-    out = pathlib.Path(path)
-    if out.suffix.lower() != ".gif":
-        raise ValueError(f"path must end in '.gif', got {str(out)!r}")
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"refusing to overwrite existing file {str(out)!r}; pass overwrite=True")
-    if not out.parent.is_dir():
-        raise FileNotFoundError(f"folder {str(out.parent)!r} does not exist")
-    if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
-        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
-    if not (isinstance(stride, (int, np.integer)) and stride >= 1):
-        raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
-
-    bins_arr = np.asarray(bins)
-    bounds_arr = np.asarray(bounds, dtype=np.float64)
-    if bins_arr.shape != (4,) or not np.issubdtype(bins_arr.dtype, np.integer):
-        raise ValueError(f"bins must be 4 integers, got {bins_arr.tolist()!r}")
-    if bounds_arr.shape != (4, 2):
-        raise ValueError(f"bounds must be 4 (low, high) pairs, got shape {bounds_arr.shape}")
-    hparams = make_hparams(bins=tuple(int(b) for b in bins_arr), bounds=bounds_arr.tolist())
-    validate(hparams)  # bins >= 1, finite bounds with low < high
-    rows = int(np.prod(bins_arr.astype(np.int64)))
-    table = np.asarray(q_table)
-    if table.ndim != 2 or table.shape[1] != env_lib.NUM_ACTIONS or table.shape[0] < rows:
-        raise ValueError(
-            f"q_table must have shape (>= prod(bins) = {rows}, {env_lib.NUM_ACTIONS}), got {table.shape} "
-            f"for bins {bins_arr.tolist()}"
-        )
-
-    params = env_lib.EnvParams(max_steps_in_episode=int(max_steps)) if env_params is None else env_params
-    cap = min(int(np.asarray(params.max_steps_in_episode)), int(max_steps))
-    params = replace(params, max_steps_in_episode=np.int32(cap))
-    shapes = Shapes(num_states=int(table.shape[0]), max_edges=int(bins_arr.max()) - 1, max_episodes=1)
-    if key is None:
-        key = jax.random.key(seed)
+    out = _check_out(path, overwrite)
+    max_steps = _check_count("max_steps", max_steps)
+    stride = _check_count("stride", stride)
+    hparams, table = _checked_policy(q_table, bins, bounds)
+    params = _capped_rules(env_params, max_steps)
+    cap = int(params.max_steps_in_episode)
+    shapes = Shapes(num_states=int(table.shape[0]), max_edges=max(int(b) for b in bins) - 1, max_episodes=1)
+    key = jax.random.key(seed) if key is None else key
     frames = rollout(key, jnp.asarray(table, dtype=jnp.result_type(float)), hparams, shapes, cap, params)
     length = int(frames["length"])
     xs = np.asarray(frames["x"])[: length + 1]
     thetas = np.asarray(frames["theta"])[: length + 1]
-    actions = np.asarray(frames["action"])[:length]
-
-    x_threshold = float(np.asarray(params.x_threshold))
-    theta_threshold = float(np.asarray(params.theta_threshold_radians))
-    fell = abs(float(xs[-1])) > x_threshold or abs(float(thetas[-1])) > theta_threshold
+    options = {**_gif_options(params, stride), **gif_kwargs}
+    x_limit, theta_limit = float(params.x_threshold), float(params.theta_threshold_radians)
+    fell = abs(float(xs[-1])) > x_limit or abs(float(thetas[-1])) > theta_limit
     outcome = f"fell after {length} steps" if fell else f"balanced {length} steps (limit {cap})"
-    tau = float(np.asarray(params.tau))
-    options: dict[str, Any] = {
-        "tau": tau,
-        "x_threshold": x_threshold,
-        "theta_threshold": theta_threshold,
-        "pole_half_length": float(np.asarray(params.length)),
-        "fps": 1.0 / (tau * int(stride)),
-    }
-    options.update(gif_kwargs)
     written = render_gif(
         out,
         xs,
         thetas,
-        actions=actions,
+        actions=np.asarray(frames["action"])[:length],
         title=f"{title or 'Greedy Q-table policy'}: {outcome}",
-        stride=int(stride),
+        stride=stride,
         overwrite=overwrite,
         **options,
     )

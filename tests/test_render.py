@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import pathlib
 import re
 
@@ -158,10 +157,15 @@ def test_atomic_write_leaves_no_temp_files(tmp_path: pathlib.Path) -> None:
     (tmp_path / "other.txt").write_text("keep")
     out = render_gif(tmp_path / "clean.gif", np.zeros(5), np.zeros(5), stride=2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["clean.gif", "other.txt"]
-    # Normal (umask-derived) permissions, not mkstemp's 0600.
-    umask = os.umask(0)
-    os.umask(umask)
-    assert out.stat().st_mode & 0o777 == 0o666 & ~umask
+    # Normal permissions (cartq_jax._files.atomic_path: 0o644), not mkstemp's 0600.
+    assert out.stat().st_mode & 0o777 == 0o644
+
+
+def test_missing_folder_is_not_created(tmp_path: pathlib.Path) -> None:
+    out = tmp_path / "missing" / "run.gif"
+    with pytest.raises(FileNotFoundError, match="missing"):
+        render_gif(out, np.zeros(3), np.zeros(3))
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_failed_render_leaves_nothing(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:

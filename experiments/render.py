@@ -122,11 +122,7 @@ def load_results(folder: Path, config: int | None, seed: int | None) -> Policy:
         raise InputError(f"{folder}: not a folder")
     results = open_results(folder)
     config = _pick_config(results, config)
-    try:
-        tables = results.q_tables(config)
-    except KeyError as exc:  # q_<config> saved without its bins_<config> or bounds_<config>
-        npz = folder / "q_tables.npz"
-        raise InputError(f"{npz}: incomplete tables of configuration {config} ({exc.args[0]})") from None
+    tables = results.q_tables(config)
     if tables.q.ndim != 3:
         raise InputError(
             f"{folder / 'q_tables.npz'}: q_{config} must have shape (seeds, states, 2), got {tables.q.shape}"

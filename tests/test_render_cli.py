@@ -306,7 +306,7 @@ def _blank_csv(name: str, columns: tuple[str, ...]) -> Callable[[Path], None]:
 BROKEN_RESULTS = {
     "no-q-tables": (_drop_q_tables, [], "no q_tables.npz (run the sweep with --run.save-q-tables)"),
     "junk-q-tables": (lambda f: (f / "q_tables.npz").write_bytes(b"junk"), [], "not a readable .npz file"),
-    "no-bins": (_edit_npz(lambda a: a.pop("bins_0")), ["--config", 0], "configuration 0 (bins_0"),
+    "no-bins": (_edit_npz(lambda a: a.pop("bins_0")), ["--config", 0], "no array bins_0 (configuration 0)"),
     "flat-q": (_edit_npz(lambda a: a.update(q_0=a["q_0"][0])), ["--config", 0], "(seeds, states, 2)"),
     "bad-bins": (_edit_npz(lambda a: a.update(bins_0=a["bins_0"][:3])), ["--config", 0], "bins must be 4 integers"),
     "no-final-iqm": (_blank_csv("stats.csv", ("final_iqm",)), [], "no configuration has a final_iqm; pass --config"),

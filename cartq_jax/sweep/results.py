@@ -356,7 +356,7 @@ class Results:
     def best_config(self, column: str = "final_iqm") -> int | None:
         """The configuration with the largest finite ``column`` of
         :attr:`configs` (the first on ties); None if no configuration has one."""
-        values = self.configs[column].to_numpy(dtype=np.float64)
+        values = _numbers(self.configs, column)
         if not np.isfinite(values).any():
             return None
         return int(self.configs.index[int(np.nanargmax(np.where(np.isfinite(values), values, -np.inf)))])
@@ -365,7 +365,7 @@ class Results:
         """The seed of configuration ``config`` with the largest finite
         ``column`` of :attr:`agents` (the first on ties)."""
         rows = self.agents[self.agents["config"] == config]
-        values = rows[column].to_numpy(dtype=np.float64)
+        values = _numbers(rows, column)
         if not np.isfinite(values).any():
             return None
         return int(rows["seed"].to_numpy()[int(np.nanargmax(np.where(np.isfinite(values), values, -np.inf)))])
@@ -385,13 +385,24 @@ class Results:
             raise ResultsError(f"{self.path}: no q_tables.npz (run the sweep with --run.save-q-tables)")
         try:
             with np.load(path, allow_pickle=False) as data:
-                if f"q_{config}" not in data.files:
-                    raise ResultsError(f"{path}: no tables of configuration {config}")
+                for name in (f"q_{config}", f"bins_{config}", f"bounds_{config}"):
+                    if name not in data.files:
+                        raise ResultsError(f"{path}: no array {name} (configuration {config})")
                 return QTables(q=data[f"q_{config}"], bins=data[f"bins_{config}"], bounds=data[f"bounds_{config}"])
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
             if isinstance(exc, ResultsError):
                 raise
             raise ResultsError(f"{path}: not a readable .npz file ({exc})") from None
+
+
+def _numbers(table, column: str) -> np.ndarray:
+    """``table[column]`` as floats, NaN where missing or not a number (all NaN
+    without such a column)."""
+    import pandas as pd
+
+    if column not in table:
+        return np.full(len(table), np.nan)
+    return pd.to_numeric(table[column], errors="coerce").to_numpy(dtype=np.float64)
 
 
 def open_results(path: str | Path) -> Results:

@@ -1,4 +1,4 @@
-"""Test-wide settings: fail on any PRNG key reuse; one persistent compilation
+"""Test-wide settings: fail on any PRNG key reuse (here and in every subprocess); one persistent compilation
 cache for the whole session (pytest-xdist workers and the CLI subprocesses
 inherit it), never the user's own, removed when the session ends."""
 
@@ -11,6 +11,8 @@ if _OWN_CACHE:
     os.environ["CARTQ_JAX_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="cartq-jax-test-cache-")
 _cache = os.environ["CARTQ_JAX_TEST_COMPILE_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+# Every CLI, notebook and script subprocess the tests start checks key reuse too.
+os.environ["JAX_DEBUG_KEY_REUSE"] = "true"
 
 import jax  # noqa: E402  (after the cache folder is set)
 

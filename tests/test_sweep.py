@@ -469,3 +469,28 @@ def test_saved_batches_that_do_not_cover_the_agents_are_refused(finished, tmp_pa
     result = sweep("--resume", "--out", out)
     assert result.returncode == 2, result.stderr
     assert "do not cover this run's agents" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_failed_join_gets_one_line_and_exit_2(tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        flags = ("--coordinator-address", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "0")
+        result = sweep("--config", _grid(tmp_path), "--out", tmp_path / "out", *flags)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"cannot join the run at 127.0.0.1:{port}" in lines[0], result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_process_0s_bad_input_is_relayed_to_the_others(finished, tmp_path):
+    # Process 0 owns the folder; it finds results there and tells process 1.
+    procs = _multi_process(2, "--config", _grid(tmp_path), "--out", finished)
+    for p in procs:
+        assert p.returncode == 2, p.stderr[-2000:]
+        assert "Traceback" not in p.stderr
+    assert "already holds results" in procs[0].stderr
+    assert "error: process 0: " in procs[1].stderr and "already holds results" in procs[1].stderr

@@ -53,7 +53,8 @@ def test_each_agent_in_a_mixed_batch_equals_the_agent_alone():
         single = jax.tree.map(lambda leaf, i=i: leaf[i], batch)
         rows = cq.discretize.num_states(hp.bins)
         _assert_same_agent(single, jax.tree.map(lambda leaf: leaf[0], alone), rows, int(hp.max_episodes))
-        assert int(single.episode) == min(int(hp.max_episodes), int(single.episode))
+        # Each agent stops at its own budget: all its episodes, or its step budget first.
+        assert int(single.episode) == int(hp.max_episodes) or int(single.step) == int(hp.total_steps)
     # Agents 1 and 3 share seed 1 but differ in hyperparameters: different runs.
     assert not np.array_equal(np.asarray(batch.returns[1][:30]), np.asarray(batch.returns[3][:30]))
 
@@ -178,7 +179,10 @@ def test_greedy_evaluation_and_rollout():
     assert returns[0].mean() > 5 * returns[1].mean()  # trained vs untrained
     paper_rules = cq.EnvParams(max_steps_in_episode=10_000)
     long, _ = cq.evaluate_batch(_keys([10, 11]), state.q_table, batch, shapes, 20, paper_rules)
-    assert np.asarray(long).max() <= 10_000
+    long = np.asarray(long)
+    # Under the paper's rules episodes run past CartPole-v1's 500 steps, up to 10,000.
+    assert long.max() <= 10_000 and (long[0] > 500).sum() >= 10
+    np.testing.assert_array_equal(np.minimum(long, 500)[0], returns[0])  # same starts, same greedy play
     frames = cq.rollout(jax.random.key(5), state.q_table[1], _agent(batch, 1), shapes, 200)
     n = int(frames["length"])
     alive = np.asarray(frames["alive"])

@@ -99,6 +99,8 @@ def initialize(cluster: Cluster) -> None:
         return
     import jax
 
+    if cluster.process_id == 0:
+        _check_port_free(cluster)
     try:
         jax.distributed.initialize(
             coordinator_address=cluster.coordinator_address,
@@ -108,6 +110,26 @@ def initialize(cluster: Cluster) -> None:
     except Exception as exc:  # JAX raises several types here; report one line
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DistributedError(f"cannot join the run at {cluster.coordinator_address}: {reason}") from None
+
+
+def _check_port_free(cluster: Cluster) -> None:
+    """Process 0 serves the coordinator on the address's port; a port already
+    taken on this host crashes jaxlib's server outright, so check it first.
+    (On another host than the coordinator's, the bind succeeds and changes nothing.)"""
+    import socket
+
+    port = int(cluster.coordinator_address.rpartition(":")[2])
+    for family, host in ((socket.AF_INET6, "::"), (socket.AF_INET, "0.0.0.0")):
+        try:
+            with socket.socket(family, socket.SOCK_STREAM) as probe:
+                probe.bind((host, port))
+            return
+        except OSError as exc:
+            if family == socket.AF_INET6 and exc.errno in (97, 99):  # no IPv6 here: try IPv4
+                continue
+            raise DistributedError(
+                f"cannot join the run at {cluster.coordinator_address}: port {port} is already in use on this host"
+            ) from None
 
 
 def process_index() -> int:

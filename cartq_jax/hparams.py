@@ -235,9 +235,16 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
     bounds = np.asarray(hparams.bounds)
     if bounds.shape[-2:] != (4, 2):
         raise HParamsError("bounds", None, f"bounds must be 4 (low, high) pairs, got shape {bounds.shape}")
-    gap = (bounds[..., 1] - bounds[..., 0]).reshape(-1, 4)
-    finite = np.isfinite(bounds).reshape(-1, 8).all(axis=1)
-    _check("bounds", np.where(finite, gap.min(axis=1), -1.0), lambda v: v > 0, "finite with low < high")
+    pairs = bounds.reshape(-1, 4, 2)
+    bad = ~(np.isfinite(pairs).all(axis=2) & (pairs[..., 1] > pairs[..., 0]))  # (agents, 4)
+    if bad.any():
+        agent, dim = (int(i) for i in np.argwhere(bad)[0])
+        where = f" (agent {agent})" if bounds.ndim == 3 else ""
+        raise HParamsError(
+            "bounds",
+            agent if bounds.ndim == 3 else None,
+            f"bounds must be finite with low < high, got {pairs[agent, dim].tolist()} in dimension {dim}{where}",
+        )
     _check("max_episodes", hparams.max_episodes, lambda v: v >= 1, ">= 1")
     _check("total_steps", hparams.total_steps, lambda v: v >= 1, ">= 1")
     _check(

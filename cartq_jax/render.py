@@ -456,8 +456,12 @@ def _build_figure(
 # ---------------------------------------------------------------------- policies
 
 
-def _checked_policy(q_table: Any, bins: Sequence[int], bounds: Sequence[Sequence[float]]) -> tuple[HParams, np.ndarray]:
-    """``(hparams, table)`` for a table and its discretizer, checked."""
+def check_policy(q_table: Any, bins: Sequence[int], bounds: Sequence[Sequence[float]]) -> tuple[HParams, np.ndarray]:
+    """``(hparams, table)`` for a table and its discretizer, checked.
+
+    Raises:
+        ValueError: naming what is wrong with the bins, the bounds or the table's shape.
+    """
     bins_arr = np.asarray(bins)
     bounds_arr = np.asarray(bounds, dtype=np.float64)
     if bins_arr.shape != (4,) or not np.issubdtype(bins_arr.dtype, np.integer):
@@ -557,7 +561,7 @@ def render_policy(
     out = _check_out(path, overwrite)
     max_steps = _check_count("max_steps", max_steps)
     stride = _check_count("stride", stride)
-    hparams, table = _checked_policy(q_table, bins, bounds)
+    hparams, table = check_policy(q_table, bins, bounds)
     params = _capped_rules(env_params, max_steps)
     cap = int(params.max_steps_in_episode)
     shapes = Shapes(num_states=int(table.shape[0]), max_edges=max(int(b) for b in bins) - 1, max_episodes=1)

@@ -29,6 +29,7 @@ import numpy as np
 import tyro
 
 from cartq_jax._errors import InputError
+from cartq_jax.render import check_policy
 from cartq_jax.sweep.results import Results, open_results
 from experiments import _cli
 
@@ -75,16 +76,13 @@ class Policy:
 def _check_table(source: str, q: np.ndarray, bins: np.ndarray, bounds: np.ndarray) -> Policy:
     if bins.dtype.kind == "f" and np.all(np.isfinite(bins)) and np.all(bins == np.round(bins)):
         bins = bins.astype(np.int64)  # e.g. saved as floats
-    if bins.shape != (4,) or not np.issubdtype(bins.dtype, np.integer) or np.any(bins < 1):
-        raise InputError(f"{source}: bins must be 4 integers >= 1, got {bins.tolist()}")
-    if not np.issubdtype(bounds.dtype, np.number):
-        raise InputError(f"{source}: bounds must be numbers, got dtype {bounds.dtype}")
-    if bounds.shape != (4, 2) or not np.all(np.isfinite(bounds)) or np.any(bounds[:, 0] >= bounds[:, 1]):
-        raise InputError(f"{source}: bounds must be 4 finite (low, high) pairs with low < high, got {bounds.tolist()}")
-    rows = int(np.prod(bins.astype(np.int64)))
-    if q.ndim != 2 or q.shape[1] != 2 or q.shape[0] < rows or not np.issubdtype(q.dtype, np.number):
-        raise InputError(f"{source}: q must have shape ({rows}, 2) for bins {bins.tolist()}, got {q.shape}")
-    return Policy(q=q, bins=tuple(int(b) for b in bins), bounds=bounds.astype(np.float64), label=source)
+    if not np.issubdtype(q.dtype, np.number) or not np.issubdtype(bounds.dtype, np.number):
+        raise InputError(f"{source}: q and bounds must be numbers, got dtypes {q.dtype} and {bounds.dtype}")
+    try:
+        _, table = check_policy(q, bins, bounds)
+    except ValueError as exc:
+        raise InputError(f"{source}: {exc}") from None
+    return Policy(q=table, bins=tuple(int(b) for b in bins), bounds=bounds.astype(np.float64), label=source)
 
 
 def _pick_config(results: Results, config: int | None) -> int:

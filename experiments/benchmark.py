@@ -13,58 +13,66 @@ Contenders (:data:`CONTENDERS`):
 
 * ``cartq_jax``: as ``python -m experiments.sweep`` runs it on a CPU host:
   one process per core, each pinned to its core with one CPU device, the
-  agents split between them and each process's share trained in batches of at
-  most :data:`experiments.xla_cpu.MAX_BATCH_AGENTS`, one after another
-  (:func:`run_per_core`); the concurrent processes' rates are summed.
-* ``cartq_jax-1device``: plain :func:`cartq_jax.run_batch` (``jax.jit``, state
-  donated) on one device in one unpinned process.
+  agents split between them; each process cuts its share into batches with
+  the sweep's own planner (:func:`cartq_jax.engine.batches.make_plan`, at most
+  :data:`cartq_jax.engine.xla_cpu.MAX_BATCH_AGENTS` agents per batch) and
+  trains them one after another (:func:`run_per_core`); the concurrent
+  processes' rates are summed.
+* ``cartq_jax-1device``: the engine's chunk (:func:`cartq_jax.engine.step.chunk_program`,
+  compiled by :func:`cartq_jax.engine.step.compile_chunk`, state donated) on
+  one device in one unpinned process, all agents in one batch.
 * ``gymnax``: gymnax's ``CartPole-v1`` stepped by the same agent functions
   (``cartq_jax.agent``, ``cartq_jax.discretize``, ``cartq_jax.schedules``) in
   a lean step-major ``lax.scan`` of a vmapped step (no per-episode records or
-  budgets), sharded over all local devices like cartq_jax.
+  budgets), sharded over all local devices, with XLA's default settings.
 * ``paper-loop``, ``gymnasium-vector``, ``numba``, ``numba-parallel``: from
   :mod:`experiments.peers`. The paper loop runs only up to
   ``--paper-loop-max-agents`` agents; above that it is reported as skipped
   with an estimate of how long it would take.
 
 Each contender (and, by default, each ``N``) runs in its own Python
-subprocess: the device count has to be set through ``XLA_FLAGS`` before jax is
-imported, numba's compile time is then real, and the peak RSS
-(``getrusage(RUSAGE_SELF).ru_maxrss`` in the child) belongs to that contender
-alone (it includes the interpreter and its imports; ``import_rss_mb`` in the
-JSON is the part before any work).
+subprocess (:func:`child_env` sets it up): the device count has to be set
+through ``XLA_FLAGS`` before JAX starts, numba's compile time is then real,
+and the peak RSS (``getrusage(RUSAGE_SELF).ru_maxrss`` in the child) belongs
+to that contender alone (it includes the interpreter and its imports;
+``import_rss_mb`` in the JSON is the part before any work).
 
 ``T`` is chosen per contender and ``N`` so that one timed run takes about
 ``--seconds``: from a short pilot run, then, if the first timed run is more
-than 2x off the target, once or twice more from that run (fixed per-call
-costs make short pilots misjudge). The jax contenders compile the pilot and
-the timed program separately; ``compile_s`` is the timed program's
-``.lower(...).compile()``. Every timed run starts from freshly initialised
+than :data:`CORRECT_FACTOR` times off the target, once or twice more from that
+run (fixed per-call costs make short pilots misjudge). The JAX contenders
+compile the pilot and the timed program separately; ``compile_s`` is the
+timed program's compilation. Every timed run starts from freshly initialised
 agents. cartq_jax's ``max_episodes`` (the capacity of its per-episode
 records) is set per ``N``, not per ``T``: by default as many episodes as
-:data:`RECORDS_BUDGET_BYTES` of records hold, and at least 20000
-(``--max-episodes`` fixes it). Its ``T`` is capped so that no agent can use up
-that budget (agents that did would freeze and their steps would not count).
+:data:`RECORDS_BUDGET_BYTES` of records hold, and at least
+:data:`DEFAULT_MAX_EPISODES` (``--max-episodes`` fixes it). Its ``T`` is
+capped so that no agent can use up that capacity (agents that did would
+freeze and their steps would not count).
 
-gymnax 1.0's ``env.step`` returns ``terminated`` and ``truncated`` (the
+gymnax >= 1.0's ``env.step`` returns ``terminated`` and ``truncated`` (the
 500-step limit) and ``info["final_observation"]``, so the gymnax contender
 bootstraps through truncation like every other contender; with an older
 gymnax that returns ``done`` only, ``done`` is used as ``terminated`` (the time
 limit then cuts the bootstrap too).
 
-A contender whose package is missing is reported as ``skipped: <reason>``,
-not failed. ``--json FILE`` writes every result and the machine's description
-atomically. ``--quick`` is a smoke run of a few tens of seconds. No timing is
-asserted anywhere: the figures are whatever the machine gave.
+A contender whose package is not installed is reported as ``skipped:
+<reason>``; one whose package is installed but fails to import is
+``failed:`` (and the command exits 1). ``--json FILE`` writes every result
+and the machine's description atomically. ``--quick`` is a smoke run. No
+timing is asserted anywhere: the figures are whatever the machine gave
+(``docs/performance.md`` has measurements and what they mean).
 """
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import contextlib
+import dataclasses
 import datetime
+import functools
 import importlib.metadata
+import importlib.util
 import json
 import math
 import os
@@ -73,11 +81,14 @@ import resource
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from experiments import io, xla_cpu
+import tyro
+
+from cartq_jax._errors import InputError
+from experiments import _cli
 
 CONTENDERS = (
     "cartq_jax",
@@ -90,10 +101,12 @@ CONTENDERS = (
 )
 """Every contender, in the order they run and are listed."""
 
-JAX_CONTENDERS = ("cartq_jax", "cartq_jax-1device", "gymnax")
+CARTQ_JAX_CONTENDERS = ("cartq_jax", "cartq_jax-1device")
+JAX_CONTENDERS = (*CARTQ_JAX_CONTENDERS, "gymnax")
 PEER_CONTENDERS = ("paper-loop", "gymnasium-vector", "numba", "numba-parallel")
 SLOW_CONTENDERS = ("paper-loop", "gymnasium-vector")
 REFERENCE = "cartq_jax"
+ISOLATE_MODES = ("size", "contender")
 
 DEFAULT_AGENTS = (1, 16, 256, 1024, 4096)
 QUICK_AGENTS = (1, 16)
@@ -101,17 +114,20 @@ QUICK_STEPS = 200
 DEFAULT_SECONDS = 1.5
 DEFAULT_REPEATS = 3
 PAPER_LOOP_MAX_AGENTS = 16
+DEFAULT_CHILD_TIMEOUT = 900.0
 DEFAULT_MAX_EPISODES = 20_000
 """cartq_jax's smallest default ``max_episodes``: it sizes the per-episode
-records (8 bytes per episode per agent) and caps T (see
-:func:`steps_within_episodes`)."""
+records (a float32 return and length, 8 bytes, per episode per agent) and caps
+T (see :func:`steps_within_episodes`)."""
 RECORDS_BUDGET_BYTES = 32 << 20
 """Per-episode records a cartq_jax process may hold by default: with few
-agents, room for a ``T`` that lasts ``--seconds`` (at 20000 episodes, 16
-agents' T was capped to a run of about 50 ms, which the machine's noise
-swamps)."""
+agents, room for a ``T`` that lasts ``--seconds`` (with only
+:data:`DEFAULT_MAX_EPISODES` episodes, the cap on T would keep a run of a few
+agents too short to time)."""
+RECORD_BYTES_PER_EPISODE = 8
+"""Bytes of one episode's record in cartq_jax's training state (return and length, float32)."""
 MAX_CORRECTIONS = 2
-"""Rebuilds (jax) or reruns (peers) at a corrected T when the first timed run is
+"""Rebuilds (JAX) or reruns (peers) at a corrected T when the first timed run is
 more than :data:`CORRECT_FACTOR` times off the target (the pilot misjudged)."""
 CORRECT_FACTOR = 2.0
 
@@ -121,6 +137,11 @@ MAX_STEPS = 20_000_000
 """Most steps per agent of a timed run (fast contenders, one agent)."""
 SLOW_MAX_STEPS = 20_000
 """Most steps per agent for the paper loop and gymnasium-vector."""
+STEPS_PER_EPISODE_BOUND = 6
+"""Fewer steps than any CartPole episode from the standard start lasts (the
+shortest, pushing one way from a corner of the start box, lasts 8), so ``T``
+steps end fewer than ``T / 6`` episodes."""
+EPISODES_MARGIN = 32
 PILOT_AGENT_STEPS = 1 << 15
 """Agent-steps of the pilot run that estimates a contender's rate."""
 PILOT_MIN_STEPS = 16
@@ -129,13 +150,113 @@ PILOT_SECONDS = 0.25
 """A pilot runs until it has lasted this long (at most ``--seconds / 4``)."""
 PILOT_MAX_CALLS = 64
 
+GYMNAX_XLA_OPTIONS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"
+"""The gymnax child's ``XLA_FLAGS`` entry: XLA:CPU's own default loop
+threshold (1024 bytes, ``xla/service/cpu/cpu_options.cc``), stated
+explicitly. The child imports ``cartq_jax`` (for the agent functions) before
+JAX starts, and that import would otherwise raise the threshold
+(:func:`cartq_jax.engine.xla_cpu.ensure_small_loops`); it leaves flags that
+already pass backend extra options alone, so gymnax runs with XLA's
+defaults, as its users run it."""
+DEVICE_COUNT_FLAG = "xla_force_host_platform_device_count"
+
 SEED = 0
 RESULT_MARKER = "BENCHMARK_RESULT "
 REPO_ROOT = Path(__file__).resolve().parent.parent
+CHILD_CODE = "import sys; from experiments import benchmark; sys.exit(benchmark.child_entry())"
+"""What a contender's subprocess runs (its spec comes as JSON on stdin)."""
+
+
+# --------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Throughput of tabular Q-learning on CartPole: cartq_jax against reference contenders."""
+
+    agents: Annotated[tuple[int, ...] | None, tyro.conf.arg(metavar="N [N ...]")] = None
+    """Agent counts; default: 1 16 256 1024 4096 (1 16 with --quick)."""
+    contenders: Annotated[tuple[str, ...], tyro.conf.arg(metavar="NAME [NAME ...]")] = CONTENDERS
+    """Contenders to run, any of: cartq_jax cartq_jax-1device gymnax paper-loop gymnasium-vector numba
+    numba-parallel."""
+    seconds: float = DEFAULT_SECONDS
+    """Target duration of one timed run, s."""
+    steps: Annotated[int | None, tyro.conf.arg(metavar="T")] = None
+    """Fixed steps per agent for every contender; default: chosen per contender and N from --seconds
+    (200 with --quick)."""
+    repeats: int | None = None
+    """Timed runs per measurement, the best reported; default 3 (1 with --quick)."""
+    devices: int | None = None
+    """CPU devices for gymnax; default: one per core."""
+    max_episodes: int | None = None
+    """cartq_jax's max_episodes (its per-episode record capacity), which caps its T near 6x this; default:
+    as many as 32 MiB of records per process hold, at least 20000."""
+    paper_loop_max_agents: int = PAPER_LOOP_MAX_AGENTS
+    """Largest N the paper loop runs; larger N are reported as skipped, with an estimate of their time."""
+    isolate: Annotated[str | None, tyro.conf.arg(metavar="{size,contender}")] = None
+    """One subprocess per (contender, N) ('size'; the default) or per contender ('contender'; the default
+    with --quick)."""
+    child_timeout: float = DEFAULT_CHILD_TIMEOUT
+    """Seconds before a contender's subprocess is stopped."""
+    quick: bool = False
+    """Smoke run: N in 1 16, T = 200, 1 repeat, one subprocess per contender."""
+    json: Annotated[Path | None, tyro.conf.arg(metavar="FILE")] = None
+    """Also write the results and the machine's description as JSON (atomically)."""
+
+
+def parse_args(argv: Sequence[str]) -> Args:
+    """The command line as :class:`Args`, with the defaults that depend on
+    ``--quick`` filled in and every value checked (:func:`resolve`)."""
+    return resolve(tyro.cli(Args, args=list(argv)))
+
+
+def resolve(args: Args) -> Args:
+    """``args`` with every ``None`` default filled in (``--quick`` decides
+    some); raises :class:`InputError` for a value out of range."""
+    quick = args.quick
+    args = dataclasses.replace(
+        args,
+        agents=tuple(args.agents or (QUICK_AGENTS if quick else DEFAULT_AGENTS)),
+        steps=args.steps if args.steps is not None or not quick else QUICK_STEPS,
+        repeats=args.repeats if args.repeats is not None else (1 if quick else DEFAULT_REPEATS),
+        isolate=args.isolate or ("contender" if quick else "size"),
+        devices=args.devices if args.devices is not None else os.cpu_count() or 1,
+    )
+    check(args)
+    return args
+
+
+def check(args: Args) -> None:
+    """Raise :class:`InputError` (one line) for the first bad value of a resolved ``args``."""
+    unknown = [c for c in args.contenders if c not in CONTENDERS]
+    if unknown or not args.contenders:
+        given = " ".join(unknown) or "none"
+        raise InputError(f"--contenders: unknown {given}; choose from {' '.join(CONTENDERS)}")
+    if args.isolate not in ISOLATE_MODES:
+        raise InputError(f"--isolate must be one of {' '.join(ISOLATE_MODES)}, got {args.isolate}")
+    at_least_one = {
+        "--agents": min(args.agents),
+        "--steps": 1 if args.steps is None else args.steps,
+        "--repeats": args.repeats,
+        "--devices": args.devices,
+        "--max-episodes": 1 if args.max_episodes is None else args.max_episodes,
+        "--paper-loop-max-agents": args.paper_loop_max_agents,
+    }
+    for flag, value in at_least_one.items():
+        if value < 1:
+            raise InputError(f"{flag} must be >= 1, got {value}")
+    for flag, value in (("--seconds", args.seconds), ("--child-timeout", args.child_timeout)):
+        if not (math.isfinite(value) and value > 0):
+            raise InputError(f"{flag} must be > 0, got {value:g}")
 
 
 # --------------------------------------------------------------------------
 # Pure helpers
+# --------------------------------------------------------------------------
+
+
 # --------------------------------------------------------------------------
 
 
@@ -203,12 +324,13 @@ def corrected_steps(steps: int, elapsed: float, seconds: float, min_steps: int, 
 def records_capacity(agents: int, max_episodes: int | None = None) -> int:
     """cartq_jax's ``max_episodes`` for ``agents`` agents in one process:
     ``max_episodes`` if given, else as many as :data:`RECORDS_BUDGET_BYTES`
-    hold (8 bytes per episode per agent), at least :data:`DEFAULT_MAX_EPISODES`
-    and no more than :data:`MAX_STEPS` steps need."""
+    hold, at least :data:`DEFAULT_MAX_EPISODES` and no more than
+    :data:`MAX_STEPS` steps need."""
     if max_episodes is not None:
         return max_episodes
-    fit = RECORDS_BUDGET_BYTES // (8 * max(agents, 1))
-    return int(max(DEFAULT_MAX_EPISODES, min(fit, MAX_STEPS // 6 + 32)))
+    fit = RECORDS_BUDGET_BYTES // (RECORD_BYTES_PER_EPISODE * max(agents, 1))
+    needed = MAX_STEPS // STEPS_PER_EPISODE_BOUND + EPISODES_MARGIN
+    return int(max(DEFAULT_MAX_EPISODES, min(fit, needed)))
 
 
 def step_limits(contender: str, max_episodes: int = DEFAULT_MAX_EPISODES) -> tuple[int, int]:
@@ -216,7 +338,7 @@ def step_limits(contender: str, max_episodes: int = DEFAULT_MAX_EPISODES) -> tup
     cartq_jax, few enough steps that ``max_episodes`` episodes cannot run out."""
     if contender in SLOW_CONTENDERS:
         return MIN_STEPS, SLOW_MAX_STEPS
-    if contender in ("cartq_jax", "cartq_jax-1device"):
+    if contender in CARTQ_JAX_CONTENDERS:
         return MIN_STEPS, max(MIN_STEPS, min(MAX_STEPS, steps_within_episodes(max_episodes)))
     return MIN_STEPS, MAX_STEPS
 
@@ -227,10 +349,9 @@ def estimate_seconds(agents: int, steps: int, rate: float) -> float:
 
 
 def steps_within_episodes(max_episodes: int) -> int:
-    """Steps per agent that cannot exhaust a budget of ``max_episodes`` episodes:
-    a CartPole episode lasts at least ~8 steps from the standard start, so
-    ``6 * max_episodes`` less a margin."""
-    return max(0, 6 * (max_episodes - 32))
+    """Steps per agent that cannot exhaust a budget of ``max_episodes``
+    episodes (see :data:`STEPS_PER_EPISODE_BOUND`), less a margin."""
+    return max(0, STEPS_PER_EPISODE_BOUND * (max_episodes - EPISODES_MARGIN))
 
 
 def ratio(rate: float | None, reference: float | None) -> float | None:
@@ -269,6 +390,7 @@ def skipped(contender: str, agents: int, steps: int | None, reason: str, **extra
 
 
 def failed(contender: str, agents: int, reason: str) -> dict:
+    """A result row for a contender that broke."""
     row = skipped(contender, agents, None, "")
     row["status"] = f"failed: {reason}"
     return row
@@ -404,20 +526,29 @@ def json_safe(value: Any) -> Any:
 
 
 def child_env(contender: str, devices: int) -> dict[str, str]:
-    """Environment of a contender's subprocess: the repository on the path; for
-    cartq_jax the sweep's loop compilation (:mod:`experiments.xla_cpu`; gymnax
-    runs with XLA's defaults, as its users run it: the raised loop threshold
-    measured slower for it at 256 agents and more); for the multi-device jax
-    contenders, ``devices`` CPU devices."""
+    """Environment of a contender's subprocess: the repository on the path,
+    and ``XLA_FLAGS`` as this process has them less any CPU device count and
+    less the small-loop flag that importing cartq_jax adds
+    (:data:`cartq_jax.engine.xla_cpu.SMALL_LOOP_FLAG`), then:
+
+    * cartq_jax: nothing more. It runs on one CPU device, and the child's own
+      import of cartq_jax sets the loop compilation the sweep uses.
+    * gymnax: ``devices`` CPU devices (the count in ``XLA_FLAGS``, if one is
+      there) and :data:`GYMNAX_XLA_OPTIONS`, which keeps XLA's default loop
+      threshold although the child imports cartq_jax (unless ``XLA_FLAGS``
+      already passes backend extra options: those are kept as they are).
+    * the peers (no JAX): nothing more.
+    """
+    from cartq_jax.engine import xla_cpu
+
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
-    xla_flags = env.get("XLA_FLAGS", "")
-    if contender in ("cartq_jax", "cartq_jax-1device"):  # the loop compiled as the sweep compiles it
-        xla_flags = xla_cpu.with_small_loops(xla_flags)
-    flags = [f for f in xla_flags.split() if "xla_force_host_platform_device_count" not in f]
-    if contender in ("cartq_jax", "gymnax"):
-        user = [f for f in env.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" in f]
-        flags += user or [f"--xla_force_host_platform_device_count={devices}"]
+    given = env.get("XLA_FLAGS", "").split()
+    flags = [f for f in given if DEVICE_COUNT_FLAG not in f and f != xla_cpu.SMALL_LOOP_FLAG]
+    if contender == "gymnax":
+        if not any("xla_backend_extra_options" in f for f in flags):
+            flags.append(GYMNAX_XLA_OPTIONS)
+        flags += [f for f in given if DEVICE_COUNT_FLAG in f] or [f"--{DEVICE_COUNT_FLAG}={devices}"]
     if flags:
         env["XLA_FLAGS"] = " ".join(flags)
     else:
@@ -430,416 +561,526 @@ def child_env(contender: str, devices: int) -> dict[str, str]:
 # --------------------------------------------------------------------------
 
 
+@dataclasses.dataclass(frozen=True)
+class Tally:
+    """What one run of a contender's agents did (padding agents left out).
+
+    Attributes:
+        steps: Environment steps of each agent, shape (agents,).
+        episodes: Episodes each agent finished, shape (agents,).
+        return_sum: Sum of the returns of every finished episode.
+        exhausted: Some agent filled its episode records (cartq_jax), so its
+            later steps ran frozen.
+    """
+
+    steps: Any
+    episodes: Any
+    return_sum: float
+    exhausted: bool = False
+
+    def run(self, seconds: float) -> Run:
+        episodes = int(self.episodes.sum())
+        mean_return = self.return_sum / episodes if episodes else math.nan
+        return Run(seconds, int(self.steps.sum()), episodes, mean_return, exhausted=self.exhausted)
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One timed run: its seconds and what it did, in total over the agents."""
+
+    seconds: float
+    agent_steps: int
+    episodes: int
+    mean_return: float
+    compile_s: float = 0.0
+    exhausted: bool = False
+
+    @property
+    def rate(self) -> float:
+        """Agent-steps per second."""
+        return self.agent_steps / self.seconds if self.seconds > 0 else math.inf
+
+
+@dataclasses.dataclass(frozen=True)
+class Timed:
+    """The timed runs of one contender at one ``N`` and ``T`` (``steps``)."""
+
+    steps: int
+    runs: list[Run]
+    compile_s: float | None
+
+
+@dataclasses.dataclass(frozen=True)
+class JaxProgram:
+    """A JAX contender's workload for one ``N`` and ``T``, ready to compile and time.
+
+    Attributes:
+        init: A fresh state of every agent, on the devices.
+        compile: ``compile(state)`` returns ``run``; ``run(state)`` trains
+            ``state`` (donated) for ``T`` steps.
+        count: What a trained state did, as a :class:`Tally`.
+        padded: Agents computed, padding included.
+        info: Result fields that describe the workload (batching).
+    """
+
+    init: Callable[[], Any]
+    compile: Callable[[Any], Callable[[Any], Any]]
+    count: Callable[[Any], Tally]
+    padded: int
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
 def _peak_rss_mb() -> float:
     # ru_maxrss is KiB on Linux, bytes on macOS.
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / (2**20 if sys.platform == "darwin" else 2**10)
 
 
-def _ok(contender, agents, steps, rates, seconds, compile_s, agent_steps, **extra) -> dict:
+def _ok(contender: str, agents: int, timed: Timed, notes: Sequence[str], **extra) -> dict:
+    """The result row of a contender that ran: the best of its timed runs."""
+    last = timed.runs[-1]
     return {
         "contender": contender,
         "agents": agents,
-        "steps": int(steps),
-        "agent_steps_per_s": max(rates),
-        "compile_s": float(compile_s),
+        "steps": int(timed.steps),
+        "agent_steps_per_s": max(r.rate for r in timed.runs),
+        "compile_s": float(timed.compile_s or 0.0),
         "peak_rss_mb": _peak_rss_mb(),
         "ratio_to_cartq_jax": None,
         "status": "ok",
-        "repeats_s": [float(s) for s in seconds],
-        "agent_steps": int(agent_steps),
+        "repeats_s": [float(r.seconds) for r in timed.runs],
+        "agent_steps": int(last.agent_steps),
+        "episodes": int(last.episodes),
+        "mean_return": float(last.mean_return),
+        "note": "; ".join(dict.fromkeys(notes)) or None,
         **extra,
     }
 
 
-def _jax_programs(contender: str, max_episodes: int | None = None, sweep_batches: bool = False):
-    """``(build, where)``: ``build(agents, steps)`` returns ``(compile, init,
-    count, devices)`` for one jax contender; see :func:`_run_jax`. With
-    ``sweep_batches`` the agents are cut into batches as the sweep cuts them
-    on a CPU (:data:`experiments.xla_cpu.MAX_BATCH_AGENTS`), trained one
-    after another."""
-    import functools
+def _unavailable(contender: str, agents: int, steps: int | None, reason: str) -> dict:
+    """The row of a contender that cannot run: skipped if its package is not
+    installed, failed if it is installed but does not import."""
+    from experiments import peers
 
+    if reason.endswith(peers.NOT_INSTALLED):
+        return skipped(contender, agents, steps, reason)
+    return failed(contender, agents, reason)
+
+
+def _timed_runs(prepare, t: int, repeats: int, target: float | None, limits: tuple[int, int]) -> Timed:
+    """``repeats`` timed runs of ``t`` steps. ``prepare(t)`` returns ``(call,
+    compile_s)``; ``call()`` makes one :class:`Run`. With ``target`` seconds, a
+    first run more than :data:`CORRECT_FACTOR` times off it starts over at a
+    corrected ``t`` (at most :data:`MAX_CORRECTIONS` times)."""
+    corrections = 0
+    while True:
+        call, compile_s = prepare(t)
+        first = call()
+        better = None
+        if target is not None and corrections < MAX_CORRECTIONS:
+            better = corrected_steps(t, first.seconds, target, *limits)
+        if better is None:
+            return Timed(t, [first, *(call() for _ in range(repeats - 1))], compile_s)
+        t, corrections = better, corrections + 1
+
+
+def _step_notes(timed: Timed, steps: int | None, hi: int, why: str = "") -> list[str]:
+    notes = []
+    if steps is None and timed.steps >= hi:
+        notes.append(f"T capped at {hi}{why}")
+    if any(r.exhausted for r in timed.runs):
+        notes.append("episode budget exhausted: some steps ran frozen")
+    return notes
+
+
+# ----------------------------------------------------------- JAX contenders
+
+
+def _key_data(agents: int):
+    """The agents' keys (from :data:`SEED`) as key data: every :func:`JaxProgram.init`
+    wraps them afresh, so no key array is used twice."""
     import jax
+
+    return jax.random.key_data(jax.random.split(jax.random.key(SEED), agents))
+
+
+def cartq_jax_program(
+    agents: int, steps: int, max_episodes: int | None = None, sweep_batches: bool = False
+) -> JaxProgram:
+    """cartq_jax's engine on this process's first device, as the sweep runs a
+    worker's batches: the agents cut by :func:`cartq_jax.engine.batches.make_plan`
+    (with ``sweep_batches``, at most the CPU's
+    :data:`~cartq_jax.engine.xla_cpu.MAX_BATCH_AGENTS` per batch; else one
+    batch), each padded with copies of its last agent to the
+    :func:`~cartq_jax.engine.batches.bucket` of the largest batch (at least
+    :data:`~cartq_jax.engine.step.MIN_AGENTS_PER_DEVICE` agents), one
+    :func:`~cartq_jax.engine.step.chunk_program`
+    of ``steps`` steps compiled by :func:`~cartq_jax.engine.step.compile_chunk`,
+    the batches run one after another. Returns a :class:`JaxProgram`."""
+    import jax
+    import numpy as np
+
+    import cartq_jax  # sets XLA:CPU's loop flag (JAX has not started its backends yet)
+    from cartq_jax.engine import batches, step
+    from cartq_jax.hparams import take
+    from cartq_jax.sweep.run import DEFAULT_MEMORY_BUDGET_MB
+
+    capacity = records_capacity(agents, max_episodes)
+    hparams = [cartq_jax.make_hparams(max_episodes=capacity)] * agents
+    window = {f.name: f for f in dataclasses.fields(cartq_jax.Shapes)}["window"].default
+    most = batches.default_max_per_device() if sweep_batches else None
+    plan = batches.make_plan(hparams, window, int(DEFAULT_MEMORY_BUDGET_MB * 2**20), 1, 1, most)
+    largest = max(len(b) for b in plan.batches)  # batches differ by one agent at most
+    size = batches.bucket(largest, largest, 1)
+    rows = [np.concatenate([b, np.full(size - len(b), b[-1])]) for b in plan.batches]
+    stacked, key_data = cartq_jax.stack(hparams), _key_data(agents)
+    hps = [jax.device_put(take(stacked, r)) for r in rows]
+    program = step.chunk_program(plan.shapes, steps)
+
+    def init():
+        keys = jax.random.wrap_key_data(key_data)
+        return [step.init_batch(keys[r], hp, plan.shapes) for r, hp in zip(rows, hps, strict=True)]
+
+    def compile_(states):
+        compiled = step.compile_chunk(program, states[0], hps[0], size)
+        return lambda states: [compiled(s, hp) for s, hp in zip(states, hps, strict=True)]
+
+    def count(states) -> Tally:
+        return _cartq_jax_tally(states, [len(b) for b in plan.batches], plan.shapes.max_episodes)
+
+    info = {"max_episodes": capacity, "batches": len(rows), "batch_agents": size}
+    return JaxProgram(init, compile_, count, padded=size * len(rows), info=info)
+
+
+def _cartq_jax_tally(states, counted: Sequence[int], max_episodes: int) -> Tally:
+    """The :class:`Tally` of trained batches, the first ``counted[b]`` agents of batch ``b``."""
+    import numpy as np
+
+    def leaf(get):
+        return np.concatenate([np.asarray(get(s))[:n] for s, n in zip(states, counted, strict=True)])
+
+    episodes = leaf(lambda s: s.episode)
+    return_sum = float(np.nansum(leaf(lambda s: s.returns)))
+    return Tally(leaf(lambda s: s.step), episodes, return_sum, exhausted=bool((episodes >= max_episodes).any()))
+
+
+class _GymnaxAgent:
+    """The paper's agent on gymnax's CartPole-v1, one agent's ``init`` and
+    ``step``, made of cartq_jax's agent, discretizer and schedule functions."""
+
+    def __init__(self):
+        import gymnax
+        import jax.numpy as jnp
+        import numpy as np
+
+        from cartq_jax import schedules
+        from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS, make_discretizer
+        from experiments import peers
+
+        self.env, self.env_params = gymnax.make("CartPole-v1")
+        self.float_dtype = jnp.result_type(float)
+        self.num_states = int(np.prod(PAPER_BINS))
+        bins, bounds = jnp.asarray(PAPER_BINS, jnp.int32), jnp.asarray(PAPER_BOUNDS, self.float_dtype)
+        self.disc = make_discretizer(bins, bounds, max(PAPER_BINS) - 1)
+        self.alpha, self.gamma = peers.ALPHA, peers.GAMMA
+        self.epsilon = schedules.linear(1.0, 0.0, peers.EPS_DECAY)
+
+    def row(self, obs):
+        from cartq_jax.discretize import state_index
+
+        return state_index(self.disc, obs)
+
+    def init(self, key, q_init) -> dict:
+        import jax
+        import jax.numpy as jnp
+
+        from cartq_jax import agent
+
+        reset_key, stream = jax.random.split(key)
+        obs, env_state = self.env.reset(reset_key, self.env_params)
+        env_state = jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), env_state)  # not weak
+        zero = jnp.zeros((), self.float_dtype)
+        return {
+            "q": agent.init_q_table(self.num_states, q_init),
+            "env": env_state,
+            "row": self.row(obs),
+            "key": stream,
+            "t": jnp.int32(0),
+            "episode": jnp.int32(0),
+            "ep_return": zero,
+            "return_sum": zero,
+        }
+
+    def step(self, c: dict) -> dict:
+        import jax
+        import jax.numpy as jnp
+
+        from cartq_jax import agent, schedules
+
+        action_key, env_key = jax.random.split(jax.random.fold_in(c["key"], c["t"]))
+        action = agent.epsilon_greedy(action_key, c["q"][c["row"]], schedules.value(self.epsilon, c["episode"]))
+        out = self.env.step(env_key, c["env"], action, self.env_params)
+        if len(out) == 6:  # gymnax >= 1.0: terminated, truncated, info["final_observation"]
+            obs, env_state, reward, terminated, truncated, info = out
+            next_obs, done = info["final_observation"], terminated | truncated
+        else:  # older gymnax: done only (time limit included), obs already reset
+            obs, env_state, reward, done, info = out
+            terminated, next_obs = done, obs  # the bootstrap is cut, so next_obs is unused
+        next_row = self.row(next_obs)
+        target = agent.td_target(c["q"][next_row], reward, terminated, self.gamma, False)
+        ep_return = c["ep_return"] + reward
+        return {
+            "q": agent.q_update(c["q"], c["row"], action, target, self.alpha),
+            "env": jax.tree.map(lambda new, old: new.astype(jnp.asarray(old).dtype), env_state, c["env"]),
+            "row": jnp.where(done, self.row(obs), next_row),
+            "key": c["key"],
+            "t": c["t"] + 1,
+            "episode": c["episode"] + done.astype(jnp.int32),
+            "ep_return": jnp.where(done, 0.0, ep_return),
+            "return_sum": c["return_sum"] + jnp.where(done, ep_return, 0.0),
+        }
+
+
+def _over_devices(fn, devices):
+    """``fn`` of one argument, jitted with that argument donated, every
+    device running it on its own agents (``shard_map`` over the leading axis)."""
+    import jax
+    import numpy as np
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(np.asarray(devices), ("agents",))
+    mapped = jax.shard_map(fn, mesh=mesh, in_specs=P("agents"), out_specs=P("agents"), check_vma=False)
+    return jax.jit(mapped, donate_argnums=0)
+
+
+def gymnax_program(agents: int, steps: int) -> JaxProgram:
+    """gymnax's CartPole-v1 with the paper's agent (:class:`_GymnaxAgent`): a
+    step-major ``lax.scan`` of a vmapped step, every local device running its
+    share of the agents (padded to a multiple of the devices)."""
+    import jax
+    import jax.numpy as jnp
     import numpy as np
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    import cartq_jax as cq
-    from cartq_jax.hparams import take
+    gx, devices = _GymnaxAgent(), jax.devices()
+    padded = -(-agents // len(devices)) * len(devices)
+    sharding = NamedSharding(Mesh(np.asarray(devices), ("agents",)), P("agents"))
+    key_data = _key_data(padded)
 
-    devices = jax.devices()[:1] if contender == "cartq_jax-1device" else jax.devices()
-    sharded = contender != "cartq_jax-1device"
-    mesh = Mesh(np.asarray(devices), ("agents",))
-    sharding = NamedSharding(mesh, P("agents"))
+    def run(carry):
+        return jax.lax.scan(lambda c, _: (jax.vmap(gx.step)(c), None), carry, None, length=steps)[0]
 
-    def put(tree):
-        return jax.device_put(tree, sharding if sharded else devices[0])
+    program = _over_devices(run, devices)
+    init_agents = jax.jit(jax.vmap(gx.init))
 
-    def per_device_program(fn, n_in):
-        specs = (P("agents"),) * n_in
-        return jax.jit(
-            jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=P("agents"), check_vma=False),
-            donate_argnums=0,
-        )
+    def init():
+        def put(tree):
+            return jax.device_put(tree, sharding)
 
-    if contender in ("cartq_jax", "cartq_jax-1device"):
-
-        def build(agents: int, steps: int):
-            # As experiments.runner plans: at least MIN_AGENTS_PER_DEVICE agents per device, and
-            # (sweep_batches, on CPU) batches of at most MAX_BATCH_AGENTS per device.
-            per_device = max(-(-agents // len(devices)), cq.trainer.MIN_AGENTS_PER_DEVICE)
-            cpu = jax.default_backend() == "cpu"
-            parts = -(-per_device // xla_cpu.MAX_BATCH_AGENTS) if sweep_batches and cpu else 1
-            size = -(-per_device // parts) * len(devices)
-            padded = size * parts
-            capacity = records_capacity(agents, max_episodes)
-            hp_all = cq.stack([cq.make_hparams(max_episodes=capacity)] * padded)
-            # Padding agents get a one-step budget: they freeze at once (as in experiments.runner).
-            hp_all.total_steps[np.arange(padded) >= agents] = 1
-            shapes = cq.Shapes.for_batch(hp_all)
-            keys_all = jax.random.split(jax.random.key(SEED), padded)
-            rows = [np.arange(i * size, (i + 1) * size) for i in range(parts)]
-            keys = [put(keys_all[r]) for r in rows]
-            hps = [put(take(hp_all, r)) for r in rows]
-            if sharded:
-                program = per_device_program(functools.partial(cq.run_batch, shapes=shapes, num_steps=steps), 2)
-                lower = program.lower
-            else:  # run_batch itself: jit, state donated
-                lower = functools.partial(cq.run_batch.lower, shapes=shapes, num_steps=steps)
-
-            def init():
-                return [put(cq.init_batch(k, h, shapes)) for k, h in zip(keys, hps, strict=True)]
-
-            def compile_(states):
-                options = xla_cpu.chunk_compiler_options(size // len(devices), jax.default_backend())
-                compiled = lower(states[0], hps[0]).compile(compiler_options=options)
-                return lambda ss: [compiled(s, h) for s, h in zip(ss, hps, strict=True)]
-
-            def count(states):
-                def leaf(name):
-                    return np.concatenate([np.asarray(getattr(s, name)) for s in states])[:agents]
-
-                steps_done, episodes, returns = leaf("step"), leaf("episode"), leaf("returns")
-                n_ep = int(episodes.sum())
-                ret = float(np.nansum(returns)) / n_ep if n_ep else float("nan")
-                exhausted = bool((episodes >= shapes.max_episodes).any())
-                return int(steps_done.sum()), n_ep, ret, exhausted
-
-            return compile_, init, count, padded
-
-        return build, devices
-
-    # gymnax: its CartPole-v1 stepped by cartq_jax's agent functions.
-    import gymnax
-    import jax.numpy as jnp
-
-    from cartq_jax import agent, schedules
-    from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS, make_discretizer, state_index
-
-    env, env_params = gymnax.make("CartPole-v1")
-    float_dtype = jnp.result_type(float)
-    num_states = int(np.prod(PAPER_BINS))
-    alpha, gamma = 0.1, 0.99
-    epsilon = schedules.linear(1.0, 0.0, 1e-5)
-
-    def build(agents: int, steps: int):
-        padded = -(-agents // len(devices)) * len(devices)
-        disc = make_discretizer(
-            jnp.asarray(PAPER_BINS, jnp.int32), jnp.asarray(PAPER_BOUNDS, float_dtype), max(PAPER_BINS) - 1
-        )
-
-        def init_one(key, q_init):
-            reset_key, stream = jax.random.split(key)
-            obs, env_state = env.reset(reset_key, env_params)
-            env_state = jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), env_state)  # not weak
-            return {
-                "q": agent.init_q_table(num_states, q_init),
-                "env": env_state,
-                "row": state_index(disc, obs),
-                "key": stream,
-                "t": jnp.int32(0),
-                "episode": jnp.int32(0),
-                "ep_return": jnp.zeros((), float_dtype),
-                "return_sum": jnp.zeros((), float_dtype),
-            }
-
-        def step_one(c):
-            action_key, env_key = jax.random.split(jax.random.fold_in(c["key"], c["t"]))
-            eps = schedules.value(epsilon, c["episode"])
-            action = agent.epsilon_greedy(action_key, c["q"][c["row"]], eps)
-            out = env.step(env_key, c["env"], action, env_params)
-            if len(out) == 6:  # gymnax >= 1.0: terminated, truncated, info["final_observation"]
-                obs, env_state, reward, terminated, truncated, info = out
-                next_obs = info["final_observation"]
-                done = terminated | truncated
-            else:  # older gymnax: done only (time limit included), obs already reset
-                obs, env_state, reward, done, info = out
-                terminated, next_obs = done, obs  # the bootstrap is cut, so next_obs is unused
-            next_row = state_index(disc, next_obs)
-            q = agent.q_update(c["q"], c["row"], action, reward, next_row, terminated, alpha, gamma, False)
-            ep_return = c["ep_return"] + reward
-            return {
-                "q": q,
-                "env": jax.tree.map(lambda new, old: new.astype(jnp.asarray(old).dtype), env_state, c["env"]),
-                "row": jnp.where(done, state_index(disc, obs), next_row),
-                "key": c["key"],
-                "t": c["t"] + 1,
-                "episode": c["episode"] + done.astype(jnp.int32),
-                "ep_return": jnp.where(done, 0.0, ep_return),
-                "return_sum": c["return_sum"] + jnp.where(done, ep_return, 0.0),
-            }
-
-        def run(carry):
-            batched_step = jax.vmap(step_one)
-
-            def body(c, _):
-                return batched_step(c), None
-
-            return jax.lax.scan(body, carry, None, length=steps)[0]
-
-        program = per_device_program(run, 1) if sharded else jax.jit(run, donate_argnums=0)
-        keys = put(jax.random.split(jax.random.key(SEED), padded))
         # Per-agent (batched) q_init, as in cartq_jax.init_batch: with an unbatched
-        # constant the fresh table was not updated in place by the first timed call
-        # (a full copy of every table, ~60 ms at N=1024, on every repeat).
-        init_batch = jax.jit(jax.vmap(init_one))
+        # constant the first timed call did not update the fresh tables in place
+        # (it copied every table, on every repeat).
+        return put(init_agents(put(jax.random.wrap_key_data(key_data)), put(jnp.zeros((padded,), gx.float_dtype))))
 
-        def init():
-            return put(init_batch(keys, put(jnp.zeros((padded,), float_dtype))))
+    def count(state) -> Tally:
+        episodes = np.asarray(state["episode"])[:agents]
+        return_sum = float(np.asarray(state["return_sum"])[:agents].sum())
+        return Tally(np.asarray(state["t"])[:agents], episodes, return_sum)
 
-        def compile_(state):
-            return program.lower(state).compile()
-
-        def count(state):
-            episodes = np.asarray(state["episode"])[:agents]
-            n_ep = int(episodes.sum())
-            ret = float(np.asarray(state["return_sum"])[:agents].sum()) / n_ep if n_ep else float("nan")
-            return int(np.asarray(state["t"])[:agents].sum()), n_ep, ret, False
-
-        return compile_, init, count, padded
-
-    return build, devices
+    return JaxProgram(init, lambda state: program.lower(state).compile(), count, padded)
 
 
-def _time_calls(init, run, calls: int) -> list[float]:
-    """Seconds of each of ``calls`` calls of ``run`` from a fresh ``init()`` state."""
+def jax_program(
+    contender: str, agents: int, steps: int, max_episodes: int | None = None, sweep_batches: bool = False
+) -> JaxProgram:
+    """The :class:`JaxProgram` of JAX contender ``contender`` for ``agents`` agents and ``steps`` steps."""
+    if contender == "gymnax":
+        return gymnax_program(agents, steps)
+    return cartq_jax_program(agents, steps, max_episodes, sweep_batches)
+
+
+def _time_jax(program: JaxProgram, run) -> tuple[float, Any]:
+    """Seconds of one call of ``run`` on a fresh state, and its result."""
     import jax
 
-    times = []
-    for _ in range(calls):
-        state = init()
-        jax.block_until_ready(state)
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(state))
-        times.append(time.perf_counter() - t0)
-    return times
+    state = program.init()
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    out = run(state)  # donates state
+    del state  # one state alive at a time: the peak RSS is the contender's, not the harness's
+    jax.block_until_ready(out)
+    return time.perf_counter() - t0, out
 
 
-def _pilot_rate_jax(build, contender: str, agents: int, seconds: float, max_steps: int) -> float:
-    """Agent-steps/s of a short compiled program, timed after a warm-up call."""
-    t_pilot = min(pilot_steps(contender, agents), max_steps)
-    compile_, init, _, _ = build(agents, t_pilot)
-    run = compile_(init())
-    _time_calls(init, run, 1)  # warm-up
+def run_jax_once(contender: str, agents: int, steps: int, max_episodes: int | None = None) -> Tally:
+    """One untimed run of a JAX contender: what its agents did in ``steps`` steps."""
+    program = jax_program(contender, agents, steps, max_episodes)
+    return program.count(_time_jax(program, program.compile(program.init()))[1])
+
+
+def _pilot_rate_jax(program: JaxProgram, agent_steps: int, seconds: float) -> float:
+    """Agent-steps/s of a short compiled program (``agent_steps`` a call),
+    timed after a warm-up call until :func:`pilot_seconds` have passed."""
+    run = program.compile(program.init())
+    _time_jax(program, run)  # warm-up
     elapsed, calls = 0.0, 0
     while calls < 1 or (elapsed < pilot_seconds(seconds) and calls < PILOT_MAX_CALLS):
-        elapsed += _time_calls(init, run, 1)[0]
+        elapsed += _time_jax(program, run)[0]
         calls += 1
-    return agents * t_pilot * calls / elapsed if elapsed > 0 else math.inf
+    return agent_steps * calls / elapsed if elapsed > 0 else math.inf
 
 
-def _measure_jax(build, agents: int, t: int, repeats: int, correct: float | None, limits: tuple[int, int]) -> dict:
-    """Compile and time ``repeats`` runs of ``t`` steps; with ``correct`` (the
-    target seconds), rebuild for a better ``t`` (at most :data:`MAX_CORRECTIONS`
-    times) while the first run is far off."""
+def _prepare_jax(program: JaxProgram) -> tuple[Callable[[], Run], float]:
+    """``program`` compiled: a call that times one run on a fresh state, and the compile seconds."""
+    state = program.init()
+    t0 = time.perf_counter()
+    run = program.compile(state)
+    compile_s = time.perf_counter() - t0
+    del state
+
+    def call() -> Run:
+        seconds, out = _time_jax(program, run)
+        return program.count(out).run(seconds)
+
+    return call, compile_s
+
+
+def _jax_where(contender: str, devices: Sequence[Any], sweep_batches: bool) -> str:
+    """Where a JAX contender ran, in words."""
+    platform_name = devices[0].platform
+    if contender == "gymnax":
+        many = "s" if len(devices) > 1 else ""
+        return (
+            f"{len(devices)} {platform_name} device{many} (shard_map over agents), gymnax CartPole-v1 env "
+            "with cartq_jax's agent functions, XLA's default settings"
+        )
+    batching = "the sweep's batches one after another" if sweep_batches else "all agents in one batch"
+    return f"1 {platform_name} device, cartq_jax.engine's chunk_program compiled by compile_chunk, {batching}"
+
+
+def _run_jax_size(contender: str, agents: int, spec: dict, devices: Sequence[Any]) -> dict:
+    """One JAX contender at one ``N``: pilot (unless ``spec["steps"]`` fixes
+    T), timed runs, and the result row."""
+    steps, seconds, max_episodes = spec["steps"], spec["seconds"], spec.get("max_episodes")
+    sweep_batches = spec.get("sweep_batches", False)
+    capacity = records_capacity(agents, max_episodes)
+    lo, hi = step_limits(contender, capacity)
+    built: list[JaxProgram] = []
+
+    def prepare(t: int):
+        built.append(jax_program(contender, agents, t, max_episodes, sweep_batches))
+        return _prepare_jax(built[-1])
+
+    t = steps
+    if steps is None:
+        t_pilot = min(pilot_steps(contender, agents), hi)
+        pilot = jax_program(contender, agents, t_pilot, max_episodes, sweep_batches)
+        rate = _pilot_rate_jax(pilot, agents * t_pilot, seconds)
+        t = choose_steps(rate, agents, seconds, min_steps=lo, max_steps=hi)
+    timed = _timed_runs(prepare, t, spec["repeats"], seconds if steps is None else None, (lo, hi))
+    program = built[-1]
+    why = "" if contender == "gymnax" else f" by max_episodes {capacity}"
+    notes = _step_notes(timed, steps, hi, why)
+    if program.padded != agents:
+        notes.append(f"{program.padded} agents computed (padding included); {agents} counted")
+    where = _jax_where(contender, devices, sweep_batches)
+    return _ok(contender, agents, timed, notes, devices=len(devices), where=where, **program.info)
+
+
+def _run_jax(contender: str, spec: dict) -> list[dict]:
     import jax
 
-    notes = []
-    corrections = 0
+    devices = jax.devices()[:1] if contender in CARTQ_JAX_CONTENDERS else jax.devices()
+    return [_run_jax_size(contender, agents, spec, devices) for agents in spec["sizes"]]
+
+
+# --------------------------------------------------------------- peers
+
+
+PEER_WHERE = {
+    "paper-loop": "1 thread, agents one after another (Python + gymnasium)",
+    "gymnasium-vector": "1 thread, gymnasium CartPoleVectorEnv + NumPy Q-update",
+    "numba": "1 thread, @njit",
+}
+
+
+def _peer_where(contender: str) -> str:
+    if contender == "numba-parallel":
+        import numba
+
+        return f"{numba.get_num_threads()} numba threads, prange over agents"
+    return PEER_WHERE[contender]
+
+
+def _peer_run(fn, agents: int, steps: int) -> Run:
+    res = fn(agents, steps, SEED)
+    return Run(res["seconds"], res["agent_steps"], res["episodes"], res["mean_return"], res["compile_s"])
+
+
+def _pilot_steps_peer(call, contender: str, agents: int, seconds: float, limits: tuple[int, int]) -> int:
+    """T for a peer from a pilot that grows until one run lasts :func:`pilot_seconds`."""
+    lo, hi = limits
+    t = pilot_steps(contender, agents)
     while True:
-        compile_, init, count, padded = build(agents, t)
-        state = init()
-        t0 = time.perf_counter()
-        run = compile_(state)
-        compile_s = time.perf_counter() - t0
-        times, rates = [], []
-        for _ in range(repeats):
-            # One state alive at a time (the peak RSS is the contender's, not the harness's).
-            state = init() if state is None else state
-            jax.block_until_ready(state)
-            t0 = time.perf_counter()
-            out = run(state)  # donates state
-            state = None
-            jax.block_until_ready(out)
-            dt = time.perf_counter() - t0
-            agent_steps, episodes, mean_return, exhausted = count(out)
-            out = None
-            times.append(dt)
-            rates.append(agent_steps / dt)
-            if exhausted:
-                notes.append("episode budget exhausted: some steps ran frozen")
-            better = None
-            if correct and not times[:-1] and corrections < MAX_CORRECTIONS:
-                better = corrected_steps(t, dt, correct, *limits)
-            if better is not None:
-                t, corrections = better, corrections + 1
-                break
-        else:
-            break
-    return {
-        "t": t,
-        "rates": rates,
-        "times": times,
-        "compile_s": compile_s,
-        "agent_steps": agent_steps,
-        "episodes": episodes,
-        "mean_return": mean_return,
-        "padded": padded,
-        "notes": notes,
-    }
+        run = call(t)
+        grown = next_pilot_steps(t, run.seconds, pilot_seconds(seconds), hi)
+        if grown is None:
+            return choose_steps(run.rate, agents, seconds, min_steps=lo, max_steps=hi)
+        t = grown
 
 
-def _run_jax(
-    contender: str,
-    sizes: Sequence[int],
-    steps: int | None,
-    seconds: float,
-    repeats: int,
-    max_episodes: int | None,
-    sweep_batches: bool = False,
-) -> list[dict]:
-    build, devices = _jax_programs(contender, max_episodes, sweep_batches)
-    platform_name = devices[0].platform
-    where = (
-        f"{len(devices)} {platform_name} device{'s' if len(devices) > 1 else ''}"
-        + (" (shard_map over agents)" if contender != "cartq_jax-1device" else "")
-        + (", gymnax CartPole-v1 env with cartq_jax's agent functions" if contender == "gymnax" else "")
-    )
-    results = []
-    for agents in sizes:
-        capacity = records_capacity(agents, max_episodes)
-        limits = step_limits(contender, capacity)
-        if steps is None:
-            rate = _pilot_rate_jax(build, contender, agents, seconds, limits[1])
-            t = choose_steps(rate, agents, seconds, min_steps=limits[0], max_steps=limits[1])
-        else:
-            t = steps
-        m = _measure_jax(build, agents, t, repeats, seconds if steps is None else None, limits)
-        notes = m["notes"]
-        if steps is None and m["t"] >= limits[1]:
-            why = f" by max_episodes {capacity}" if contender != "gymnax" else ""
-            notes.append(f"T capped at {limits[1]}{why}")
-        if m["padded"] != agents:
-            notes.append(f"padded to {m['padded']} agents over {len(devices)} devices; {agents} counted")
-        results.append(
-            _ok(
-                contender,
-                agents,
-                m["t"],
-                m["rates"],
-                m["times"],
-                m["compile_s"],
-                m["agent_steps"],
-                episodes=m["episodes"],
-                mean_return=m["mean_return"],
-                devices=len(devices),
-                where=where,
-                note="; ".join(dict.fromkeys(notes)) or None,
-                **({} if contender == "gymnax" else {"max_episodes": capacity}),
-            )
-        )
-    return results
+def _run_peer_size(contender: str, fn, agents: int, spec: dict) -> dict:
+    """One peer at one ``N``: pilot (unless ``spec["steps"]`` fixes T), timed runs, the result row."""
+    steps, seconds = spec["steps"], spec["seconds"]
+    limits = step_limits(contender)
+    calls: list[Run] = []
+
+    def call(t: int) -> Run:
+        calls.append(_peer_run(fn, agents, t))
+        return calls[-1]
+
+    t = steps if steps is not None else _pilot_steps_peer(call, contender, agents, seconds, limits)
+    target = seconds if steps is None else None
+    timed = _timed_runs(lambda t: (functools.partial(call, t), None), t, spec["repeats"], target, limits)
+    # A peer compiles (numba) in its first call: the pilot's, if there was one.
+    timed = dataclasses.replace(timed, compile_s=calls[0].compile_s)
+    return _ok(contender, agents, timed, _step_notes(timed, steps, limits[1]), devices=1)
 
 
-def _run_peer(contender: str, sizes: Sequence[int], steps: int | None, seconds: float, repeats: int) -> list[dict]:
+def _run_peer(contender: str, spec: dict) -> list[dict]:
     from experiments import peers
 
     reason = peers.available()[contender]
     if reason is not None:
-        return [skipped(contender, n, steps, reason) for n in sizes]
-    fn = peers.CONTENDER_FUNCS[contender]
-    where = {
-        "paper-loop": "1 thread, agents one after another (Python + gymnasium)",
-        "gymnasium-vector": "1 thread, gymnasium CartPoleVectorEnv + NumPy Q-update",
-        "numba": "1 thread, @njit",
-    }.get(contender)
-    if contender == "numba-parallel":
-        import numba
-
-        where = f"{numba.get_num_threads()} numba threads, prange over agents"
-    results = []
-    compiled_before = False
-    for agents in sizes:
-        first = None
-        corrections = 0
-        lo, hi = step_limits(contender)
-        if steps is None:  # pilot: grow T until one run lasts long enough to time
-            t = pilot_steps(contender, agents)
-            while True:
-                res = fn(agents, t, SEED)
-                first = first or res
-                grown = next_pilot_steps(t, res["seconds"], pilot_seconds(seconds), hi)
-                if grown is None:
-                    break
-                t = grown
-            t = choose_steps(res["agent_steps_per_s"], agents, seconds, min_steps=lo, max_steps=hi)
-        else:
-            t = steps
-        times, rates = [], []
-        res = None
-        while len(times) < repeats:
-            res = fn(agents, t, SEED)
-            first = first or res
-            better = None
-            if steps is None and not times and corrections < MAX_CORRECTIONS:
-                better = corrected_steps(t, res["seconds"], seconds, lo, hi)
-            if better is not None:  # the pilot was off: rerun at the corrected T
-                t, corrections = better, corrections + 1
-                continue
-            times.append(res["seconds"])
-            rates.append(res["agent_steps_per_s"])
-        notes = []
-        if steps is None and t >= hi:
-            notes.append(f"T capped at {hi}")
-        if contender.startswith("numba") and compiled_before:
-            notes.append("compiled earlier in this process")
-        compiled_before = True
-        results.append(
-            _ok(
-                contender,
-                agents,
-                t,
-                rates,
-                times,
-                first["compile_s"],
-                res["agent_steps"],
-                episodes=res["episodes"],
-                mean_return=res["mean_return"],
-                devices=1,
-                where=where,
-                note="; ".join(notes) or None,
-            )
-        )
-    return results
+        return [_unavailable(contender, n, spec["steps"], reason) for n in spec["sizes"]]
+    fn, where = peers.CONTENDER_FUNCS[contender], _peer_where(contender)
+    rows = []
+    for i, agents in enumerate(spec["sizes"]):
+        row = _run_peer_size(contender, fn, agents, spec)
+        if contender.startswith("numba") and i > 0:
+            row["note"] = "; ".join(filter(None, [row["note"], "compiled earlier in this process"]))
+        rows.append({**row, "where": where})
+    return rows
 
 
 def child_main(spec: dict) -> list[dict]:
     """Run one contender over ``spec["sizes"]`` in this process."""
     contender = spec["contender"]
-    sizes, steps, seconds, repeats = spec["sizes"], spec["steps"], spec["seconds"], spec["repeats"]
-    max_episodes = spec.get("max_episodes")
     if contender in PEER_CONTENDERS:
-        return _run_peer(contender, sizes, steps, seconds, repeats)
-    module = "gymnax" if contender == "gymnax" else "jax"
-    try:
-        __import__(module)
-    except Exception as exc:  # any import failure makes the contender unavailable
-        return [skipped(contender, n, steps, f"{module} not importable: {type(exc).__name__}: {exc}") for n in sizes]
-    return _run_jax(contender, sizes, steps, seconds, repeats, max_episodes, spec.get("sweep_batches", False))
+        return _run_peer(contender, spec)
+    from experiments import peers
+
+    problem = peers.import_problem("gymnax" if contender == "gymnax" else "cartq_jax")
+    if problem is not None:
+        return [_unavailable(contender, n, spec["steps"], problem) for n in spec["sizes"]]
+    return _run_jax(contender, spec)
 
 
-def _child_entry() -> int:
+def child_entry() -> int:
+    """A contender's subprocess: its spec (JSON) on stdin, its result rows as
+    one JSON line after :data:`RESULT_MARKER` on stdout."""
     spec = json.loads(sys.stdin.read())
     if spec.get("core") is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {spec["core"]})
@@ -857,17 +1098,9 @@ def _child_entry() -> int:
 # --------------------------------------------------------------------------
 
 
-def run_child(
-    contender: str,
-    sizes: Sequence[int],
-    args: argparse.Namespace,
-    core: int | None = None,
-    sweep_batches: bool = False,
-) -> list[dict]:
-    """Run ``contender`` for ``sizes`` in a fresh Python subprocess (pinned to
-    CPU ``core`` if given; ``sweep_batches``: see :func:`_jax_programs`)."""
-    spec = {
-        "sweep_batches": sweep_batches,
+def child_spec(contender: str, sizes: Sequence[int], args: Args, core: int | None, sweep_batches: bool) -> dict:
+    """What a contender's subprocess is told to do (see :func:`child_main`)."""
+    return {
         "contender": contender,
         "sizes": list(sizes),
         "steps": args.steps,
@@ -875,11 +1108,19 @@ def run_child(
         "repeats": args.repeats,
         "max_episodes": args.max_episodes,
         "core": core,
+        "sweep_batches": sweep_batches,
     }
+
+
+def run_child(
+    contender: str, sizes: Sequence[int], args: Args, core: int | None = None, sweep_batches: bool = False
+) -> list[dict]:
+    """Run ``contender`` for ``sizes`` in a fresh Python subprocess (pinned to
+    CPU ``core`` if given; ``sweep_batches``: see :func:`cartq_jax_program`)."""
     try:
         proc = subprocess.run(
-            [sys.executable, "-m", "experiments.benchmark", "--child"],
-            input=json.dumps(spec),
+            [sys.executable, "-c", CHILD_CODE],
+            input=json.dumps(child_spec(contender, sizes, args, core, sweep_batches)),
             capture_output=True,
             text=True,
             cwd=REPO_ROOT,
@@ -897,37 +1138,53 @@ def run_child(
     return [failed(contender, n, f"exit {proc.returncode}: {why}") for n in sizes]
 
 
-def run_per_core(n: int, args: argparse.Namespace) -> dict:
-    """cartq_jax as ``python -m experiments.sweep`` runs it on a CPU host: one
-    process per core, pinned, one device each, the agents split between them.
-    The processes run at the same time; their rates add up."""
+def core_shares(n: int) -> list[tuple[int, int | None]]:
+    """``(agents, core)`` per process when ``n`` agents are split over this
+    process's cores, one process per core (fewer if ``n`` is smaller)."""
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
     k = min(len(cores), n)
-    shares = [n // k + (i < n % k) for i in range(k)]
+    return [(n // k + (i < n % k), cores[i]) for i in range(k)]
+
+
+def run_per_core(n: int, args: Args) -> dict:
+    """cartq_jax as ``python -m experiments.sweep`` runs it on a CPU host: one
+    process per core, pinned, one device each, the agents split between them,
+    each process's share cut into the sweep's batches. The processes run at
+    the same time; their rates add up."""
+    shares = core_shares(n)
     with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
-        futures = [
-            pool.submit(run_child, "cartq_jax-1device", [share], args, core, True)
-            for share, core in zip(shares, cores, strict=False)
-        ]
+        futures = [pool.submit(run_child, "cartq_jax-1device", [k], args, core, True) for k, core in shares]
         rows = [f.result()[0] for f in futures]
     bad = [r for r in rows if r["status"] != "ok"]
     if bad:
         return {**bad[0], "contender": REFERENCE, "agents": n}
-    combined = dict(rows[0])
-    combined.update(
-        contender=REFERENCE,
-        agents=n,
-        agent_steps_per_s=sum(r["agent_steps_per_s"] for r in rows),
-        compile_s=max(r["compile_s"] for r in rows),
-        peak_rss_mb=sum(r["peak_rss_mb"] for r in rows),
-        agent_steps=sum(r["agent_steps"] for r in rows),
-        where=(
-            f"{len(rows)} pinned process(es) x 1 cpu device, agents split {shares}, in batches of at most "
-            f"{xla_cpu.MAX_BATCH_AGENTS} one after another (as experiments.sweep runs)"
+    return combine_per_core(n, rows)
+
+
+def combine_per_core(n: int, rows: Sequence[dict]) -> dict:
+    """The cartq_jax row of ``n`` agents from its concurrent processes' rows."""
+    split = [r["agents"] for r in rows]
+    batching = ", ".join(f"{r['batches']} x {r['batch_agents']}" for r in rows)
+    return {
+        **rows[0],
+        "contender": REFERENCE,
+        "agents": n,
+        "agent_steps_per_s": sum(r["agent_steps_per_s"] for r in rows),
+        "compile_s": max(r["compile_s"] for r in rows),
+        "peak_rss_mb": sum(r["peak_rss_mb"] for r in rows),
+        "agent_steps": sum(r["agent_steps"] for r in rows),
+        "episodes": sum(r["episodes"] for r in rows),
+        "processes": [{k: r.get(k) for k in PROCESS_KEYS} for r in rows],
+        "where": (
+            f"{len(rows)} pinned process(es) x 1 cpu device, agents split {split}, each share cut into "
+            f"batches and run one after another as experiments.sweep does (batches x agents: {batching})"
         ),
-        note=f"T per process: {[r['steps'] for r in rows]}; rates of concurrent processes summed",
-    )
-    return combined
+        "note": f"T per process: {[r['steps'] for r in rows]}; rates of concurrent processes summed",
+    }
+
+
+PROCESS_KEYS = ("agents", "steps", "agent_steps_per_s", "max_episodes", "batches", "batch_agents", "note")
+"""The fields of each process's own row kept in a combined cartq_jax row (``processes``)."""
 
 
 def _progress(msg: str) -> None:
@@ -940,166 +1197,91 @@ def _describe(r: dict) -> str:
     return f"{r['agent_steps_per_s'] / 1e6:.3f} M agent-steps/s (T={r['steps']}, compile {r['compile_s']:.2f} s)"
 
 
-def paper_loop_estimate(results: list[dict], args: argparse.Namespace) -> float | None:
+def paper_loop_estimate(results: list[dict], args: Args) -> float | None:
     """paper-loop's rate (agent-steps/s): measured in this run if it was, else
     from a short calibration run (None if it cannot run)."""
     measured = [r for r in results if r["contender"] == "paper-loop" and r["status"] == "ok"]
     if measured:
         return max(measured, key=lambda r: r["agents"])["agent_steps_per_s"]
-    calib = argparse.Namespace(**{**vars(args), "steps": 1000, "repeats": 1})
-    res = run_child("paper-loop", [1], calib)[0]
+    res = run_child("paper-loop", [1], dataclasses.replace(args, steps=1000, repeats=1))[0]
     return res["agent_steps_per_s"] if res["status"] == "ok" else None
 
 
-def run_benchmark(args: argparse.Namespace) -> list[dict]:
+def too_slow_rows(contender: str, sizes: Sequence[int], results: list[dict], args: Args) -> list[dict]:
+    """Skipped rows for the sizes the paper loop does not run, with an estimate of their time."""
+    if not sizes:
+        return []
+    rate = paper_loop_estimate(results, args)
+    rows = []
+    for n in sizes:
+        ref = [r for r in results if r["contender"] == REFERENCE and r["agents"] == n and r["status"] == "ok"]
+        t = ref[0]["steps"] if ref else (args.steps or MIN_STEPS)
+        limit = f"runs N <= {args.paper_loop_max_agents}"
+        reason = f"too slow (est. {estimate_seconds(n, t, rate):.3g} s for N={n} x T={t}; {limit})" if rate else None
+        rows.append(skipped(contender, n, t, reason or f"too slow ({limit})"))
+    return rows
+
+
+def run_contender(contender: str, sizes: Sequence[int], args: Args) -> list[dict]:
+    """Every row of ``contender`` at ``sizes``, one subprocess per size or
+    per contender (``args.isolate``)."""
+    groups = [list(sizes)] if args.isolate == "contender" and sizes else [[n] for n in sizes]
+    rows = []
+    for group in groups:
+        _progress(f"running {contender} N={','.join(map(str, group))} ...")
+        t0 = time.perf_counter()
+        got = [run_per_core(n, args) for n in group] if contender == REFERENCE else run_child(contender, group, args)
+        for r in got:
+            _progress(f"  {contender} N={r['agents']}: {_describe(r)}  [{time.perf_counter() - t0:.1f} s]")
+        rows.extend(got)
+    return rows
+
+
+def run_benchmark(args: Args) -> list[dict]:
+    """Every result row of a resolved ``args``, sorted by ``N`` then contender, with ratios."""
     results: list[dict] = []
     sizes = sorted(set(args.agents))
-    order = [c for c in CONTENDERS if c in args.contenders]
-    for contender in order:
-        run_sizes = sizes
-        if contender == "paper-loop":
-            run_sizes = [n for n in sizes if n <= args.paper_loop_max_agents]
-        groups = [run_sizes] if args.isolate == "contender" and run_sizes else [[n] for n in run_sizes]
-        for group in groups:
-            _progress(f"running {contender} N={','.join(map(str, group))} ...")
-            t0 = time.perf_counter()
-            if contender == REFERENCE:
-                rows = [run_per_core(n, args) for n in group]
-            else:
-                rows = run_child(contender, group, args)
-            for r in rows:
-                _progress(f"  {contender} N={r['agents']}: {_describe(r)}  [{time.perf_counter() - t0:.1f} s]")
-            results.extend(rows)
-        too_big = [n for n in sizes if n not in run_sizes]
-        if too_big:
-            rate = paper_loop_estimate(results, args)
-            for n in too_big:
-                ref = [r for r in results if r["contender"] == REFERENCE and r["agents"] == n and r["status"] == "ok"]
-                t = ref[0]["steps"] if ref else (args.steps or MIN_STEPS)
-                if rate:
-                    est = estimate_seconds(n, t, rate)
-                    reason = f"too slow (est. {est:.3g} s for N={n} x T={t}; runs N <= {args.paper_loop_max_agents})"
-                else:
-                    reason = f"too slow (runs N <= {args.paper_loop_max_agents})"
-                results.append(skipped(contender, n, t, reason))
+    for contender in (c for c in CONTENDERS if c in args.contenders):
+        run_sizes = [n for n in sizes if contender != "paper-loop" or n <= args.paper_loop_max_agents]
+        results.extend(run_contender(contender, run_sizes, args))
+        results.extend(too_slow_rows(contender, [n for n in sizes if n not in run_sizes], results, args))
     key = {c: i for i, c in enumerate(CONTENDERS)}
     results.sort(key=lambda r: (r["agents"], key[r["contender"]]))
     add_ratios(results)
     return results
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.benchmark",
-        description="Throughput of tabular Q-learning on CartPole: cartq_jax against reference contenders.",
-    )
-    p.add_argument(
-        "--agents",
-        type=int,
-        nargs="+",
-        default=None,
-        metavar="N",
-        help=f"agent counts (default: {' '.join(map(str, DEFAULT_AGENTS))})",
-    )
-    p.add_argument(
-        "--contenders",
-        nargs="+",
-        choices=CONTENDERS,
-        default=list(CONTENDERS),
-        metavar="NAME",
-        help="subset to run: " + " ".join(CONTENDERS),
-    )
-    p.add_argument(
-        "--seconds",
-        type=float,
-        default=DEFAULT_SECONDS,
-        help="target duration of one timed run, s (default %(default)s)",
-    )
-    p.add_argument(
-        "--steps",
-        type=int,
-        default=None,
-        metavar="T",
-        help="fixed steps per agent for every contender (default: chosen per contender and N from --seconds)",
-    )
-    p.add_argument(
-        "--repeats",
-        type=int,
-        default=None,
-        help=f"timed runs per measurement, best reported (default {DEFAULT_REPEATS}; 1 with --quick)",
-    )
-    p.add_argument(
-        "--devices", type=int, default=None, help="CPU devices for cartq_jax and gymnax (default: one per core)"
-    )
-    p.add_argument(
-        "--max-episodes",
-        type=int,
-        default=None,
-        help=(
-            "cartq_jax's max_episodes (per-episode record capacity); caps its T near 6x this "
-            f"(default: what {RECORDS_BUDGET_BYTES >> 20} MiB of records per process hold, "
-            f"at least {DEFAULT_MAX_EPISODES})"
-        ),
-    )
-    p.add_argument(
-        "--paper-loop-max-agents",
-        type=int,
-        default=PAPER_LOOP_MAX_AGENTS,
-        help="largest N the paper loop runs (default %(default)s)",
-    )
-    p.add_argument(
-        "--isolate",
-        choices=("size", "contender"),
-        default=None,
-        help="one subprocess per (contender, N) ('size', default) or per contender ('contender', default with --quick)",
-    )
-    p.add_argument(
-        "--child-timeout",
-        type=float,
-        default=900.0,
-        help="seconds before a contender's subprocess is stopped (default %(default)s)",
-    )
-    p.add_argument(
-        "--quick", action="store_true", help=f"smoke run: N in {list(QUICK_AGENTS)}, T={QUICK_STEPS}, 1 repeat"
-    )
-    p.add_argument(
-        "--json", type=Path, default=None, metavar="FILE", help="also write the results as JSON (atomically)"
-    )
-    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
-    if args.child:
-        return args
-    if args.quick:
-        args.agents = args.agents or list(QUICK_AGENTS)
-        args.steps = args.steps or QUICK_STEPS
-        args.repeats = args.repeats or 1
-        args.isolate = args.isolate or "contender"
-    args.agents = args.agents or list(DEFAULT_AGENTS)
-    args.repeats = args.repeats or DEFAULT_REPEATS
-    args.isolate = args.isolate or "size"
-    args.devices = args.devices or os.cpu_count() or 1
-    errors = []
-    if min(args.agents) < 1:
-        errors.append("--agents must be >= 1")
-    if args.steps is not None and args.steps < 1:
-        errors.append("--steps must be >= 1")
-    if args.repeats < 1:
-        errors.append("--repeats must be >= 1")
-    if not args.seconds > 0:
-        errors.append("--seconds must be > 0")
-    if args.devices < 1:
-        errors.append("--devices must be >= 1")
-    if args.max_episodes is not None and args.max_episodes < 1:
-        errors.append("--max-episodes must be >= 1")
-    if errors:
-        p.error("; ".join(errors))
-    return args
+def settings(args: Args, total_s: float) -> dict[str, Any]:
+    """The run's settings as recorded in the JSON."""
+    return {
+        "agents": sorted(set(args.agents)),
+        "contenders": [c for c in CONTENDERS if c in args.contenders],
+        "seconds": args.seconds,
+        "steps": args.steps,
+        "repeats": args.repeats,
+        "devices": args.devices,
+        "max_episodes": args.max_episodes,
+        "isolate": args.isolate,
+        "quick": args.quick,
+        "total_s": round(total_s, 1),
+    }
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def print_results(results: Sequence[dict], total_s: float) -> None:
+    print()
+    print(format_table(results))
+    notes = format_notes(results)
+    if notes:
+        print("where / notes:")
+        print(notes)
+    print(f"total {total_s:.1f} s", flush=True)
+
+
+@_cli.entry_point
+def main(argv: list[str]) -> int:
+    from cartq_jax import _files
+
     args = parse_args(argv)
-    if args.child:
-        return _child_entry()
     machine = machine_info()
     print(format_machine(machine), flush=True)
     print(
@@ -1110,31 +1292,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     t0 = time.perf_counter()
     results = run_benchmark(args)
+    total_s = time.perf_counter() - t0
     machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     machine["jax_devices"] = next(
         (r["devices"] for r in results if r["contender"] == REFERENCE and r["status"] == "ok"), None
     )
-    machine["settings"] = {
-        "agents": sorted(set(args.agents)),
-        "contenders": [c for c in CONTENDERS if c in args.contenders],
-        "seconds": args.seconds,
-        "steps": args.steps,
-        "repeats": args.repeats,
-        "devices": args.devices,
-        "max_episodes": args.max_episodes,
-        "isolate": args.isolate,
-        "quick": args.quick,
-        "total_s": round(time.perf_counter() - t0, 1),
-    }
-    print()
-    print(format_table(results))
-    notes = format_notes(results)
-    if notes:
-        print("where / notes:")
-        print(notes)
-    print(f"total {machine['settings']['total_s']:.1f} s", flush=True)
+    machine["settings"] = settings(args, total_s)
+    print_results(results, total_s)
     if args.json is not None:
-        io.write_json(args.json, json_safe({"results": results, "machine": machine}))
+        _files.write_json(args.json, json_safe({"results": results, "machine": machine}))
         print(f"wrote {args.json}")
     return 1 if any(r["status"].startswith("failed") for r in results) else 0
 

@@ -49,18 +49,32 @@ RESET_LOW, RESET_HIGH = -0.05, 0.05
 CONTENDERS = ("paper-loop", "gymnasium-vector", "numba", "numba-parallel")
 
 
-def _import_reason(module: str) -> str | None:
+NOT_INSTALLED = "not installed"
+"""How the reason of :func:`import_problem` ends when the package itself is
+missing (the benchmark skips that contender; any other import failure is a
+failure)."""
+
+
+def import_problem(module: str) -> str | None:
+    """None if ``module`` imports, else why not: ``"<module> not installed"``
+    (see :data:`NOT_INSTALLED`) if the package itself is missing, else
+    ``"<module> import failed: <error>"`` (installed but broken, e.g. a
+    dependency of its own missing)."""
     try:
         __import__(module)
-    except Exception as exc:  # any import failure makes the contender unavailable
-        return f"{module} not importable: {type(exc).__name__}: {exc}"
+    except ModuleNotFoundError as exc:
+        if exc.name is not None and module.split(".")[0] == exc.name:
+            return f"{module} {NOT_INSTALLED}"
+        return f"{module} import failed: {type(exc).__name__}: {exc}"
+    except Exception as exc:  # any other import failure: installed, but broken
+        return f"{module} import failed: {type(exc).__name__}: {exc}"
     return None
 
 
 def available() -> dict[str, str | None]:
-    """Per contender name: None if runnable, else why not."""
-    gym = _import_reason("gymnasium")
-    nb = _import_reason("numba")
+    """Per contender name: None if runnable, else why not (:func:`import_problem`)."""
+    gym = import_problem("gymnasium")
+    nb = import_problem("numba")
     return {
         "paper-loop": gym,
         "gymnasium-vector": gym,
@@ -205,18 +219,8 @@ def gymnasium_vector(agents: int, steps: int, seed: int = 0) -> dict:
 # --------------------------------------------------------------------------
 
 
-@functools.cache
-def numba_kernels() -> SimpleNamespace:
-    """Compile-on-first-call numba functions (numba imported lazily here).
-
-    Returns a namespace with ``cartpole_step(x, x_dot, theta, theta_dot, action)
-    -> (x, x_dot, theta, theta_dot, terminated)``, ``digitize(value, edges)``,
-    ``state_index(x, x_dot, theta, theta_dot, edges)``, ``run_agent(q, steps, seed,
-    edges, eps_decay) -> (episodes, return_sum)``, and the drivers ``run_serial`` /
-    ``run_parallel(q, steps, seeds, edges, eps_decay, episodes_out, return_sum_out)``.
-    """
-    import numba
-
+def _physics_kernels(numba) -> SimpleNamespace:
+    """``cartpole_step``, ``digitize`` and ``state_index`` as numba functions."""
     gravity = 9.8
     masscart = 1.0
     masspole = 0.1
@@ -227,13 +231,6 @@ def numba_kernels() -> SimpleNamespace:
     tau = 0.02
     theta_threshold = 12 * 2 * math.pi / 360
     x_threshold = 2.4
-    alpha32 = np.float32(ALPHA)
-    gamma32 = np.float32(GAMMA)
-    reward32 = np.float32(1.0)
-    one32 = np.float32(1.0)
-    zero32 = np.float32(0.0)
-    max_steps = MAX_EPISODE_STEPS
-    reset_low, reset_high = RESET_LOW, RESET_HIGH
     n_bins = N_BINS
 
     @numba.njit(inline="always")
@@ -257,7 +254,7 @@ def numba_kernels() -> SimpleNamespace:
     @numba.njit(inline="always")
     def digitize(value, edges):
         # np.digitize(value, edges) for increasing edges, right=False: the number
-        # of edges <= value (counted branch-free; the early-exit scan mispredicts).
+        # of edges <= value (counted branch-free).
         i = 0
         for j in range(edges.shape[0]):
             i += edges[j] <= value
@@ -272,9 +269,18 @@ def numba_kernels() -> SimpleNamespace:
         s = s * n_bins + digitize(np.float64(np.float32(theta_dot)), edges[3])
         return s
 
-    # numba's np.random: one MT19937 state per thread, the same stream as
-    # np.random.RandomState(seed) after np.random.seed(seed) (numba has no
-    # per-thread Generator, hence the legacy API).
+    return SimpleNamespace(cartpole_step=cartpole_step, digitize=digitize, state_index=state_index)
+
+
+def _rng_kernels(numba) -> SimpleNamespace:
+    """``seed_rng``, ``uniform01`` and ``reset_draw`` as numba functions.
+
+    numba's np.random: one MT19937 state per thread, the same stream as
+    np.random.RandomState(seed) after np.random.seed(seed) (numba has no
+    per-thread Generator, hence the legacy API).
+    """
+    reset_low, reset_high = RESET_LOW, RESET_HIGH
+
     @numba.njit(inline="always")
     def seed_rng(seed):
         np.random.seed(seed)  # noqa: NPY002
@@ -286,6 +292,21 @@ def numba_kernels() -> SimpleNamespace:
     @numba.njit(inline="always")
     def reset_draw():
         return np.random.uniform(reset_low, reset_high)  # noqa: NPY002
+
+    return SimpleNamespace(seed_rng=seed_rng, uniform01=uniform01, reset_draw=reset_draw)
+
+
+def _agent_kernel(numba, physics: SimpleNamespace, rng: SimpleNamespace):
+    """``run_agent(q, steps, seed, edges, eps_decay) -> (episodes, return_sum)``:
+    one agent's whole run, as a numba function."""
+    cartpole_step, state_index = physics.cartpole_step, physics.state_index
+    seed_rng, uniform01, reset_draw = rng.seed_rng, rng.uniform01, rng.reset_draw
+    alpha32 = np.float32(ALPHA)
+    gamma32 = np.float32(GAMMA)
+    reward32 = np.float32(1.0)
+    one32 = np.float32(1.0)
+    zero32 = np.float32(0.0)
+    max_steps = MAX_EPISODE_STEPS
 
     @numba.njit
     def run_agent(q, steps, seed, edges, eps_decay):
@@ -325,6 +346,24 @@ def numba_kernels() -> SimpleNamespace:
                 s = s2
         return episodes, return_sum
 
+    return run_agent
+
+
+@functools.cache
+def numba_kernels() -> SimpleNamespace:
+    """Compile-on-first-call numba functions (numba imported lazily here).
+
+    Returns a namespace with ``cartpole_step(x, x_dot, theta, theta_dot, action)
+    -> (x, x_dot, theta, theta_dot, terminated)``, ``digitize(value, edges)``,
+    ``state_index(x, x_dot, theta, theta_dot, edges)``, ``run_agent(q, steps, seed,
+    edges, eps_decay) -> (episodes, return_sum)``, and the drivers ``run_serial`` /
+    ``run_parallel(q, steps, seeds, edges, eps_decay, episodes_out, return_sum_out)``.
+    """
+    import numba
+
+    physics = _physics_kernels(numba)
+    run_agent = _agent_kernel(numba, physics, _rng_kernels(numba))
+
     def drive(q, steps, seeds, edges, eps_decay, episodes_out, return_sum_out):
         for i in numba.prange(q.shape[0]):  # plain range when not parallel
             e, r = run_agent(q[i], steps, seeds[i], edges, eps_decay)
@@ -332,9 +371,9 @@ def numba_kernels() -> SimpleNamespace:
             return_sum_out[i] = r
 
     return SimpleNamespace(
-        cartpole_step=cartpole_step,
-        digitize=digitize,
-        state_index=state_index,
+        cartpole_step=physics.cartpole_step,
+        digitize=physics.digitize,
+        state_index=physics.state_index,
         run_agent=run_agent,
         run_serial=numba.njit(drive),
         run_parallel=numba.njit(parallel=True)(drive),

@@ -1,18 +1,26 @@
-"""``python -m experiments.benchmark``: the smoke run end to end, and its pure helpers.
+"""``python -m experiments.benchmark``: the smoke run end to end, the command
+line, the contenders' learning statistics against each other, and the pure
+helpers.
 
-No test asserts any timing: only that the run completes, the JSON has the
-documented schema and the figures are positive and finite.
+No test asserts any timing: only that the run completes, that every
+contender runs (the ``dev`` extra installs every peer, so a skipped one is a
+failure), that the JSON has the documented schema with positive, finite
+figures, and that the contenders' agents behave alike.
 """
 
+import itertools
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from experiments import benchmark, xla_cpu
+from cartq_jax.engine import xla_cpu
+from experiments import benchmark, peers
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RESULT_KEYS = {
@@ -26,6 +34,10 @@ RESULT_KEYS = {
     "status",
 }
 MACHINE_KEYS = {"cpu_model", "cores", "python", "jax", "numpy", "numba", "date"}
+RECORDS_BUDGET = 32 << 20
+"""The records budget the benchmark promises (``--help``): 32 MiB per process."""
+FEWEST_EPISODES = 20_000
+"""And at least this many episodes of records per agent."""
 
 
 def _run(args, timeout):
@@ -39,25 +51,24 @@ def _run(args, timeout):
     )
 
 
-def _check_row(row):
-    assert set(row) >= RESULT_KEYS, row
-    status = row["status"]
-    if status == "ok":
-        rate = row["agent_steps_per_s"]
+def _check_ran(rows):
+    """Every row ran, with positive, finite figures; the reasons of those that did not."""
+    not_run = [f"{r['contender']} N={r['agents']}: {r['status']}" for r in rows if r["status"] != "ok"]
+    assert not not_run, "contenders that did not run (the dev extra installs every one):\n" + "\n".join(not_run)
+    for row in rows:
+        assert set(row) >= RESULT_KEYS, row
+        rate, ratio = row["agent_steps_per_s"], row["ratio_to_cartq_jax"]
         assert isinstance(rate, float) and math.isfinite(rate) and rate > 0, row
-        assert isinstance(row["ratio_to_cartq_jax"], float) and math.isfinite(row["ratio_to_cartq_jax"]), row
-        assert row["ratio_to_cartq_jax"] > 0, row
+        assert isinstance(ratio, float) and math.isfinite(ratio) and ratio > 0, row
         assert row["compile_s"] >= 0, row
         assert row["peak_rss_mb"] > 0, row
         assert row["steps"] >= 1, row
-    else:
-        assert status.startswith("skipped:"), row
-        assert row["agent_steps_per_s"] is None and row["ratio_to_cartq_jax"] is None, row
+        assert row["episodes"] > 0 and 1 <= row["mean_return"] <= 500, row
 
 
 def test_quick_run(tmp_path):
     out = tmp_path / "bench.json"
-    proc = _run(["--quick", "--json", str(out)], timeout=240)
+    proc = _run(["--quick", "--json", str(out)], timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     data = json.loads(out.read_text())
     assert set(data) == {"results", "machine"}
@@ -66,13 +77,13 @@ def test_quick_run(tmp_path):
     seen = {(r["contender"], r["agents"]) for r in rows}
     assert len(seen) == len(rows), "one row per (contender, N)"
     assert seen == {(c, n) for c in benchmark.CONTENDERS for n in benchmark.QUICK_AGENTS}
-    for row in rows:
-        _check_row(row)
+    _check_ran(rows)
     for n in benchmark.QUICK_AGENTS:
         (ref,) = [r for r in rows if r["contender"] == "cartq_jax" and r["agents"] == n]
-        assert ref["status"] == "ok", ref
         assert ref["ratio_to_cartq_jax"] == 1.0
         assert ref["steps"] == benchmark.QUICK_STEPS
+        assert sum(p["agents"] for p in ref["processes"]) == n
+        assert ref["agent_steps"] == n * benchmark.QUICK_STEPS  # padding agents are not counted
     # The table is on screen: its header and one line per row.
     lines = proc.stdout.splitlines()
     assert any(line.startswith("contender") and "agent-steps/s (M)" in line for line in lines), proc.stdout
@@ -82,28 +93,217 @@ def test_quick_run(tmp_path):
 
 
 def test_paper_loop_skipped_above_limit(tmp_path):
-    pytest.importorskip("gymnasium")
     out = tmp_path / "bench.json"
     args = ["--contenders", "paper-loop", "--agents", "1", "3", "--steps", "50", "--repeats", "1"]
     proc = _run([*args, "--paper-loop-max-agents", "2", "--json", str(out)], timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     rows = {r["agents"]: r for r in json.loads(out.read_text())["results"]}
     assert set(rows) == {1, 3}
-    assert rows[1]["status"] == "ok"
+    assert rows[1]["status"] == "ok", rows[1]
     assert rows[1]["ratio_to_cartq_jax"] is None  # cartq_jax did not run
     assert rows[3]["status"].startswith("skipped: too slow (est. ")
     assert rows[3]["steps"] == 50
 
 
-def test_import_is_light():
-    code = "import sys, experiments.benchmark; assert 'jax' not in sys.modules and 'numba' not in sys.modules"
+def test_import_starts_nothing():
+    """The parent process imports cartq_jax (for the one bad-input path) but
+    starts no JAX backend and loads none of the peers' packages."""
+    code = (
+        "import sys, experiments.benchmark\n"
+        "from jax._src import xla_bridge\n"
+        "assert not xla_bridge.backends_are_initialized()\n"
+        "loaded = [m for m in ('numba', 'gymnasium', 'gymnax') if m in sys.modules]\n"
+        "assert not loaded, loaded\n"
+    )
     subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, check=True)
 
 
-def test_bad_arguments_exit_2():
+# ------------------------------------------------------------ command line
+
+
+ALL_CONTENDERS = " ".join(benchmark.CONTENDERS)
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--agents", "0"], "--agents must be >= 1, got 0"),
+        (["--agents", "4", "-3"], "--agents must be >= 1, got -3"),
+        (["--seconds", "0"], "--seconds must be > 0"),
+        (["--seconds", "-1.5"], "--seconds must be > 0"),
+        (["--steps", "0"], "--steps must be >= 1"),
+        (["--repeats", "0"], "--repeats must be >= 1"),
+        (["--max-episodes", "0"], "--max-episodes must be >= 1"),
+        (["--devices", "0"], "--devices must be >= 1"),
+        (["--child-timeout", "0"], "--child-timeout must be > 0"),
+        (["--isolate", "agents"], "--isolate must be one of size contender"),
+        (
+            ["--contenders", "numba", "jaxx"],
+            "--contenders: unknown jaxx; choose from " + " ".join(benchmark.CONTENDERS),
+        ),
+    ],
+)
+def test_bad_arguments_one_line_exit_2(argv, expected, capsys):
+    assert benchmark.main(argv) == 2
+    captured = capsys.readouterr()
+    (line,) = captured.err.splitlines()
+    assert line.startswith(f"error: {expected}"), line
+    assert captured.out == ""  # nothing ran
+
+
+def test_bad_arguments_from_the_command_line():
     proc = _run(["--agents", "0"], timeout=60)
     assert proc.returncode == 2
-    assert "--agents" in proc.stderr
+    assert proc.stderr.strip().splitlines() == ["error: --agents must be >= 1, got 0"]
+
+
+def test_help_lists_every_flag():
+    proc = _run(["--help"], timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    for flag in (
+        "--agents",
+        "--contenders",
+        "--seconds",
+        "--steps",
+        "--repeats",
+        "--devices",
+        "--max-episodes",
+        "--paper-loop-max-agents",
+        "--isolate",
+        "--child-timeout",
+        "--quick",
+        "--json FILE",
+    ):
+        assert flag in proc.stdout, flag
+
+
+def test_defaults_and_quick():
+    args = benchmark.parse_args([])
+    assert args.agents == benchmark.DEFAULT_AGENTS
+    assert args.contenders == benchmark.CONTENDERS
+    assert (args.steps, args.repeats, args.isolate, args.quick) == (None, 3, "size", False)
+    assert args.devices == (os.cpu_count() or 1)
+    assert args.json is None and args.max_episodes is None
+    quick = benchmark.parse_args(["--quick"])
+    assert (quick.agents, quick.steps, quick.repeats, quick.isolate) == ((1, 16), 200, 1, "contender")
+    # Given values win over --quick's.
+    given = ["--quick", "--agents", "3", "--steps", "7", "--repeats", "2", "--isolate", "size", "--json", "x.json"]
+    mixed = benchmark.parse_args(given)
+    assert (mixed.agents, mixed.steps, mixed.repeats, mixed.isolate, mixed.json) == ((3,), 7, 2, "size", Path("x.json"))
+    picked = benchmark.parse_args(["--contenders", "numba", "gymnax", "--max-episodes", "500", "--seconds", "0.5"])
+    assert (picked.contenders, picked.max_episodes, picked.seconds) == (("numba", "gymnax"), 500, 0.5)
+
+
+# ----------------------------------------------------- subprocess set-up
+
+
+def test_child_env_flags(monkeypatch):
+    loops = xla_cpu.SMALL_LOOP_FLAG
+    gymnax_loops = benchmark.GYMNAX_XLA_OPTIONS
+    # The user's flags, the small-loop flag this process's own cartq_jax import
+    # added, and a device count.
+    monkeypatch.setenv("XLA_FLAGS", f"--xla_cpu_max_isa=AVX2 {loops} --xla_force_host_platform_device_count=7")
+    # cartq_jax: one device; its own import adds the small-loop flag back.
+    assert benchmark.child_env("cartq_jax-1device", 2)["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX2"
+    assert benchmark.child_env("cartq_jax", 2)["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX2"
+    # gymnax: XLA's default loop threshold, the user's device count.
+    assert benchmark.child_env("gymnax", 2)["XLA_FLAGS"].split() == [
+        "--xla_cpu_max_isa=AVX2",
+        gymnax_loops,
+        "--xla_force_host_platform_device_count=7",
+    ]
+    monkeypatch.delenv("XLA_FLAGS")
+    assert benchmark.child_env("gymnax", 3)["XLA_FLAGS"].split() == [
+        gymnax_loops,
+        "--xla_force_host_platform_device_count=3",
+    ]
+    assert "XLA_FLAGS" not in benchmark.child_env("cartq_jax-1device", 3)
+    assert "XLA_FLAGS" not in benchmark.child_env("numba", 3)
+    assert str(REPO_ROOT) in benchmark.child_env("numba", 3)["PYTHONPATH"]
+    # Backend options of the user's own are kept, for gymnax too.
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=5")
+    assert benchmark.child_env("gymnax", 1)["XLA_FLAGS"].split() == [
+        "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=5",
+        "--xla_force_host_platform_device_count=1",
+    ]
+
+
+def test_child_flags_after_importing_cartq_jax():
+    """In the children themselves: cartq_jax's import turns its loop compilation
+    on for cartq_jax and leaves gymnax at XLA's defaults."""
+    code = "import os, cartq_jax; print(os.environ.get('XLA_FLAGS', ''))"
+    procs = {
+        c: subprocess.Popen(
+            [sys.executable, "-c", code], env=benchmark.child_env(c, 2), stdout=subprocess.PIPE, text=True
+        )
+        for c in ("cartq_jax-1device", "gymnax")
+    }
+    flags = {c: p.communicate(timeout=120)[0].split() for c, p in procs.items()}
+    assert flags["cartq_jax-1device"] == [xla_cpu.SMALL_LOOP_FLAG]
+    assert flags["gymnax"] == [benchmark.GYMNAX_XLA_OPTIONS, "--xla_force_host_platform_device_count=2"]
+
+
+def test_unavailable_is_skipped_only_when_not_installed():
+    missing = peers.import_problem("cartq_jax_no_such_package")
+    assert benchmark._unavailable("gymnax", 4, None, missing)["status"] == f"skipped: {missing}"
+    broken = "gymnax import failed: ImportError: cannot import name 'x'"
+    assert benchmark._unavailable("gymnax", 4, None, broken)["status"] == f"failed: {broken}"
+
+
+# ------------------------------------- the contenders' agents behave alike
+
+SAME_AGENT_AGENTS = 256
+SAME_AGENT_CAPACITY = 800
+"""cartq_jax's records in the comparison: its run is the longest T that
+:func:`benchmark.step_limits` allows with them, so it also checks that such a
+run does not use them up."""
+
+
+@pytest.fixture(scope="module")
+def same_agent_runs():
+    """Per-agent episode counts of the paper's agent, ``SAME_AGENT_AGENTS``
+    agents, ``T`` steps each, on cartq_jax's engine, on gymnax's CartPole and
+    in numba (Gymnasium's physics, ``tests/test_peers.py``)."""
+    steps = benchmark.step_limits("cartq_jax-1device", SAME_AGENT_CAPACITY)[1]
+    cartq = benchmark.run_jax_once("cartq_jax-1device", SAME_AGENT_AGENTS, steps, SAME_AGENT_CAPACITY)
+    gymnax = benchmark.run_jax_once("gymnax", SAME_AGENT_AGENTS, steps)
+    _, numba_episodes, numba_returns = peers.numba_run(SAME_AGENT_AGENTS, steps, benchmark.SEED)
+    return steps, {
+        "cartq_jax": cartq,
+        "gymnax": gymnax,
+        "numba": benchmark.Tally(np.full(SAME_AGENT_AGENTS, steps), numba_episodes, float(numba_returns.sum())),
+    }
+
+
+def test_every_agent_steps_t_times(same_agent_runs):
+    steps, tallies = same_agent_runs
+    for name, tally in tallies.items():
+        np.testing.assert_array_equal(tally.steps, steps, err_msg=name)
+        assert tally.episodes.shape == (SAME_AGENT_AGENTS,), name
+    cartq = tallies["cartq_jax"]
+    assert not cartq.exhausted
+    assert cartq.episodes.max() < SAME_AGENT_CAPACITY
+
+
+def test_same_agent_same_episode_statistics(same_agent_runs):
+    """At ε ≈ 1 the agents act almost at random, so over the same steps their
+    episode counts must agree: the difference of the means within 5 standard
+    errors (from the sample spread of the counts)."""
+    _, tallies = same_agent_runs
+    for (a, ta), (b, tb) in itertools.combinations(tallies.items(), 2):
+        ea, eb = ta.episodes.astype(float), tb.episodes.astype(float)
+        se = math.sqrt(ea.var(ddof=1) / len(ea) + eb.var(ddof=1) / len(eb))
+        assert se > 0
+        z = (ea.mean() - eb.mean()) / se
+        assert abs(z) < 5, f"{a} {ea.mean():.2f} ± {ea.std(ddof=1):.2f} vs {b} {eb.mean():.2f} ± {eb.std(ddof=1):.2f}"
+    for name, tally in tallies.items():
+        # CartPole-v1 pays 1 per step: the finished episodes' returns are their lengths.
+        mean_length = tally.return_sum / tally.episodes.sum()
+        assert np.isclose(mean_length * tally.episodes.sum(), tally.return_sum), name
+        assert 15 < mean_length < 30, (name, mean_length)  # a random policy's episodes last about 22 steps
+
+
+# ------------------------------------------------------------ pure helpers
 
 
 @pytest.mark.parametrize(
@@ -154,25 +354,79 @@ def test_pilot_and_correction_steps():
     assert benchmark.corrected_steps(200, 0.01, 1.5, 1, 200) is None
 
 
-def test_records_capacity_gives_few_agents_room_for_long_runs():
-    budget = benchmark.RECORDS_BUDGET_BYTES
-    assert benchmark.records_capacity(8) == budget // 64  # room for T of about 6x that
-    assert benchmark.records_capacity(8) * 8 * 8 <= budget
-    assert benchmark.records_capacity(4096) == benchmark.DEFAULT_MAX_EPISODES  # the floor
-    assert benchmark.records_capacity(1) == benchmark.MAX_STEPS // 6 + 32  # no more than MAX_STEPS needs
-    assert benchmark.records_capacity(8, 123) == 123  # --max-episodes wins
-    assert benchmark.steps_within_episodes(benchmark.records_capacity(1)) >= benchmark.MAX_STEPS - 6 * 32
+def test_timed_runs_start_over_at_a_corrected_t():
+    prepared = []
+
+    def prepare(t):  # a contender that runs 10,000 steps a second
+        prepared.append(t)
+        return (lambda: benchmark.Run(t / 10_000, t, 1, 1.0)), 0.5
+
+    timed = benchmark._timed_runs(prepare, 1000, 3, 1.5, (1, 10**6))
+    assert prepared == [1000, 15_000]  # the first run took 0.1 s: rebuilt once for 1.5 s
+    assert timed.steps == 15_000 and len(timed.runs) == 3 and timed.compile_s == 0.5
+    assert [r.seconds for r in timed.runs] == [1.5] * 3
+    # A fixed T (no target) is never corrected.
+    prepared.clear()
+    assert benchmark._timed_runs(prepare, 1000, 2, None, (1, 10**6)).steps == 1000
+    assert prepared == [1000]
 
 
-def test_step_limits():
-    # CartPole episodes from the standard start last >= ~8 steps: T stays within
-    # cartq_jax's episode budget.
-    for episodes in (100, 20_000, 10**6):
-        assert benchmark.steps_within_episodes(episodes) <= 6 * episodes
-    assert benchmark.steps_within_episodes(10) == 0
-    lo, hi = benchmark.step_limits("cartq_jax", 20_000)
-    assert lo == benchmark.MIN_STEPS and hi == benchmark.steps_within_episodes(20_000)
-    assert benchmark.step_limits("cartq_jax-1device", 1) == (benchmark.MIN_STEPS, benchmark.MIN_STEPS)
+def _record_bytes_per_episode() -> float:
+    """Bytes of one episode's records in cartq_jax's training state, from the state itself."""
+    import jax
+
+    import cartq_jax
+    from cartq_jax import trainer
+
+    hp = cartq_jax.make_hparams(max_episodes=1000)
+    shapes = cartq_jax.Shapes.for_batch(cartq_jax.stack([hp]))
+    state = jax.eval_shape(lambda key: trainer.init(key, hp, shapes), jax.random.key(0))
+    return state.records.size * state.records.dtype.itemsize / shapes.max_episodes
+
+
+def test_records_capacity_keeps_its_budget():
+    per_episode = _record_bytes_per_episode()
+    for agents in (1, 2, 8, 16, 100, 256, 1024, 4096, 10**5):
+        capacity = benchmark.records_capacity(agents)
+        assert capacity >= FEWEST_EPISODES, agents
+        if capacity > FEWEST_EPISODES:  # above the floor, the budget holds every agent's records
+            assert agents * capacity * per_episode <= RECORDS_BUDGET, agents
+    # Few agents get room for long runs; --max-episodes wins.
+    for agents in (1, 8, 16):
+        assert benchmark.step_limits("cartq_jax", benchmark.records_capacity(agents))[1] >= 1_000_000, agents
+    assert benchmark.records_capacity(8, 123) == 123
+
+
+def _episode_length(env, start, actions) -> int:
+    """Steps until gymnasium's CartPole terminates from ``start`` under ``actions``."""
+    env.state = np.array(start, dtype=np.float64)
+    env.steps_beyond_terminated = None
+    for t, action in enumerate(actions, 1):
+        if env.step(action)[2]:
+            return t
+    return len(actions)
+
+
+def test_step_limits_cannot_exhaust_the_records():
+    """cartq_jax's T cap from the physics, not from the module's own formula:
+    no episode from CartPole's start box (±0.05) is shorter than the shortest
+    of pushing one way from each corner, so ``T`` steps finish at most
+    ``T // shortest`` episodes, fewer than the records hold."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    env = CartPoleEnv()
+    env.reset(seed=0)
+    corners = itertools.product((-0.05, 0.05), repeat=4)
+    shortest = min(_episode_length(env, c, [a] * 500) for c in corners for a in (0, 1))
+    rng = np.random.default_rng(0)
+    for _ in range(300):  # no random start and policy does better
+        start, actions = rng.uniform(-0.05, 0.05, 4), rng.integers(0, 2, 500).tolist()
+        assert _episode_length(env, start, actions) >= shortest
+    for capacity in (100, 1000, FEWEST_EPISODES, *(benchmark.records_capacity(n) for n in (1, 16, 256))):
+        lo, hi = benchmark.step_limits("cartq_jax", capacity)
+        assert lo == benchmark.MIN_STEPS and lo <= hi <= benchmark.MAX_STEPS
+        assert hi // shortest < capacity, capacity
+        assert benchmark.step_limits("cartq_jax-1device", capacity) == (lo, hi)
     assert benchmark.step_limits("paper-loop", 1) == (benchmark.MIN_STEPS, benchmark.SLOW_MAX_STEPS)
     assert benchmark.step_limits("numba", 1) == (benchmark.MIN_STEPS, benchmark.MAX_STEPS)
 
@@ -188,6 +442,29 @@ def test_add_ratios():
     assert [r["ratio_to_cartq_jax"] for r in rows] == [1.0, 2.5, None, None]
 
 
+def test_combine_per_core():
+    def row(agents, rate, rss):
+        return {
+            "contender": "cartq_jax-1device",
+            "agents": agents,
+            "steps": 100,
+            "agent_steps_per_s": rate,
+            "compile_s": rate / 10,
+            "peak_rss_mb": rss,
+            "agent_steps": agents * 100,
+            "episodes": agents * 4,
+            "max_episodes": 500,
+            "batches": 1,
+            "batch_agents": 8,
+        }
+
+    combined = benchmark.combine_per_core(5, [row(3, 2.0, 100.0), row(2, 3.0, 50.0)])
+    assert combined["contender"] == "cartq_jax" and combined["agents"] == 5
+    assert combined["agent_steps_per_s"] == 5.0 and combined["compile_s"] == 0.3
+    assert (combined["peak_rss_mb"], combined["agent_steps"], combined["episodes"]) == (150.0, 500, 20)
+    assert [p["agents"] for p in combined["processes"]] == [3, 2]
+
+
 def test_format_table_and_json_safe():
     rows = [
         {"contender": "cartq_jax", "agents": 16, "steps": 1000, "agent_steps_per_s": 2.5e6, "compile_s": 1.234},
@@ -199,18 +476,3 @@ def test_format_table_and_json_safe():
     assert "2.500" in table[2] and "1.000" in table[2] and "1.23" in table[2] and "321" in table[2]
     assert table[3].startswith("paper-loop") and table[3].endswith("skipped: too slow (est. 1e+03 s)")
     assert benchmark.json_safe({"a": [math.nan, 1.0, math.inf], "b": "x"}) == {"a": [None, 1.0, None], "b": "x"}
-
-
-def test_child_env_device_flags(monkeypatch):
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX2 --xla_force_host_platform_device_count=7")
-    loops = xla_cpu.SMALL_LOOP_FLAG  # cartq_jax compiles its loop as the sweep does; gymnax keeps XLA's defaults
-    assert benchmark.child_env("cartq_jax", 2)["XLA_FLAGS"].split() == [
-        "--xla_cpu_max_isa=AVX2",
-        loops,
-        "--xla_force_host_platform_device_count=7",
-    ]
-    assert benchmark.child_env("cartq_jax-1device", 2)["XLA_FLAGS"] == f"--xla_cpu_max_isa=AVX2 {loops}"
-    monkeypatch.delenv("XLA_FLAGS")
-    assert benchmark.child_env("gymnax", 3)["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3"
-    assert "XLA_FLAGS" not in benchmark.child_env("numba", 3)
-    assert str(REPO_ROOT) in benchmark.child_env("numba", 3)["PYTHONPATH"]

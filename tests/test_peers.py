@@ -1,3 +1,12 @@
+"""The benchmark's reference contenders (:mod:`experiments.peers`): each runs
+sanely, numba's kernels match NumPy and Gymnasium bit for bit, and a missing
+package is told apart from a broken one.
+
+The ``dev`` extra installs every peer's package (through ``bench``), so a
+package that does not import fails these tests (:func:`_require`) rather than
+skipping them.
+"""
+
 import math
 import subprocess
 import sys
@@ -9,6 +18,13 @@ import pytest
 from experiments import peers
 
 SMALL_AGENTS, SMALL_STEPS = 4, 2000
+
+
+def _require(module: str) -> None:
+    """Fail (not skip) when a peer's package does not import: CI installs them all."""
+    problem = peers.import_problem(module)
+    if problem is not None:
+        pytest.fail(f"{problem} (install the dev extra: pip install -e '.[dev]')")
 
 
 def _check_sane(res, agent_steps):
@@ -51,7 +67,7 @@ def test_edges_are_the_papers():
 
 
 def test_paper_loop_sane():
-    pytest.importorskip("gymnasium")
+    _require("gymnasium")
     res = peers.paper_loop(2, 1000, seed=0)
     _check_sane(res, 2 * 1000)
     assert res["compile_s"] == 0.0
@@ -59,7 +75,7 @@ def test_paper_loop_sane():
 
 
 def test_gymnasium_vector_sane():
-    pytest.importorskip("gymnasium")
+    _require("gymnasium")
     res = peers.gymnasium_vector(SMALL_AGENTS, SMALL_STEPS, seed=0)
     _check_sane(res, SMALL_AGENTS * SMALL_STEPS)
     # One NEXT_STEP reset call per finished episode (minus those still pending at the end).
@@ -69,14 +85,14 @@ def test_gymnasium_vector_sane():
 
 @pytest.mark.parametrize("fn", ["numba_serial", "numba_parallel"])
 def test_numba_sane(fn):
-    pytest.importorskip("numba")
+    _require("numba")
     res = getattr(peers, fn)(SMALL_AGENTS, SMALL_STEPS, seed=0)
     _check_sane(res, SMALL_AGENTS * SMALL_STEPS)
     assert res["agent_steps"] == SMALL_AGENTS * SMALL_STEPS
 
 
 def test_numba_serial_equals_parallel():
-    pytest.importorskip("numba")
+    _require("numba")
     q1, e1, r1 = peers.numba_run(5, 3000, seed=7, parallel=False)
     q2, e2, r2 = peers.numba_run(5, 3000, seed=7, parallel=True)
     np.testing.assert_array_equal(q1, q2)
@@ -86,7 +102,7 @@ def test_numba_serial_equals_parallel():
 
 
 def test_numba_digitize_matches_numpy():
-    pytest.importorskip("numba")
+    _require("numba")
     k = peers.numba_kernels()
     rng = np.random.default_rng(0)
     for d in range(4):
@@ -107,7 +123,7 @@ def test_numba_digitize_matches_numpy():
 
 
 def test_numba_state_index_matches_numpy_on_float32_obs():
-    pytest.importorskip("numba")
+    _require("numba")
     k = peers.numba_kernels()
     rng = np.random.default_rng(1)
     states = rng.uniform(-1.5, 1.5, (3000, 4)) * np.array([3.0, 5.0, 0.3, 5.0])
@@ -128,8 +144,8 @@ def test_numba_physics_matches_gymnasium(policy):
     "balance" stays up (no termination); "random" falls over, so the termination
     flag is checked on both sides and the physics keeps being compared past it.
     """
-    pytest.importorskip("numba")
-    pytest.importorskip("gymnasium")
+    _require("numba")
+    _require("gymnasium")
     from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
     k = peers.numba_kernels()
@@ -202,8 +218,8 @@ def _numpy_reference(steps, seed, eps_decay):
 # 0.02: fully greedy after 50 episodes, exercising argmax and its tie rule
 @pytest.mark.parametrize("eps_decay", [peers.EPS_DECAY, 0.02])
 def test_numba_learning_matches_numpy_reference(eps_decay):
-    pytest.importorskip("numba")
-    pytest.importorskip("gymnasium")
+    _require("numba")
+    _require("gymnasium")
     k = peers.numba_kernels()
     steps, seed = 4000, 11
     q_ref, ep_ref, ret_ref = _numpy_reference(steps, seed, eps_decay)
@@ -228,3 +244,17 @@ def test_available_reports_missing_packages():
         "assert all(isinstance(v, str) and v for v in a.values()), a"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_import_problem_tells_missing_from_broken(tmp_path, monkeypatch):
+    (tmp_path / "peer_needs_missing_dep").mkdir()
+    (tmp_path / "peer_needs_missing_dep" / "__init__.py").write_text("import peer_dep_not_there\n")
+    (tmp_path / "peer_raises.py").write_text("raise RuntimeError('boom')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert peers.import_problem("math") is None
+    assert peers.import_problem("peer_not_there") == f"peer_not_there {peers.NOT_INSTALLED}"
+    assert peers.import_problem("peer_not_there.sub") == f"peer_not_there.sub {peers.NOT_INSTALLED}"
+    broken = peers.import_problem("peer_needs_missing_dep")
+    assert broken.startswith("peer_needs_missing_dep import failed: ModuleNotFoundError"), broken
+    assert "peer_dep_not_there" in broken
+    assert peers.import_problem("peer_raises") == "peer_raises import failed: RuntimeError: boom"

@@ -349,7 +349,7 @@ BAD_INPUT = {
     "q-table-a-folder": (lambda T, S, N: ["--q-table", T / "empty", "--out", T / "o.gif"], "not a file"),
     "q-table-junk": (lambda T, S, N: ["--q-table", T / "junk.npz", "--out", T / "o.gif"], "not a readable .npz"),
     "q-table-no-q": (lambda T, S, N: ["--q-table", T / "noq.npz", "--out", T / "o.gif"], "missing array 'q'"),
-    "q-table-shape": (lambda T, S, N: ["--q-table", T / "shape.npz", "--out", T / "o.gif"], "q_table must have shape (>= prod(bins) = 72, 2)"),
+    "q-table-shape": (lambda T, S, N: ["--q-table", T / "shape.npz", "--out", T / "o.gif"], "= 72, 2), got"),
     "q-table-bounds": (lambda T, S, N: ["--q-table", T / "bounds.npz", "--out", T / "o.gif"], "with low < high"),
     "out-exists": (lambda T, S, N: ["--q-table", N, "--out", T / "exists.gif"], "--overwrite"),
     "out-not-gif": (lambda T, S, N: ["--q-table", N, "--out", T / "x.png"], "must end in .gif"),

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -217,25 +218,56 @@ def _count(value) -> str:
     return "n/a" if value == "" or np.isnan(float(value)) else f"{float(value):,.0f}"
 
 
-def _report(results, official_results, paper_eval: np.ndarray, comparison) -> str:
+@dataclasses.dataclass(frozen=True)
+class _Numbers:
+    """What report.md says, computed once from the two runs."""
+
+    run: Any  # RunConfig of the paper run
+    seeds: int
+    ett: np.ndarray  # (seeds,) episodes to the paper's threshold, NaN if never
+    stt: np.ndarray  # (seeds,) steps to it, NaN if never
+    paper: dict  # stats.summarize of the paper run
+    official: dict  # stats.summarize of the official-rules run
+    greedy_official: np.ndarray  # (seeds,) greedy mean under the official rules
+    greedy_paper: np.ndarray  # (seeds,) greedy mean under the paper's rules
+    eval_episodes: int  # greedy episodes per seed under the paper's rules
+    eps_end: float  # ε after the episode budget
+
+    @property
+    def reached(self) -> np.ndarray:
+        return ~np.isnan(self.ett)
+
+    @property
+    def solved(self) -> int:
+        return int((self.greedy_official >= OFFICIAL_THRESHOLD).sum())
+
+
+def _numbers(results, official_results, paper_eval: np.ndarray) -> _Numbers:
     from cartq_jax import stats
     from cartq_jax.sweep.results import episodes_or_nan
 
     run = results.config.run
     ds = results.dataset.isel(config=0)
     official_ds = official_results.dataset.isel(config=0)
-    seeds = ds.sizes["seed"]
     ett = episodes_or_nan(ds.episodes_to_threshold.values)
-    stt = episodes_or_nan(ds.steps_to_threshold.values)
-    reached = ~np.isnan(ett)
-    paper = stats.summarize(ds.final_mean.values, ett, seed=run.seed)
     off_ett = episodes_or_nan(official_ds.episodes_to_threshold.values)
-    official = stats.summarize(official_ds.final_mean.values, off_ett, seed=run.seed)
-    greedy_official = ds.eval_mean.values
-    greedy_paper = paper_eval.mean(axis=1)
-    solved = greedy_official >= OFFICIAL_THRESHOLD
-    eps_end = epsilon_at(results, run.max_episodes)
-    lines = [
+    return _Numbers(
+        run=run,
+        seeds=ds.sizes["seed"],
+        ett=ett,
+        stt=episodes_or_nan(ds.steps_to_threshold.values),
+        paper=stats.summarize(ds.final_mean.values, ett, seed=run.seed),
+        official=stats.summarize(official_ds.final_mean.values, off_ett, seed=run.seed),
+        greedy_official=ds.eval_mean.values,
+        greedy_paper=paper_eval.mean(axis=1),
+        eval_episodes=paper_eval.shape[1],
+        eps_end=epsilon_at(results, run.max_episodes),
+    )
+
+
+def _setup(n: _Numbers) -> list[str]:
+    run = n.run
+    return [
         "# The seed paper's experiment, reproduced",
         "",
         "## Setup",
@@ -249,76 +281,100 @@ def _report(results, official_results, paper_eval: np.ndarray, comparison) -> st
         f"**So the paper's threshold is not CartPole-v1's 'solved'** (a 100-episode mean ≥ {OFFICIAL_THRESHOLD:g}",
         "with 500-step episodes); both are reported below.",
         "",
-        f"{seeds} seeds (master seed {run.seed}), at most {run.max_episodes:,} episodes each "
-        f"(ε has fallen to {eps_end:.2f} by then); each agent stops when it crosses the threshold.",
+        f"{n.seeds} seeds (master seed {run.seed}), at most {run.max_episodes:,} episodes each "
+        f"(ε has fallen to {n.eps_end:.2f} by then); each agent stops when it crosses the threshold.",
         "Resolved configuration: `config.toml`; per-seed numbers: `paper.csv`; all episodes: `results.nc`.",
         "",
+    ]
+
+
+def _paper_rules(n: _Numbers) -> list[str]:
+    return [
         "## Results under the paper's rules",
         "",
-        f"- Seeds that crossed the paper's threshold: **{int(reached.sum())} of {seeds}** "
-        f"(success rate {_fmt_ci(paper, 'success_rate', 2)}).",
-        f"- Episodes to the threshold (successful seeds): median {_fmt_ci(paper, 'episodes_median')}, "
-        f"IQM {_fmt_ci(paper, 'episodes_iqm')}.",
-        "- Environment steps to the threshold (successful seeds): " + _steps_text(stt, reached),
-        f"- Final {run.window}-episode mean reward: IQM {_fmt_ci(paper, 'final_iqm', 1)}.",
+        f"- Seeds that crossed the paper's threshold: **{int(n.reached.sum())} of {n.seeds}** "
+        f"(success rate {_fmt_ci(n.paper, 'success_rate', 2)}).",
+        f"- Episodes to the threshold (successful seeds): median {_fmt_ci(n.paper, 'episodes_median')}, "
+        f"IQM {_fmt_ci(n.paper, 'episodes_iqm')}.",
+        "- Environment steps to the threshold (successful seeds): " + _steps_text(n.stt, n.reached),
+        f"- Final {n.run.window}-episode mean reward: IQM {_fmt_ci(n.paper, 'final_iqm', 1)}.",
         f"- Greedy evaluation of the final tables under the paper's rules ({PAPER_EVAL_STEPS:,}-step cap, "
-        f"{paper_eval.shape[1]} episodes each): mean over seeds {greedy_paper.mean():.1f}, "
-        f"median {np.median(greedy_paper):.1f}.",
+        f"{n.eval_episodes} episodes each): mean over seeds {n.greedy_paper.mean():.1f}, "
+        f"median {np.median(n.greedy_paper):.1f}.",
         "",
         "![The paper's figure](plots/paper_figure.png)",
         "",
+    ]
+
+
+def _official(n: _Numbers) -> list[str]:
+    return [
         "## The same tables under the official CartPole-v1 rules",
         "",
-        f"- Greedy evaluation (500-step cap, {run.eval_episodes} episodes each): mean over seeds "
-        f"{greedy_official.mean():.1f}, median {np.median(greedy_official):.1f}; **{int(solved.sum())} of {seeds}** "
+        f"- Greedy evaluation (500-step cap, {n.run.eval_episodes} episodes each): mean over seeds "
+        f"{n.greedy_official.mean():.1f}, median {np.median(n.greedy_official):.1f}; **{n.solved} of {n.seeds}** "
         f"final tables score a mean ≥ {OFFICIAL_THRESHOLD:g} (CartPole-v1's solved level).",
         "",
         "## The same agent trained under the official rules (`official/`)",
         "",
         f"Same hyperparameters, episodes truncated at {OFFICIAL_STEPS} steps, stopping at a 100-episode mean "
         f"≥ {OFFICIAL_THRESHOLD:g}:",
-        f"- seeds that solved CartPole-v1: **{int(official['n_success'])} of {seeds}** "
-        f"(success rate {_fmt_ci(official, 'success_rate', 2)});",
-        f"- episodes to solve (successful seeds): median {_fmt_ci(official, 'episodes_median')};",
-        f"- final 100-episode mean: IQM {_fmt_ci(official, 'final_iqm', 1)}.",
+        f"- seeds that solved CartPole-v1: **{int(n.official['n_success'])} of {n.seeds}** "
+        f"(success rate {_fmt_ci(n.official, 'success_rate', 2)});",
+        f"- episodes to solve (successful seeds): median {_fmt_ci(n.official, 'episodes_median')};",
+        f"- final 100-episode mean: IQM {_fmt_ci(n.official, 'final_iqm', 1)}.",
         "",
         "![Learning curves under the official rules](official/plots/learning_curves.png)",
         "",
-        "## Compared with the best configuration of the default sweep",
-        "",
     ]
+
+
+def _comparison(comparison) -> list[str]:
+    lines = ["## Compared with the best configuration of the default sweep", ""]
     best = None if comparison is None else comparison.best_config()
     if best is None:
-        lines.append("No default sweep to compare with: run `python -m experiments.sweep`, then")
-        lines.append("`python -m experiments.paper --resume --out <this folder> --compare <its results folder>`.")
-    else:
-        folder, row = comparison.path, comparison.configs.loc[best].fillna("")
-        keys = ("alpha", "epsilon", "gamma", "bins", "bounds", "bootstrap_terminal")
-        lines += [
-            f"The best configuration of `{folder}` (by IQM of the final 100-episode mean, official rules):",
-            "`" + ", ".join(f"{k}={row[k]}" for k in keys) + "`:",
-            f"final IQM {float(row['final_iqm']):.1f} (95% CI {float(row['final_iqm_ci_low']):.1f}–"
-            f"{float(row['final_iqm_ci_high']):.1f}), success rate {float(row['success_rate']):.2f}, "
-            f"median episodes to solve {_count(row['episodes_median'])}.",
+        return [
+            *lines,
+            "No default sweep to compare with: run `python -m experiments.sweep`, then",
+            "`python -m experiments.paper --resume --out <this folder> --compare <its results folder>`.",
         ]
-    lines += ["", "## Reading these numbers", ""]
-    if reached.any():
-        k = float(np.nanmedian(ett))
-        lines += [
-            f"At the median crossing episode ({k:,.0f}) the paper's ε is {epsilon_at(results, k):.3f}: the agent",
-            "crosses 1,000 only once ε has nearly decayed, because exploration ends episodes early. Under the",
-            "paper's rules the threshold measures how long 10,000-step episodes last, not CartPole-v1's",
-            f"'solved'; under the official rules {int(solved.sum())} of {seeds} final tables balance for a mean of",
-            f"at least {OFFICIAL_THRESHOLD:g} steps, and the same agent trained on 500-step episodes solved in "
-            f"{int(official['n_success'])} of {seeds} seeds.",
-        ]
-    else:
-        lines += [
-            f"No seed crossed {run.threshold:g} within {run.max_episodes:,} episodes: with ε still at "
-            f"{eps_end:.2f}, the agent explores too often to keep 10,000-step episodes going. Raise "
+    row = comparison.configs.loc[best].fillna("")
+    keys = ("alpha", "epsilon", "gamma", "bins", "bounds", "bootstrap_terminal")
+    return [
+        *lines,
+        f"The best configuration of `{comparison.path}` (by IQM of the final 100-episode mean, official rules):",
+        "`" + ", ".join(f"{k}={row[k]}" for k in keys) + "`:",
+        f"final IQM {float(row['final_iqm']):.1f} (95% CI {float(row['final_iqm_ci_low']):.1f}–"
+        f"{float(row['final_iqm_ci_high']):.1f}), success rate {float(row['success_rate']):.2f}, "
+        f"median episodes to solve {_count(row['episodes_median'])}.",
+    ]
+
+
+def _reading(n: _Numbers, results) -> list[str]:
+    lines = ["", "## Reading these numbers", ""]
+    if not n.reached.any():
+        return [
+            *lines,
+            f"No seed crossed {n.run.threshold:g} within {n.run.max_episodes:,} episodes: with ε still at "
+            f"{n.eps_end:.2f}, the agent explores too often to keep 10,000-step episodes going. Raise "
             "`--run.max-episodes`.",
         ]
-    lines.append("")
+    k = float(np.nanmedian(n.ett))
+    return [
+        *lines,
+        f"At the median crossing episode ({k:,.0f}) the paper's ε is {epsilon_at(results, k):.3f}: the agent",
+        "crosses 1,000 only once ε has nearly decayed, because exploration ends episodes early. Under the",
+        "paper's rules the threshold measures how long 10,000-step episodes last, not CartPole-v1's",
+        f"'solved'; under the official rules {n.solved} of {n.seeds} final tables balance for a mean of",
+        f"at least {OFFICIAL_THRESHOLD:g} steps, and the same agent trained on 500-step episodes solved in "
+        f"{int(n.official['n_success'])} of {n.seeds} seeds.",
+    ]
+
+
+def _report(results, official_results, paper_eval: np.ndarray, comparison) -> str:
+    """``report.md``: setup, results under both rules, the comparison, how to read them."""
+    n = _numbers(results, official_results, paper_eval)
+    lines = [*_setup(n), *_paper_rules(n), *_official(n), *_comparison(comparison), *_reading(n, results), ""]
     return "\n".join(lines)
 
 

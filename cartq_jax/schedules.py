@@ -63,8 +63,9 @@ def linear(start: float, end: float, step: float) -> Schedule:
 
 
 def exponential(start: float, end: float, rate: float) -> Schedule:
-    """``start * rate**k`` clipped at ``end`` (from above if rate < 1, else from
-    below), as ``optax.exponential_decay(start, 1, rate, end_value=end)``."""
+    """``start * rate**k``, never below ``end`` if rate < 1 (decay) and never
+    above it if rate > 1 (growth), as ``optax.exponential_decay(start, 1, rate,
+    end_value=end)``."""
     return _make(EXPONENTIAL, start, end, rate)
 
 

@@ -307,7 +307,7 @@ def _paper_rules(n: _Numbers) -> list[str]:
     ]
 
 
-def _official(n: _Numbers) -> list[str]:
+def _official_rules(n: _Numbers) -> list[str]:
     return [
         "## The same tables under the official CartPole-v1 rules",
         "",
@@ -374,7 +374,7 @@ def _reading(n: _Numbers, results) -> list[str]:
 def _report(results, official_results, paper_eval: np.ndarray, comparison) -> str:
     """``report.md``: setup, results under both rules, the comparison, how to read them."""
     n = _numbers(results, official_results, paper_eval)
-    lines = [*_setup(n), *_paper_rules(n), *_official(n), *_comparison(comparison), *_reading(n, results), ""]
+    lines = [*_setup(n), *_paper_rules(n), *_official_rules(n), *_comparison(comparison), *_reading(n, results), ""]
     return "\n".join(lines)
 
 

@@ -135,10 +135,9 @@ kinds = [((11, 11, 11, 11), 0.1, None, 0.99, False), ((1, 1, 6, 12), log, log, 1
 hp = cq.stack([cq.make_hparams(bins=b, alpha=a, epsilon=e, gamma=g, bootstrap_terminal=t, max_episodes=300)
                for b, a, e, g, t in kinds * 6])
 shapes = cq.Shapes.for_batch(hp)
-keys = jax.random.split(jax.random.key(0), 24)
 arrays = {}
 for name, options in [("default", {}), ("engine", xla_cpu.chunk_compiler_options(24, "cpu"))]:
-    state = cq.init_batch(keys, hp, shapes)
+    state = cq.init_batch(jax.random.split(jax.random.key(0), 24), hp, shapes)  # fresh keys: no reuse
     compiled = cq.run_batch.lower(state, hp, shapes=shapes, num_steps=6000).compile(compiler_options=options)
     print(name, "small_call" in compiled.as_text())
     arrays[name] = batches.state_to_arrays(compiled(state, hp))

@@ -64,6 +64,16 @@ _MAX_CHUNK_ELEMENTS = 8_000_000
 Axis = int | Sequence[int] | None
 
 
+def episodes_or_nan(values: ArrayLike) -> NDArray[np.float64]:
+    """Episodes (or steps) to threshold as floats, NaN where never reached.
+
+    The trainer and ``results.nc`` store "never" as -1; every statistic here
+    wants NaN (see the NaN policy above). Any shape.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    return np.where(values >= 0, values, np.nan)
+
+
 def _trim_count(n: int) -> int:
     """Number of elements cut from *each* end, as scipy.stats.trim_mean does."""
     return int(0.25 * n)

@@ -244,7 +244,7 @@ class _Numbers:
 
 def _numbers(results, official_results, paper_eval: np.ndarray) -> _Numbers:
     from cartq_jax import stats
-    from cartq_jax.sweep.results import episodes_or_nan
+    from cartq_jax.stats import episodes_or_nan
 
     run = results.config.run
     ds = results.dataset.isel(config=0)

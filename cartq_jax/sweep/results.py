@@ -6,7 +6,7 @@ Files (each written atomically): ``config.toml`` (the resolved grid),
 ``summary.csv`` (one row per agent), ``stats.csv`` (one row per
 configuration), ``plots/`` and, when kept, ``q_tables.npz``. Episodes to
 threshold are stored as -1 for "never" in ``results.nc`` and as empty cells in
-the CSVs; :func:`episodes_or_nan` is the one conversion to NaN.
+the CSVs; :func:`cartq_jax.stats.episodes_or_nan` is the one conversion to NaN.
 """
 
 from __future__ import annotations
@@ -24,11 +24,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
 
 from cartq_jax import _files, stats
 from cartq_jax._errors import InputError
 from cartq_jax.engine.batches import AgentResults, Timings
+from cartq_jax.stats import episodes_or_nan
 from cartq_jax.sweep import plots
 from cartq_jax.sweep.config import PARAMS, RunConfig, SweepConfig, load_config
 
@@ -74,13 +74,6 @@ def _fmt(value: Any) -> Any:
 
 def _by_config(values: np.ndarray, num_configs: int, seeds: int) -> np.ndarray:
     return values.reshape(num_configs, seeds, *values.shape[1:])
-
-
-def episodes_or_nan(values: ArrayLike) -> np.ndarray:
-    """Episodes (or steps) to threshold as floats, NaN where never reached
-    (stored as -1); any shape."""
-    values = np.asarray(values, dtype=np.float64)
-    return np.where(values >= 0, values, np.nan)
 
 
 def write_summary(path: Path, configs, results: AgentResults, seeds: int) -> Path:

@@ -596,34 +596,12 @@ def learning_curves_figure(
 
 
 def plot_learning_curves(
-    path: str | os.PathLike[str],
-    returns: ArrayLike,
-    labels: Sequence[str],
-    *,
-    window: int = 100,
-    threshold: float | None = None,
-    statistic: Statistic = "iqm",
-    highlight: int = 3,
-    reps: int = 1000,
-    seed: int = 0,
-    title: str | None = None,
-    max_curves: int = 12,
+    path: str | os.PathLike[str], returns: ArrayLike, labels: Sequence[str], **options: Any
 ) -> Path:
-    """Writes :func:`learning_curves_figure` as a PNG to ``path`` (parent
-    directories are created, the file is replaced atomically) and returns ``Path(path)``."""
-    fig = learning_curves_figure(
-        returns,
-        labels,
-        window=window,
-        threshold=threshold,
-        statistic=statistic,
-        highlight=highlight,
-        reps=reps,
-        seed=seed,
-        title=title,
-        max_curves=max_curves,
-    )
-    return _save(fig, path)
+    """Writes :func:`learning_curves_figure` (the same arguments; ``options`` are its
+    keywords) as a PNG to ``path``, atomically, creating parent folders;
+    returns ``Path(path)``."""
+    return _save(learning_curves_figure(returns, labels, **options), path)
 
 
 # -------------------------------------------------------------- sensitivity
@@ -850,27 +828,12 @@ def plot_sensitivity(
     axis_values: Mapping[str, Sequence[str]],
     x_axis: str,
     y_axis: str,
-    *,
-    title: str | None = None,
-    statistic: Statistic = "iqm",
-    score_label: str = "final return",
-    vmin: float | None = None,
-    vmax: float | None = None,
+    **options: Any,
 ) -> Path:
-    """Writes :func:`sensitivity_figure` as a PNG to ``path`` (parent
-    directories are created, the file is replaced atomically) and returns ``Path(path)``."""
-    fig = sensitivity_figure(
-        final_scores,
-        axis_values,
-        x_axis,
-        y_axis,
-        title=title,
-        statistic=statistic,
-        score_label=score_label,
-        vmin=vmin,
-        vmax=vmax,
-    )
-    return _save(fig, path)
+    """Writes :func:`sensitivity_figure` (the same arguments; ``options`` are its
+    keywords) as a PNG to ``path``, atomically, creating parent folders;
+    returns ``Path(path)``."""
+    return _save(sensitivity_figure(final_scores, axis_values, x_axis, y_axis, **options), path)
 
 
 # ------------------------------------------------------- episodes to threshold
@@ -1038,15 +1001,9 @@ def episodes_to_threshold_figure(
 
 
 def plot_episodes_to_threshold(
-    path: str | os.PathLike[str],
-    episodes: ArrayLike,
-    labels: Sequence[str],
-    *,
-    max_episodes: int,
-    threshold: float,
-    title: str | None = None,
+    path: str | os.PathLike[str], episodes: ArrayLike, labels: Sequence[str], **options: Any
 ) -> Path:
-    """Writes :func:`episodes_to_threshold_figure` as a PNG to ``path`` (parent
-    directories are created, the file is replaced atomically) and returns ``Path(path)``."""
-    fig = episodes_to_threshold_figure(episodes, labels, max_episodes=max_episodes, threshold=threshold, title=title)
-    return _save(fig, path)
+    """Writes :func:`episodes_to_threshold_figure` (the same arguments; ``options`` are its
+    keywords) as a PNG to ``path``, atomically, creating parent folders;
+    returns ``Path(path)``."""
+    return _save(episodes_to_threshold_figure(episodes, labels, **options), path)

@@ -348,7 +348,7 @@ max_episodes = 40
 window = 10
 eval_episodes = 2
 chunk_steps = 100
-checkpoint_seconds = 0
+checkpoint_seconds = 1e9  # state copied back only when a batch compacts or ends
 save_q_tables = true
 
 [grid]

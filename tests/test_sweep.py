@@ -494,3 +494,20 @@ def test_process_0s_bad_input_is_relayed_to_the_others(finished, tmp_path):
         assert "Traceback" not in p.stderr
     assert "already holds results" in procs[0].stderr
     assert "error: process 0: " in procs[1].stderr and "already holds results" in procs[1].stderr
+
+
+def test_run_sweep_from_an_unguarded_script_with_worker_processes(finished, tmp_path):
+    # The README's Python example has no `if __name__ == "__main__"`; spawned
+    # workers must not run the script again. Same files as the CLI gives.
+    script = tmp_path / "script.py"
+    out = tmp_path / "from-python"
+    script.write_text(
+        "import cartq_jax as cq\n"
+        f"results = cq.run_sweep({str(_grid(tmp_path))!r}, out={str(out)!r}, workers=2)\n"
+        "print('configs', len(results.configs))\n"
+    )
+    done = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("configs 4") == 1  # the script ran once
+    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
+        assert (out / name).read_bytes() == (finished / name).read_bytes(), name

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -137,8 +138,9 @@ def _run_workers(workers, plan, hparams, keys, settings, checkpoint_dir, resume,
             core = cores[w % len(cores)] if cores else None
             args = (w, workers, core, plan, hparams, keys, settings, checkpoint_dir, resume, queue)
             procs.append(context.Process(target=_worker_main, args=args, daemon=True))
-        for p in procs:
-            p.start()
+        with _main_module_hidden():
+            for p in procs:
+                p.start()
     finally:
         os.environ["XLA_FLAGS"] = env_flags
     finished = 0
@@ -162,6 +164,28 @@ def _run_workers(workers, plan, hparams, keys, settings, checkpoint_dir, resume,
             if p.is_alive() and finished < workers:
                 p.kill()
             p.join()
+
+
+@contextlib.contextmanager
+def _main_module_hidden():
+    """Start processes without telling them the parent's ``__main__``.
+
+    A spawned process first re-imports the parent's main module, which runs
+    a user's script again (and ``run_sweep`` in it) unless it is guarded by
+    ``if __name__ == "__main__"``. The workers need nothing from it: their
+    target and arguments live in cartq_jax."""
+    main = sys.modules.get("__main__")
+    if main is None:
+        yield
+        return
+    saved = {name: main.__dict__[name] for name in ("__file__", "__spec__") if name in main.__dict__}
+    main.__dict__.pop("__file__", None)
+    main.__spec__ = None
+    try:
+        yield
+    finally:
+        main.__dict__.pop("__spec__", None)
+        main.__dict__.update(saved)
 
 
 def _worker_main(worker, workers, core, plan, hparams, keys, settings, checkpoint_dir, resume, queue) -> None:

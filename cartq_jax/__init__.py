@@ -14,13 +14,15 @@ Three layers:
   results folder, :func:`open_results` reads one back; :func:`load_config`
   reads a grid file.
 
-Evaluation: :func:`evaluate_batch`, :func:`rollout`.
+Evaluation: :func:`evaluate_batch`, :func:`rollout`. Bad input raises
+:class:`InputError` (a ``ValueError``) with a one-line message.
 """
 
 from cartq_jax import (
     engine,  # first: sets XLA:CPU's flags before JAX starts
     schedules,
 )
+from cartq_jax._errors import InputError
 from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS, make_discretizer, state_index
 from cartq_jax.engine import init_batch, run_batch, train_batch
 from cartq_jax.env import EnvParams, EnvState, reset, step
@@ -37,6 +39,7 @@ __all__ = [
     "EnvParams",
     "EnvState",
     "HParams",
+    "InputError",
     "Shapes",
     "TrainState",
     "engine",

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from cartq_jax import schedules
+from cartq_jax._errors import InputError
 from cartq_jax._struct import pytree_dataclass
 from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS
 from cartq_jax.env import NUM_ACTIONS, EnvParams
@@ -174,7 +175,7 @@ def take(hparams: HParams, index) -> HParams:
     return jax.tree.map(lambda leaf: np.asarray(leaf)[index], hparams)
 
 
-class HParamsError(ValueError):
+class HParamsError(InputError):
     """An invalid hyperparameter, with where it is as data.
 
     Attributes:
@@ -268,5 +269,5 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
             f"bins give a Q-table of {table_bytes[agent] / 2**20:.1f} MiB, must be {limit} "
             f"(bins {bins.reshape(-1, 4)[agent].tolist()}, agent {agent})",
         )
-    for name in ("q_init", "threshold"):
-        _check(name, getattr(hparams, name), lambda v: ~np.isnan(v), "a number")
+    _check("q_init", hparams.q_init, np.isfinite, "finite")
+    _check("threshold", hparams.threshold, lambda v: ~np.isnan(v), "a number")

@@ -35,8 +35,10 @@ def set_device_count(devices: int | None) -> None:
     count = 1 if devices is None else devices
     if count < 1:
         raise InputError(f"--devices must be >= 1, got {count}")
-    if "jax" in sys.modules:
-        return  # already initialised (e.g. called from Python); use its devices
+    from cartq_jax.engine.xla_cpu import _backends_started
+
+    if _backends_started():
+        return  # JAX already runs (e.g. called from Python): use its devices
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()

@@ -88,7 +88,8 @@ def main(argv: list[str]) -> int:
     )
     for run_args, prepared in [(args, paper), (official_args, official)]:
         if not (run_args.resume and run_lib.is_complete(prepared.out)):
-            sweep.train(run_args, prepared)
+            sweep.print_best(sweep.train(run_args, prepared), top=1)
+            print(f"results: {prepared.out}", file=sys.stderr)
     write_paper_outputs(paper.out, args.compare or newest_default_sweep())
     print(f"report: {paper.out / 'report.md'}", file=sys.stderr)
     return 0

@@ -83,7 +83,7 @@ def start_process(args: Args) -> distributed.Cluster:
     if cluster.multi_process and args.workers not in (None, 1):
         raise _cli.InputError("--workers must be 1 in a multi-process run: every process is one worker")
     if args.workers is not None and args.workers < 1:
-        raise _cli.InputError(f"--workers must be >= 1, got {args.workers}")
+        raise _cli.InputError(f"--workers must be >= 1, got {args.workers}")  # before JAX starts
     _cli.set_device_count(args.devices)
     _cli.set_compile_cache(_cli.compile_cache_dir(args.compile_cache, args.no_compile_cache))
     distributed.initialize(cluster)
@@ -95,13 +95,14 @@ class ProgressBar:
 
     def __init__(self, enabled: bool, agents: int, episodes: int):
         self.bar = None
-        self.agents = agents
-        if enabled and distributed.is_coordinator():
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=agents * episodes, unit="ep", desc="training", file=sys.stderr)
+        self.agents, self.total = agents, agents * episodes
+        self.enabled = enabled and distributed.is_coordinator()
 
     def __call__(self, progress) -> None:
+        if self.enabled and self.bar is None:  # after the run's first line, not over it
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, unit="ep", desc="training", file=sys.stderr)
         if self.bar is not None:
             self.bar.update(progress.episodes - self.bar.n)
             self.bar.set_postfix_str(
@@ -122,7 +123,6 @@ def train(args: Args, prepared):
     try:
         return run_lib.train_prepared(
             prepared,
-            resume=args.resume,
             workers=args.workers,
             on_progress=bar,
             log=lambda line: print(line, file=sys.stderr),

@@ -90,6 +90,8 @@ def test_every_output_file_is_written_and_consistent(finished):
             assert img.format == "PNG" and img.size[0] > 300
     resolved = load_config(out / "config.toml")
     assert resolved.run.seeds == 3 and resolved.run.threshold == 70.0
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["device_count"] == 2 and meta["workers"] == 1  # --devices 2 took effect
 
     summary, stats = _rows(out / "summary.csv"), _rows(out / "stats.csv")
     assert len(summary) == 4 * 3 and len(stats) == 4
@@ -431,7 +433,7 @@ def test_help_documents_every_option():
 @pytest.mark.parametrize(
     ("args", "env", "expected"),
     [
-        (("--resume",), {}, "--resume needs --out DIR"),
+        (("--resume",), {}, "resuming needs the results folder of the run to continue (--out DIR)"),
         (("--resume", "--out", "{tmp}"), {}, "nothing to resume (no config.toml)"),
         (("--workers", "0", "--out", "{tmp}/o"), {}, "--workers must be >= 1"),
         (("--devices", "0", "--out", "{tmp}/o"), {}, "--devices must be >= 1"),

@@ -4,8 +4,8 @@ Everything here computes exactly what :mod:`cartq_jax.trainer` computes (tested
 bit for bit) and holds every device-specific choice: the per-agent scalar
 layout and the on-demand episode-end branch of the step (:mod:`.step`),
 XLA:CPU compiler settings applied by the engine itself (:mod:`.xla_cpu`),
-batching, compaction, checkpoints and worker processes (:mod:`.batches`), and
-multi-process runs (:mod:`.distributed`).
+batching, compaction and checkpoints (:mod:`.batches`), one pinned worker
+process per core (:mod:`.workers`), and multi-process runs (:mod:`.distributed`).
 
 Importing this package adds XLA:CPU's small-loop flag to ``XLA_FLAGS`` if JAX
 has not started yet (:func:`.xla_cpu.ensure_small_loops`), so

@@ -251,7 +251,9 @@ def run_batch_fn(state: TrainState, hparams: HParams, shapes: Shapes, num_steps:
 run_batch = jax.jit(run_batch_fn, static_argnames=("shapes", "num_steps"), donate_argnames=("state",))
 """:func:`run` for a batch, in one compiled program (``jit(vmap)``). ``state``
 is donated: its buffers (the tables above all) are reused for the result.
-Compile it through :func:`compile_chunk` to get the CPU fast path."""
+For the CPU fast path compile :func:`chunk_program` (the same program with
+its static arguments bound) through :func:`compile_chunk`, as
+:func:`train_batch` does."""
 
 
 MIN_AGENTS_PER_DEVICE = 8
@@ -281,6 +283,11 @@ def compile_chunk(program, state: TrainState, hparams: HParams, agents_per_devic
     (:func:`cartq_jax.engine.xla_cpu.chunk_compiler_options`)."""
     backend = jax.default_backend()
     if backend == "cpu":
+        if agents_per_device < MIN_AGENTS_PER_DEVICE:
+            raise ValueError(
+                f"compile_chunk: {agents_per_device} agents per device; pad the batch to at least "
+                f"MIN_AGENTS_PER_DEVICE = {MIN_AGENTS_PER_DEVICE} (copies of an agent compute the same values)"
+            )
         _warn_once()
     options = xla_cpu.chunk_compiler_options(agents_per_device, backend)
     return program.lower(state, hparams).compile(compiler_options=options)

@@ -158,7 +158,7 @@ def _run_workers(workers, plan, hparams, keys, settings, checkpoint_dir, resume,
             elif kind == "done":
                 finished += 1
             else:
-                raise RuntimeError(f"training worker failed:\n{payload}")
+                raise RuntimeError(f"training {payload}")
     finally:
         for p in procs:
             if p.is_alive() and finished < workers:
@@ -207,5 +207,5 @@ def _worker_main(worker, workers, core, plan, hparams, keys, settings, checkpoin
         batches.train_batches(worker, workers, plan, hparams, keys, settings, checkpoint_dir, resume, report)
         queue.put(("done", worker))
     except BaseException:
-        queue.put(("error", traceback.format_exc()))
+        queue.put(("error", f"worker {worker} failed:\n{traceback.format_exc()}"))
         raise

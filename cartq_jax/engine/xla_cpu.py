@@ -53,13 +53,20 @@ def ensure_small_loops() -> bool:
     backends yet; returns whether the flag is in effect. Once the backends are
     up XLA no longer reads the flag: training is then slower with few agents
     per device, never different."""
-    from jax._src import xla_bridge
-
     flags = os.environ.get("XLA_FLAGS", "")
-    if xla_bridge.backends_are_initialized():
+    if _backends_started():
         return SMALL_LOOP_FLAG in flags
     os.environ["XLA_FLAGS"] = with_small_loops(flags)
     return True
+
+
+def _backends_started() -> bool:
+    """Whether JAX has started its backends (after which XLA reads no flags)."""
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # a JAX without it: setting the flag then is harmless at worst
+        return False
+    return backends_are_initialized()
 
 
 @functools.cache

@@ -14,30 +14,13 @@ Heavy dependencies (xarray, pandas, matplotlib) load on first use.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from cartq_jax.sweep.config import ConfigError, RunConfig, SweepConfig, expand, load_config, parse_config
-
-if TYPE_CHECKING:
-    from cartq_jax.sweep.results import Results
-
-
-def run_sweep(*args, **kwargs) -> Results | None:
-    """See :func:`cartq_jax.sweep.run.run_sweep`."""
-    from cartq_jax.sweep.run import run_sweep as run
-
-    return run(*args, **kwargs)
-
-
-def open_results(path) -> Results:
-    """See :func:`cartq_jax.sweep.results.open_results`."""
-    from cartq_jax.sweep.results import open_results as open_
-
-    return open_(path)
-
+from cartq_jax.sweep.results import Results, open_results
+from cartq_jax.sweep.run import run_sweep
 
 __all__ = [
     "ConfigError",
+    "Results",
     "RunConfig",
     "SweepConfig",
     "expand",

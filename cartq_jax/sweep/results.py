@@ -29,7 +29,6 @@ from cartq_jax import _files, stats
 from cartq_jax._errors import InputError
 from cartq_jax.engine.batches import AgentResults, Timings
 from cartq_jax.stats import episodes_or_nan
-from cartq_jax.sweep import plots
 from cartq_jax.sweep.config import PARAMS, RunConfig, SweepConfig, load_config
 
 RESULT_FILES = ("config.toml", "metadata.json", "results.nc", "summary.csv", "stats.csv", "q_tables.npz")
@@ -42,6 +41,8 @@ CHECKPOINT_DIR = "checkpoint"
 def coordinate_values(configs: Sequence[dict[str, Any]]) -> dict[str, list]:
     """Per-configuration hyperparameter values as plain columns: numbers and
     flags as such, schedules, bins and bounds as short strings."""
+    from cartq_jax.sweep import plots  # matplotlib: only when drawing or labelling
+
     columns: dict[str, list] = {}
     for key in PARAMS:
         values = [c[key] for c in configs]
@@ -185,6 +186,8 @@ def write_q_tables(path: Path, configs, results: AgentResults, seeds: int) -> Pa
 
 def write_plots(out: Path, configs, varied: Sequence[str], results: AgentResults, run: RunConfig) -> list[Path]:
     """Learning curves, sensitivity heatmap and episodes-to-threshold plots."""
+    from cartq_jax.sweep import plots  # matplotlib: only when drawing or labelling
+
     n, seeds = len(configs), run.seeds
     axes = list(varied) or ["alpha"]
     labels = [plots.short_label(c, axes) for c in configs]
@@ -337,6 +340,8 @@ class Results:
 
     def labels(self) -> list[str]:
         """A short label per configuration, naming its varied hyperparameters."""
+        from cartq_jax.sweep import plots  # matplotlib: only when drawing or labelling
+
         axes = list(self.varied) or ["alpha"]
         return [plots.short_label(c, axes) for c in self.expanded()]
 

@@ -45,6 +45,7 @@ class Prepared:
         configs: Each configuration's hyperparameters, :func:`config.expand` order.
         agents: Per-agent hyperparameters, configuration-major.
         budget_bytes: Memory for one batch's training state.
+        resume: Whether training continues from the folder's checkpoints.
     """
 
     out: Path
@@ -52,6 +53,7 @@ class Prepared:
     configs: list[dict[str, Any]]
     agents: list[HParams]
     budget_bytes: int
+    resume: bool = False
 
 
 def default_out(name: str) -> Path:
@@ -72,7 +74,7 @@ def _resolve_output(config: SweepConfig, out: Path | None, name: str, resume: bo
     """The results folder and the config to run (the saved one when resuming); writes nothing."""
     if resume:
         if out is None:
-            raise InputError("--resume needs --out DIR, the results folder of the run to continue")
+            raise InputError("resuming needs the results folder of the run to continue (--out DIR)")
         saved = out / "config.toml"
         if not saved.exists():
             raise InputError(f"{out}: nothing to resume (no config.toml)")
@@ -113,14 +115,16 @@ def prepare(
     """
     if not distributed.multi_process():
         return _prepare_here(config, out, name, resume, overwrite, memory_budget_mb)
-    prepared, message = None, {}
+    prepared, message, failure = None, {}, None
     if distributed.is_coordinator():
         try:
             prepared = _prepare_here(config, out, name, resume, overwrite, memory_budget_mb)
             message = {"out": str(prepared.out), "config": config_lib.to_toml(prepared.config), "source": config.source}
-        except InputError as exc:
-            message = {"error": str(exc)}
+        except Exception as exc:  # every process must hear of it, or the others wait forever
+            failure, message = exc, {"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
     message = json.loads(distributed.broadcast_text(json.dumps(message)))
+    if failure is not None and not isinstance(failure, InputError):
+        raise failure
     if "error" in message:
         raise InputError(message["error"] if distributed.is_coordinator() else f"process 0: {message['error']}")
     if prepared is not None:
@@ -128,7 +132,7 @@ def prepare(
     config = config_lib.parse_config(message["config"], message["source"])
     budget = int(memory_budget_mb * 2**20)
     configs, agents = agents_lib.build_agents(config, budget)
-    return Prepared(Path(message["out"]), config, configs, agents, budget)
+    return Prepared(Path(message["out"]), config, configs, agents, budget, resume)
 
 
 def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb) -> Prepared:
@@ -144,7 +148,7 @@ def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb) -> Pre
         for folder in ("plots", CHECKPOINT_DIR):
             shutil.rmtree(out / folder, ignore_errors=True)
         _files.write_text(out / "config.toml", config_lib.to_toml(config))
-    return Prepared(out, config, configs, agents, budget)
+    return Prepared(out, config, configs, agents, budget, resume)
 
 
 def default_workers() -> int:
@@ -157,10 +161,21 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def check_workers(workers: int | None) -> None:
+    """``workers`` is None or >= 1, and 1 in a multi-process run.
+
+    Raises:
+        InputError: otherwise.
+    """
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    if workers not in (None, 1) and distributed.multi_process():
+        raise InputError("--workers must be 1 in a multi-process run: every process is one worker")
+
+
 def train_prepared(
     prepared: Prepared,
     *,
-    resume: bool = False,
     workers: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
@@ -170,9 +185,8 @@ def train_prepared(
     import jax
 
     out, run = prepared.out, prepared.config.run
+    check_workers(workers)
     workers = default_workers() if workers is None else workers
-    if workers < 1:
-        raise InputError(f"--workers must be >= 1, got {workers}")
     if distributed.multi_process():
         layout = f"process {jax.process_index()} of {jax.process_count()}, {jax.device_count()} devices in all"
     else:
@@ -196,7 +210,7 @@ def train_prepared(
         out / CHECKPOINT_DIR,
         window=run.window,
         memory_budget_bytes=prepared.budget_bytes,
-        resume=resume,
+        resume=prepared.resume,
         workers=workers,
         on_progress=on_progress,
     )
@@ -276,6 +290,7 @@ def run_sweep(
     if not isinstance(config, SweepConfig):
         config = config_lib.load_config(config)
     name = Path(config.source).stem if config.source != "<string>" else "sweep"
+    check_workers(workers)
     if resume and out is not None and distributed.agree(is_complete(Path(out))):
         return results_lib.open_results(out) if distributed.is_coordinator() else None
     prepared = prepare(
@@ -286,4 +301,4 @@ def run_sweep(
         overwrite=overwrite,
         memory_budget_mb=memory_budget_mb,
     )
-    return train_prepared(prepared, resume=resume, workers=workers, on_progress=on_progress, log=log)
+    return train_prepared(prepared, workers=workers, on_progress=on_progress, log=log)

@@ -35,9 +35,9 @@ def set_device_count(devices: int | None) -> None:
     count = 1 if devices is None else devices
     if count < 1:
         raise InputError(f"--devices must be >= 1, got {count}")
-    from cartq_jax.engine.xla_cpu import _backends_started
+    from cartq_jax.engine.xla_cpu import backends_started
 
-    if _backends_started():
+    if backends_started():
         return  # JAX already runs (e.g. called from Python): use its devices
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:

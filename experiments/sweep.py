@@ -80,10 +80,9 @@ def start_process(args: Args) -> distributed.Cluster:
     """Before JAX starts: the run's processes, CPU devices, compilation cache;
     then join the cluster (multi-process runs)."""
     cluster = distributed.resolve(args.coordinator_address, args.num_processes, args.process_id)
-    if cluster.multi_process and args.workers not in (None, 1):
-        raise _cli.InputError("--workers must be 1 in a multi-process run: every process is one worker")
-    if args.workers is not None and args.workers < 1:
-        raise _cli.InputError(f"--workers must be >= 1, got {args.workers}")  # before JAX starts
+    from cartq_jax.sweep.run import check_workers
+
+    check_workers(args.workers, cluster.multi_process)  # before JAX starts
     _cli.set_device_count(args.devices)
     _cli.set_compile_cache(_cli.compile_cache_dir(args.compile_cache, args.no_compile_cache))
     distributed.initialize(cluster)

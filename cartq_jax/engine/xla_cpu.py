@@ -54,13 +54,13 @@ def ensure_small_loops() -> bool:
     up XLA no longer reads the flag: training is then slower with few agents
     per device, never different."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if _backends_started():
+    if backends_started():
         return SMALL_LOOP_FLAG in flags
     os.environ["XLA_FLAGS"] = with_small_loops(flags)
     return True
 
 
-def _backends_started() -> bool:
+def backends_started() -> bool:
     """Whether JAX has started its backends (after which XLA reads no flags)."""
     try:
         from jax._src.xla_bridge import backends_are_initialized

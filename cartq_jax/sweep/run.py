@@ -161,15 +161,20 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def check_workers(workers: int | None) -> None:
+def check_workers(workers: int | None, multi_process: bool | None = None) -> None:
     """``workers`` is None or >= 1, and 1 in a multi-process run.
+
+    ``multi_process``: whether this is one (None: ask JAX, which starts it;
+    the CLI passes what its flags say, before JAX may start).
 
     Raises:
         InputError: otherwise.
     """
     if workers is not None and workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
-    if workers not in (None, 1) and distributed.multi_process():
+    if multi_process is None:
+        multi_process = distributed.multi_process()
+    if workers not in (None, 1) and multi_process:
         raise InputError("--workers must be 1 in a multi-process run: every process is one worker")
 
 

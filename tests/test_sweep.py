@@ -338,8 +338,11 @@ def test_bad_multi_process_flags_get_one_line_and_exit_2(tmp_path, flags, expect
 def test_results_equal_the_committed_golden_hashes(finished):
     # Written by the code before the engine/reference split, on the GRID above
     # (--workers 1 --devices 2): the refactored code must give the same files.
+    # Hashes are per column and per variable: columns added since (new grid
+    # axes) are allowed, every golden one must be byte-identical.
     golden = json.loads((ROOT / "tests" / "golden" / "small_grid.json").read_text())
-    assert folder_hashes(finished) == golden
+    hashes = folder_hashes(finished)
+    assert {name: hashes.get(name) for name in golden} == golden
 
 
 LARGE_GRID = """

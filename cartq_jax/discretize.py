@@ -5,7 +5,10 @@ A dimension with bin count ``b`` and bounds ``(low, high)`` has the ``b - 1``
 edges ``np.linspace(low, high, b - 1)``; an observation value ``v`` falls in
 bin ``np.digitize(v, edges)``, i.e. the number of edges ``<= v``, in
 ``0 .. b - 1``. Values below ``low`` land in bin 0, values at or above ``high``
-in bin ``b - 1``; ``b = 1`` ignores the dimension. (XLA on CPU flushes
+in bin ``b - 1``; ``b = 1`` ignores the dimension. Explicit edges (any
+increasing sequence, e.g. the 162 boxes of :data:`BOXES_162_EDGES`) may
+replace the ``linspace`` ones, and tile coding uses offset copies of them
+(:func:`tile_offsets`). (XLA on CPU flushes
 subnormal floats to zero, so a value within ~1e-38 of an edge at 0 counts as
 0; CartPole observations never are subnormal.) The seed paper's "10
 segments" per observation is ``bins = (11, 11, 11, 11)``.
@@ -30,6 +33,19 @@ PAPER_BINS = (11, 11, 11, 11)
 
 PAPER_BOUNDS = ((-2.4, 2.4), (-4.0, 4.0), (-0.2095, 0.2095), (-4.0, 4.0))
 """The seed paper's bounds for ``(x, x_dot, theta, theta_dot)``."""
+
+
+_DEG = float(np.pi / 180.0)
+
+BOXES_162_EDGES = (
+    (-0.8, 0.8),
+    (-0.5, 0.5),
+    (-6 * _DEG, -1 * _DEG, 0.0, 1 * _DEG, 6 * _DEG),
+    (-50 * _DEG, 50 * _DEG),
+)
+"""The 3·3·6·3 = 162 boxes of Barto, Sutton & Anderson (1983), as edges for
+``(x, x_dot, theta, theta_dot)``: x at ±0.8 m, ẋ at ±0.5 m/s, θ at 0, ±1°
+and ±6°, θ̇ at ±50°/s (angles in radians)."""
 
 
 @pytree_dataclass
@@ -76,13 +92,47 @@ def linspace_edges(bins: jax.Array, bounds: jax.Array, max_edges: int) -> jax.Ar
     return jnp.where(j < num_edges, edges, jnp.nan)
 
 
-def make_discretizer(bins: jax.Array, bounds: jax.Array, max_edges: int) -> Discretizer:
+def tile_offsets(tilings: jax.Array, num_tilings: int, dims: int) -> jax.Array:
+    """Displacement of each tiling as a fraction of one bin width, in [0, 1).
+
+    Tiling ``t`` is moved by ``t * (1, 3, 5, 7) / tilings`` bin widths modulo
+    one (Sutton & Barto §9.5.4: odd, asymmetric displacements, so the tilings
+    do not all shift along the diagonal). Tilings ``>= tilings`` get 0.
+
+    Args:
+        tilings: The agent's tiling count, int scalar >= 1.
+        num_tilings: Static number of tilings to give offsets for.
+        dims: Static number of dimensions.
+
+    Returns:
+        Shape (num_tilings, dims).
+    """
+    t = jnp.arange(num_tilings)[:, None]  # (num_tilings, 1)
+    odd = 2 * jnp.arange(dims)[None, :] + 1  # (1, dims)
+    count = jnp.maximum(tilings, 1)
+    return jnp.where(t < count, ((t * odd) % count) / count.astype(jnp.result_type(float)), 0.0)
+
+
+def make_discretizer(
+    bins: jax.Array,
+    bounds: jax.Array,
+    max_edges: int,
+    offset: jax.Array | None = None,
+    explicit_edges: jax.Array | None = None,
+) -> Discretizer:
     """Build a discretizer from traced bin counts and bounds.
 
     Args:
         bins: Bin counts, shape (dims,), int, each >= 1.
         bounds: ``(low, high)`` per dimension, shape (dims, 2).
         max_edges: Static padded edge count, ``>= max(bins) - 1`` (may be 0).
+        offset: Optional displacement per dimension in bin widths (one row
+            of :func:`tile_offsets`), shape (dims,): every edge moves up by
+            ``offset * (high - low) / (bins - 2)`` (by ``high - low`` for 2
+            bins). None: the plain ``linspace`` edges.
+        explicit_edges: Optional edges to use instead of ``linspace``,
+            NaN-padded, shape (dims, E); with ``use`` from the tuple
+            ``(use, edges)``: ``use`` a bool scalar.
 
     Returns:
         The :class:`Discretizer`.
@@ -91,11 +141,21 @@ def make_discretizer(bins: jax.Array, bounds: jax.Array, max_edges: int) -> Disc
     bounds = jnp.asarray(bounds, dtype=jnp.result_type(float))
     suffix_products = jnp.cumprod(bins[::-1])[::-1]  # prod(bins[d:])
     strides = jnp.concatenate([suffix_products[1:], jnp.ones((1,), jnp.int32)])
-    return Discretizer(
-        edges=linspace_edges(bins, bounds, max_edges),
-        strides=strides,
-        num_states=suffix_products[0],
-    )
+    edges = linspace_edges(bins, bounds, max_edges)
+    if offset is not None:
+        width = (bounds[:, 1] - bounds[:, 0]) / jnp.maximum(bins - 2, 1).astype(bounds.dtype)  # (dims,)
+        edges = edges + (offset * width)[:, None]
+    if explicit_edges is not None:
+        use, given = explicit_edges
+        given = jnp.asarray(given, bounds.dtype)
+        width = given.shape[-1]
+        given = (
+            given[:, :max_edges]
+            if width >= max_edges
+            else jnp.pad(given, ((0, 0), (0, max_edges - width)), constant_values=jnp.nan)
+        )
+        edges = jnp.where(use, given, edges)
+    return Discretizer(edges=edges, strides=strides, num_states=suffix_products[0])
 
 
 def digitize(discretizer: Discretizer, obs: jax.Array) -> jax.Array:

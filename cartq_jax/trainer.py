@@ -32,13 +32,15 @@ Q-table (``shapes.num_states * 2`` floats) and the per-episode records
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cartq_jax import agent, counter_rng, env, schedules
+from cartq_jax import agent, counter_rng, env, learning, schedules
 from cartq_jax._struct import pytree_dataclass, replace
-from cartq_jax.discretize import Discretizer, make_discretizer, state_index
+from cartq_jax.discretize import Discretizer, make_discretizer, state_index, tile_offsets
 from cartq_jax.hparams import HParams, Shapes
 
 NUM_WORDS = 6
@@ -51,9 +53,15 @@ class TrainState:
     """One agent's training state (leading agent axis when batched).
 
     Attributes:
-        q_table: Action values, shape (num_states, 2).
+        q_table: Action values, shape (tilings * num_states, 2): tiling
+            ``t`` owns rows ``t * num_states`` on (one tiling: the plain table).
+        q_table_b: Double Q's second table, same shape as ``q_table`` when
+            some agent of the batch uses double Q, else an unused (1, 2).
         env_state: The environment's current state.
-        state_row: Table row of the current observation, int32.
+        state_row: Table row of the current observation per tiling, shape
+            (tilings,), int32; tilings past the agent's own hold
+            ``tilings * num_states`` (outside the table).
+        next_action: The action SARSA drew for the next step, -1 if none.
         key: The agent's typed key, never changed; step ``t`` draws
             ``counter_rng.step_bits(key, t, 6)``: words 0-1 for exploration
             and the random action, words 2-5 for the start state if step
@@ -74,11 +82,17 @@ class TrainState:
             ``schedules.value(hparams.epsilon, episode)``, in [0, 1].
         alpha: The learning rate of the running episode,
             ``schedules.value(hparams.alpha, episode)``, in (0, 1].
+        temperature: The softmax temperature of the running episode.
+        buffer: Recent transitions for n-step returns and traces
+            (:class:`cartq_jax.learning.Buffer`, ``shapes.history`` rows, or
+            one unused row).
     """
 
-    q_table: jax.Array  # (num_states, 2)
+    q_table: jax.Array  # (tilings * num_states, 2)
+    q_table_b: jax.Array  # (tilings * num_states or 0, 2)
     env_state: env.EnvState
-    state_row: jax.Array  # ()
+    state_row: jax.Array  # (tilings,)
+    next_action: jax.Array  # ()
     key: jax.Array  # ()
     step: jax.Array  # ()
     episode: jax.Array  # ()
@@ -89,6 +103,8 @@ class TrainState:
     steps_to_threshold: jax.Array  # ()
     epsilon: jax.Array  # ()
     alpha: jax.Array  # ()
+    temperature: jax.Array  # ()
+    buffer: learning.Buffer
 
     @property
     def returns(self) -> jax.Array:
@@ -104,8 +120,40 @@ class TrainState:
 
 
 def discretizer(hparams: HParams, shapes: Shapes) -> Discretizer:
-    """The agent's discretizer, padded to the batch's static shapes."""
-    return make_discretizer(hparams.bins, hparams.bounds, shapes.max_edges)
+    """The agent's discretizer (tiling 0), padded to the batch's static shapes."""
+    return make_discretizer(
+        hparams.bins, hparams.bounds, shapes.max_edges, explicit_edges=(hparams.explicit_edges, hparams.edges)
+    )
+
+
+def discretizers(hparams: HParams, shapes: Shapes) -> list[Discretizer]:
+    """One discretizer per tiling of the batch (``shapes.tilings``): tiling 0
+    is :func:`discretizer`, tiling ``t`` its edges displaced by
+    :func:`cartq_jax.discretize.tile_offsets`."""
+    offsets = tile_offsets(hparams.tilings, shapes.tilings, len(hparams.bins))  # (tilings, dims)
+    more = [
+        make_discretizer(hparams.bins, hparams.bounds, shapes.max_edges, offset=offsets[t])
+        for t in range(1, shapes.tilings)
+    ]
+    return [discretizer(hparams, shapes), *more]
+
+
+def tiling_rows(indices, tilings: jax.Array, shapes: Shapes) -> jax.Array:
+    """Table rows of one state from its per-tiling bin indices: tiling ``t``'s
+    row is ``t * num_states + index``, outside the table for ``t >= tilings``;
+    shape (shapes.tilings,)."""
+    outside = shapes.tilings * shapes.num_states
+    return jnp.stack(
+        [
+            indices[0],
+            *(jnp.where(t < tilings, t * shapes.num_states + indices[t], outside) for t in range(1, len(indices))),
+        ]
+    ).astype(jnp.int32)
+
+
+def state_rows(discs: list[Discretizer], obs: jax.Array, hparams: HParams, shapes: Shapes) -> jax.Array:
+    """:func:`tiling_rows` of observation ``obs`` (shape (4,))."""
+    return tiling_rows([state_index(d, obs) for d in discs], hparams.tilings, shapes)
 
 
 def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
@@ -120,10 +168,16 @@ def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
     reset_key, stream_key = jax.random.split(key)
     obs, env_state = env.reset(reset_key, hparams.env)
     float_dtype = jnp.result_type(float)
+    table_rows = shapes.tilings * shapes.num_states
+    # Unused buffers keep one placeholder row: XLA gives zero-size outputs no
+    # sharding, so they could not go back into a sharded chunk.
+    history = max(shapes.history, 1)
     return TrainState(
-        q_table=agent.init_q_table(shapes.num_states, hparams.q_init),
+        q_table=agent.init_q_table(table_rows, hparams.q_init),
+        q_table_b=agent.init_q_table(table_rows if shapes.uses("double_q") else 1, hparams.q_init),
         env_state=env_state,
-        state_row=state_index(discretizer(hparams, shapes), obs),
+        state_row=state_rows(discretizers(hparams, shapes), obs, hparams, shapes),
+        next_action=jnp.int32(-1),
         key=stream_key,
         step=jnp.int32(0),
         episode=jnp.int32(0),
@@ -134,6 +188,13 @@ def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
         steps_to_threshold=jnp.int32(-1),
         epsilon=schedules.value(hparams.epsilon, jnp.int32(0)),
         alpha=schedules.value(hparams.alpha, jnp.int32(0)),
+        temperature=schedules.value(hparams.temperature, jnp.int32(0)),
+        buffer=learning.Buffer(
+            rows=jnp.full((history, shapes.tilings), table_rows, jnp.int32),
+            actions=jnp.zeros((history,), jnp.int32),
+            values=jnp.zeros((history,), float_dtype),
+            count=jnp.int32(0),
+        ),
     )
 
 
@@ -143,25 +204,180 @@ def is_active(state: TrainState, hparams: HParams) -> jax.Array:
     return (state.episode < hparams.max_episodes) & (state.step < hparams.total_steps) & jnp.logical_not(stopped)
 
 
+class Draws(NamedTuple):
+    """The uniforms one step reads, in [0, 1).
+
+    Attributes:
+        explore_u, action_u: This step's action draw (lane 0 of the step).
+        coin_u: Double Q's coin (lane 3, word 0), None when no agent of the
+            batch uses double Q.
+        next_explore_u, next_action_u: The next step's action draw (lane 0
+            of step + 1), from which SARSA draws its next action now; None
+            when no agent uses SARSA.
+    """
+
+    explore_u: jax.Array
+    action_u: jax.Array
+    coin_u: jax.Array | None = None
+    next_explore_u: jax.Array | None = None
+    next_action_u: jax.Array | None = None
+
+
+class Moved(NamedTuple):
+    """What :func:`act_and_learn` returns: the step up to the episode's end."""
+
+    q_table: jax.Array
+    q_table_b: jax.Array
+    buffer: learning.Buffer
+    env_state: env.EnvState
+    next_rows: jax.Array  # (tilings,)
+    next_action: jax.Array
+    reward: jax.Array
+    done: jax.Array
+
+
+def _policy_values(q_table, q_table_b, rows, hparams: HParams, shapes: Shapes) -> learning.Values:
+    """The values the policy acts on: Q_A, or Q_A + Q_B for double Q."""
+    values = learning.action_values(q_table, rows, hparams.tilings)
+    if not shapes.uses("double_q"):
+        return values
+    other = learning.action_values(q_table_b, rows, hparams.tilings)
+    double = hparams.algorithm == learning.DOUBLE_Q
+    return tuple(jnp.where(double, a + b, a) for a, b in zip(values, other, strict=True))
+
+
+def act_and_learn(
+    state: TrainState, hparams: HParams, shapes: Shapes, draws: Draws, rows_of, active: jax.Array
+) -> Moved:
+    """Act, move the cart and learn: one step short of the episode's end.
+
+    Shared by :func:`step` and the engine, which differ only in how they lay
+    out the discretizer (``rows_of``: the four observation scalars to the
+    (tilings,) rows) and in when they do the episode-end work. Tables of an
+    inactive agent are left unchanged.
+    """
+    use = shapes.uses
+    policy = _policy_values(state.q_table, state.q_table_b, state.state_row, hparams, shapes)
+    softmax = use("softmax")
+    action = learning.select_action(
+        draws.explore_u, draws.action_u, policy, state.epsilon, state.temperature, hparams.exploration, softmax
+    )
+    if use("sarsa"):
+        action = jnp.where(state.next_action >= 0, state.next_action, action)
+    _, next_env, reward, terminated, truncated = env.step_env(state.env_state, action, hparams.env)
+    next_rows = rows_of(env.state_values(next_env))
+    cut = terminated & jnp.logical_not(hparams.bootstrap_terminal)
+
+    # The bootstrap value V(s') of each agent's algorithm, from the table it updates.
+    values_a = learning.action_values(state.q_table, next_rows, hparams.tilings)
+    learn_a, values, other, policy_next = jnp.bool_(True), values_a, None, values_a
+    if use("double_q"):
+        values_b = learning.action_values(state.q_table_b, next_rows, hparams.tilings)
+        double = hparams.algorithm == learning.DOUBLE_Q
+        learn_a = jnp.logical_not(double) | (draws.coin_u < 0.5)
+        values = tuple(jnp.where(learn_a, a, b) for a, b in zip(values_a, values_b, strict=True))
+        other = tuple(jnp.where(learn_a, b, a) for a, b in zip(values_a, values_b, strict=True))
+        policy_next = tuple(jnp.where(double, a + b, a) for a, b in zip(values_a, values_b, strict=True))
+    sarsa_action = None
+    if use("sarsa"):  # drawn now, from the next step's uniforms, and taken then
+        sarsa_action = learning.select_action(
+            draws.next_explore_u,
+            draws.next_action_u,
+            policy_next,
+            state.epsilon,
+            state.temperature,
+            hparams.exploration,
+            softmax,
+        )
+    probs = None
+    if use("expected_sarsa"):
+        probs = learning.policy_probs(policy_next, state.epsilon, state.temperature, hparams.exploration, softmax)
+    value = learning.bootstrap_value(hparams.algorithm, values, other, sarsa_action, probs)
+
+    seen = reward
+    if use("shaping"):
+        phi = learning.potential(state.env_state.x, state.env_state.theta, hparams.shaping_x, hparams.shaping_theta)
+        phi_next = learning.potential(next_env.x, next_env.theta, hparams.shaping_x, hparams.shaping_theta)
+        shaped = (hparams.shaping_x != 0) | (hparams.shaping_theta != 0)
+        seen = jnp.where(shaped, learning.shaped_reward(reward, phi, phi_next, hparams.gamma, cut), reward)
+    target = learning.one_step_target(seen, value, hparams.gamma, cut)
+
+    done = terminated | truncated
+    step_size = state.alpha
+    if shapes.tilings > 1:
+        step_size = state.alpha / hparams.tilings.astype(state.alpha.dtype)
+    transition = learning.Transition(
+        rows=state.state_row,
+        action=action,
+        reward=seen,
+        target=target,
+        greedy=action == agent.greedy_action(policy),
+        done=done,
+    )
+    learner = learning.Learner(
+        algorithm=hparams.algorithm,
+        n_step=hparams.n_step,
+        lambda_=hparams.lambda_,
+        gamma=hparams.gamma,
+        tilings=hparams.tilings,
+    )
+    flags = dict(n_step=use("n_step"), traces=use("traces"))
+    q_table, buffer = learning.learn(
+        state.q_table, state.buffer, transition, learner, step_size, active & learn_a, **flags
+    )
+    q_table_b = state.q_table_b
+    if use("double_q"):
+        q_table_b, _ = learning.learn(
+            q_table_b, state.buffer, transition, learner, step_size, active & jnp.logical_not(learn_a), **flags
+        )
+    next_action = state.next_action
+    if use("sarsa"):
+        next_action = jnp.where(
+            (hparams.algorithm == learning.SARSA) & jnp.logical_not(done), sarsa_action, jnp.int32(-1)
+        )
+    return Moved(
+        q_table=q_table,
+        q_table_b=q_table_b,
+        buffer=buffer,
+        env_state=next_env,
+        next_rows=next_rows,
+        next_action=next_action,
+        reward=reward,
+        done=done,
+    )
+
+
+def draws_for(key: jax.Array, step: jax.Array, shapes: Shapes) -> tuple[Draws, jax.Array]:
+    """This step's :class:`Draws` and the four start-state uniforms."""
+    uniforms = counter_rng.uniform_from_bits(counter_rng.step_bits(key, step, NUM_WORDS + 2))  # (8,)
+    following = counter_rng.uniform_from_bits(counter_rng.step_bits(key, step + 1, 2))  # (2,)
+    draws = Draws(
+        explore_u=uniforms[0],
+        action_u=uniforms[1],
+        coin_u=uniforms[6] if shapes.uses("double_q") else None,
+        next_explore_u=following[0] if shapes.uses("sarsa") else None,
+        next_action_u=following[1] if shapes.uses("sarsa") else None,
+    )
+    return draws, uniforms[2:6]
+
+
 def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
     """One environment step of one agent (see the module docstring).
 
     An inactive agent (:func:`is_active` false) is returned unchanged.
     """
     active = is_active(state, hparams)
-    disc = discretizer(hparams, shapes)
-    uniforms = counter_rng.uniform_from_bits(counter_rng.step_bits(state.key, state.step, NUM_WORDS))  # (6,)
+    discs = discretizers(hparams, shapes)
+    draws, start_uniforms = draws_for(state.key, state.step, shapes)
 
-    # Act, move, learn.
-    action = agent.epsilon_greedy_from_uniform(uniforms[0], uniforms[1], state.q_table[state.state_row], state.epsilon)
-    obs, next_env, reward, terminated, truncated = env.step_env(state.env_state, action, hparams.env)
-    next_row = state_index(disc, obs)
-    target = agent.td_target(state.q_table[next_row], reward, terminated, hparams.gamma, hparams.bootstrap_terminal)
-    q_table = agent.q_update(state.q_table, state.state_row, action, target, state.alpha)
-    episode_return = state.episode_return + reward
+    def rows_of(obs):
+        return state_rows(discs, jnp.stack(obs), hparams, shapes)
+
+    moved = act_and_learn(state, hparams, shapes, draws, rows_of, active)
+    episode_return = state.episode_return + moved.reward
 
     # The episode's end: record, roll the window, check the threshold, restart.
-    done = terminated | truncated
+    done = moved.done
     episode = state.episode
     finished = episode + done.astype(jnp.int32)
     # The return leaving the window (0 before the window fills).
@@ -173,15 +389,18 @@ def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
         & (recent_sum >= hparams.threshold * shapes.window)
         & (state.episodes_to_threshold < 0)
     )
-    length = next_env.time.astype(episode_return.dtype)
+    length = moved.env_state.time.astype(episode_return.dtype)
     records = jnp.where(
         done, state.records.at[episode].set(jnp.stack([episode_return, length]), mode="drop"), state.records
     )
-    start_obs, start = env.start_from_uniform(uniforms[2:])
+    start_obs, start = env.start_from_uniform(start_uniforms)
     new = dict(
-        q_table=q_table,
-        env_state=env.reset_where(done, start, next_env),
-        state_row=jnp.where(done, state_index(disc, start_obs), next_row),
+        q_table=moved.q_table,
+        q_table_b=moved.q_table_b,
+        buffer=moved.buffer,
+        env_state=env.reset_where(done, start, moved.env_state),
+        state_row=jnp.where(done, state_rows(discs, start_obs, hparams, shapes), moved.next_rows),
+        next_action=moved.next_action,
         step=state.step + 1,
         episode=finished,
         episode_return=jnp.where(done, 0.0, episode_return),
@@ -191,6 +410,7 @@ def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
         steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),
         epsilon=jnp.where(done, schedules.value(hparams.epsilon, finished), state.epsilon),
         alpha=jnp.where(done, schedules.value(hparams.alpha, finished), state.alpha),
+        temperature=jnp.where(done, schedules.value(hparams.temperature, finished), state.temperature),
     )
     # An inactive agent keeps every field; the key never changes.
     keep = {

@@ -32,13 +32,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cartq_jax import agent, counter_rng, env, schedules
+from cartq_jax import counter_rng, env, learning, schedules
 from cartq_jax._struct import replace
 from cartq_jax.discretize import Discretizer
 from cartq_jax.engine import xla_cpu
 from cartq_jax.hparams import HParams, Shapes
 from cartq_jax.hparams import validate as validate_hparams
-from cartq_jax.trainer import TrainState, discretizer, init, is_active
+from cartq_jax.trainer import Draws, TrainState, act_and_learn, discretizers, init, is_active, tiling_rows
 
 
 class ScalarDiscretizer(NamedTuple):
@@ -93,16 +93,21 @@ class _Loop(NamedTuple):
     """What every step of one agent reads and never changes."""
 
     hparams: HParams
-    disc: ScalarDiscretizer
+    discs: tuple[ScalarDiscretizer, ...]  # one per tiling
     alpha: ScalarSchedule
     epsilon: ScalarSchedule
+    temperature: ScalarSchedule
     key_words: tuple[jax.Array, jax.Array]
     shapes: Shapes
+
+    def rows(self, obs: tuple[jax.Array, ...]) -> jax.Array:
+        """The (tilings,) table rows of the observation scalars ``obs``."""
+        return tiling_rows([disc.row(obs) for disc in self.discs], self.hparams.tilings, self.shapes)
 
 
 def row_values(q_table: jax.Array, row: jax.Array) -> tuple[jax.Array, ...]:
     """The action values of table row ``row``, one scalar per action."""
-    return tuple(q_table[row, a] for a in range(q_table.shape[-1]))
+    return learning.row_values(q_table, row)
 
 
 def _uniforms(words) -> list[jax.Array]:
@@ -115,33 +120,39 @@ def _start_words(key_words, step: jax.Array) -> tuple[jax.Array, ...]:
     return counter_rng.step_words(key_words, step, env.OBS_DIM, 1)
 
 
+def _draws(loop: _Loop, step: jax.Array) -> Draws:
+    """:func:`cartq_jax.trainer.draws_for`'s draws, only the lanes the batch uses."""
+    use = loop.shapes.uses
+    explore_u, action_u = _uniforms(counter_rng.step_words(loop.key_words, step, 2, 0))
+    draws = Draws(explore_u=explore_u, action_u=action_u)
+    if use("double_q"):
+        draws = draws._replace(coin_u=_uniforms(counter_rng.step_words(loop.key_words, step, 2, 3))[0])
+    if use("sarsa"):
+        following = _uniforms(counter_rng.step_words(loop.key_words, step + 1, 2, 0))
+        draws = draws._replace(next_explore_u=following[0], next_action_u=following[1])
+    return draws
+
+
 def _step(state: TrainState, loop: _Loop, axis_name: str | None) -> TrainState:
-    hparams, shapes = loop.hparams, loop.shapes
+    hparams = loop.hparams
     active = is_active(state, hparams)
-    explore_u, action_u = _uniforms(counter_rng.step_words(loop.key_words, state.step, 2, 0))
-    q_row = row_values(state.q_table, state.state_row)
-    action = agent.epsilon_greedy_from_uniform(explore_u, action_u, q_row, state.epsilon)
-    _, state_step, reward, terminated, truncated = env.step_env(state.env_state, action, hparams.env)
-    next_row = loop.disc.row(env.state_values(state_step))
-    target = agent.td_target(
-        row_values(state.q_table, next_row), reward, terminated, hparams.gamma, hparams.bootstrap_terminal
-    )
-    # Frozen agents write out of bounds, which the update drops.
-    row = jnp.where(active, state.state_row, shapes.num_states)
-    q_table = agent.q_update(state.q_table, row, action, target, state.alpha)
+    moved = act_and_learn(state, hparams, loop.shapes, _draws(loop, state.step), loop.rows, active)
 
     def keep(new, old):
         return jnp.where(active, new, old)
 
     stepped = replace(
         state,
-        q_table=q_table,
-        env_state=jax.tree.map(keep, state_step, state.env_state),
-        state_row=keep(next_row, state.state_row),
+        q_table=moved.q_table,
+        q_table_b=moved.q_table_b,
+        buffer=jax.tree.map(keep, moved.buffer, state.buffer),
+        env_state=jax.tree.map(keep, moved.env_state, state.env_state),
+        state_row=keep(moved.next_rows, state.state_row),
+        next_action=keep(moved.next_action, state.next_action),
         step=state.step + active.astype(jnp.int32),
-        episode_return=keep(state.episode_return + reward, state.episode_return),
+        episode_return=keep(state.episode_return + moved.reward, state.episode_return),
     )
-    done = (terminated | truncated) & active
+    done = moved.done & active
 
     def end_episodes(stepped: TrainState) -> TrainState:
         return _end_episodes(stepped, state, done, _start_words(loop.key_words, state.step), loop)
@@ -166,7 +177,7 @@ def _step(state: TrainState, loop: _Loop, axis_name: str | None) -> TrainState:
 
 def _end_episodes(stepped: TrainState, state: TrainState, done: jax.Array, start_words, loop: _Loop) -> TrainState:
     """``stepped`` with the episode that ``done`` ended (unchanged where
-    ``done`` is False): restart, record, roll the window, next ε and α."""
+    ``done`` is False): restart, record, roll the window, next ε, α and τ."""
     hparams, shapes = loop.hparams, loop.shapes
     start = env.start_from_uniform(_uniforms(start_words))[1]
     episode = state.episode
@@ -192,7 +203,7 @@ def _end_episodes(stepped: TrainState, state: TrainState, done: jax.Array, start
     return replace(
         stepped,
         env_state=env.reset_where(done, start, stepped.env_state),
-        state_row=on_done(loop.disc.row(env.state_values(start)), stepped.state_row),
+        state_row=on_done(loop.rows(env.state_values(start)), stepped.state_row),
         episode=finished,
         episode_return=on_done(0.0, episode_return),
         records=state.records.at[record].set(jnp.stack([recorded, length]), mode="drop"),
@@ -201,6 +212,7 @@ def _end_episodes(stepped: TrainState, state: TrainState, done: jax.Array, start
         steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),
         epsilon=on_done(loop.epsilon.value(finished), state.epsilon),
         alpha=on_done(loop.alpha.value(finished), state.alpha),
+        temperature=on_done(loop.temperature.value(finished), state.temperature),
     )
 
 
@@ -216,9 +228,10 @@ def run(
     words = counter_rng.threefry_words(state.key)
     loop = _Loop(
         hparams=hparams,
-        disc=ScalarDiscretizer.of(discretizer(hparams, shapes)),
+        discs=tuple(ScalarDiscretizer.of(disc) for disc in discretizers(hparams, shapes)),
         alpha=ScalarSchedule.of(hparams.alpha),
         epsilon=ScalarSchedule.of(hparams.epsilon),
+        temperature=ScalarSchedule.of(hparams.temperature),
         key_words=(words[0], words[1]),
         shapes=shapes,
     )

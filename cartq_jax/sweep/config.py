@@ -69,7 +69,17 @@ from pydantic_core import PydanticCustomError
 from cartq_jax import schedules
 from cartq_jax._errors import InputError
 from cartq_jax.env import OBS_DIM, EnvParams
-from cartq_jax.hparams import MAX_EPISODE_STEPS, Shapes, make_hparams
+from cartq_jax.discretize import BOXES_162_EDGES
+from cartq_jax.hparams import (
+    ALGORITHMS,
+    EXPLORATIONS,
+    MAX_EPISODE_STEPS,
+    MAX_EXPLICIT_EDGES,
+    MAX_N_STEP,
+    MAX_TILINGS,
+    Shapes,
+    make_hparams,
+)
 
 __all__ = [
     "AXES",
@@ -222,25 +232,84 @@ _Schedule = Annotated[
 ]
 
 
-class _Discretizer(_Table):
-    """One entry of the zipped ``discretizer`` axis."""
+_Edges = Annotated[
+    tuple[Annotated[tuple[_Number, ...], Field(max_length=MAX_EXPLICIT_EDGES)], ...],
+    _sized(OBS_DIM, f"{OBS_DIM} lists of edges"),
+]
 
-    bins: _Bins
-    bounds: _Bounds
+REPRESENTATION_PRESETS: dict[str, dict[str, Any]] = {
+    "boxes162": {"edges": tuple(tuple(float(e) for e in dim) for dim in BOXES_162_EDGES)},
+}
+"""Named ``discretizer`` entries: ``"boxes162"`` is Barto, Sutton & Anderson's
+(1983) 162 boxes (:data:`cartq_jax.discretize.BOXES_162_EDGES`)."""
+
+
+def _preset_entry(value: Any) -> Any:
+    if isinstance(value, str):
+        if value not in REPRESENTATION_PRESETS:
+            names = ", ".join(REPRESENTATION_PRESETS)
+            raise _invalid(
+                f"unknown representation {_show(value)}{_suggest(value, REPRESENTATION_PRESETS)}; valid: {names}", value
+            )
+        return dict(REPRESENTATION_PRESETS[value])
+    return value
+
+
+def _increasing(edges: tuple[tuple[float, ...], ...] | None) -> tuple[tuple[float, ...], ...] | None:
+    for d, dim in enumerate(edges or ()):
+        for j in range(1, len(dim)):
+            if not dim[j - 1] < dim[j]:
+                raise _invalid(f"edges must be strictly increasing, got {_show(list(dim))}", dim, d)
+    return edges
+
+
+class _Discretizer(_Table):
+    """One entry of the zipped ``discretizer`` axis (the state representation):
+    ``linspace`` bins on bounds, tile coding of them (``tilings``), or explicit
+    ``edges`` per dimension."""
+
+    bins: _Bins | None = None
+    bounds: _Bounds | None = None
+    tilings: Annotated[_Int, Field(ge=1, le=MAX_TILINGS)] = 1
+    edges: Annotated[_Edges | None, AfterValidator(_increasing)] = None
+
+    @model_validator(mode="after")
+    def _representation(self) -> _Discretizer:
+        if self.edges is not None:
+            if self.bins is not None or self.bounds is not None:
+                raise _invalid("give either edges or bins and bounds, not both", None)
+            if self.tilings != 1:
+                raise _invalid("tilings needs bins and bounds (tile coding offsets linspace bins, not edges)", None)
+        elif self.bins is None or self.bounds is None:
+            raise _invalid("needs bins and bounds (or edges)", None)
+        return self
+
+
+def _discretizer_dict(entry: _Discretizer) -> dict[str, Any]:
+    """A normalised representation: bins, bounds (None for edges), tilings, edges (None for bins)."""
+    if entry.edges is not None:
+        return {"bins": tuple(len(e) + 1 for e in entry.edges), "bounds": None, "tilings": 1, "edges": entry.edges}
+    return {"bins": entry.bins, "bounds": entry.bounds, "tilings": entry.tilings, "edges": None}
 
 
 _AXIS_TYPES: dict[str, Any] = {
     "alpha": _Schedule,
     "epsilon": _Schedule,
+    "temperature": _Schedule,
+    "algorithm": Literal[ALGORITHMS],
+    "exploration": Literal[EXPLORATIONS],
+    "n_step": Annotated[_Int, Field(ge=1, le=MAX_N_STEP)],
+    "tilings": Annotated[_Int, Field(ge=1, le=MAX_TILINGS)],
+    "edges": Any,
     "bins": _Bins,
     "bounds": _Bounds,
-    "discretizer": Annotated[_Discretizer, AfterValidator(BaseModel.model_dump)],
+    "discretizer": Annotated[_Discretizer, BeforeValidator(_preset_entry), AfterValidator(_discretizer_dict)],
 }
 """Types of the grid values that are not plain numbers or flags."""
 
 
 def _axis_type(name: str) -> Any:
-    return _AXIS_TYPES.get(name) or {float: _Number, bool: _Flag}[_HINTS[name]]
+    return _AXIS_TYPES.get(name) or {float: _Number, bool: _Flag, int: _Int}[_HINTS[name]]
 
 
 def _distinct(key: str) -> AfterValidator:
@@ -311,10 +380,15 @@ _RUN = TypeAdapter(RunConfig)
 PARAMS = (*(name for name in _HPARAMS if name != "env" and name not in _RUN_FIELDS), *ENV_PARAMS)
 """Keys of every dict returned by ``expand``, in this order (``make_hparams`` order, then ``EnvParams``)."""
 
-AXES = tuple("discretizer" if p == "bins" else p for p in PARAMS if p != "bounds")
+_REPRESENTATION = ("bins", "bounds", "tilings", "edges")
+"""The parameters the zipped ``discretizer`` axis sets together."""
+
+AXES = tuple("discretizer" if p == "bins" else p for p in PARAMS if p not in _REPRESENTATION[1:])
 """Keys of ``SweepConfig.grid``, in canonical order (``expand``'s first varies slowest)."""
 
-GRID_KEYS = tuple(key for p in PARAMS for key in ((p, "discretizer") if p == "bounds" else (p,)))
+GRID_KEYS = tuple(
+    key for p in PARAMS if p not in ("tilings", "edges") for key in ((p, "discretizer") if p == "bounds" else (p,))
+)
 """Keys allowed in a file's ``[grid]`` table."""
 
 _Grid = create_model(
@@ -332,7 +406,9 @@ class _File(BaseModel):
 def _library_default(name: str) -> Any:
     """``EnvParams``' or ``make_hparams``' default for grid key ``name`` (normalised below)."""
     default = _ENV[name].default if name in ENV_PARAMS else _HPARAMS[name].default
-    if default is None:  # make_hparams fills it in (epsilon): read it off a default agent, at full precision
+    if (
+        default is None and _AXIS_TYPES.get(name) is _Schedule
+    ):  # make_hparams fills it in (epsilon): read it off a default agent, at full precision
         with jax.enable_x64(True):
             schedule = getattr(make_hparams(), name)
         kind = schedules.KIND_NAMES[int(schedule.kind)]
@@ -340,8 +416,10 @@ def _library_default(name: str) -> Any:
     return default
 
 
-_defaults = _Grid.model_validate({name: [_library_default(name)] for name in PARAMS})
-GRID_DEFAULTS: dict[str, Any] = {name: getattr(_defaults, name)[0] for name in PARAMS}
+_defaults = _Grid.model_validate({name: [_library_default(name)] for name in PARAMS if name in GRID_KEYS})
+GRID_DEFAULTS: dict[str, Any] = {
+    name: getattr(_defaults, name)[0] if name in GRID_KEYS else _library_default(name) for name in PARAMS
+}
 """Default (normalised) value of every parameter missing from ``[grid]``."""
 del _defaults
 
@@ -386,8 +464,8 @@ def grid_entry(config: SweepConfig, field: str, values: dict[str, Any]) -> str |
     None for a field that is no grid axis (a ``[run]`` setting such as ``max_episodes``)."""
     parts = field.split(".")
     axis = parts[1] if parts[0] == "env" and len(parts) > 1 else parts[0]
-    if axis in ("bins", "bounds", "discretizer"):
-        axis, value = "discretizer", {"bins": values["bins"], "bounds": values["bounds"]}
+    if axis in (*_REPRESENTATION, "discretizer"):
+        axis, value = "discretizer", {key: values[key] for key in _REPRESENTATION}
     elif axis in config.grid:
         value = values[axis]
     else:
@@ -552,13 +630,14 @@ def _build(run: RunConfig, choices: dict[str, tuple[Any, ...]], source: str) -> 
     if "discretizer" not in choices:
         bins = choices.get("bins", (GRID_DEFAULTS["bins"],))
         bounds = choices.get("bounds", (GRID_DEFAULTS["bounds"],))
-        choices["discretizer"] = tuple({"bins": b, "bounds": d} for b, d in itertools.product(bins, bounds))
+        choices["discretizer"] = tuple(
+            {"bins": b, "bounds": d, "tilings": 1, "edges": None} for b, d in itertools.product(bins, bounds)
+        )
     grid = {axis: choices.get(axis, (GRID_DEFAULTS.get(axis),)) for axis in AXES}
     discretizers = grid["discretizer"]
     counts = {
         **{axis: len(values) for axis, values in grid.items()},
-        "bins": len({d["bins"] for d in discretizers}),
-        "bounds": len({d["bounds"] for d in discretizers}),
+        **{key: len({d[key] for d in discretizers}) for key in _REPRESENTATION},
     }
     varied = tuple(p for p in PARAMS if counts[p] > 1)
     return SweepConfig(run=run, grid=grid, varied=varied, source=source)
@@ -681,11 +760,24 @@ def to_toml(config: SweepConfig) -> str:
         elif axis == "discretizer":
             bins = list(dict.fromkeys(d["bins"] for d in values))
             bounds = list(dict.fromkeys(d["bounds"] for d in values))
-            if list(values) == [{"bins": b, "bounds": d} for b, d in itertools.product(bins, bounds)]:
+            product = [
+                {"bins": b, "bounds": d, "tilings": 1, "edges": None} for b, d in itertools.product(bins, bounds)
+            ]
+            if list(values) == product:
                 lines.append(_toml_choices("bins", bins))
                 lines.append(_toml_choices("bounds", bounds))
             else:
-                lines.append(_toml_choices(axis, values, width=0))
+                entries = [
+                    {"edges": d["edges"]}
+                    if d["edges"] is not None
+                    else {
+                        "bins": d["bins"],
+                        "bounds": d["bounds"],
+                        **({"tilings": d["tilings"]} if d["tilings"] != 1 else {}),
+                    }
+                    for d in values
+                ]
+                lines.append(_toml_choices(axis, entries, width=0))
         else:
             lines.append(_toml_choices(axis, values))
     return "\n".join(lines) + "\n"

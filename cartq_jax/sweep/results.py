@@ -46,8 +46,8 @@ def coordinate_values(configs: Sequence[dict[str, Any]]) -> dict[str, list]:
     columns: dict[str, list] = {}
     for key in PARAMS:
         values = [c[key] for c in configs]
-        if isinstance(values[0], (dict, tuple, list)):
-            values = [plots.describe_value(key, v) for v in values]
+        if any(isinstance(v, (dict, tuple, list)) or v is None for v in values):
+            values = ["" if v is None else plots.describe_value(key, v) for v in values]
         columns[key] = values
     return columns
 

@@ -13,22 +13,31 @@ import jax
 import jax.numpy as jnp
 
 from cartq_jax import agent as agent_lib
-from cartq_jax import env
+from cartq_jax import env, learning
 from cartq_jax.discretize import Discretizer, state_index
 from cartq_jax.hparams import HParams, Shapes
-from cartq_jax.trainer import discretizer
+from cartq_jax.trainer import discretizers, tiling_rows
 
 
 def greedy_episode(
-    key: jax.Array, q_tables: jax.Array, agent: jax.Array, disc: Discretizer, env_params: env.EnvParams
+    key: jax.Array,
+    q_tables: jax.Array,
+    agent: jax.Array,
+    discs: list[Discretizer],
+    tilings: jax.Array,
+    shapes: Shapes,
+    env_params: env.EnvParams,
 ) -> tuple[jax.Array, jax.Array]:
     """Play one greedy episode of agent ``agent`` until termination or truncation.
 
     Args:
         key: Typed key for the start state.
-        q_tables: Tables of all agents, shape (agents, num_states, 2).
+        q_tables: Policy tables of all agents (:func:`cartq_jax.trainer.policy_table`),
+            shape (agents, tilings * num_states, 2).
         agent: Which table to play, int scalar.
-        disc: That agent's discretizer.
+        discs: That agent's discretizer per tiling (:func:`cartq_jax.trainer.discretizers`).
+        tilings: That agent's tiling count.
+        shapes: The static shapes the tables were trained with.
         env_params: Rules to play under.
 
     Returns:
@@ -41,8 +50,8 @@ def greedy_episode(
 
     def body(carry):
         state, total, _ = carry
-        row = state_index(disc, env.observation(state))
-        action = agent_lib.greedy_action(q_tables[agent, row])
+        rows = tiling_rows([state_index(d, env.observation(state)) for d in discs], tilings, shapes)
+        action = agent_lib.greedy_action(learning.action_values(q_tables[agent], rows, tilings))
         _, state, reward, terminated, truncated = env.step_env(state, action, env_params)
         return state, total + reward, terminated | truncated
 
@@ -68,7 +77,8 @@ def evaluate_batch(
     Args:
         keys: Typed keys, shape (agents,); each is split into one key per
             episode.
-        q_tables: Shape (agents, num_states, 2).
+        q_tables: Policy tables (:func:`cartq_jax.trainer.policy_table`),
+            shape (agents, tilings * num_states, 2).
         hparams: Batched hyperparameters (discretizers, and the rules unless
             ``env_params`` is given).
         shapes: The static shapes the tables were trained with.
@@ -82,12 +92,12 @@ def evaluate_batch(
     num_agents = q_tables.shape[0]
     episode_keys = jax.vmap(lambda k: jax.random.split(k, num_episodes))(keys).reshape(-1)
     agents = jnp.repeat(jnp.arange(num_agents), num_episodes)  # (agents * num_episodes,)
-    discs = jax.vmap(lambda h: discretizer(h, shapes))(hparams)
+    discs = jax.vmap(lambda h: discretizers(h, shapes))(hparams)
 
     def one(key, agent):
         disc = jax.tree.map(lambda leaf: leaf[agent], discs)
         params = jax.tree.map(lambda leaf: leaf[agent], hparams.env) if env_params is None else env_params
-        return greedy_episode(key, q_tables, agent, disc, params)
+        return greedy_episode(key, q_tables, agent, disc, hparams.tilings[agent], shapes, params)
 
     returns, lengths = jax.vmap(one)(episode_keys, agents)
     return returns.reshape(num_agents, num_episodes), lengths.reshape(num_agents, num_episodes)
@@ -112,12 +122,13 @@ def rollout(
         episode length, a scalar.
     """
     params = hparams.env if env_params is None else env_params
-    disc = discretizer(hparams, shapes)
+    discs = discretizers(hparams, shapes)
     _, start = env.reset(key, params)
 
     def body(carry, _):
         state, done = carry
-        action = agent_lib.greedy_action(q_table[state_index(disc, env.observation(state))])
+        rows = tiling_rows([state_index(d, env.observation(state)) for d in discs], hparams.tilings, shapes)
+        action = agent_lib.greedy_action(learning.action_values(q_table, rows, hparams.tilings))
         _, nxt, _, terminated, truncated = env.step_env(state, action, params)
         out = {"x": state.x, "theta": state.theta, "action": action, "alive": jnp.logical_not(done)}
         nxt = jax.tree.map(lambda a, b: jnp.where(done, b, a), nxt, state)

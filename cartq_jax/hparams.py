@@ -20,7 +20,7 @@ import numpy as np
 from cartq_jax import schedules
 from cartq_jax._errors import InputError
 from cartq_jax._struct import pytree_dataclass
-from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS  # noqa: F401 - re-exported for callers
+from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS
 from cartq_jax.env import NUM_ACTIONS, EnvParams
 from cartq_jax.schedules import Schedule
 

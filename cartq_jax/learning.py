@@ -66,13 +66,15 @@ def row_values(q_table: jax.Array, row: jax.Array) -> Values:
     return tuple(q_table[row, a] for a in range(q_table.shape[-1]))
 
 
-def action_values(q_table: jax.Array, rows: Sequence[jax.Array], tilings: jax.Array) -> Values:
+def action_values(q_table: jax.Array, rows: jax.Array, tilings: jax.Array) -> Values:
     """``Q(s, ·)``: the sum of the first ``tilings`` rows' values (one row per
-    tiling, ``rows[t]``); exactly ``q_table[rows[0]]`` for one tiling."""
+    tiling, ``rows``: shape (num_tilings,)); exactly ``q_table[rows[0]]`` for
+    one tiling."""
     values = row_values(q_table, rows[0])
-    for t in range(1, len(rows)):
-        more = row_values(q_table, rows[t])
-        values = tuple(jnp.where(t < tilings, v + m, v) for v, m in zip(values, more, strict=True))
+    if rows.shape[0] > 1:
+        more = q_table[rows[1:]]  # (num_tilings - 1, actions)
+        for t in range(1, rows.shape[0]):
+            values = tuple(jnp.where(t < tilings, v + more[t - 1, a], v) for a, v in enumerate(values))
     return values
 
 
@@ -183,7 +185,7 @@ def n_step_returns(rewards: Sequence[jax.Array], first: jax.Array, gamma: jax.Ar
 
 def td_update(
     q_table: jax.Array,
-    rows: Sequence[jax.Array],
+    rows: jax.Array,
     action: jax.Array,
     target: jax.Array,
     step_size: jax.Array,
@@ -195,31 +197,34 @@ def td_update(
     With one tiling this is exactly :func:`cartq_jax.agent.q_update`. Rows
     outside the table (``rows[t] >= q_table.shape[0]``) are left unchanged,
     and so are tilings ``>= tilings``.
+
+    Args:
+        rows: The state's row per tiling, shape (num_tilings,) (distinct).
     """
     error = target - action_values_at(q_table, rows, action, tilings)
-    for t, row in enumerate(rows):
-        row = row if t == 0 else jnp.where(t < tilings, row, q_table.shape[0])
-        q_table = q_table.at[row, action].set(q_table[row, action] + step_size * error, mode="drop")
-    return q_table
+    return trace_update(q_table, rows, action, step_size * error, tilings)
 
 
-def action_values_at(q_table: jax.Array, rows: Sequence[jax.Array], action: jax.Array, tilings: jax.Array) -> jax.Array:
+def action_values_at(q_table: jax.Array, rows: jax.Array, action: jax.Array, tilings: jax.Array) -> jax.Array:
     """``Q(s, a)`` for one traced action, summed over the tilings."""
     value = q_table[rows[0], action]
-    for t in range(1, len(rows)):
-        value = jnp.where(t < tilings, value + q_table[rows[t], action], value)
+    if rows.shape[0] > 1:
+        more = q_table[rows[1:], action]  # (num_tilings - 1,)
+        for t in range(1, rows.shape[0]):
+            value = jnp.where(t < tilings, value + more[t - 1], value)
     return value
 
 
 def trace_update(
-    q_table: jax.Array, rows: Sequence[jax.Array], action: jax.Array, scale: jax.Array, tilings: jax.Array
+    q_table: jax.Array, rows: jax.Array, action: jax.Array, change: jax.Array, tilings: jax.Array
 ) -> jax.Array:
-    """Every tiling's entry of ``(rows, action)`` moves by ``scale`` (``step ·
-    δ · e``, a trace's share of the TD error); out-of-table rows are dropped."""
-    for t, row in enumerate(rows):
-        row = row if t == 0 else jnp.where(t < tilings, row, q_table.shape[0])
-        q_table = q_table.at[row, action].set(q_table[row, action] + scale, mode="drop")
-    return q_table
+    """Every tiling's entry of ``(rows, action)`` moves by ``change`` (rows
+    distinct; out-of-table rows and tilings ``>= tilings`` are dropped)."""
+    if rows.shape[0] == 1:
+        row = rows[0]
+        return q_table.at[row, action].set(q_table[row, action] + change, mode="drop")
+    rows = jnp.where(jnp.arange(rows.shape[0]) < tilings, rows, q_table.shape[0])
+    return q_table.at[rows, action].set(q_table[rows, action] + change, mode="drop")
 
 
 def potential(x: jax.Array, theta: jax.Array, w_x: jax.Array, w_theta: jax.Array) -> jax.Array:
@@ -347,18 +352,25 @@ def learn(
     count = jnp.minimum(buffer.count + 1, learner.n_step)
 
     if n_step:
-        returns = n_step_returns([values[k] for k in range(history)], t.target, learner.gamma)
-        for k in range(history - 1, 0, -1):
+        returns = jnp.stack(n_step_returns([values[k] for k in range(history)], t.target, learner.gamma))
+
+        def flush(j, q_table):  # pending transitions, oldest first (k = history - 1 .. 1)
+            k = history - 1 - j
             due = (k < count) & ((k == learner.n_step - 1) | t.done) & jnp.logical_not(uses_traces)
-            q_table = td_update(q_table, masked(rows[k], due), actions[k], returns[k], step_size, learner.tilings)
+            return td_update(q_table, masked(rows[k], due), actions[k], returns[k], step_size, learner.tilings)
+
+        q_table = jax.lax.fori_loop(0, history - 1, flush, q_table)
     error = t.target - action_values_at(q_table, t.rows, t.action, learner.tilings)
     newest_due = (learner.n_step == 1) | t.done
     q_table = td_update(q_table, masked(t.rows, newest_due), t.action, t.target, step_size, learner.tilings)
     if traces:
-        for k in range(1, history):
+
+        def trace(k, q_table):  # older traced pairs, newest first (k = 1 .. history - 1)
             traced = uses_traces & (values[k] > 0)
-            scale = step_size * error * values[k]
-            q_table = trace_update(q_table, masked(rows[k], traced), actions[k], scale, learner.tilings)
+            change = step_size * error * values[k]
+            return trace_update(q_table, masked(rows[k], traced), actions[k], change, learner.tilings)
+
+        q_table = jax.lax.fori_loop(1, history, trace, q_table)
     cleared = jnp.where(t.done, 0, count)
     values = jnp.where(t.done & uses_traces, 0.0, values)
     return q_table, Buffer(rows=rows, actions=actions, values=values, count=cleared)

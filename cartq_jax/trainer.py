@@ -439,6 +439,15 @@ def train(key: jax.Array, hparams: HParams, shapes: Shapes, num_steps: int) -> T
     return run(init(key, hparams, shapes), hparams, shapes, num_steps)
 
 
+def policy_table(state: TrainState, hparams: HParams, shapes: Shapes) -> jax.Array:
+    """The table the greedy policy reads, shape (..., tilings * num_states, 2):
+    ``q_table``, or ``q_table + q_table_b`` for double Q (batched or not)."""
+    if not shapes.uses("double_q"):
+        return state.q_table
+    double = (hparams.algorithm == learning.DOUBLE_Q)[..., None, None]
+    return jnp.where(double, state.q_table + state.q_table_b, state.q_table)
+
+
 def rolling_mean(state: TrainState, shapes: Shapes) -> jax.Array:
     """Mean return of the last ``min(shapes.window, episodes)`` episodes (NaN
     before the first episode ends), per agent."""

@@ -35,8 +35,9 @@ from cartq_jax.env import EnvParams
 from cartq_jax.evaluation import evaluate_batch
 from cartq_jax.hparams import HParams, Shapes, make_hparams, stack, take
 
-CHECKPOINT_FORMAT = 2
-"""Version of the checkpoint files; 2: arrays keyed by field path."""
+CHECKPOINT_FORMAT = 3
+"""Version of the checkpoint files; 2: arrays keyed by field path; 3: the
+state holds tilings, double Q's table, SARSA's next action and the buffer."""
 
 
 class BudgetError(InputError):
@@ -81,7 +82,8 @@ class AgentResults:
         final_mean: Mean return of the last ``window`` episodes; (agents,).
         eval_mean, eval_std: Greedy return under the official CartPole-v1 rules
             over ``eval_episodes`` episodes (NaN if none); (agents,).
-        q_tables: Final tables, (agents, num_states, 2), or None if not kept.
+        q_tables: Final policy tables (:func:`cartq_jax.trainer.policy_table`),
+            (agents, tilings * num_states, 2), or None if not kept.
     """
 
     returns: np.ndarray
@@ -387,7 +389,7 @@ class BatchTrainer:
         t0 = time.perf_counter()
         eval_mean, eval_std = self._evaluate(host, hp, eval_keys[agents])
         eval_s = time.perf_counter() - t0
-        part = self._results(host, eval_mean, eval_std)
+        part = self._results(host, hp, eval_mean, eval_std)
         if distributed.is_coordinator():
             arrays = {**part.to_arrays(), "timings": np.array([compile_s, train_s, eval_s])}
             _files.write_npz(batch_file(checkpoint_dir, b), arrays)
@@ -469,13 +471,20 @@ class BatchTrainer:
         # Padded to the devices by repeating the last agent.
         size = -(-n // len(self.devices)) * len(self.devices)
         rows = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
-        q_tables = distributed.to_global(host["q_table"][rows], self.sharding)
+        q_tables = distributed.to_global(self._policy_tables(host, hp)[rows], self.sharding)
         keys = jax.random.wrap_key_data(distributed.to_global(key_data[rows], self.sharding))
         hp_dev = distributed.to_global(take(hp, rows), self.sharding)
         returns = distributed.to_host(self.evaluate(keys, q_tables, hp_dev)[0])[:n]
         return returns.mean(axis=1), returns.std(axis=1)
 
-    def _results(self, host: dict[str, np.ndarray], eval_mean: np.ndarray, eval_std: np.ndarray) -> AgentResults:
+    def _policy_tables(self, host: dict[str, np.ndarray], hp: HParams) -> np.ndarray:
+        """The tables the greedy policies read (:func:`cartq_jax.trainer.policy_table`)."""
+        state = self._like(host, np.arange(len(host["step"])))
+        return np.asarray(trainer.policy_table(state, hp, self.shapes))
+
+    def _results(
+        self, host: dict[str, np.ndarray], hp: HParams, eval_mean: np.ndarray, eval_std: np.ndarray
+    ) -> AgentResults:
         n = len(host["step"])
         state = self._like(host, np.arange(n))
         return AgentResults(
@@ -488,7 +497,7 @@ class BatchTrainer:
             final_mean=np.asarray(trainer.rolling_mean(state, self.shapes)),
             eval_mean=eval_mean,
             eval_std=eval_std,
-            q_tables=np.asarray(state.q_table) if self.settings.keep_q_tables else None,
+            q_tables=self._policy_tables(host, hp) if self.settings.keep_q_tables else None,
         )
 
 

@@ -68,8 +68,8 @@ from pydantic_core import PydanticCustomError
 
 from cartq_jax import schedules
 from cartq_jax._errors import InputError
-from cartq_jax.env import OBS_DIM, EnvParams
 from cartq_jax.discretize import BOXES_162_EDGES
+from cartq_jax.env import OBS_DIM, EnvParams
 from cartq_jax.hparams import (
     ALGORITHMS,
     EXPLORATIONS,

@@ -172,15 +172,20 @@ def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, at
 
 
 def write_q_tables(path: Path, configs, results: AgentResults, seeds: int) -> Path:
-    """``q_tables.npz``: ``q_<c>`` of shape (seeds, prod(bins_c), 2) per
-    configuration ``c`` and ``bins_<c>``; loads with ``allow_pickle=False``."""
+    """``q_tables.npz``: per configuration ``c``, ``q_<c>`` of shape (seeds,
+    tilings_c * prod(bins_c), 2) (tiling ``t``'s rows ``t * prod(bins_c)``
+    on; double Q's ``Q_A + Q_B``), ``bins_<c>`` and ``bounds_<c>`` (NaN for
+    explicit edges); loads with ``allow_pickle=False``."""
     arrays = {}
     tables = _by_config(results.q_tables, len(configs), seeds)
+    num_states = tables.shape[2] // max(config["tilings"] for config in configs)  # rows per tiling
     for c, config in enumerate(configs):
         rows = int(np.prod(config["bins"]))
-        arrays[f"q_{c}"] = tables[c, :, :rows]
+        blocks = [tables[c, :, t * num_states : t * num_states + rows] for t in range(config["tilings"])]
+        arrays[f"q_{c}"] = np.concatenate(blocks, axis=1)
         arrays[f"bins_{c}"] = np.asarray(config["bins"], dtype=np.int32)
-        arrays[f"bounds_{c}"] = np.asarray(config["bounds"], dtype=np.float64)
+        bounds = np.full((4, 2), np.nan) if config["bounds"] is None else config["bounds"]
+        arrays[f"bounds_{c}"] = np.asarray(bounds, dtype=np.float64)
     return _files.write_npz(path, arrays)
 
 

@@ -8,10 +8,12 @@ import itertools
 import math
 import tomllib
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from cartq_jax import InputError
 from cartq_jax.sweep.config import (
     AXES,
     ENV_PARAMS,
@@ -31,10 +33,12 @@ from cartq_jax.sweep.config import (
 )
 from experiments.presets import PRESETS_DIR, load_preset, preset_names
 
-FINE = {"bins": (11, 11, 11, 11), "bounds": ((-2.4, 2.4), (-4.0, 4.0), (-0.2095, 0.2095), (-4.0, 4.0))}
+PLAIN = {"tilings": 1, "edges": None}  # a bins representation's other keys
+FINE = {"bins": (11, 11, 11, 11), "bounds": ((-2.4, 2.4), (-4.0, 4.0), (-0.2095, 0.2095), (-4.0, 4.0)), **PLAIN}
 COARSE = {
     "bins": (1, 1, 6, 12),
     "bounds": ((-4.8, 4.8), (-0.5, 0.5), (-0.418879, 0.418879), (-0.872665, 0.872665)),
+    **PLAIN,
 }
 LOG = {"schedule": "log", "minimum": 0.1, "divisor": 25.0}
 PAPER_EPS = {"schedule": "linear", "start": 1.0, "end": 0.0, "step": 1e-5}
@@ -667,3 +671,102 @@ def test_run_config_is_a_tyro_argument(capsys):
     with pytest.raises(SystemExit):
         tyro.cli(Args, args=["--help"])
     assert "Seeds (independent agents) per configuration" in capsys.readouterr().out
+
+
+# ------------------------------------------------------ algorithms and representations
+
+ALGORITHMS_GRID = """\
+[grid]
+algorithm = ["q_learning", "sarsa", "expected_sarsa", "double_q"]
+n_step = [1, 4]
+lambda_ = [0.0]
+exploration = ["epsilon_greedy", "softmax"]
+temperature = [{schedule = "log", minimum = 0.1, divisor = 25}]
+shaping_x = [0.0, 0.5]
+discretizer = [
+    {bins = [1, 1, 6, 12], bounds = [[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]},
+    {bins = [1, 1, 6, 12], bounds = [[-4.8, 4.8], [-0.5, 0.5], [-0.4, 0.4], [-0.9, 0.9]], tilings = 8},
+    "boxes162",
+]
+"""
+
+
+def test_algorithm_and_representation_axes_expand_and_round_trip():
+    """The new axes are grid axes like alpha: expanded, varied, written back by to_toml."""
+    config = parse_config(ALGORITHMS_GRID)
+    assert config.num_configs == 4 * 2 * 2 * 2 * 3
+    assert {"algorithm", "n_step", "exploration", "shaping_x", "tilings", "edges", "bins"} <= set(config.varied)
+    tiled = next(c for c in expand(config) if c["tilings"] > 1)
+    boxes = next(c for c in expand(config) if c["edges"] is not None)
+    assert tiled["tilings"] == 8 and tiled["edges"] is None
+    assert boxes["bins"] == (3, 3, 6, 3) and boxes["bounds"] is None and boxes["tilings"] == 1
+    assert boxes["edges"][2] == pytest.approx(tuple(np.deg2rad([-6, -1, 0, 1, 6])))
+    assert parse_config(to_toml(config)) == config
+
+
+def test_boxes162_trains_as_162_rows():
+    """The 162-boxes preset gives agents with 3·3·6·3 explicit-edge bins."""
+    from cartq_jax.sweep.agents import build_agents
+
+    _, agents = build_agents(parse_config('[run]\nseeds = 1\n[grid]\ndiscretizer = ["boxes162"]\n'), 1 << 30)
+    (hp,) = agents
+    assert np.prod(hp.bins) == 162 and bool(hp.explicit_edges)
+
+
+@pytest.mark.parametrize(
+    ("grid", "expected"),
+    [
+        (
+            'algorithm = ["q_learning", "sarsaa"]',
+            "sweep.toml:2: grid.algorithm[1]: unknown algorithm \"sarsaa\" (did you mean 'sarsa'?); "
+            "valid: q_learning, sarsa, expected_sarsa, double_q",
+        ),
+        (
+            'exploration = ["soft"]',
+            'grid.exploration[0]: unknown exploration "soft"',
+        ),
+        ("n_step = [1, 17]", "sweep.toml:2: grid.n_step[1] must be <= 16, got 17"),
+        ("n_step = [0]", "grid.n_step[0] must be >= 1, got 0"),
+        ("lambda_ = [0.0, 1.5]", "sweep.toml:2: grid.lambda_[1]: lambda_ must be in [0, 1], got 1.5"),
+        ("lambda_ = [-0.1]", "grid.lambda_[0]: lambda_ must be in [0, 1], got -0.1"),
+        (
+            "n_step = [3]\nlambda_ = [0.5]",
+            "sweep.toml:3: grid.lambda_[0]: lambda_ must be 0 with n_step > 1",
+        ),
+        ("gamma = [1.0]\nlambda_ = [0.99]", "grid.lambda_[0]: lambda_ * gamma = 0.99 needs traces longer than 64"),
+        (
+            "discretizer = [{edges = [[0.0], [], [], []], tilings = 2}]",
+            "sweep.toml:2: grid.discretizer[0]: tilings needs bins and bounds",
+        ),
+        (
+            "discretizer = [{edges = [[0.5, 0.1], [], [], []]}]",
+            "grid.discretizer[0].edges[0]: edges must be strictly increasing, got [0.5, 0.1]",
+        ),
+        ("discretizer = [{edges = [[0.1], [], []]}]", "grid.discretizer[0].edges: expected 4 lists of edges"),
+        (
+            "discretizer = [{edges = [[0.1], [], [], []], bins = [2, 1, 1, 1]}]",
+            "grid.discretizer[0]: give either edges or bins and bounds, not both",
+        ),
+        ('discretizer = ["boxes16"]', "unknown representation \"boxes16\" (did you mean 'boxes162'?); valid: boxes162"),
+        (
+            "discretizer = [{bins = [3, 1, 1, 1], bounds = [[-1, 1], [-1, 1], [-1, 1], [-1, 1]], tilings = 33}]",
+            "grid.discretizer[0].tilings must be <= 32, got 33",
+        ),
+        ("temperature = [0.0]", "sweep.toml:2: grid.temperature[0]: temperature must be finite and > 0, got 0.0"),
+        ("shaping_theta = [-1.0]", "grid.shaping_theta[0]: shaping_theta must be finite and >= 0, got -1.0"),
+    ],
+)
+def test_algorithm_axis_errors_are_one_line_naming_the_entry(tmp_path, grid, expected):
+    """Bad values of the new axes get one line naming file, line, entry and the valid values."""
+    path = tmp_path / "sweep.toml"
+    path.write_text(f"[grid]\n{grid}\n")
+    try:
+        from cartq_jax.sweep.agents import build_agents
+
+        build_agents(load_config(path), 1 << 30)
+    except InputError as exc:
+        message = str(exc)
+    else:
+        pytest.fail("no error")
+    assert "\n" not in message
+    assert expected in message.replace(str(tmp_path) + "/", ""), message

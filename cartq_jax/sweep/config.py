@@ -281,7 +281,8 @@ class _Discretizer(_Table):
             if self.tilings != 1:
                 raise _invalid("tilings needs bins and bounds (tile coding offsets linspace bins, not edges)", None)
         elif self.bins is None or self.bounds is None:
-            raise _invalid("needs bins and bounds (or edges)", None)
+            missing = "bins" if self.bins is None else "bounds"
+            raise _invalid(f"missing key '{missing}' (a representation is bins and bounds, or edges)", None)
         return self
 
 
@@ -292,12 +293,23 @@ def _discretizer_dict(entry: _Discretizer) -> dict[str, Any]:
     return {"bins": entry.bins, "bounds": entry.bounds, "tilings": entry.tilings, "edges": None}
 
 
+def _name_of(what: str, names: tuple[str, ...]) -> typing.Callable[[Any], str]:
+    """Accepts one of ``names``; anything else names the valid ones."""
+
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or value not in names:
+            raise _invalid(f"unknown {what} {_show(value)}{_suggest(value, names)}; valid: {', '.join(names)}", value)
+        return value
+
+    return check
+
+
 _AXIS_TYPES: dict[str, Any] = {
     "alpha": _Schedule,
     "epsilon": _Schedule,
     "temperature": _Schedule,
-    "algorithm": Literal[ALGORITHMS],
-    "exploration": Literal[EXPLORATIONS],
+    "algorithm": Annotated[str, BeforeValidator(_name_of("algorithm", ALGORITHMS))],
+    "exploration": Annotated[str, BeforeValidator(_name_of("exploration", EXPLORATIONS))],
     "n_step": Annotated[_Int, Field(ge=1, le=MAX_N_STEP)],
     "tilings": Annotated[_Int, Field(ge=1, le=MAX_TILINGS)],
     "edges": Any,
@@ -694,7 +706,7 @@ def expand(config: SweepConfig) -> list[dict[str, Any]]:
         params: dict[str, Any] = {}
         for axis, value in zip(config.grid, combo, strict=True):
             params.update(value if axis == "discretizer" else {axis: dict(value) if isinstance(value, dict) else value})
-        configs.append(params)
+        configs.append({name: params[name] for name in PARAMS})
     return configs
 
 

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cartq_jax._fp import rounded
 from cartq_jax._struct import pytree_dataclass
 
 PAPER_BINS = (11, 11, 11, 11)
@@ -144,7 +145,7 @@ def make_discretizer(
     edges = linspace_edges(bins, bounds, max_edges)
     if offset is not None:
         width = (bounds[:, 1] - bounds[:, 0]) / jnp.maximum(bins - 2, 1).astype(bounds.dtype)  # (dims,)
-        edges = edges + (offset * width)[:, None]
+        edges = edges + rounded(offset * width)[:, None]  # no FMA: the same edges in every program
     if explicit_edges is not None:
         use, given = explicit_edges
         given = jnp.asarray(given, bounds.dtype)

@@ -155,6 +155,11 @@ class Shapes:
             raise ValueError(f"Shapes.features: unknown {sorted(unknown)}; valid: {FEATURES}")
         object.__setattr__(self, "features", frozenset(self.features))
 
+    @property
+    def tables(self) -> int:
+        """Tables per agent: 2 when some agent uses double Q, else 1."""
+        return 2 if self.uses("double_q") else 1
+
     def uses(self, feature: str) -> bool:
         """Whether some agent of the batch uses ``feature`` (one of :data:`FEATURES`)."""
         return feature in self.features
@@ -192,8 +197,7 @@ class Shapes:
         """Device memory of one agent's training state, bytes (float32
         tables, per-episode return and length records, the transition
         buffer, scalars)."""
-        tables = 2 if self.uses("double_q") else 1
-        table_rows = tables * self.tilings * self.num_states
+        table_rows = self.tables * self.tilings * self.num_states
         buffer = self.history * (self.tilings + 2)
         return 4 * (table_rows * NUM_ACTIONS + 2 * self.max_episodes + buffer) + 256
 

@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 
 from cartq_jax import agent
+from cartq_jax._fp import rounded
 from cartq_jax.hparams import ALGORITHMS, EXPLORATIONS
 
 Q_LEARNING, SARSA, EXPECTED_SARSA, DOUBLE_Q = (ALGORITHMS.index(name) for name in ALGORITHMS)
@@ -88,7 +89,7 @@ def pick(values: Values, action: jax.Array) -> jax.Array:
 
 def _softmax(values: Values, temperature: jax.Array) -> Values:
     top = functools.reduce(jnp.maximum, values)
-    weights = tuple(jnp.exp((v - top) / temperature) for v in values)
+    weights = tuple(rounded(jnp.exp(rounded((v - top) / temperature))) for v in values)
     total = functools.reduce(jnp.add, weights)
     return tuple(w / total for w in weights)
 
@@ -156,7 +157,7 @@ def bootstrap_value(
     if next_action is not None:
         value = jnp.where(algorithm == SARSA, pick(values, next_action), value)
     if probs is not None:
-        expected = functools.reduce(jnp.add, (p * v for p, v in zip(probs, values, strict=True)))
+        expected = functools.reduce(jnp.add, (rounded(p * v) for p, v in zip(probs, values, strict=True)))
         value = jnp.where(algorithm == EXPECTED_SARSA, expected, value)
     if other_values is not None:
         value = jnp.where(algorithm == DOUBLE_Q, pick(other_values, agent.greedy_action(values)), value)
@@ -179,7 +180,7 @@ def n_step_returns(rewards: Sequence[jax.Array], first: jax.Array, gamma: jax.Ar
     """
     returns = [first]
     for reward in rewards[1:]:
-        returns.append(reward + gamma * returns[-1])
+        returns.append(reward + rounded(gamma * returns[-1]))
     return returns
 
 
@@ -202,7 +203,7 @@ def td_update(
         rows: The state's row per tiling, shape (num_tilings,) (distinct).
     """
     error = target - action_values_at(q_table, rows, action, tilings)
-    return trace_update(q_table, rows, action, step_size * error, tilings)
+    return move(q_table, rows, action, step_size, error, tilings)
 
 
 def action_values_at(q_table: jax.Array, rows: jax.Array, action: jax.Array, tilings: jax.Array) -> jax.Array:
@@ -215,21 +216,30 @@ def action_values_at(q_table: jax.Array, rows: jax.Array, action: jax.Array, til
     return value
 
 
-def trace_update(
-    q_table: jax.Array, rows: jax.Array, action: jax.Array, change: jax.Array, tilings: jax.Array
+def move(
+    q_table: jax.Array, rows: jax.Array, action: jax.Array, scale: jax.Array, error: jax.Array, tilings: jax.Array
 ) -> jax.Array:
-    """Every tiling's entry of ``(rows, action)`` moves by ``change`` (rows
-    distinct; out-of-table rows and tilings ``>= tilings`` are dropped)."""
-    if rows.shape[0] == 1:
-        row = rows[0]
-        return q_table.at[row, action].set(q_table[row, action] + change, mode="drop")
-    rows = jnp.where(jnp.arange(rows.shape[0]) < tilings, rows, q_table.shape[0])
-    return q_table.at[rows, action].set(q_table[rows, action] + change, mode="drop")
+    """Every tiling's entry of ``(rows, action)`` moves by ``scale * error``
+    (rows distinct; out-of-table rows and tilings ``>= tilings`` are dropped).
+
+    Tiling 0 is written exactly as :func:`cartq_jax.agent.q_update` writes
+    its entry, ``q + scale * error`` with a product used once, which XLA:CPU
+    turns into the same fused multiply-add in every program, so a one-tiling
+    agent gets the same table whatever its batch compiles in. The other
+    tilings move by the :func:`~cartq_jax._fp.rounded` product.
+    """
+    row = rows[0]
+    q_table = q_table.at[row, action].set(q_table[row, action] + scale * error, mode="drop")
+    if rows.shape[0] > 1:
+        others = jnp.where(jnp.arange(1, rows.shape[0]) < tilings, rows[1:], q_table.shape[0])
+        change = rounded(rounded(scale) * error)
+        q_table = q_table.at[others, action].set(q_table[others, action] + change, mode="drop")
+    return q_table
 
 
 def potential(x: jax.Array, theta: jax.Array, w_x: jax.Array, w_theta: jax.Array) -> jax.Array:
     """The shaping potential ``Φ(s) = −(w_x x² + w_θ θ²)``."""
-    return -(w_x * x * x + w_theta * theta * theta)
+    return -(rounded(w_x * x * x) + rounded(w_theta * theta * theta))
 
 
 def shaped_reward(
@@ -237,7 +247,7 @@ def shaped_reward(
 ) -> jax.Array:
     """``r + γ Φ(s') − Φ(s)``, ``Φ(s') = 0`` past a termination that cuts the
     bootstrap (Ng, Harada & Russell 1999)."""
-    return reward + (gamma * jnp.where(cut, 0.0, phi_next) - phi)
+    return reward + (rounded(gamma * jnp.where(cut, 0.0, phi_next)) - phi)
 
 
 class Buffer(NamedTuple):
@@ -300,6 +310,7 @@ def learn(
     learner: Learner,
     step_size: jax.Array,
     writes: jax.Array,
+    offset: jax.Array,
     n_step: bool,
     traces: bool,
 ) -> tuple[jax.Array, Buffer]:
@@ -308,7 +319,8 @@ def learn(
     In order: the n-step updates of older pending transitions (oldest first;
     all of them when the episode ends, else none but the one whose window
     just filled), the newest transition's update (the one-step update for
-    one-step agents), then the older traced pairs, newest first.
+    one-step agents), then the older traced pairs, newest first, each moved
+    by the :func:`~cartq_jax._fp.rounded` ``α δ e``.
 
     Args:
         q_table: The table this step updates, shape (rows, actions).
@@ -317,8 +329,9 @@ def learn(
         transition: The step's :class:`Transition`.
         learner: The agent's :class:`Learner` hyperparameters.
         step_size: α, or α / tilings under tile coding.
-        writes: Whether this table learns at all this step (false for an
-            inactive agent, or for double Q's table the coin did not pick).
+        writes: Whether the agent learns at all this step (false when inactive).
+        offset: Added to every row written: 0, or the first row of double
+            Q's second table when the coin picked it.
         n_step, traces: Static: whether any agent of the batch uses n-step
             returns or traces.
 
@@ -328,8 +341,8 @@ def learn(
     """
     outside = q_table.shape[0]
 
-    def masked(rows, on):
-        return jnp.where(on & writes, rows, outside)
+    def masked(rows, on):  # rows rise by the offset; unused tilings' rows stay outside the table
+        return jnp.where(on & writes, jnp.minimum(rows + offset, outside), outside)
 
     t = transition
     if not (n_step or traces):
@@ -352,25 +365,26 @@ def learn(
     count = jnp.minimum(buffer.count + 1, learner.n_step)
 
     if n_step:
-        returns = jnp.stack(n_step_returns([values[k] for k in range(history)], t.target, learner.gamma))
-
-        def flush(j, q_table):  # pending transitions, oldest first (k = history - 1 .. 1)
-            k = history - 1 - j
+        # Pending transitions, oldest first (k = history - 1 .. 1), each update
+        # reading the table the previous one left (a loop written out: a
+        # ``fori_loop`` would copy the whole table on every iteration).
+        returns = n_step_returns([values[k] for k in range(history)], t.target, learner.gamma)
+        for k in range(history - 1, 0, -1):
             due = (k < count) & ((k == learner.n_step - 1) | t.done) & jnp.logical_not(uses_traces)
-            return td_update(q_table, masked(rows[k], due), actions[k], returns[k], step_size, learner.tilings)
-
-        q_table = jax.lax.fori_loop(0, history - 1, flush, q_table)
-    error = t.target - action_values_at(q_table, t.rows, t.action, learner.tilings)
+            q_table = td_update(q_table, masked(rows[k], due), actions[k], returns[k], step_size, learner.tilings)
     newest_due = (learner.n_step == 1) | t.done
-    q_table = td_update(q_table, masked(t.rows, newest_due), t.action, t.target, step_size, learner.tilings)
+    target = t.target
     if traces:
-
-        def trace(k, q_table):  # older traced pairs, newest first (k = 1 .. history - 1)
+        error = t.target - action_values_at(q_table, jnp.minimum(t.rows + offset, outside), t.action, learner.tilings)
+        # ``error * 0`` is exactly 0 (error is finite); it makes the update wait
+        # for the read above, so XLA does not copy the whole table to keep it.
+        target = target + error * 0.0
+    q_table = td_update(q_table, masked(t.rows, newest_due), t.action, target, step_size, learner.tilings)
+    if traces:
+        for k in range(1, history):  # the older traced pairs, newest first
             traced = uses_traces & (values[k] > 0)
-            change = step_size * error * values[k]
-            return trace_update(q_table, masked(rows[k], traced), actions[k], change, learner.tilings)
-
-        q_table = jax.lax.fori_loop(1, history, trace, q_table)
+            change = rounded(rounded(step_size * error) * values[k])
+            q_table = move(q_table, masked(rows[k], traced), actions[k], change, 1.0, learner.tilings)
     cleared = jnp.where(t.done, 0, count)
     values = jnp.where(t.done & uses_traces, 0.0, values)
     return q_table, Buffer(rows=rows, actions=actions, values=values, count=cleared)

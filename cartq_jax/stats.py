@@ -50,9 +50,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "area_under_curve",
     "bootstrap_ci",
+    "intervals_overlap",
     "iqm",
     "iqm_curve",
+    "iqm_with_ci",
     "rolling_mean",
     "summarize",
 ]
@@ -405,3 +408,78 @@ def rolling_mean(returns: ArrayLike, window: int = 100) -> NDArray[np.float64]:
         out = csum / ccnt
     out[~valid] = np.nan
     return out
+
+
+def area_under_curve(returns: ArrayLike, fill: ArrayLike | None = None) -> NDArray[np.float64]:
+    """Normalised area under each learning curve: the mean return per episode
+    over the whole episode budget (a sample-efficiency score: an agent that
+    learns sooner has a larger area at the same final return).
+
+    Args:
+        returns: Shape ``(..., episodes)``, per-episode returns; NaN marks
+            episodes an agent did not run (after it stopped).
+        fill: Shape ``returns.shape[:-1]``: the value an agent is held at
+            after it stopped (e.g. its final ``window``-episode mean, so that
+            stopping at the threshold is not scored as zero). None: NaN
+            episodes are skipped (the mean over the episodes run).
+
+    Returns:
+        Shape ``returns.shape[:-1]``; NaN for an agent without any episode
+        and no ``fill``.
+    """
+    x = np.asarray(returns, dtype=np.float64)
+    if x.ndim == 0:
+        raise ValueError("returns must have at least one axis")
+    if fill is not None:
+        held = np.broadcast_to(np.asarray(fill, dtype=np.float64)[..., None], x.shape)
+        x = np.where(np.isnan(x), held, x)
+    valid = ~np.isnan(x)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(valid, x, 0.0).sum(axis=-1) / valid.sum(axis=-1)
+
+
+def iqm_with_ci(
+    scores: ArrayLike, *, reps: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """IQM and its stratified percentile-bootstrap CI, as rliable reports an
+    aggregate.
+
+    Args:
+        scores: Shape ``(runs,)`` (one stratum) or ``(runs, tasks)`` (seeds
+            resampled within each task's column; the IQM pools the whole
+            matrix). Must not contain NaN.
+        reps, confidence: As :func:`bootstrap_ci`.
+        seed: Seed of ``numpy.random.default_rng`` for the resamples; the same
+            seed gives the same resample indices for every ``scores`` of one
+            shape (common random numbers when comparing methods).
+
+    Returns:
+        ``(iqm, low, high)``; all NaN for empty ``scores``.
+    """
+    x = np.asarray(scores, dtype=np.float64)
+    if x.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    low, high = bootstrap_ci(x, iqm, reps=reps, confidence=confidence, rng=np.random.default_rng(seed))
+    return float(iqm(x)), low, high
+
+
+def intervals_overlap(low: ArrayLike, high: ArrayLike) -> NDArray[np.bool_]:
+    """Which pairs of intervals ``[low[i], high[i]]`` share a point.
+
+    Two confidence intervals that overlap do not separate the two estimates
+    (the converse is not a test: intervals that just overlap can still differ
+    significantly), so methods whose CIs overlap are reported as not
+    distinguishable.
+
+    Args:
+        low, high: Shape ``(n,)``, ``low <= high``; NaN bounds overlap nothing.
+
+    Returns:
+        Shape ``(n, n)``, symmetric; ``[i, i]`` is true unless interval ``i``
+        has a NaN bound.
+    """
+    lo = np.asarray(low, dtype=np.float64)
+    hi = np.asarray(high, dtype=np.float64)
+    if lo.ndim != 1 or lo.shape != hi.shape:
+        raise ValueError(f"low and high must be 1-D of equal length, got {lo.shape} and {hi.shape}")
+    return (lo[:, None] <= hi[None, :]) & (lo[None, :] <= hi[:, None])

@@ -53,10 +53,11 @@ class TrainState:
     """One agent's training state (leading agent axis when batched).
 
     Attributes:
-        q_table: Action values, shape (tilings * num_states, 2): tiling
-            ``t`` owns rows ``t * num_states`` on (one tiling: the plain table).
-        q_table_b: Double Q's second table, same shape as ``q_table`` when
-            some agent of the batch uses double Q, else an unused (1, 2).
+        q_table: Action values, shape (tables * tilings * num_states, 2):
+            tiling ``t`` owns rows ``t * num_states`` on (one tiling: the plain
+            table). ``tables`` is 2 when some agent of the batch uses double
+            Q: its second table Q_B is the second half (rows
+            ``tilings * num_states`` on), unused by the other agents.
         env_state: The environment's current state.
         state_row: Table row of the current observation per tiling, shape
             (tilings,), int32; tilings past the agent's own hold
@@ -88,8 +89,7 @@ class TrainState:
             one unused row).
     """
 
-    q_table: jax.Array  # (tilings * num_states, 2)
-    q_table_b: jax.Array  # (tilings * num_states or 0, 2)
+    q_table: jax.Array  # (tables * tilings * num_states, 2)
     env_state: env.EnvState
     state_row: jax.Array  # (tilings,)
     next_action: jax.Array  # ()
@@ -169,12 +169,11 @@ def init(key: jax.Array, hparams: HParams, shapes: Shapes) -> TrainState:
     obs, env_state = env.reset(reset_key, hparams.env)
     float_dtype = jnp.result_type(float)
     table_rows = shapes.tilings * shapes.num_states
-    # Unused buffers keep one placeholder row: XLA gives zero-size outputs no
-    # sharding, so they could not go back into a sharded chunk.
+    # An unused buffer keeps one placeholder row: XLA gives zero-size outputs
+    # no sharding, so they could not go back into a sharded chunk.
     history = max(shapes.history, 1)
     return TrainState(
-        q_table=agent.init_q_table(table_rows, hparams.q_init),
-        q_table_b=agent.init_q_table(table_rows if shapes.uses("double_q") else 1, hparams.q_init),
+        q_table=agent.init_q_table(shapes.tables * table_rows, hparams.q_init),
         env_state=env_state,
         state_row=state_rows(discretizers(hparams, shapes), obs, hparams, shapes),
         next_action=jnp.int32(-1),
@@ -227,7 +226,6 @@ class Moved(NamedTuple):
     """What :func:`act_and_learn` returns: the step up to the episode's end."""
 
     q_table: jax.Array
-    q_table_b: jax.Array
     buffer: learning.Buffer
     env_state: env.EnvState
     next_rows: jax.Array  # (tilings,)
@@ -236,12 +234,12 @@ class Moved(NamedTuple):
     done: jax.Array
 
 
-def _policy_values(q_table, q_table_b, rows, hparams: HParams, shapes: Shapes) -> learning.Values:
+def _policy_values(q_table, rows, hparams: HParams, shapes: Shapes) -> learning.Values:
     """The values the policy acts on: Q_A, or Q_A + Q_B for double Q."""
     values = learning.action_values(q_table, rows, hparams.tilings)
     if not shapes.uses("double_q"):
         return values
-    other = learning.action_values(q_table_b, rows, hparams.tilings)
+    other = learning.action_values(q_table, rows + shapes.tilings * shapes.num_states, hparams.tilings)
     double = hparams.algorithm == learning.DOUBLE_Q
     return tuple(jnp.where(double, a + b, a) for a, b in zip(values, other, strict=True))
 
@@ -257,7 +255,7 @@ def act_and_learn(
     inactive agent are left unchanged.
     """
     use = shapes.uses
-    policy = _policy_values(state.q_table, state.q_table_b, state.state_row, hparams, shapes)
+    policy = _policy_values(state.q_table, state.state_row, hparams, shapes)
     softmax = use("softmax")
     action = learning.select_action(
         draws.explore_u, draws.action_u, policy, state.epsilon, state.temperature, hparams.exploration, softmax
@@ -271,10 +269,13 @@ def act_and_learn(
     # The bootstrap value V(s') of each agent's algorithm, from the table it updates.
     values_a = learning.action_values(state.q_table, next_rows, hparams.tilings)
     learn_a, values, other, policy_next = jnp.bool_(True), values_a, None, values_a
+    offset = jnp.int32(0)  # of the table this step updates: Q_B is the table's second half
     if use("double_q"):
-        values_b = learning.action_values(state.q_table_b, next_rows, hparams.tilings)
+        half = shapes.tilings * shapes.num_states
+        values_b = learning.action_values(state.q_table, next_rows + half, hparams.tilings)
         double = hparams.algorithm == learning.DOUBLE_Q
         learn_a = jnp.logical_not(double) | (draws.coin_u < 0.5)
+        offset = jnp.where(learn_a, 0, half).astype(jnp.int32)
         values = tuple(jnp.where(learn_a, a, b) for a, b in zip(values_a, values_b, strict=True))
         other = tuple(jnp.where(learn_a, b, a) for a, b in zip(values_a, values_b, strict=True))
         policy_next = tuple(jnp.where(double, a + b, a) for a, b in zip(values_a, values_b, strict=True))
@@ -321,15 +322,17 @@ def act_and_learn(
         gamma=hparams.gamma,
         tilings=hparams.tilings,
     )
-    flags = dict(n_step=use("n_step"), traces=use("traces"))
     q_table, buffer = learning.learn(
-        state.q_table, state.buffer, transition, learner, step_size, active & learn_a, **flags
+        state.q_table,
+        state.buffer,
+        transition,
+        learner,
+        step_size,
+        active,
+        offset,
+        n_step=use("n_step"),
+        traces=use("traces"),
     )
-    q_table_b = state.q_table_b
-    if use("double_q"):
-        q_table_b, _ = learning.learn(
-            q_table_b, state.buffer, transition, learner, step_size, active & jnp.logical_not(learn_a), **flags
-        )
     next_action = state.next_action
     if use("sarsa"):
         next_action = jnp.where(
@@ -337,7 +340,6 @@ def act_and_learn(
         )
     return Moved(
         q_table=q_table,
-        q_table_b=q_table_b,
         buffer=buffer,
         env_state=next_env,
         next_rows=next_rows,
@@ -396,7 +398,6 @@ def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
     start_obs, start = env.start_from_uniform(start_uniforms)
     new = dict(
         q_table=moved.q_table,
-        q_table_b=moved.q_table_b,
         buffer=moved.buffer,
         env_state=env.reset_where(done, start, moved.env_state),
         state_row=jnp.where(done, state_rows(discs, start_obs, hparams, shapes), moved.next_rows),
@@ -441,11 +442,14 @@ def train(key: jax.Array, hparams: HParams, shapes: Shapes, num_steps: int) -> T
 
 def policy_table(state: TrainState, hparams: HParams, shapes: Shapes) -> jax.Array:
     """The table the greedy policy reads, shape (..., tilings * num_states, 2):
-    ``q_table``, or ``q_table + q_table_b`` for double Q (batched or not)."""
+    ``q_table``, or for double Q the sum of its two halves Q_A + Q_B
+    (batched or not)."""
     if not shapes.uses("double_q"):
         return state.q_table
+    half = shapes.tilings * shapes.num_states
+    q_a, q_b = state.q_table[..., :half, :], state.q_table[..., half:, :]
     double = (hparams.algorithm == learning.DOUBLE_Q)[..., None, None]
-    return jnp.where(double, state.q_table + state.q_table_b, state.q_table)
+    return jnp.where(double, q_a + q_b, q_a)
 
 
 def rolling_mean(state: TrainState, shapes: Shapes) -> jax.Array:

@@ -144,7 +144,6 @@ def _step(state: TrainState, loop: _Loop, axis_name: str | None) -> TrainState:
     stepped = replace(
         state,
         q_table=moved.q_table,
-        q_table_b=moved.q_table_b,
         buffer=jax.tree.map(keep, moved.buffer, state.buffer),
         env_state=jax.tree.map(keep, moved.env_state, state.env_state),
         state_row=keep(moved.next_rows, state.state_row),
@@ -269,7 +268,7 @@ its static arguments bound) through :func:`compile_chunk`, as
 :func:`train_batch` does."""
 
 
-MIN_AGENTS_PER_DEVICE = 8
+MIN_AGENTS_PER_DEVICE = 16
 """Fewest agents per device a chunk is compiled for; smaller batches are padded
 with copies of an agent. With one agent XLA rewrites the record scatter into a
 dynamic-update-slice that copies the whole record array every step; with

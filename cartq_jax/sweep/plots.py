@@ -17,6 +17,12 @@ long configuration labels are wrapped.
   of the episodes each seed needed to reach the threshold, with ``k/n reached``.
 * :func:`plot_learning_curves`, :func:`plot_sensitivity`,
   :func:`plot_episodes_to_threshold`: the same figures, written as PNGs.
+* :func:`comparison_curves_figure`: one learning curve per method (e.g. each
+  algorithm at its best configuration), every one in colour with its band.
+* :func:`comparison_heatmap_figure`: a table of scores over two factors (e.g.
+  algorithm × representation), each cell with its CI and a note, the best
+  cell of each column outlined.
+* :func:`plot_comparison_curves`, :func:`plot_comparison_heatmap`: those, as PNGs.
 * :func:`short_label`, :func:`describe_value`: compact text for configurations
   (``α=log(0.1,25) γ=0.99 bins=11·11·11·11 boot_term=T``) and single values.
 
@@ -59,6 +65,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Colormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.image import AxesImage
+from matplotlib.patches import Rectangle
 from matplotlib.text import Text
 from matplotlib.transforms import Bbox
 from numpy.typing import ArrayLike, NDArray
@@ -69,9 +76,13 @@ from cartq_jax._files import atomic_path
 __all__ = [
     "AXIS_NAMES",
     "AXIS_SYMBOLS",
+    "comparison_curves_figure",
+    "comparison_heatmap_figure",
     "describe_value",
     "episodes_to_threshold_figure",
     "learning_curves_figure",
+    "plot_comparison_curves",
+    "plot_comparison_heatmap",
     "plot_episodes_to_threshold",
     "plot_learning_curves",
     "plot_sensitivity",
@@ -102,6 +113,14 @@ AXIS_SYMBOLS: dict[str, str] = {
     "semi_implicit": "semi_impl",
     "sutton_barto_reward": "sb_reward",
     "force_mag": "force",
+    "algorithm": "alg",
+    "n_step": "n",
+    "lambda_": "λ",
+    "exploration": "explore",
+    "temperature": "τ",
+    "shaping_x": "w_x",
+    "shaping_theta": "w_θ",
+    "representation": "repr",
 }
 """Short names used by :func:`short_label`; other axes keep their own name."""
 
@@ -119,6 +138,16 @@ AXIS_NAMES: dict[str, str] = {
     "semi_implicit": "semi-implicit Euler",
     "sutton_barto_reward": "Sutton-Barto reward",
     "force_mag": "push force",
+    "algorithm": "algorithm",
+    "n_step": "n-step return length",
+    "lambda_": "λ (trace decay)",
+    "exploration": "exploration",
+    "temperature": "τ (softmax temperature)",
+    "shaping_x": "shaping weight w_x (1/m²)",
+    "shaping_theta": "shaping weight w_θ (1/rad²)",
+    "tilings": "tilings",
+    "edges": "explicit bin edges",
+    "representation": "state representation",
 }
 """Human-readable axis titles for figures; other axes keep their own name."""
 
@@ -157,6 +186,26 @@ def _bounds_text(bounds: Sequence[Sequence[float]]) -> str:
     return ",".join(parts)
 
 
+_REPRESENTATION_KEYS = ("bins", "bounds", "tilings", "edges")
+
+
+def describe_representation(config: Mapping[str, Any], with_bounds: bool = False) -> str:
+    """A state representation in a few characters: ``"11·11·11·11"`` (bins),
+    ``"8×1·1·6·12"`` (8 tilings), ``"boxes162"`` (the 1983 boxes) or
+    ``"edges3·3·6·3"`` (other explicit edges); ``with_bounds`` appends a
+    bins representation's bounds after ``|``."""
+    from cartq_jax.sweep.config import REPRESENTATION_PRESETS
+
+    bins = describe_value("bins", config["bins"])
+    if config.get("edges") is not None:
+        for name, preset in REPRESENTATION_PRESETS.items():
+            if tuple(config["edges"]) == preset["edges"]:
+                return name
+        return f"edges{bins}"
+    text = f"{config['tilings']}×{bins}" if config.get("tilings", 1) > 1 else bins
+    return f"{text}|{describe_value('bounds', config['bounds'])}" if with_bounds else text
+
+
 def describe_value(axis: str, value: Any) -> str:
     """Compact, space-free text of one hyperparameter value.
 
@@ -179,6 +228,8 @@ def describe_value(axis: str, value: Any) -> str:
     """
     if isinstance(value, bool | np.bool_):
         return "T" if value else "F"
+    if axis == "edges" and value is not None:
+        return "|".join(",".join(_num(e) for e in dim) or "-" for dim in value)
     if isinstance(value, Mapping):
         if "schedule" in value:
             params = [v for k, v in value.items() if k != "schedule"]
@@ -214,7 +265,16 @@ def short_label(config: Mapping[str, Any], axes: Sequence[str]) -> str:
         ``"default"`` when ``axes`` is empty (nothing is varied).
     """
     parts = []
+    # A grid of tilings or edges gets one representation label for bins, bounds, tilings and edges
+    # (without the bounds: representations that differ only in bounds share a label).
+    if "tilings" in axes or "edges" in axes:
+        at = min(axes.index(a) for a in _REPRESENTATION_KEYS if a in axes)
+        rest = [a for a in axes if a not in _REPRESENTATION_KEYS]
+        axes = [*rest[:at], "representation", *rest[at:]]
     for axis in axes:
+        if axis == "representation":
+            parts.append(f"repr={describe_representation(config)}")
+            continue
         if axis == "discretizer" and axis not in config:
             value: Any = {"bins": config["bins"], "bounds": config["bounds"]}
         else:
@@ -1007,3 +1067,226 @@ def plot_episodes_to_threshold(
     keywords) as a PNG to ``path``, atomically, creating parent folders;
     returns ``Path(path)``."""
     return _save(episodes_to_threshold_figure(episodes, labels, **options), path)
+
+
+# ------------------------------------------------------------- comparisons
+
+
+def comparison_curves_figure(
+    returns: ArrayLike,
+    labels: Sequence[str],
+    *,
+    window: int = 100,
+    threshold: float | None = None,
+    statistic: Statistic = "mean",
+    reps: int = 1000,
+    seed: int = 0,
+    title: str | None = None,
+) -> Figure:
+    """Learning curves of a few methods, each one in colour with its band.
+
+    The curves are computed as in :func:`learning_curves_figure` (per-seed
+    trailing mean over ``window`` episodes, then the across-seed ``statistic``
+    with a 95% percentile-bootstrap band); every method is drawn and named in
+    the legend, which lists them by their final value.
+
+    Args:
+        returns: Shape ``(methods, seeds, episodes)``, episode returns (e.g.
+            each algorithm's best configuration); NaN where an agent has no
+            record.
+        labels: ``methods`` strings, e.g. ``"q_learning: α=0.1 λ=0.8"``.
+        window, threshold, statistic, reps, seed: As
+            :func:`learning_curves_figure` (here the mean is the default).
+        title: Figure title, wrapped to the figure's width; a default one
+            counts the methods and seeds.
+
+    Returns:
+        A 10 x 6 inch, 120 dpi figure on an Agg canvas, laid out.
+    """
+    data = _curve_data(returns, len(labels), window, statistic, len(labels), 0)
+    fig = _new_figure(10, 6)
+    ax = fig.add_subplot()
+    handles = _draw_curves(ax, data, labels, threshold, statistic, reps, seed)
+    _curve_limits(ax, data, threshold)
+    n_methods, n_seeds = data.smoothed.shape[:2]
+    ax.set_xlabel("episode")
+    ax.set_ylabel(f"return, {statistic.upper()} over seeds of the {window}-episode mean")
+    ax.grid(True, alpha=0.3)
+    if title is None:
+        title = f"Learning curves: {n_methods} method{'s' * (n_methods != 1)} × {n_seeds} seed{'s' * (n_seeds != 1)}"
+    title_text = ax.set_title(title)
+    band = "; CI and shaded band: 95% bootstrap confidence interval over seeds" if n_seeds > 1 else ""
+    legend_title = f"Ranked by the final {statistic.upper()} (the value at the last recorded episode, dot){band}"
+    fig.legend(
+        handles=handles,
+        loc="outside lower center",
+        ncols=1,
+        fontsize=8,
+        title=_wrap(legend_title, 140),
+        title_fontsize=8,
+        frameon=False,
+        alignment="left",
+    )
+    _fit_title(fig, title_text)
+    return fig
+
+
+def plot_comparison_curves(
+    path: str | os.PathLike[str], returns: ArrayLike, labels: Sequence[str], **options: Any
+) -> Path:
+    """Writes :func:`comparison_curves_figure` (the same arguments; ``options`` are its
+    keywords) as a PNG to ``path``, atomically, creating parent folders;
+    returns ``Path(path)``."""
+    return _save(comparison_curves_figure(returns, labels, **options), path)
+
+
+def _column_best(table: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """(rows, cols): the first largest finite cell of each column."""
+    marks = np.zeros(table.shape, dtype=bool)
+    for c in range(table.shape[1]):
+        column = table[:, c]
+        if np.isfinite(column).any():
+            marks[int(np.nanargmax(np.where(np.isfinite(column), column, -np.inf))), c] = True
+    return marks
+
+
+def _comparison_cells(
+    ax: Axes,
+    table: NDArray[np.float64],
+    low: NDArray[np.float64] | None,
+    high: NDArray[np.float64] | None,
+    notes: Sequence[Sequence[str]] | None,
+    cmap: Colormap,
+    norm: Normalize,
+    width_chars: int,
+) -> None:
+    """Each cell's value (bold), its CI and its note, stacked about the centre."""
+    ny, nx = table.shape
+    fs = 10 if max(nx, ny) <= 6 else 9
+    for r in range(ny):
+        for c in range(nx):
+            value = table[r, c]
+            finite = bool(np.isfinite(value))
+            color = _text_color(cmap(norm(value))) if finite else "0.3"
+            texts: list[tuple[str, dict[str, Any]]] = [
+                (_fmt(value) if finite else "no data", {"weight": "bold", "fontsize": fs})
+            ]
+            if finite and low is not None and high is not None and np.isfinite(low[r, c]):
+                texts.append((f"[{_fmt(low[r, c])}–{_fmt(high[r, c])}]", {"fontsize": fs - 2}))
+            if notes is not None and notes[r][c]:
+                texts.append((_wrap(str(notes[r][c]), width_chars), {"fontsize": fs - 3}))
+            heights = [1.25 * style["fontsize"] * (1 + t.count("\n")) for t, style in texts]  # points
+            top = sum(heights) / 2.0
+            for (t, style), h in zip(texts, heights, strict=True):
+                ax.annotate(
+                    t,
+                    (c, r),
+                    xytext=(0, top - h / 2.0),
+                    textcoords="offset points",
+                    ha="center",
+                    va="center",
+                    color=color,
+                    **style,
+                )
+                top -= h
+
+
+def comparison_heatmap_figure(
+    table: ArrayLike,
+    row_labels: Sequence[str],
+    column_labels: Sequence[str],
+    *,
+    low: ArrayLike | None = None,
+    high: ArrayLike | None = None,
+    notes: Sequence[Sequence[str]] | None = None,
+    row_title: str = "algorithm",
+    column_title: str = "representation",
+    score_label: str = "final return",
+    title: str | None = None,
+    caption: str | None = None,
+    vmin: float | None = None,
+    vmax: float | None = None,
+) -> Figure:
+    """A heatmap of one score per (row, column) pair, e.g. each algorithm's
+    best IQM on each representation.
+
+    Unlike :func:`sensitivity_figure`, which pools agents, each cell here is
+    given: its value (bold), its confidence interval ``[low–high]`` and a note
+    (e.g. the hyperparameters of the configuration it comes from). The largest
+    finite cell of each column is outlined.
+
+    Args:
+        table: Shape ``(rows, columns)``; NaN cells are drawn grey, "no data".
+        row_labels, column_labels: ``rows`` and ``columns`` strings.
+        low, high: Shape ``(rows, columns)``: each cell's interval, or None.
+        notes: ``rows`` lists of ``columns`` strings, or None.
+        row_title, column_title: Axis titles.
+        score_label: What the cells are, for the colorbar.
+        title: Figure title, wrapped to the figure's width; a default one
+            names the score and the factors.
+        caption: Small text under the figure; a default one says what the
+            cell texts and the outline are.
+        vmin, vmax: Colour scale limits; default: the range of the cells.
+
+    Returns:
+        A 120 dpi figure on an Agg canvas, laid out, sized to the table.
+    """
+    values = np.asarray(table, dtype=np.float64)
+    if values.ndim != 2:
+        raise ValueError(f"table must be (rows, columns), got shape {values.shape}")
+    ny, nx = values.shape
+    if len(row_labels) != ny or len(column_labels) != nx:
+        raise ValueError(f"{len(row_labels)} x {len(column_labels)} labels for a {ny} x {nx} table")
+    bounds = [None if b is None else np.asarray(b, dtype=np.float64) for b in (low, high)]
+    for b in bounds:
+        if b is not None and b.shape != values.shape:
+            raise ValueError(f"low/high must have the table's shape {values.shape}, got {b.shape}")
+    if notes is not None and (len(notes) != ny or any(len(row) != nx for row in notes)):
+        raise ValueError(f"notes must be {ny} lists of {nx} strings")
+    layout = _heatmap_layout([str(v) for v in column_labels], [str(v) for v in row_labels])
+    lines = 1 + (low is not None) + 2 * (notes is not None)
+    height = min(max(3.6, (0.3 + 0.27 * lines) * ny + 2.6), 16.0)
+    fig = _new_figure(max(layout.width, 1.9 * nx + 3.0), height)
+    ax = fig.add_subplot()
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
+    norm = _heatmap_norm(values, vmin, vmax)
+    image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, norm=norm, aspect="auto")
+    _comparison_cells(ax, values, bounds[0], bounds[1], notes, cmap, norm, 24)
+    for r, c in zip(*np.nonzero(_column_best(values)), strict=True):
+        ax.add_patch(Rectangle((c - 0.48, r - 0.48), 0.96, 0.96, fill=False, edgecolor="#d62728", lw=2.5))
+    rotate = layout.rotate
+    ax.set_xticks(range(nx), layout.x_ticks, rotation=30 if rotate else 0, ha="right" if rotate else "center")
+    ax.set_yticks(range(ny), layout.y_ticks)
+    ax.set_xlabel(column_title)
+    ax.set_ylabel(row_title)
+    ax.tick_params(length=0)
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+    cbar = fig.colorbar(image, ax=ax, shrink=0.9)
+    cbar.set_label(score_label)
+    if title is None:
+        title = f"{score_label[:1].upper()}{score_label[1:]} by {row_title} × {column_title}"
+    title_text = ax.set_title(title, fontsize=11, loc="left")
+    if caption is None:
+        parts = ["each cell: the value (bold)"]
+        if low is not None:
+            parts.append("[its confidence interval]")
+        if notes is not None:
+            parts.append("and where it comes from")
+        caption = " ".join(parts) + f"; outlined: the best {row_title} of each {column_title}"
+    fig.supxlabel(_wrap(caption, int(fig.get_figwidth() * 17)), fontsize=8, color="0.3")
+    _fit_title(fig, title_text)
+    return fig
+
+
+def plot_comparison_heatmap(
+    path: str | os.PathLike[str],
+    table: ArrayLike,
+    row_labels: Sequence[str],
+    column_labels: Sequence[str],
+    **options: Any,
+) -> Path:
+    """Writes :func:`comparison_heatmap_figure` (the same arguments; ``options`` are its
+    keywords) as a PNG to ``path``, atomically, creating parent folders;
+    returns ``Path(path)``."""
+    return _save(comparison_heatmap_figure(table, row_labels, column_labels, **options), path)

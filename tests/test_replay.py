@@ -412,6 +412,7 @@ def _outputs(state: Any, impl: str, names: Sequence[str], shapes: cq.Shapes) -> 
     from cartq_jax.trainer import rolling_mean
 
     fields = {f: getattr(state, f) for f in STATE_FIELDS}
+    fields["state_row"] = state.state_row[..., 0]  # the row of tiling 0, the only one for bins
     fields |= {f"env_{f}": getattr(state.env_state, f) for f in ENV_FIELDS}
     fields["rolling_mean"] = rolling_mean(state, shapes)
     return {f"{impl}:{n}:{f}": np.asarray(v)[i] for f, v in fields.items() for i, n in enumerate(names)}
@@ -447,6 +448,7 @@ def _jax_main(out: str, reference_steps: str) -> None:
     for _ in range(int(np.max(engine.step)) // CHUNK + 2):  # bounded, in case some agent never freezes
         state = cq.run_batch(state, hparams, SHAPES, CHUNK)
         snap = {f: np.asarray(getattr(state, f)) for f in SNAPSHOT_FIELDS}
+        snap["state_row"] = snap["state_row"][..., 0]  # tiling 0's row
         snap |= {f: np.asarray(getattr(state.env_state, f)) for f in ENV_FIELDS}
         if snaps and all(np.array_equal(snap[f], snaps[-1][f], equal_nan=True) for f in snap):
             break  # every agent frozen

@@ -30,6 +30,22 @@ Contenders (:data:`CONTENDERS`):
   ``--paper-loop-max-agents`` agents; above that it is reported as skipped
   with an estimate of how long it would take.
 
+The method rows (:data:`METHOD_CONTENDERS`, ``cartq_jax:<name>`` for each
+name of :data:`METHODS`: ``sarsa``, ``expected_sarsa``, ``double_q``,
+``n_step16``, ``traces16`` (λ = 0.75, trace length 16 at γ = 0.99),
+``tiles8``, ``boxes162``, ``coarse``) run exactly as the ``cartq_jax`` row
+(:func:`run_per_core`, the sweep's batches), with that method's
+``cartq_jax.make_hparams`` keywords in place of the paper's Q-learning agent
+and the workload otherwise the paper's. Their ``ratio_to_cartq_jax`` is
+therefore the ratio to Q-learning measured in the same run. They are in the
+default set but run only at the ``N`` of ``--agents`` that are also in
+``--method-agents`` (default 256 1024; so none with ``--quick``); they are
+printed in a block of their own, beside each one's target ratio
+(:data:`METHOD_TARGETS`, never asserted). Their JSON rows also carry
+``method``, ``method_hparams``, ``target_ratio`` and, read back from what the
+processes compiled, ``agent`` and ``shapes`` (:func:`agent_info`; the
+``cartq_jax`` rows carry those two as well).
+
 Each contender (and, by default, each ``N``) runs in its own Python
 subprocess (:func:`child_env` sets it up): the device count has to be set
 through ``XLA_FLAGS`` before JAX starts, numba's compile time is then real,
@@ -88,9 +104,39 @@ from typing import Annotated, Any
 import tyro
 
 from cartq_jax._errors import InputError
+from cartq_jax.discretize import BOXES_162_EDGES
 from experiments import _cli
 
-CONTENDERS = (
+_COARSE_BOUNDS = ((-4.8, 4.8), (-0.5, 0.5), (-0.418879, 0.418879), (-0.872665, 0.872665))
+METHODS: dict[str, dict[str, Any]] = {
+    "sarsa": {"algorithm": "sarsa"},
+    "expected_sarsa": {"algorithm": "expected_sarsa"},
+    "double_q": {"algorithm": "double_q"},
+    "n_step16": {"n_step": 16},
+    "traces16": {"lambda_": 0.75},  # with gamma 0.99: trace length K = 16
+    "tiles8": {"tilings": 8},
+    "boxes162": {"edges": BOXES_162_EDGES},
+    "coarse": {"bins": (1, 1, 6, 12), "bounds": _COARSE_BOUNDS},
+}
+"""The method rows: ``cartq_jax:<name>`` runs exactly as the ``cartq_jax`` row
+(:func:`run_per_core`) with ``cartq_jax.make_hparams(**METHODS[name])`` in
+place of the paper's Q-learning agent (the workload is otherwise the
+paper's), so its ``ratio_to_cartq_jax`` is its rate over Q-learning's at the
+same ``N`` in the same run."""
+METHOD_TARGETS = {
+    "sarsa": 0.8,
+    "expected_sarsa": 0.8,
+    "double_q": 0.8,
+    "n_step16": 0.4,
+    "traces16": 0.4,
+    "tiles8": 0.3,
+}
+"""The rate each method should keep, as a fraction of Q-learning's (printed beside its ratio, never asserted)."""
+METHOD_PREFIX = "cartq_jax:"
+METHOD_CONTENDERS = tuple(METHOD_PREFIX + m for m in METHODS)
+DEFAULT_METHOD_AGENTS = (256, 1024)
+
+MAIN_CONTENDERS = (
     "cartq_jax",
     "cartq_jax-1device",
     "gymnax",
@@ -99,7 +145,10 @@ CONTENDERS = (
     "numba",
     "numba-parallel",
 )
-"""Every contender, in the order they run and are listed."""
+"""The contenders of the main table: cartq_jax's paper agent and the reference implementations."""
+CONTENDERS = (MAIN_CONTENDERS[0], *METHOD_CONTENDERS, *MAIN_CONTENDERS[1:])
+"""Every contender, in the order they run and are listed (the method rows run
+right after the ``cartq_jax`` row they are compared with)."""
 
 CARTQ_JAX_CONTENDERS = ("cartq_jax", "cartq_jax-1device")
 JAX_CONTENDERS = (*CARTQ_JAX_CONTENDERS, "gymnax")
@@ -178,9 +227,14 @@ class Args:
 
     agents: Annotated[tuple[int, ...] | None, tyro.conf.arg(metavar="N [N ...]")] = None
     """Agent counts; default: 1 16 256 1024 4096 (1 16 with --quick)."""
-    contenders: Annotated[tuple[str, ...], tyro.conf.arg(metavar="NAME [NAME ...]")] = CONTENDERS
+    contenders: Annotated[tuple[str, ...] | None, tyro.conf.arg(metavar="NAME [NAME ...]")] = None
     """Contenders to run, any of: cartq_jax cartq_jax-1device gymnax paper-loop gymnasium-vector numba
-    numba-parallel."""
+    numba-parallel, and the method rows cartq_jax:sarsa cartq_jax:expected_sarsa cartq_jax:double_q
+    cartq_jax:n_step16 cartq_jax:traces16 cartq_jax:tiles8 cartq_jax:boxes162 cartq_jax:coarse (cartq_jax
+    with that agent, compared with cartq_jax's Q-learning); default: all of them."""
+    method_agents: Annotated[tuple[int, ...], tyro.conf.arg(metavar="N [N ...]")] = DEFAULT_METHOD_AGENTS
+    """Agent counts of the method rows (cartq_jax:*), those of --agents among them; default: 256 1024 (so
+    none with --quick)."""
     seconds: float = DEFAULT_SECONDS
     """Target duration of one timed run, s."""
     steps: Annotated[int | None, tyro.conf.arg(metavar="T")] = None
@@ -216,16 +270,36 @@ def resolve(args: Args) -> Args:
     """``args`` with every ``None`` default filled in (``--quick`` decides
     some); raises :class:`InputError` for a value out of range."""
     quick = args.quick
+    chosen = args.contenders is not None
     args = dataclasses.replace(
         args,
         agents=tuple(args.agents or (QUICK_AGENTS if quick else DEFAULT_AGENTS)),
+        contenders=tuple(args.contenders) if chosen else CONTENDERS,
         steps=args.steps if args.steps is not None or not quick else QUICK_STEPS,
         repeats=args.repeats if args.repeats is not None else (1 if quick else DEFAULT_REPEATS),
         isolate=args.isolate or ("contender" if quick else "size"),
         devices=args.devices if args.devices is not None else os.cpu_count() or 1,
     )
     check(args)
+    methods = [c for c in args.contenders if c in METHOD_CONTENDERS]
+    if chosen and methods and not contender_sizes(methods[0], args):
+        raise InputError(
+            f"--method-agents: none of {' '.join(map(str, args.method_agents)) or 'none'} is in --agents "
+            f"{' '.join(map(str, args.agents))}, so {methods[0]} has no N to run at"
+        )
     return args
+
+
+def contender_sizes(contender: str, args: Args) -> list[int]:
+    """The ``N`` at which ``contender`` runs, ascending: every ``--agents`` value,
+    or for a method row those of them in ``--method-agents``."""
+    sizes = sorted(set(args.agents))
+    return [n for n in sizes if n in args.method_agents] if contender in METHOD_CONTENDERS else sizes
+
+
+def method_of(contender: str) -> str | None:
+    """The :data:`METHODS` name of a method contender, None for any other."""
+    return contender[len(METHOD_PREFIX) :] if contender in METHOD_CONTENDERS else None
 
 
 def check(args: Args) -> None:
@@ -238,6 +312,7 @@ def check(args: Args) -> None:
         raise InputError(f"--isolate must be one of {' '.join(ISOLATE_MODES)}, got {args.isolate}")
     at_least_one = {
         "--agents": min(args.agents),
+        "--method-agents": min(args.method_agents, default=1),
         "--steps": 1 if args.steps is None else args.steps,
         "--repeats": args.repeats,
         "--devices": args.devices,
@@ -402,33 +477,66 @@ def _fmt(value, spec: str, missing: str = "-") -> str:
     return format(value, spec)
 
 
-def format_table(results: Sequence[dict]) -> str:
-    """The results as a fixed-width text table, one row per (contender, N)."""
-    headers = ("contender", "N", "T", "agent-steps/s (M)", "× vs cartq_jax", "compile s", "peak RSS MB", "status")
-    rows = []
-    for r in results:
-        rate = r.get("agent_steps_per_s")
-        rows.append(
-            (
-                r["contender"],
-                str(r["agents"]),
-                _fmt(r.get("steps"), "d"),
-                _fmt(None if rate is None else rate / 1e6, ".3f"),
-                _fmt(r.get("ratio_to_cartq_jax"), ".3f"),
-                _fmt(r.get("compile_s"), ".2f"),
-                _fmt(r.get("peak_rss_mb"), ".0f"),
-                r["status"],
-            )
-        )
+def _text_table(headers: Sequence[str], rows: Sequence[Sequence[str]], left: set[int]) -> list[str]:
+    """Fixed-width lines: the header, a rule, one line per row (columns in ``left`` left-aligned)."""
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(headers)]
-    right = {1, 2, 3, 4, 5, 6}
 
     def line(cells):
-        out = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths, strict=True))]
+        out = [c.ljust(w) if i in left else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths, strict=True))]
         return "  ".join(out).rstrip()
 
-    sep = "  ".join("-" * w for w in widths)
-    return "\n".join([line(headers), sep, *(line(row) for row in rows)])
+    return [line(headers), "  ".join("-" * w for w in widths), *(line(row) for row in rows)]
+
+
+def _cells(r: dict) -> list[str]:
+    rate = r.get("agent_steps_per_s")
+    return [
+        r["contender"],
+        str(r["agents"]),
+        _fmt(r.get("steps"), "d"),
+        _fmt(None if rate is None else rate / 1e6, ".3f"),
+        _fmt(r.get("ratio_to_cartq_jax"), ".3f"),
+        _fmt(r.get("compile_s"), ".2f"),
+        _fmt(r.get("peak_rss_mb"), ".0f"),
+        r["status"],
+    ]
+
+
+def format_target(r: dict) -> str:
+    """A method row's target ratio (:data:`METHOD_TARGETS`) and whether this run met it; "-" if none."""
+    target = METHOD_TARGETS.get(method_of(r["contender"]) or "")
+    if target is None:
+        return "-"
+    got = r.get("ratio_to_cartq_jax")
+    return f">= {target:.2f}" + ("" if got is None else " (met)" if got >= target else " (below)")
+
+
+METHODS_TITLE = (
+    "methods: cartq_jax with another agent (make_hparams of METHODS), run exactly as the cartq_jax row; "
+    "× = rate / cartq_jax's Q-learning rate at the same N in this run"
+)
+
+
+def format_table(results: Sequence[dict]) -> str:
+    """The results as fixed-width text tables, one row per (contender, N):
+    the main contenders, then (if any ran) the method rows in a block of
+    their own, whose ratio is to Q-learning and which shows each target."""
+    headers = ("contender", "N", "T", "agent-steps/s (M)", "× vs cartq_jax", "compile s", "peak RSS MB", "status")
+    main = [_cells(r) for r in results if r["contender"] not in METHOD_CONTENDERS]
+    lines = _text_table(headers, main, {0, 7})
+    methods = [r for r in results if r["contender"] in METHOD_CONTENDERS]
+    if methods:
+        mheaders = ("method", *headers[1:4], "× vs Q-learning", "target", *headers[5:])
+        mrows = [[*c[:5], format_target(r), *c[5:]] for r, c in ((r, _cells(r)) for r in methods)]
+        lines += ["", METHODS_TITLE, *_text_table(mheaders, mrows, {0, 5, 8})]
+        ref = {r["agents"] for r in results if r["contender"] == REFERENCE and r["status"] == "ok"}
+        unmatched = sorted({r["agents"] for r in methods} - ref)
+        if unmatched:
+            lines.append(
+                f"(no cartq_jax row at N = {' '.join(map(str, unmatched))}: no ratio there; "
+                f"add cartq_jax to --contenders)"
+            )
+    return "\n".join(lines)
 
 
 def format_notes(results: Sequence[dict]) -> str:
@@ -704,12 +812,62 @@ def _key_data(agents: int):
     return jax.random.key_data(jax.random.split(jax.random.key(SEED), agents))
 
 
+def method_hparams(method: str | None, max_episodes: int):
+    """One agent's :class:`cartq_jax.HParams`: the paper's Q-learning agent
+    (``method`` None) or :data:`METHODS` ``[method]``, with ``max_episodes``
+    of records; checked by :func:`cartq_jax.validate`."""
+    import cartq_jax
+
+    if method is not None and method not in METHODS:
+        raise InputError(f"unknown method {method}; choose from {' '.join(METHODS)}")
+    hp = cartq_jax.make_hparams(max_episodes=max_episodes, **METHODS.get(method, {}))
+    cartq_jax.validate(hp)
+    return hp
+
+
+def agent_info(hparams, shapes) -> dict[str, Any]:
+    """What a cartq_jax process really trained, read back from its stacked
+    ``hparams`` (first agent) and the ``shapes`` it compiled: the algorithm,
+    n-step, λ, tilings, bins and whether the edges are explicit, and the
+    Shapes' table rows, tables, history (n or the trace length K) and features."""
+    import numpy as np
+
+    from cartq_jax.hparams import ALGORITHMS
+
+    def first(leaf):
+        return np.asarray(leaf)[0]
+
+    return {
+        "agent": {
+            "algorithm": ALGORITHMS[int(first(hparams.algorithm))],
+            "n_step": int(first(hparams.n_step)),
+            "lambda": float(first(hparams.lambda_)),
+            "tilings": int(first(hparams.tilings)),
+            "bins": [int(b) for b in first(hparams.bins)],
+            "explicit_edges": bool(first(hparams.explicit_edges)),
+        },
+        "shapes": {
+            "num_states": shapes.num_states,
+            "tables": shapes.tables,
+            "tilings": shapes.tilings,
+            "history": shapes.history,
+            "features": sorted(shapes.features),
+        },
+    }
+
+
 def cartq_jax_program(
-    agents: int, steps: int, max_episodes: int | None = None, sweep_batches: bool = False
+    agents: int,
+    steps: int,
+    max_episodes: int | None = None,
+    sweep_batches: bool = False,
+    method: str | None = None,
 ) -> JaxProgram:
     """cartq_jax's engine on this process's first device, as the sweep runs a
-    worker's batches: the agents cut by :func:`cartq_jax.engine.batches.make_plan`
-    (with ``sweep_batches``, at most the CPU's
+    worker's batches, training the paper's Q-learning agent or, with
+    ``method``, :data:`METHODS` ``[method]`` (:func:`method_hparams`): the
+    agents cut by :func:`cartq_jax.engine.batches.make_plan` (with
+    ``sweep_batches``, at most the CPU's
     :data:`~cartq_jax.engine.xla_cpu.MAX_BATCH_AGENTS` per batch; else one
     batch), each padded with copies of its last agent to the
     :func:`~cartq_jax.engine.batches.bucket` of the largest batch (at least
@@ -726,7 +884,7 @@ def cartq_jax_program(
     from cartq_jax.sweep.run import DEFAULT_MEMORY_BUDGET_MB
 
     capacity = records_capacity(agents, max_episodes)
-    hparams = [cartq_jax.make_hparams(max_episodes=capacity)] * agents
+    hparams = [method_hparams(method, capacity)] * agents
     window = {f.name: f for f in dataclasses.fields(cartq_jax.Shapes)}["window"].default
     most = batches.default_max_per_device() if sweep_batches else None
     plan = batches.make_plan(hparams, window, int(DEFAULT_MEMORY_BUDGET_MB * 2**20), 1, 1, most)
@@ -748,7 +906,13 @@ def cartq_jax_program(
     def count(states) -> Tally:
         return _cartq_jax_tally(states, [len(b) for b in plan.batches], plan.shapes.max_episodes)
 
-    info = {"max_episodes": capacity, "batches": len(rows), "batch_agents": size}
+    info = {
+        "max_episodes": capacity,
+        "batches": len(rows),
+        "batch_agents": size,
+        "method": method,
+        **agent_info(stacked, plan.shapes),
+    }
     return JaxProgram(init, compile_, count, padded=size * len(rows), info=info)
 
 
@@ -893,12 +1057,18 @@ def gymnax_program(agents: int, steps: int) -> JaxProgram:
 
 
 def jax_program(
-    contender: str, agents: int, steps: int, max_episodes: int | None = None, sweep_batches: bool = False
+    contender: str,
+    agents: int,
+    steps: int,
+    max_episodes: int | None = None,
+    sweep_batches: bool = False,
+    method: str | None = None,
 ) -> JaxProgram:
-    """The :class:`JaxProgram` of JAX contender ``contender`` for ``agents`` agents and ``steps`` steps."""
+    """The :class:`JaxProgram` of JAX contender ``contender`` for ``agents``
+    agents and ``steps`` steps (cartq_jax's with ``method``'s agent, if given)."""
     if contender == "gymnax":
         return gymnax_program(agents, steps)
-    return cartq_jax_program(agents, steps, max_episodes, sweep_batches)
+    return cartq_jax_program(agents, steps, max_episodes, sweep_batches, method)
 
 
 def _time_jax(program: JaxProgram, run) -> tuple[float, Any]:
@@ -914,9 +1084,11 @@ def _time_jax(program: JaxProgram, run) -> tuple[float, Any]:
     return time.perf_counter() - t0, out
 
 
-def run_jax_once(contender: str, agents: int, steps: int, max_episodes: int | None = None) -> Tally:
+def run_jax_once(
+    contender: str, agents: int, steps: int, max_episodes: int | None = None, method: str | None = None
+) -> Tally:
     """One untimed run of a JAX contender: what its agents did in ``steps`` steps."""
-    program = jax_program(contender, agents, steps, max_episodes)
+    program = jax_program(contender, agents, steps, max_episodes, method=method)
     return program.count(_time_jax(program, program.compile(program.init()))[1])
 
 
@@ -964,19 +1136,19 @@ def _run_jax_size(contender: str, agents: int, spec: dict, devices: Sequence[Any
     """One JAX contender at one ``N``: pilot (unless ``spec["steps"]`` fixes
     T), timed runs, and the result row."""
     steps, seconds, max_episodes = spec["steps"], spec["seconds"], spec.get("max_episodes")
-    sweep_batches = spec.get("sweep_batches", False)
+    sweep_batches, method = spec.get("sweep_batches", False), spec.get("method")
     capacity = records_capacity(agents, max_episodes)
     lo, hi = step_limits(contender, capacity)
     built: list[JaxProgram] = []
 
     def prepare(t: int):
-        built.append(jax_program(contender, agents, t, max_episodes, sweep_batches))
+        built.append(jax_program(contender, agents, t, max_episodes, sweep_batches, method))
         return _prepare_jax(built[-1])
 
     t = steps
     if steps is None:
         t_pilot = min(pilot_steps(contender, agents), hi)
-        pilot = jax_program(contender, agents, t_pilot, max_episodes, sweep_batches)
+        pilot = jax_program(contender, agents, t_pilot, max_episodes, sweep_batches, method)
         rate = _pilot_rate_jax(pilot, agents * t_pilot, seconds)
         t = choose_steps(rate, agents, seconds, min_steps=lo, max_steps=hi)
     timed = _timed_runs(prepare, t, spec["repeats"], seconds if steps is None else None, (lo, hi))
@@ -1098,8 +1270,16 @@ def child_entry() -> int:
 # --------------------------------------------------------------------------
 
 
-def child_spec(contender: str, sizes: Sequence[int], args: Args, core: int | None, sweep_batches: bool) -> dict:
-    """What a contender's subprocess is told to do (see :func:`child_main`)."""
+def child_spec(
+    contender: str,
+    sizes: Sequence[int],
+    args: Args,
+    core: int | None,
+    sweep_batches: bool,
+    method: str | None = None,
+) -> dict:
+    """What a contender's subprocess is told to do (see :func:`child_main`);
+    ``method``: the :data:`METHODS` agent cartq_jax trains instead of Q-learning."""
     return {
         "contender": contender,
         "sizes": list(sizes),
@@ -1109,18 +1289,24 @@ def child_spec(contender: str, sizes: Sequence[int], args: Args, core: int | Non
         "max_episodes": args.max_episodes,
         "core": core,
         "sweep_batches": sweep_batches,
+        "method": method,
     }
 
 
 def run_child(
-    contender: str, sizes: Sequence[int], args: Args, core: int | None = None, sweep_batches: bool = False
+    contender: str,
+    sizes: Sequence[int],
+    args: Args,
+    core: int | None = None,
+    sweep_batches: bool = False,
+    method: str | None = None,
 ) -> list[dict]:
     """Run ``contender`` for ``sizes`` in a fresh Python subprocess (pinned to
-    CPU ``core`` if given; ``sweep_batches``: see :func:`cartq_jax_program`)."""
+    CPU ``core`` if given; ``sweep_batches``, ``method``: see :func:`cartq_jax_program`)."""
     try:
         proc = subprocess.run(
             [sys.executable, "-c", CHILD_CODE],
-            input=json.dumps(child_spec(contender, sizes, args, core, sweep_batches)),
+            input=json.dumps(child_spec(contender, sizes, args, core, sweep_batches, method)),
             capture_output=True,
             text=True,
             cwd=REPO_ROOT,
@@ -1146,28 +1332,68 @@ def core_shares(n: int) -> list[tuple[int, int | None]]:
     return [(n // k + (i < n % k), cores[i]) for i in range(k)]
 
 
-def run_per_core(n: int, args: Args) -> dict:
+def run_per_core(n: int, args: Args, contender: str = REFERENCE) -> dict:
     """cartq_jax as ``python -m experiments.sweep`` runs it on a CPU host: one
     process per core, pinned, one device each, the agents split between them,
     each process's share cut into the sweep's batches. The processes run at
-    the same time; their rates add up."""
-    shares = core_shares(n)
+    the same time; their rates add up. ``contender``: ``cartq_jax`` (the
+    paper's Q-learning agent) or a method row (:data:`METHODS`), run the same way."""
+    shares, method = core_shares(n), method_of(contender)
     with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
-        futures = [pool.submit(run_child, "cartq_jax-1device", [k], args, core, True) for k, core in shares]
+        futures = [pool.submit(run_child, "cartq_jax-1device", [k], args, core, True, method) for k, core in shares]
         rows = [f.result()[0] for f in futures]
     bad = [r for r in rows if r["status"] != "ok"]
     if bad:
-        return {**bad[0], "contender": REFERENCE, "agents": n}
-    return combine_per_core(n, rows)
+        return {**bad[0], "contender": contender, "agents": n}
+    return combine_per_core(n, rows, contender)
 
 
-def combine_per_core(n: int, rows: Sequence[dict]) -> dict:
-    """The cartq_jax row of ``n`` agents from its concurrent processes' rows."""
+def describe_kwargs(kwargs: dict[str, Any]) -> str:
+    """``make_hparams`` keyword arguments in short words (numbers to 3 digits)."""
+
+    def text(v) -> str:
+        if isinstance(v, list | tuple):
+            return "(" + ", ".join(text(x) for x in v) + ")"
+        return format(v, ".3g") if isinstance(v, float) else repr(v)
+
+    return ", ".join(f"{k}={text(v)}" for k, v in kwargs.items())
+
+
+def describe_agent(row: dict) -> str:
+    """What a cartq_jax row's processes compiled (:func:`agent_info`), in words."""
+    a, sh = row.get("agent"), row.get("shapes")
+    if not a or not sh:
+        return ""
+    features = ",".join(sh["features"]) or "none"
+    return (
+        f"{a['algorithm']}, n_step {a['n_step']}, lambda {a['lambda']:g}, {a['tilings']} tiling(s), "
+        f"bins {a['bins']}{' (explicit edges)' if a['explicit_edges'] else ''}; compiled {sh['tables']} "
+        f"table(s) x {sh['tilings']} x {sh['num_states']} states, history {sh['history']}, features {features}"
+    )
+
+
+def combine_per_core(n: int, rows: Sequence[dict], contender: str = REFERENCE) -> dict:
+    """The ``contender`` row (cartq_jax or a method row) of ``n`` agents from
+    its concurrent processes' rows."""
     split = [r["agents"] for r in rows]
     batching = ", ".join(f"{r['batches']} x {r['batch_agents']}" for r in rows)
+    method = method_of(contender)
+    where = (
+        f"{len(rows)} pinned process(es) x 1 cpu device, agents split {split}, each share cut into "
+        f"batches and run one after another as experiments.sweep does (batches x agents: {batching})"
+    )
+    if method is not None:
+        where = (
+            f"as cartq_jax (batches x agents: {batching}) with make_hparams({describe_kwargs(METHODS[method])}): "
+            + describe_agent(rows[0])
+        )
+    extra = {}
+    if method is not None:
+        extra = {"method_hparams": METHODS[method], "target_ratio": METHOD_TARGETS.get(method)}
     return {
         **rows[0],
-        "contender": REFERENCE,
+        **extra,
+        "contender": contender,
         "agents": n,
         "agent_steps_per_s": sum(r["agent_steps_per_s"] for r in rows),
         "compile_s": max(r["compile_s"] for r in rows),
@@ -1175,10 +1401,7 @@ def combine_per_core(n: int, rows: Sequence[dict]) -> dict:
         "agent_steps": sum(r["agent_steps"] for r in rows),
         "episodes": sum(r["episodes"] for r in rows),
         "processes": [{k: r.get(k) for k in PROCESS_KEYS} for r in rows],
-        "where": (
-            f"{len(rows)} pinned process(es) x 1 cpu device, agents split {split}, each share cut into "
-            f"batches and run one after another as experiments.sweep does (batches x agents: {batching})"
-        ),
+        "where": where,
         "note": f"T per process: {[r['steps'] for r in rows]}; rates of concurrent processes summed",
     }
 
@@ -1230,7 +1453,8 @@ def run_contender(contender: str, sizes: Sequence[int], args: Args) -> list[dict
     for group in groups:
         _progress(f"running {contender} N={','.join(map(str, group))} ...")
         t0 = time.perf_counter()
-        got = [run_per_core(n, args) for n in group] if contender == REFERENCE else run_child(contender, group, args)
+        per_core = contender == REFERENCE or contender in METHOD_CONTENDERS
+        got = [run_per_core(n, args, contender) for n in group] if per_core else run_child(contender, group, args)
         for r in got:
             _progress(f"  {contender} N={r['agents']}: {_describe(r)}  [{time.perf_counter() - t0:.1f} s]")
         rows.extend(got)
@@ -1240,8 +1464,8 @@ def run_contender(contender: str, sizes: Sequence[int], args: Args) -> list[dict
 def run_benchmark(args: Args) -> list[dict]:
     """Every result row of a resolved ``args``, sorted by ``N`` then contender, with ratios."""
     results: list[dict] = []
-    sizes = sorted(set(args.agents))
     for contender in (c for c in CONTENDERS if c in args.contenders):
+        sizes = contender_sizes(contender, args)
         run_sizes = [n for n in sizes if contender != "paper-loop" or n <= args.paper_loop_max_agents]
         results.extend(run_contender(contender, run_sizes, args))
         results.extend(too_slow_rows(contender, [n for n in sizes if n not in run_sizes], results, args))
@@ -1256,6 +1480,7 @@ def settings(args: Args, total_s: float) -> dict[str, Any]:
     return {
         "agents": sorted(set(args.agents)),
         "contenders": [c for c in CONTENDERS if c in args.contenders],
+        "method_agents": sorted(set(args.method_agents)),
         "seconds": args.seconds,
         "steps": args.steps,
         "repeats": args.repeats,
@@ -1290,6 +1515,13 @@ def main(argv: list[str]) -> int:
         + (f"T = {args.steps}" if args.steps else f"T chosen for ~{args.seconds:g} s per run"),
         flush=True,
     )
+    methods = [method_of(c) for c in CONTENDERS if c in args.contenders and c in METHOD_CONTENDERS]
+    if methods:
+        sizes = contender_sizes(METHOD_PREFIX + methods[0], args)
+        at = (
+            f"at N in {sizes}" if sizes else f"not run (no N of --agents in --method-agents {list(args.method_agents)})"
+        )
+        print(f"methods ({METHOD_PREFIX}<name>, against cartq_jax's Q-learning): {' '.join(methods)} {at}", flush=True)
     t0 = time.perf_counter()
     results = run_benchmark(args)
     total_s = time.perf_counter() - t0

@@ -76,7 +76,8 @@ def test_quick_run(tmp_path):
     rows = data["results"]
     seen = {(r["contender"], r["agents"]) for r in rows}
     assert len(seen) == len(rows), "one row per (contender, N)"
-    assert seen == {(c, n) for c in benchmark.CONTENDERS for n in benchmark.QUICK_AGENTS}
+    # The method rows run only at --method-agents (256 1024 by default), none of --quick's N.
+    assert seen == {(c, n) for c in benchmark.MAIN_CONTENDERS for n in benchmark.QUICK_AGENTS}
     _check_ran(rows)
     for n in benchmark.QUICK_AGENTS:
         (ref,) = [r for r in rows if r["contender"] == "cartq_jax" and r["agents"] == n]
@@ -87,9 +88,42 @@ def test_quick_run(tmp_path):
     # The table is on screen: its header and one line per row.
     lines = proc.stdout.splitlines()
     assert any(line.startswith("contender") and "agent-steps/s (M)" in line for line in lines), proc.stdout
-    for c in benchmark.CONTENDERS:
+    for c in benchmark.MAIN_CONTENDERS:
         assert sum(line.startswith(c + " ") for line in lines) == len(benchmark.QUICK_AGENTS), c
+    assert benchmark.METHODS_TITLE not in proc.stdout
     assert proc.stdout.startswith("machine:")
+
+
+def test_method_row_against_q_learning(tmp_path):
+    """A method row runs like the cartq_jax row (pinned per-core processes, the
+    sweep's batches) with the method's agent, and its ratio is to cartq_jax's
+    Q-learning at the same N. N = 1 (one process each) keeps it quick."""
+    out = tmp_path / "bench.json"
+    argv = ["--contenders", "cartq_jax:traces16", "cartq_jax", "--agents", "1", "--method-agents", "1"]
+    proc = _run([*argv, "--steps", "50", "--repeats", "1", "--json", str(out)], timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = {r["contender"]: r for r in json.loads(out.read_text())["results"]}
+    assert set(rows) == {"cartq_jax", "cartq_jax:traces16"}
+    ref, method = rows["cartq_jax"], rows["cartq_jax:traces16"]
+    _check_ran([ref, method])
+    assert method["agents"] == ref["agents"] == 1 and method["steps"] == 50
+    assert method["ratio_to_cartq_jax"] == pytest.approx(method["agent_steps_per_s"] / ref["agent_steps_per_s"])
+    # Run the cartq_jax way, in its own processes.
+    assert [p["agents"] for p in method["processes"]] == [1]
+    assert method["batches"] == ref["batches"] and method["batch_agents"] == ref["batch_agents"]
+    # The processes trained and compiled the method's agent, Q-learning's for the reference.
+    assert (method["method"], method["method_hparams"], method["target_ratio"]) == ("traces16", {"lambda_": 0.75}, 0.4)
+    assert method["agent"]["lambda"] == 0.75 and method["agent"]["algorithm"] == "q_learning"
+    assert method["shapes"]["features"] == ["traces"] and method["shapes"]["history"] == 16
+    assert ref["method"] is None and ref["agent"]["lambda"] == 0.0
+    assert ref["shapes"]["features"] == [] and ref["shapes"]["history"] == 0
+    # Its own block on screen, with the target beside the ratio.
+    lines = proc.stdout.splitlines()
+    block = lines[lines.index(benchmark.METHODS_TITLE) + 1 :]
+    assert block[0].split()[:2] == ["method", "N"] and "× vs Q-learning" in block[0] and "target" in block[0]
+    (line,) = [ln for ln in block if ln.startswith("cartq_jax:traces16 ")]
+    assert f"{method['ratio_to_cartq_jax']:.3f}" in line and ">= 0.40" in line
+    assert sum(ln.startswith("cartq_jax ") for ln in lines) == 1  # the reference row once, in the main table
 
 
 def test_paper_loop_skipped_above_limit(tmp_path):
@@ -141,6 +175,15 @@ ALL_CONTENDERS = " ".join(benchmark.CONTENDERS)
             ["--contenders", "numba", "jaxx"],
             "--contenders: unknown jaxx; choose from " + " ".join(benchmark.CONTENDERS),
         ),
+        (
+            ["--contenders", "cartq_jax", "cartq_jax:sarsa2"],
+            "--contenders: unknown cartq_jax:sarsa2; choose from " + " ".join(benchmark.CONTENDERS),
+        ),
+        (["--method-agents", "0"], "--method-agents must be >= 1, got 0"),
+        (
+            ["--contenders", "cartq_jax:sarsa", "--agents", "16"],
+            "--method-agents: none of 256 1024 is in --agents 16",
+        ),
     ],
 )
 def test_bad_arguments_one_line_exit_2(argv, expected, capsys):
@@ -163,6 +206,7 @@ def test_help_lists_every_flag():
     for flag in (
         "--agents",
         "--contenders",
+        "--method-agents",
         "--seconds",
         "--steps",
         "--repeats",
@@ -184,8 +228,16 @@ def test_defaults_and_quick():
     assert (args.steps, args.repeats, args.isolate, args.quick) == (None, 3, "size", False)
     assert args.devices == (os.cpu_count() or 1)
     assert args.json is None and args.max_episodes is None
+    # The method rows are in the default set, at 256 and 1024 agents only.
+    assert set(benchmark.METHOD_CONTENDERS) <= set(args.contenders)
+    assert args.method_agents == benchmark.DEFAULT_METHOD_AGENTS == (256, 1024)
+    assert benchmark.contender_sizes("cartq_jax:sarsa", args) == [256, 1024]
+    assert benchmark.contender_sizes("cartq_jax", args) == list(benchmark.DEFAULT_AGENTS)
     quick = benchmark.parse_args(["--quick"])
     assert (quick.agents, quick.steps, quick.repeats, quick.isolate) == ((1, 16), 200, 1, "contender")
+    assert benchmark.contender_sizes("cartq_jax:tiles8", quick) == []  # by default, no method rows with --quick
+    picked = benchmark.parse_args(["--contenders", "cartq_jax:coarse", "--agents", "16", "4", "--method-agents", "4"])
+    assert benchmark.contender_sizes("cartq_jax:coarse", picked) == [4]
     # Given values win over --quick's.
     given = ["--quick", "--agents", "3", "--steps", "7", "--repeats", "2", "--isolate", "size", "--json", "x.json"]
     mixed = benchmark.parse_args(given)
@@ -442,6 +494,64 @@ def test_add_ratios():
     assert [r["ratio_to_cartq_jax"] for r in rows] == [1.0, 2.5, None, None]
 
 
+EXPECTED_METHODS = {
+    # name: (algorithm, n_step, lambda, tilings, bins, explicit edges), (features, tables, history, num_states)
+    "sarsa": (("sarsa", 1, 0.0, 1, [11] * 4, False), (["sarsa"], 1, 0, 11**4)),
+    "expected_sarsa": (("expected_sarsa", 1, 0.0, 1, [11] * 4, False), (["expected_sarsa"], 1, 0, 11**4)),
+    "double_q": (("double_q", 1, 0.0, 1, [11] * 4, False), (["double_q"], 2, 0, 11**4)),
+    "n_step16": (("q_learning", 16, 0.0, 1, [11] * 4, False), (["n_step"], 1, 16, 11**4)),
+    "traces16": (("q_learning", 1, 0.75, 1, [11] * 4, False), (["traces"], 1, 16, 11**4)),
+    "tiles8": (("q_learning", 1, 0.0, 8, [11] * 4, False), ([], 1, 0, 11**4)),
+    "boxes162": (("q_learning", 1, 0.0, 1, [3, 3, 6, 3], True), ([], 1, 0, 162)),
+    "coarse": (("q_learning", 1, 0.0, 1, [1, 1, 6, 12], False), ([], 1, 0, 72)),
+}
+
+
+@pytest.mark.parametrize("method", [*benchmark.METHODS, None])
+def test_method_programs_train_the_method(method):
+    """Each method row's program (built, not compiled) trains that method's agent."""
+    program = benchmark.cartq_jax_program(8, 10, 100, sweep_batches=True, method=method)
+    if method is None:
+        agent, shapes = ("q_learning", 1, 0.0, 1, [11] * 4, False), ([], 1, 0, 11**4)
+    else:
+        agent, shapes = EXPECTED_METHODS[method]
+    info = program.info
+    keys = ("algorithm", "n_step", "lambda", "tilings", "bins", "explicit_edges")
+    assert tuple(info["agent"][k] for k in keys) == agent
+    assert tuple(info["shapes"][k] for k in ("features", "tables", "history", "num_states")) == shapes
+    assert info["shapes"]["tilings"] == agent[3]
+    assert info["method"] == method
+
+
+def test_methods_and_targets():
+    assert set(benchmark.METHODS) == set(EXPECTED_METHODS)
+    assert tuple(f"cartq_jax:{m}" for m in EXPECTED_METHODS) == benchmark.METHOD_CONTENDERS
+    assert set(benchmark.METHOD_TARGETS) <= set(benchmark.METHODS)
+    assert benchmark.METHOD_TARGETS["sarsa"] == benchmark.METHOD_TARGETS["double_q"] == 0.8
+    assert benchmark.METHOD_TARGETS["n_step16"] == benchmark.METHOD_TARGETS["traces16"] == 0.4
+    assert benchmark.METHOD_TARGETS["tiles8"] == 0.3
+    assert [benchmark.method_of(c) for c in ("cartq_jax:tiles8", "cartq_jax", "numba")] == ["tiles8", None, None]
+    with pytest.raises(benchmark.InputError, match="unknown method nope"):
+        benchmark.method_hparams("nope", 100)
+
+
+def test_method_ratios_are_to_cartq_jax_at_the_same_n():
+    rows = [
+        {"contender": "cartq_jax", "agents": 256, "agent_steps_per_s": 4.0, "status": "ok"},
+        {"contender": "cartq_jax", "agents": 1024, "agent_steps_per_s": 8.0, "status": "ok"},
+        {"contender": "cartq_jax:sarsa", "agents": 256, "agent_steps_per_s": 3.0, "status": "ok"},
+        {"contender": "cartq_jax:sarsa", "agents": 1024, "agent_steps_per_s": 4.0, "status": "ok"},
+        {"contender": "cartq_jax:coarse", "agents": 4096, "agent_steps_per_s": 9.0, "status": "ok"},
+    ]
+    benchmark.add_ratios(rows)
+    assert [r["ratio_to_cartq_jax"] for r in rows] == [1.0, 1.0, 0.75, 0.5, None]
+    table = benchmark.format_table(rows)
+    assert "(no cartq_jax row at N = 4096" in table
+    targets = [benchmark.format_target(r) for r in rows[2:]]
+    assert targets == [">= 0.80 (below)", ">= 0.80 (below)", "-"]
+    assert benchmark.format_target({**rows[2], "ratio_to_cartq_jax": 0.9}) == ">= 0.80 (met)"
+
+
 def test_combine_per_core():
     def row(agents, rate, rss):
         return {
@@ -463,6 +573,10 @@ def test_combine_per_core():
     assert combined["agent_steps_per_s"] == 5.0 and combined["compile_s"] == 0.3
     assert (combined["peak_rss_mb"], combined["agent_steps"], combined["episodes"]) == (150.0, 500, 20)
     assert [p["agents"] for p in combined["processes"]] == [3, 2]
+    method = benchmark.combine_per_core(5, [row(3, 2.0, 100.0), row(2, 3.0, 50.0)], "cartq_jax:double_q")
+    assert (method["contender"], method["agents"], method["agent_steps_per_s"]) == ("cartq_jax:double_q", 5, 5.0)
+    assert (method["method_hparams"], method["target_ratio"]) == ({"algorithm": "double_q"}, 0.8)
+    assert "make_hparams(algorithm='double_q')" in method["where"]
 
 
 def test_format_table_and_json_safe():
@@ -475,4 +589,11 @@ def test_format_table_and_json_safe():
     assert table[0].split()[:3] == ["contender", "N", "T"]
     assert "2.500" in table[2] and "1.000" in table[2] and "1.23" in table[2] and "321" in table[2]
     assert table[3].startswith("paper-loop") and table[3].endswith("skipped: too slow (est. 1e+03 s)")
+    assert benchmark.METHODS_TITLE not in table  # no method rows, no methods block
+    method = {**rows[0], "contender": "cartq_jax:tiles8", "ratio_to_cartq_jax": 0.5}
+    both = benchmark.format_table([*rows, method]).splitlines()
+    assert both[:4] == table
+    assert both[4:6] == ["", benchmark.METHODS_TITLE]
+    assert both[6].split()[:2] == ["method", "N"] and "× vs Q-learning" in both[6]
+    assert both[8].startswith("cartq_jax:tiles8") and "0.500  >= 0.30 (met)" in both[8]
     assert benchmark.json_safe({"a": [math.nan, 1.0, math.inf], "b": "x"}) == {"a": [None, 1.0, None], "b": "x"}

@@ -871,7 +871,7 @@ def cartq_jax_program(
     :data:`~cartq_jax.engine.xla_cpu.MAX_BATCH_AGENTS` per batch; else one
     batch), each padded with copies of its last agent to the
     :func:`~cartq_jax.engine.batches.bucket` of the largest batch (at least
-    :data:`~cartq_jax.engine.step.MIN_AGENTS_PER_DEVICE` agents), one
+    :func:`~cartq_jax.engine.step.min_agents_per_device` agents), one
     :func:`~cartq_jax.engine.step.chunk_program`
     of ``steps`` steps compiled by :func:`~cartq_jax.engine.step.compile_chunk`,
     the batches run one after another. Returns a :class:`JaxProgram`."""
@@ -889,7 +889,7 @@ def cartq_jax_program(
     most = batches.default_max_per_device() if sweep_batches else None
     plan = batches.make_plan(hparams, window, int(DEFAULT_MEMORY_BUDGET_MB * 2**20), 1, 1, most)
     largest = max(len(b) for b in plan.batches)  # batches differ by one agent at most
-    size = batches.bucket(largest, largest, 1)
+    size = batches.bucket(largest, largest, 1, step.min_agents_per_device(plan.shapes))
     rows = [np.concatenate([b, np.full(size - len(b), b[-1])]) for b in plan.batches]
     stacked, key_data = cartq_jax.stack(hparams), _key_data(agents)
     hps = [jax.device_put(take(stacked, r)) for r in rows]

@@ -301,13 +301,13 @@ def load_batch(path: Path) -> tuple[AgentResults, np.ndarray]:
 # --------------------------------------------------------------------- training
 
 
-def bucket(active: int, batch: int, devices: int) -> int:
+def bucket(active: int, batch: int, devices: int, minimum: int = step.MIN_AGENTS_PER_DEVICE) -> int:
     """Agents to compile for: ``batch`` (padded to the devices, and to
-    :data:`~cartq_jax.engine.step.MIN_AGENTS_PER_DEVICE` per device), divided
-    by 4 until ``active`` would no longer fit, but not below that minimum,
-    so a batch compiles at most a handful of programs (seconds each) as its
-    agents finish."""
-    smallest = step.MIN_AGENTS_PER_DEVICE * devices
+    ``minimum`` per device: :func:`cartq_jax.engine.step.min_agents_per_device`
+    of the batch's shapes), divided by 4 until ``active`` would no longer
+    fit, but not below that minimum, so a batch compiles at most a handful of
+    programs (seconds each) as its agents finish."""
+    smallest = minimum * devices
     size = max(-(-batch // devices) * devices, smallest)
     while size // 4 >= active and size // 4 >= smallest:
         size = -(-(size // 4) // devices) * devices
@@ -320,6 +320,7 @@ class BatchTrainer:
 
     def __init__(self, settings: Settings, shapes: Shapes):
         self.settings, self.shapes = settings, shapes
+        self.minimum = step.min_agents_per_device(shapes)
         self.devices = jax.devices()
         self.mesh = Mesh(np.asarray(self.devices), ("agents",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("agents"))
@@ -435,7 +436,7 @@ class BatchTrainer:
             # Train only the agents still active, in the smallest bucket that
             # holds them (duplicates of the last one pad it; they compute the
             # same values, written back twice). Frozen agents cost nothing.
-            size = bucket(len(active), n, len(self.devices))
+            size = bucket(len(active), n, len(self.devices), self.minimum)
             chosen = np.concatenate([active, np.full(size - len(active), active[-1])])
             state = self._put(host, chosen)
             hp_dev = distributed.to_global(take(hp, chosen), self.sharding)
@@ -446,7 +447,7 @@ class BatchTrainer:
                 state = run_chunk(state, hp_dev)
                 still = int(distributed.to_host(step.active_batch(state, hp_dev)).sum())
                 train_s += time.perf_counter() - t0
-                leaving = still == 0 or bucket(still, n, len(self.devices)) < size
+                leaving = still == 0 or bucket(still, n, len(self.devices), self.minimum) < size
                 # Process 0's clock decides for every process (the copy below is a collective).
                 due = distributed.agree(time.monotonic() - saved_at >= self.settings.checkpoint_seconds)
                 if leaving or due:

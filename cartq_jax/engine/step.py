@@ -268,13 +268,27 @@ its static arguments bound) through :func:`compile_chunk`, as
 :func:`train_batch` does."""
 
 
-MIN_AGENTS_PER_DEVICE = 16
+MIN_AGENTS_PER_DEVICE = 8
 """Fewest agents per device a chunk is compiled for; smaller batches are padded
 with copies of an agent. With one agent XLA rewrites the record scatter into a
 dynamic-update-slice that copies the whole record array every step; with
 exactly two, the chunk compiled as one native loop gave the second agent other
 results than the reference (``tests/test_engine.py`` pins this); and a step
 costs about the same for 2 agents as for 8."""
+
+MIN_AGENTS_PER_DEVICE_METHODS = 16
+"""The same minimum for a batch that compiles in a new method (some
+:attr:`~cartq_jax.hparams.Shapes.features`, or tile coding): compiled for
+exactly 8 agents per device, such a chunk gave every agent other values than
+the reference (tile coding, Double Q, 3-step returns and shaping together;
+measured with 8, 12, 16, 24 and 32 agents, only 8 differed)."""
+
+
+def min_agents_per_device(shapes: Shapes) -> int:
+    """:data:`MIN_AGENTS_PER_DEVICE`, or :data:`MIN_AGENTS_PER_DEVICE_METHODS`
+    for a batch with new methods."""
+    plain = not shapes.features and shapes.tilings == 1
+    return MIN_AGENTS_PER_DEVICE if plain else MIN_AGENTS_PER_DEVICE_METHODS
 
 
 @jax.jit
@@ -353,8 +367,9 @@ def train_batch(
         raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
     shapes = shapes or Shapes.for_batch(hparams)
     num_agents = keys.shape[0]
-    if num_agents < MIN_AGENTS_PER_DEVICE:  # agents are independent: train copies alongside
-        rows = np.minimum(np.arange(MIN_AGENTS_PER_DEVICE), num_agents - 1)
+    minimum = min_agents_per_device(shapes)
+    if num_agents < minimum:  # agents are independent: train copies alongside
+        rows = np.minimum(np.arange(minimum), num_agents - 1)
         keys, hparams = keys[rows], jax.tree.map(lambda x: np.asarray(x)[rows], hparams)
     state = init_batch(keys, hparams, shapes)
     hparams = jax.device_put(hparams)

@@ -120,6 +120,10 @@ def load_results(folder: Path, config: int | None, seed: int | None) -> Policy:
         raise InputError(f"{folder}: not a folder")
     results = open_results(folder)
     config = _pick_config(results, config)
+    params = results.expanded()[config]
+    if params.get("tilings", 1) != 1 or params.get("edges") is not None:
+        kind = "tile coding" if params.get("tilings", 1) != 1 else "explicit edges"
+        raise InputError(f"{folder}: configuration {config} uses {kind}; render plays linspace-bin tables only")
     tables = results.q_tables(config)
     if tables.q.ndim != 3:
         raise InputError(

@@ -417,3 +417,22 @@ def test_render_policy_directly(trained, tmp_path):
     # long as Gymnasium's CartPole lasts pushing left from the same start.
     _, fell = render_policy(tmp_path / "z.gif", np.zeros((72, 2)), bins=BINS, bounds=BOUNDS, seed=5, stride=5)
     assert fell == gym_length(lambda state: 0, seed=5)
+
+
+def test_tile_coded_and_edge_tables_are_refused_in_one_line(tmp_path):
+    """render plays linspace-bin tables; a tile-coded or 162-boxes configuration gets one line and exit 2."""
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        "[run]\nseeds = 1\nmax_episodes = 3\neval_episodes = 1\nsave_q_tables = true\ncheckpoint_seconds = 0\n"
+        '[grid]\ndiscretizer = ["boxes162", {bins = [1, 1, 6, 12], bounds = [[-4.8, 4.8], [-0.5, 0.5], '
+        "[-0.4, 0.4], [-0.9, 0.9]], tilings = 2}]\n"
+    )
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "experiments.sweep", "--config", grid, "--out", out, "--no-progress", "--workers", "1"]
+    proc = subprocess.run(list(map(str, cmd)), cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    for config, kind in ((0, "explicit edges"), (1, "tile coding")):
+        proc = render_cli("--results", out, "--config", config, "--out", tmp_path / f"{config}.gif")
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and kind in lines[0], proc.stderr
+        assert not (tmp_path / f"{config}.gif").exists()

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cartq_jax.engine import xla_cpu
+from cartq_jax.engine import MIN_AGENTS_PER_DEVICE, MIN_AGENTS_PER_DEVICE_METHODS, xla_cpu
 from experiments import benchmark, peers
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -110,7 +110,9 @@ def test_method_row_against_q_learning(tmp_path):
     assert method["ratio_to_cartq_jax"] == pytest.approx(method["agent_steps_per_s"] / ref["agent_steps_per_s"])
     # Run the cartq_jax way, in its own processes.
     assert [p["agents"] for p in method["processes"]] == [1]
-    assert method["batches"] == ref["batches"] and method["batch_agents"] == ref["batch_agents"]
+    # Same batching, padded to each program's minimum (16 agents for a program with new methods).
+    assert method["batches"] == ref["batches"] == 1
+    assert (ref["batch_agents"], method["batch_agents"]) == (MIN_AGENTS_PER_DEVICE, MIN_AGENTS_PER_DEVICE_METHODS)
     # The processes trained and compiled the method's agent, Q-learning's for the reference.
     assert (method["method"], method["method_hparams"], method["target_ratio"]) == ("traces16", {"lambda_": 0.75}, 0.4)
     assert method["agent"]["lambda"] == 0.75 and method["agent"]["algorithm"] == "q_learning"

@@ -89,7 +89,7 @@ def pick(values: Values, action: jax.Array) -> jax.Array:
 
 def _softmax(values: Values, temperature: jax.Array) -> Values:
     top = functools.reduce(jnp.maximum, values)
-    weights = tuple(rounded(jnp.exp(rounded((v - top) / temperature))) for v in values)
+    weights = tuple(jnp.exp((v - top) / temperature) for v in values)
     total = functools.reduce(jnp.add, weights)
     return tuple(w / total for w in weights)
 

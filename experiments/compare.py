@@ -89,14 +89,11 @@ def representation_names(entries: list[dict[str, Any]]) -> list[str]:
     ``"boxes162"`` (a named preset), ``"8 tilings of 1·1·6·12"``, ``"edges 3·3·6·3"``;
     entries that would share a name get their bounds added."""
     from cartq_jax.sweep import plots
-    from cartq_jax.sweep.config import REPRESENTATION_PRESETS
+    from cartq_jax.sweep.config import representation_preset
 
     def name(d: dict[str, Any]) -> str:
         if d["edges"] is not None:
-            for preset, values in REPRESENTATION_PRESETS.items():
-                if tuple(map(tuple, values["edges"])) == tuple(map(tuple, d["edges"])):
-                    return preset
-            return f"edges {plots.describe_value('bins', d['bins'])}"
+            return representation_preset(d["edges"]) or f"edges {plots.describe_value('bins', d['bins'])}"
         bins = plots.describe_value("bins", d["bins"])
         return f"{d['tilings']} tilings of {bins}" if d["tilings"] > 1 else f"{bins} bins"
 

@@ -5,7 +5,7 @@ Every value here equals the reference trainer's, bit for bit
 
 * **Per-agent scalars.** The Threefry words, each bin edge, each action value
   and each schedule parameter is its own scalar (:class:`ScalarDiscretizer`,
-  :class:`ScalarSchedule`, :func:`row_values`), so under ``vmap`` each is one
+  :class:`ScalarSchedule`, :func:`cartq_jax.learning.row_values`), so under ``vmap`` each is one
   contiguous (agents,) array and XLA:CPU vectorizes the step across agents. A
   short per-agent axis (lanes, edges, actions) would be the innermost loop and
   leave the step scalar.
@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cartq_jax import counter_rng, env, learning, schedules
+from cartq_jax import counter_rng, env, schedules
 from cartq_jax._struct import replace
 from cartq_jax.discretize import Discretizer
 from cartq_jax.engine import xla_cpu
@@ -103,11 +103,6 @@ class _Loop(NamedTuple):
     def rows(self, obs: tuple[jax.Array, ...]) -> jax.Array:
         """The (tilings,) table rows of the observation scalars ``obs``."""
         return tiling_rows([disc.row(obs) for disc in self.discs], self.hparams.tilings, self.shapes)
-
-
-def row_values(q_table: jax.Array, row: jax.Array) -> tuple[jax.Array, ...]:
-    """The action values of table row ``row``, one scalar per action."""
-    return learning.row_values(q_table, row)
 
 
 def _uniforms(words) -> list[jax.Array]:

@@ -244,6 +244,14 @@ REPRESENTATION_PRESETS: dict[str, dict[str, Any]] = {
 (1983) 162 boxes (:data:`cartq_jax.discretize.BOXES_162_EDGES`)."""
 
 
+def representation_preset(edges: Any) -> str | None:
+    """The name in :data:`REPRESENTATION_PRESETS` whose edges are ``edges``, if any."""
+    if edges is None:
+        return None
+    given = tuple(map(tuple, edges))
+    return next((name for name, preset in REPRESENTATION_PRESETS.items() if preset["edges"] == given), None)
+
+
 def _preset_entry(value: Any) -> Any:
     if isinstance(value, str):
         if value not in REPRESENTATION_PRESETS:

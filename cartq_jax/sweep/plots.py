@@ -194,14 +194,11 @@ def describe_representation(config: Mapping[str, Any], with_bounds: bool = False
     ``"8×1·1·6·12"`` (8 tilings), ``"boxes162"`` (the 1983 boxes) or
     ``"edges3·3·6·3"`` (other explicit edges); ``with_bounds`` appends a
     bins representation's bounds after ``|``."""
-    from cartq_jax.sweep.config import REPRESENTATION_PRESETS
+    from cartq_jax.sweep.config import representation_preset
 
     bins = describe_value("bins", config["bins"])
     if config.get("edges") is not None:
-        for name, preset in REPRESENTATION_PRESETS.items():
-            if tuple(config["edges"]) == preset["edges"]:
-                return name
-        return f"edges{bins}"
+        return representation_preset(config["edges"]) or f"edges{bins}"
     text = f"{config['tilings']}×{bins}" if config.get("tilings", 1) > 1 else bins
     return f"{text}|{describe_value('bounds', config['bounds'])}" if with_bounds else text
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import queue as queue_lib
 import sys
 import time
 import traceback
@@ -22,19 +23,19 @@ from pathlib import Path
 
 import numpy as np
 
-from cartq_jax.engine import batches, distributed
-from cartq_jax.engine.batches import AgentResults, Plan, Progress, Settings, Timings
+from cartq_jax.engine import batches, distributed, step, stream
+from cartq_jax.engine.batches import AgentResults, Settings, Timings
 from cartq_jax.hparams import HParams, Shapes, stack
 
 
 @dataclasses.dataclass(frozen=True)
 class Overall:
-    """A whole run's progress, from every batch's latest :class:`Progress`.
+    """A whole run's progress.
 
     Attributes:
         episodes: Episodes done, finished agents counted as complete.
         total: Episodes of the whole run's budget.
-        active: Agents still training.
+        active: Agents in a slot.
         agent_steps_per_s: Agent-steps per second of wall time, compiling excluded.
     """
 
@@ -42,6 +43,148 @@ class Overall:
     total: int
     active: int
     agent_steps_per_s: float
+
+
+DEFAULT_SLOTS_PER_DEVICE = 16
+"""Slots per device unless given (``docs/performance.md`` has the measurements
+that chose it); at least :func:`cartq_jax.engine.step.min_agents_per_device`."""
+
+
+def slots_per_device(
+    shapes: Shapes, num_agents: int, executors: int, memory_budget_bytes: int, slots: int | None = None
+) -> int:
+    """Slots per device: ``slots`` (default :data:`DEFAULT_SLOTS_PER_DEVICE`),
+    no more than the agents need, no more than the memory budget holds, and
+    not below the engine's minimum per device."""
+    minimum = step.min_agents_per_device(shapes)
+    wanted = DEFAULT_SLOTS_PER_DEVICE if slots is None else slots
+    wanted = min(wanted, -(-num_agents // max(executors, 1)))
+    fit = memory_budget_bytes // max(shapes.bytes_per_agent(), 1)
+    return max(minimum, min(wanted, fit))
+
+
+@dataclasses.dataclass(frozen=True)
+class Pool:
+    """Where a streamed run trains.
+
+    Attributes:
+        workers: Worker processes (1: this process, over all its devices).
+        slots_per_device: Slots on each device of each executor.
+        settings: Chunking, checkpoints, evaluation.
+    """
+
+    workers: int
+    slots_per_device: int
+    settings: Settings
+
+
+class GridSource:
+    """Every agent once, to its full budget, in index order (a sweep)."""
+
+    def __init__(self, max_episodes: np.ndarray):
+        self.max_episodes = np.asarray(max_episodes)
+        self.next = 0
+        self.running: set[int] = set()
+
+    def take(self, n: int) -> list[stream.Work]:
+        end = min(self.next + n, len(self.max_episodes))
+        work = [stream.Work(a, int(self.max_episodes[a])) for a in range(self.next, end)]
+        self.running.update(range(self.next, end))
+        self.next = end
+        return work
+
+    def stopped(self, stops) -> None:
+        self.running.difference_update(s.agent for s in stops)
+
+    def done(self) -> bool:
+        return self.next >= len(self.max_episodes) and not self.running
+
+    def resumable(self, agent: int) -> bool:
+        return False
+
+    def to_json(self):
+        return {"next": self.next, "running": sorted(self.running)}
+
+    def restore(self, saved) -> None:
+        self.next, self.running = saved["next"], set(saved["running"])
+
+
+def stream_agents(
+    source: stream.Source,
+    hparams: HParams,
+    keys: tuple[np.ndarray, np.ndarray],
+    shapes: Shapes,
+    pool: Pool,
+    checkpoint_dir: Path | None,
+    *,
+    resume: bool,
+    on_progress: Callable[[stream.Progress], None] | None = None,
+    evaluate: bool = True,
+) -> tuple[stream.Outcome, dict[int, tuple[float, float]], float]:
+    """Train what ``source`` hands out, then evaluate every complete agent.
+
+    Args:
+        source: The work.
+        hparams: Every agent's hyperparameters, stacked (NumPy leaves).
+        keys: Training and evaluation key data, each (agents, 2) uint32.
+        shapes: Static sizes of every agent.
+        pool: Worker processes, slots and settings.
+        checkpoint_dir: Folder of the run's checkpoint (written by process 0).
+        resume: Continue from the checkpoint there.
+        on_progress: Called after every round.
+        evaluate: Evaluate the complete agents (``settings.eval_episodes`` greedy episodes).
+
+    Returns:
+        ``(outcome, evaluations, eval_s)``: the stream's outcome, each
+        complete agent's greedy ``(mean, std)`` (NaN without evaluation
+        episodes) and the seconds evaluating took.
+    """
+    settings = pool.settings
+    args = (shapes, settings.chunk_steps, hparams, keys[0], keys[1], pool.slots_per_device, settings.eval_episodes)
+    like = batches._state_shapes(shapes)
+    paths = batches._field_paths(like)
+    with _executors(pool.workers, args) as executors:
+        outcome = stream.drive(
+            source,
+            executors,
+            hparams=hparams,
+            paths=paths,
+            layout=batches.state_layout(shapes),
+            checkpoint_dir=checkpoint_dir,
+            checkpoint_seconds=settings.checkpoint_seconds,
+            resume=resume,
+            report=on_progress,
+        )
+        t0 = time.perf_counter()
+        agents = np.asarray(sorted(outcome.finished), np.int64)
+        evaluations = {int(a): (np.nan, np.nan) for a in agents}
+        if evaluate and settings.eval_episodes > 0 and len(agents):
+            parts = [p for p in np.array_split(agents, len(executors)) if len(p)]
+            for part, executor in zip(parts, executors, strict=False):
+                executor.send_evaluate(part, np.stack([outcome.finished[a].policy for a in part]))
+            for part, executor in zip(parts, executors, strict=False):
+                means, stds = executor.receive_evaluate()
+                evaluations.update({int(a): (m, s) for a, m, s in zip(part, means, stds, strict=True)})
+        eval_s = time.perf_counter() - t0
+    return outcome, evaluations, eval_s
+
+
+def results_of(outcome: stream.Outcome, evaluations: dict, agents: np.ndarray, keep_q_tables: bool) -> AgentResults:
+    """The complete ``agents``' results, in that order."""
+    done = [outcome.finished[int(a)] for a in agents]
+    records = np.stack([f.records for f in done])
+    return AgentResults(
+        returns=records[..., 0],
+        lengths=records[..., 1].astype(np.int32),
+        episodes=np.asarray([f.episode for f in done], np.int32),
+        steps=np.asarray([f.step for f in done], np.int32),
+        episodes_to_threshold=np.asarray([f.episodes_to_threshold for f in done], np.int32),
+        steps_to_threshold=np.asarray([f.steps_to_threshold for f in done], np.int32),
+        final_mean=np.asarray([f.final_mean for f in done], records.dtype),
+        eval_mean=np.asarray([evaluations[int(a)][0] for a in agents]),
+        eval_std=np.asarray([evaluations[int(a)][1] for a in agents]),
+        q_tables=np.stack([f.policy for f in done]) if keep_q_tables else None,
+    )
 
 
 def train_agents(
@@ -54,116 +197,140 @@ def train_agents(
     memory_budget_bytes: int,
     resume: bool,
     workers: int = 1,
+    slots: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
 ) -> tuple[AgentResults | None, Timings, Shapes]:
-    """Train, evaluate and collect every agent.
+    """Train, evaluate and collect every agent, streamed through fixed slots.
 
     Args:
         hparams: Per-agent hyperparameters.
         keys: The agents' training and evaluation keys as key data, each
             (agents, 2) uint32.
         settings: Chunking, checkpoints, evaluation.
-        checkpoint_dir: Folder of the run's checkpoints (written by process 0).
+        checkpoint_dir: Folder of the run's checkpoint (written by process 0).
         window: Rolling-mean window, episodes.
-        memory_budget_bytes: Memory allowed for one batch's training state.
-        resume: Continue from the checkpoints in ``checkpoint_dir``.
+        memory_budget_bytes: Memory allowed for one executor's training state.
+        resume: Continue from the checkpoint in ``checkpoint_dir``.
         workers: Training processes (see the module docstring).
-        on_progress: Called after every chunk of every batch.
+        slots: Slots per device (default :data:`DEFAULT_SLOTS_PER_DEVICE`).
+        on_progress: Called after every round.
 
     Returns:
         ``(results, timings, shapes)``; ``results`` is None on processes other
-        than 0 of a multi-process run, which train their share of every batch
+        than 0 of a multi-process run, which train their share of every round
         but collect nothing.
     """
     import jax
 
-    devices = 1 if workers > 1 else jax.device_count()
-    plan = batches.make_plan(hparams, window, memory_budget_bytes, devices, workers, batches.default_max_per_device())
-    plan = batches.keep_plan(plan, checkpoint_dir, resume)
     stacked = stack(hparams)
-    timings = Timings(batch_size=plan.batch_size, batches=len(plan.batches), resumed=resume)
+    shapes = Shapes.for_batch(stacked, window=window)
+    pool = make_pool(shapes, len(hparams), settings, memory_budget_bytes, workers, slots)
     total = int(np.asarray(stacked.max_episodes).sum())
-    latest: dict[int, Progress] = {}
+    executors = max(workers, 1)
+    slots = pool.slots_per_device * (jax.device_count() if executors == 1 else 1)
+    timings = Timings(batch_size=slots, batches=executors, resumed=resume)
+    report = None if on_progress is None else _overall(on_progress, total)
+    outcome, evaluations, eval_s = stream_agents(
+        GridSource(stacked.max_episodes), stacked, keys, shapes, pool, checkpoint_dir, resume=resume, on_progress=report
+    )
+    timings.compile_s, timings.train_s, timings.eval_s = outcome.compile_s, outcome.train_s, eval_s
+    if not distributed.is_coordinator():
+        return None, timings, shapes
+    results = results_of(outcome, evaluations, np.arange(len(hparams)), settings.keep_q_tables)
+    timings.agent_steps = int(results.steps.sum())
+    return results, timings, shapes
+
+
+def make_pool(
+    shapes: Shapes, num_agents: int, settings: Settings, memory_budget_bytes: int, workers: int, slots: int | None
+) -> Pool:
+    """The pool a run of ``num_agents`` agents trains in."""
+    import jax
+
+    devices = 1 if workers > 1 else jax.device_count()
+    per_device = slots_per_device(shapes, -(-num_agents // devices), max(workers, 1), memory_budget_bytes, slots)
+    return Pool(workers=workers, slots_per_device=per_device, settings=settings)
+
+
+def _overall(on_progress: Callable[[Overall], None], total: int) -> Callable[[stream.Progress], None]:
     started = time.perf_counter()
 
-    def report(progress: Progress) -> None:
-        latest[progress.batch] = progress
-        timings.compile_s = max(timings.compile_s, progress.compile_s)
-        if on_progress is not None:
-            elapsed = time.perf_counter() - started - timings.compile_s
-            steps = sum(p.steps for p in latest.values())
-            rate = steps / elapsed if elapsed > 0 else float("nan")
-            done = sum(p.episodes for p in latest.values())
-            on_progress(Overall(done, total, sum(p.active for p in latest.values()), rate))
+    def report(progress: stream.Progress) -> None:
+        elapsed = time.perf_counter() - started - progress.compile_s
+        rate = progress.steps / elapsed if elapsed > 0 else float("nan")
+        on_progress(Overall(progress.episodes, total, progress.active, rate))
 
+    return report
+
+
+@contextlib.contextmanager
+def _executors(workers: int, args: tuple):
+    """The executors of a run: this process, or ``workers`` pinned processes."""
     if workers <= 1:
-        batches.train_batches(0, 1, plan, stacked, keys, settings, checkpoint_dir, resume, report)
-    else:
-        _run_workers(workers, plan, stacked, keys, settings, checkpoint_dir, resume, report)
-    if not distributed.is_coordinator():
-        return None, timings, plan.shapes
-    results, per_batch = _collect(plan, checkpoint_dir)
-    worker_of = np.arange(len(plan.batches)) % max(workers, 1)
-    per_worker = np.array([per_batch[worker_of == w].sum(axis=0) for w in range(max(workers, 1))])
-    # Workers run concurrently: the run took as long as its slowest worker.
-    timings.compile_s, timings.train_s, timings.eval_s = per_worker.max(axis=0)
-    timings.agent_steps = int(results.steps.sum())
-    return results, timings, plan.shapes
-
-
-def _collect(plan: Plan, checkpoint_dir: Path) -> tuple[AgentResults, np.ndarray]:
-    """Every batch's results in agent order, and each batch's
-    ``[compile, train, eval]`` seconds, shape (batches, 3)."""
-    parts, per_batch = [], []
-    for b in range(len(plan.batches)):
-        part, seconds = batches.load_batch(batches.batch_file(checkpoint_dir, b))
-        parts.append(part)
-        per_batch.append(seconds)
-    order = np.argsort(np.concatenate(plan.batches), kind="stable")
-    return AgentResults.concatenate(parts).take(order), np.asarray(per_batch)
-
-
-def _run_workers(workers, plan, hparams, keys, settings, checkpoint_dir, resume, report) -> None:
+        yield [stream.LocalExecutor(stream.SlotTrainer(*args))]
+        return
     import multiprocessing
 
     context = multiprocessing.get_context("spawn")
-    queue = context.Queue()
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     # Children get one CPU device each, whatever the parent was given.
     env_flags = os.environ.get("XLA_FLAGS", "")
     os.environ["XLA_FLAGS"] = " ".join(f for f in env_flags.split() if "host_platform_device_count" not in f)
+    remotes = []
     try:
-        procs = []
         for w in range(workers):
             core = cores[w % len(cores)] if cores else None
-            args = (w, workers, core, plan, hparams, keys, settings, checkpoint_dir, resume, queue)
-            procs.append(context.Process(target=_worker_main, args=args, daemon=True))
+            inbox, outbox = context.Queue(), context.Queue()
+            process = context.Process(target=_worker_main, args=(w, core, args, inbox, outbox), daemon=True)
+            remotes.append(RemoteExecutor(w, process, inbox, outbox, args[5]))
         with _main_module_hidden():
-            for p in procs:
-                p.start()
+            for r in remotes:
+                r.process.start()
     finally:
         os.environ["XLA_FLAGS"] = env_flags
-    finished = 0
     try:
-        while finished < workers:
-            try:
-                kind, payload = queue.get(timeout=1.0)
-            except Exception:
-                dead = [p for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
-                if dead:
-                    raise RuntimeError(f"training worker exited with code {dead[0].exitcode}") from None
-                continue
-            if kind == "progress":
-                report(payload)
-            elif kind == "done":
-                finished += 1
-            else:
-                raise RuntimeError(f"training {payload}")
+        yield remotes
+        for r in remotes:
+            r.inbox.put(("stop", None))
     finally:
-        for p in procs:
-            if p.is_alive() and finished < workers:
-                p.kill()
-            p.join()
+        for r in remotes:
+            r.process.join(timeout=10)
+            if r.process.is_alive():
+                r.process.kill()
+                r.process.join()
+
+
+class RemoteExecutor:
+    """A :class:`~cartq_jax.engine.stream.SlotTrainer` in a worker process."""
+
+    def __init__(self, worker: int, process, inbox, outbox, slots: int):
+        self.worker, self.process, self.inbox, self.outbox, self.size = worker, process, inbox, outbox, slots
+
+    def send(self, placed, snapshot) -> None:
+        self.inbox.put(("round", (list(placed), snapshot)))
+
+    def receive(self):
+        return self._get("round")
+
+    def send_evaluate(self, agents, policies) -> None:
+        self.inbox.put(("evaluate", (agents, policies)))
+
+    def receive_evaluate(self):
+        return self._get("evaluate")
+
+    def _get(self, expected: str):
+        while True:
+            try:
+                kind, payload = self.outbox.get(timeout=1.0)
+            except queue_lib.Empty:
+                if not self.process.is_alive():
+                    code = self.process.exitcode
+                    raise RuntimeError(f"training worker {self.worker} exited with code {code}") from None
+                continue
+            if kind == "error":
+                raise RuntimeError(f"training {payload}")
+            assert kind == expected, (kind, expected)
+            return payload
 
 
 @contextlib.contextmanager
@@ -188,8 +355,9 @@ def _main_module_hidden():
         main.__dict__.update(saved)
 
 
-def _worker_main(worker, workers, core, plan, hparams, keys, settings, checkpoint_dir, resume, queue) -> None:
-    """Entry point of a worker process: pinned to one core, one CPU device."""
+def _worker_main(worker, core, args, inbox, outbox) -> None:
+    """Entry point of a worker process: pinned to one core, one CPU device,
+    one :class:`~cartq_jax.engine.stream.SlotTrainer` driven by the parent."""
     import ctypes
     import signal
 
@@ -201,11 +369,16 @@ def _worker_main(worker, workers, core, plan, hparams, keys, settings, checkpoin
     try:
         import cartq_jax.engine  # noqa: F401  (sets XLA:CPU's flags before JAX starts)
 
-        def report(progress: Progress) -> None:
-            queue.put(("progress", progress))
-
-        batches.train_batches(worker, workers, plan, hparams, keys, settings, checkpoint_dir, resume, report)
-        queue.put(("done", worker))
+        slot_trainer = stream.SlotTrainer(*args)
+        while True:
+            kind, payload = inbox.get()
+            if kind == "stop":
+                return
+            if kind == "round":
+                slot_trainer.load(payload[0])
+                outbox.put(("round", slot_trainer.run(payload[1])))
+            elif kind == "evaluate":
+                outbox.put(("evaluate", slot_trainer.evaluate(*payload)))
     except BaseException:
-        queue.put(("error", f"worker {worker} failed:\n{traceback.format_exc()}"))
+        outbox.put(("error", f"worker {worker} failed:\n{traceback.format_exc()}"))
         raise

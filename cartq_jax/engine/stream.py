@@ -1,0 +1,640 @@
+"""Streaming training: a fixed number of slots per device, refilled as agents stop.
+
+A run is a loop of *rounds*. In each round the driver (:func:`drive`) asks
+its :class:`Source` (the grid, or a search scheduler) for work to fill the
+free slots of every executor, each executor trains one compiled chunk of
+``chunk_steps`` steps, and the driver hands every agent that stopped back to
+the source: an agent stops when its budget is spent, when it reached the
+threshold under ``stop_on_threshold``, or at the episode ``limit`` its work
+item gave it (a rung of a search). A stopped agent's slot is refilled in the
+next round, so slots never wait on a batch's slowest agent, and the one chunk
+program per executor is compiled once.
+
+An agent stopped at a rung is *paused*: its whole state is kept and, if the
+source resumes it, it continues exactly where it stopped. An agent's results
+depend only on its key and hyperparameters, so the slot it trains in, the
+slot count, the executors and the chunk size never change them
+(``tests/test_stream.py``); a frozen slot computes nothing that is kept.
+
+Executors are a :class:`SlotTrainer` in this process (sharded over its JAX
+devices, or over every process's in a ``jax.distributed`` run) or one per
+pinned worker process (:mod:`cartq_jax.engine.workers`); the rounds run in
+lockstep, so the order in which agents stop, and every decision a source
+makes on it, is the same on every run of the same layout.
+
+The driver checkpoints the whole run (the source's state, paused agents, the
+slots' contents, finished agents' results) in one atomic file at the end of
+the first round past every ``checkpoint_seconds``; :func:`drive` with
+``resume`` continues from it, slot for slot.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from cartq_jax import _files, trainer
+from cartq_jax.engine import distributed, step
+from cartq_jax.engine.batches import CheckpointError
+from cartq_jax.env import EnvParams
+from cartq_jax.evaluation import evaluate_batch
+from cartq_jax.hparams import HParams, Shapes, take
+
+State = dict[str, np.ndarray]
+"""One agent's training state as host arrays keyed by field path (no agent axis)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Work:
+    """One stretch of one agent's training.
+
+    Attributes:
+        agent: The agent's index in the run.
+        limit: Train until this many episodes are done (a rung), at most the
+            agent's ``max_episodes``.
+    """
+
+    agent: int
+    limit: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Stop:
+    """An agent that stopped, as its source sees it.
+
+    Attributes:
+        agent: The agent's index in the run.
+        episode, step: Episodes and environment steps trained so far.
+        rolling_mean: Mean return of its last ``min(window, episode)``
+            episodes (NaN before the first).
+        complete: Its training is over (budget spent, or the threshold
+            reached under ``stop_on_threshold``); otherwise it is paused at
+            its work's limit and can be resumed.
+    """
+
+    agent: int
+    episode: int
+    step: int
+    rolling_mean: float
+    complete: bool
+
+
+class Source(Protocol):
+    """What to train next. Every method is called on every process of a
+    multi-process run with the same arguments, so sources must be
+    deterministic."""
+
+    def take(self, n: int) -> list[Work]:
+        """Up to ``n`` work items to start now (fewer, or none, is fine)."""
+
+    def stopped(self, stops: Sequence[Stop]) -> None:
+        """The agents that stopped this round, in slot order."""
+
+    def done(self) -> bool:
+        """Nothing is running and no more work will come."""
+
+    def resumable(self, agent: int) -> bool:
+        """Whether a paused agent may still be resumed (else its state is dropped)."""
+
+    def to_json(self) -> Any:
+        """The source's state, for a checkpoint."""
+
+    def restore(self, saved: Any) -> None:
+        """Continue from :meth:`to_json`'s value."""
+
+
+@dataclasses.dataclass
+class Finished:
+    """What is kept of a complete agent: its records, counters and policy table."""
+
+    records: np.ndarray  # (max_episodes, 2)
+    episode: int
+    step: int
+    episodes_to_threshold: int
+    steps_to_threshold: int
+    final_mean: float
+    policy: np.ndarray  # (tilings * num_states, 2)
+
+
+@dataclasses.dataclass
+class Round:
+    """One executor's report of a round.
+
+    Attributes:
+        stopped: ``(slot, state)`` of each agent that stopped, slot order.
+        summaries: ``(final_mean, policy table)`` of each of them.
+        progress: ``(agent, episode, step)`` of every busy slot after the round.
+        snapshot: ``(slot, agent, limit, state)`` of every busy slot, when asked.
+        train_s, compile_s: Seconds spent training and compiling so far.
+    """
+
+    stopped: list[tuple[int, State]]
+    summaries: list[tuple[float, np.ndarray]]
+    progress: np.ndarray  # (busy, 3)
+    snapshot: list[tuple[int, int, int, State]] | None
+    train_s: float
+    compile_s: float
+
+
+def _field_paths(like: Any) -> list[str]:
+    return [jax.tree_util.keystr(p, simple=True, separator=".") for p, _ in jax.tree.leaves_with_path(like)]
+
+
+def _is_key(x: Any) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _select(mask: jax.Array, new: Any, old: Any) -> Any:
+    """``where(mask, new, old)`` per agent over a state, typed keys included."""
+
+    def pick(a, b):
+        if _is_key(a):
+            return jax.random.wrap_key_data(pick(jax.random.key_data(a), jax.random.key_data(b)))
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(pick, new, old)
+
+
+def _init(key_data: jax.Array, hparams: HParams, shapes: Shapes) -> trainer.TrainState:
+    """Fresh agents from their key data."""
+    return jax.vmap(functools.partial(trainer.init, shapes=shapes))(jax.random.wrap_key_data(key_data), hparams)
+
+
+def _refill(state: trainer.TrainState, key_data: jax.Array, hparams: HParams, mask: jax.Array, shapes: Shapes):
+    """``state`` with the agents where ``mask`` holds started afresh from their keys."""
+    return _select(mask, _init(key_data, hparams, shapes), state)
+
+
+def _summaries(state: trainer.TrainState, hparams: HParams, shapes: Shapes) -> tuple[jax.Array, jax.Array]:
+    """Rolling mean and policy table of every agent."""
+    return trainer.rolling_mean(state, shapes), trainer.policy_table(state, hparams, shapes)
+
+
+class SlotTrainer:
+    """An executor: ``slots_per_device`` slots on each of this process's
+    devices, one compiled chunk program for all of them.
+
+    Args:
+        shapes: Static sizes shared by every agent of the run.
+        chunk_steps: Environment steps per round.
+        hparams: Every agent's hyperparameters, stacked, NumPy leaves.
+        train_keys, eval_keys: Every agent's key data, each (agents, 2) uint32.
+        slots_per_device: Slots per device, at least
+            :func:`cartq_jax.engine.step.min_agents_per_device` of ``shapes``.
+        eval_episodes: Greedy episodes per agent in :meth:`evaluate`, >= 1.
+    """
+
+    def __init__(
+        self,
+        shapes: Shapes,
+        chunk_steps: int,
+        hparams: HParams,
+        train_keys: np.ndarray,
+        eval_keys: np.ndarray,
+        slots_per_device: int,
+        eval_episodes: int,
+    ):
+        self.shapes, self.hparams, self.train_keys, self.eval_keys = shapes, hparams, train_keys, eval_keys
+        self.devices = jax.devices()
+        self.size = slots_per_device * len(self.devices)
+        mesh = Mesh(np.asarray(self.devices), ("agents",))
+        self.sharding = NamedSharding(mesh, PartitionSpec("agents"))
+        spec = PartitionSpec("agents")
+
+        def sharded(fn, n_in, n_out=1):
+            outs = spec if n_out == 1 else (spec,) * n_out
+            return jax.shard_map(fn, mesh=mesh, in_specs=(spec,) * n_in, out_specs=outs, check_vma=False)
+
+        # Every device runs the single-device program on its own agents.
+        self._chunk = jax.jit(
+            sharded(functools.partial(step.run_batch_fn, shapes=shapes, num_steps=chunk_steps), 2), donate_argnums=0
+        )
+        self._init = jax.jit(sharded(functools.partial(_init, shapes=shapes), 2))
+        self._refill = jax.jit(sharded(functools.partial(_refill, shapes=shapes), 4), donate_argnums=0)
+        self._summaries = jax.jit(sharded(functools.partial(_summaries, shapes=shapes), 2, 2))
+        self._evaluate = jax.jit(
+            sharded(
+                functools.partial(
+                    evaluate_batch, shapes=shapes, num_episodes=max(eval_episodes, 1), env_params=EnvParams()
+                ),
+                3,
+                2,
+            )
+        )
+        self._compiled = None
+        self.like = jax.eval_shape(lambda k, h: trainer.init(k, h, shapes), jax.random.key(0), take(hparams, 0))
+        self.paths = _field_paths(self.like)
+        # Empty slots hold agent 0 with no budget: frozen, never reported.
+        self.hp_host = jax.tree.map(np.copy, take(hparams, np.zeros(self.size, np.int64)))
+        self.hp_host.max_episodes[:] = 0
+        self.key_host = train_keys[np.zeros(self.size, np.int64)].copy()
+        self.agent = np.full(self.size, -1, np.int64)
+        self.limit = np.zeros(self.size, np.int64)
+        self.state = None
+        self.train_s = self.compile_s = 0.0
+
+    # ------------------------------------------------------------ host <-> device
+
+    def _to_host(self) -> State:
+        leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(self.state)]
+        return {k: np.array(v) for k, v in zip(self.paths, distributed.to_host(leaves), strict=True)}
+
+    def _from_host(self, host: State) -> trainer.TrainState:
+        leaves, treedef = jax.tree.flatten(self.like)
+        arrays = distributed.to_global([host[p] for p in self.paths], self.sharding)
+        restored = [jax.random.wrap_key_data(a) if _is_key(ref) else a for a, ref in zip(arrays, leaves, strict=True)]
+        return jax.tree.unflatten(treedef, restored)
+
+    def _put(self, tree: Any) -> Any:
+        return distributed.to_global(tree, self.sharding)
+
+    # ------------------------------------------------------------------ rounds
+
+    def busy(self) -> np.ndarray:
+        return np.flatnonzero(self.agent >= 0)
+
+    def load(self, placed: Sequence[tuple[int, Work, State | None]]) -> None:
+        """Start ``work`` in free slot ``slot``: from ``state`` (a paused or
+        checkpointed agent) or, if None, afresh from the agent's key."""
+        if not placed:
+            return
+        fresh = np.zeros(self.size, bool)
+        resumed = []
+        for slot, work, state in placed:
+            assert self.agent[slot] < 0, f"slot {slot} is busy"
+            self.agent[slot], self.limit[slot] = work.agent, work.limit
+            for dst, src in zip(jax.tree.leaves(self.hp_host), jax.tree.leaves(self.hparams), strict=True):
+                dst[slot] = src[work.agent]
+            self.hp_host.max_episodes[slot] = work.limit
+            self.key_host[slot] = self.train_keys[work.agent]
+            if state is None:
+                fresh[slot] = True
+            else:
+                resumed.append((slot, state))
+        self.hp_dev = self._put(self.hp_host)
+        if self.state is None:  # the first load starts every slot (empty ones too)
+            self.state = self._init(self._put(self.key_host), self.hp_dev)
+        elif fresh.any():
+            self.state = self._refill(self.state, self._put(self.key_host), self.hp_dev, self._put(fresh))
+        if resumed:
+            host = self._to_host()
+            for slot, state in resumed:
+                for p in self.paths:
+                    host[p][slot] = state[p]
+            self.state = self._from_host(host)
+
+    def run(self, snapshot: bool) -> Round:
+        """Train one chunk if any slot is busy, then report (and free) the
+        agents that stopped; ``snapshot``: also return every busy slot's state."""
+        busy = self.busy()
+        if len(busy):
+            t0 = time.perf_counter()
+            if self._compiled is None:
+                per_device = self.size // len(self.devices)
+                self._compiled = step.compile_chunk(self._chunk, self.state, self.hp_dev, per_device)
+                self.compile_s += time.perf_counter() - t0
+                t0 = time.perf_counter()
+            active = distributed.to_host(step.active_batch(self.state, self.hp_dev))
+            if active[busy].any():
+                self.state = self._compiled(self.state, self.hp_dev)
+                active = distributed.to_host(step.active_batch(self.state, self.hp_dev))
+            self.train_s += time.perf_counter() - t0
+        else:
+            active = np.zeros(self.size, bool)
+        stopping = busy[~active[busy]]
+        stopped, summaries, host = [], [], None
+        if len(stopping) or snapshot:
+            host = self._to_host()
+        if len(stopping):
+            means, policies = distributed.to_host(self._summaries(self.state, self.hp_dev))
+            for slot in stopping:
+                stopped.append((int(slot), {p: host[p][slot].copy() for p in self.paths}))
+                summaries.append((float(means[slot]), np.asarray(policies[slot]).copy()))
+        if len(busy):
+            progress_steps, progress_episodes = distributed.to_host([self.state.step, self.state.episode])
+        else:
+            progress_steps = progress_episodes = np.zeros(self.size, np.int32)
+        shots = None
+        if snapshot:
+            still = np.setdiff1d(busy, stopping)
+            shots = [
+                (int(s), int(self.agent[s]), int(self.limit[s]), {p: host[p][s].copy() for p in self.paths})
+                for s in still
+            ]
+        for slot in stopping:
+            self.agent[slot] = -1
+            self.hp_host.max_episodes[slot] = 0
+        if len(stopping):
+            self.hp_dev = self._put(self.hp_host)
+        still = self.busy()
+        progress = np.stack([self.agent[still], progress_episodes[still], progress_steps[still]], axis=1)
+        return Round(stopped, summaries, progress, shots, self.train_s, self.compile_s)
+
+    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Greedy returns of ``agents`` with tables ``policies`` under the
+        official CartPole-v1 rules, with their evaluation keys: mean and std
+        per agent."""
+        n = len(agents)
+        size = -(-n // len(self.devices)) * len(self.devices)
+        rows = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
+        keys = jax.random.wrap_key_data(self._put(self.eval_keys[agents[rows]]))
+        returns = distributed.to_host(
+            self._evaluate(keys, self._put(policies[rows]), self._put(take(self.hparams, agents[rows])))[0]
+        )[:n]
+        return returns.mean(axis=1), returns.std(axis=1)
+
+
+class Executor(Protocol):
+    """A :class:`SlotTrainer` here, or a proxy of one in a worker process."""
+
+    size: int
+
+    def send(self, placed: Sequence[tuple[int, Work, State | None]], snapshot: bool) -> None: ...
+
+    def receive(self) -> Round: ...
+
+    def send_evaluate(self, agents: np.ndarray, policies: np.ndarray) -> None: ...
+
+    def receive_evaluate(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class LocalExecutor:
+    """A :class:`SlotTrainer` in this process behind the :class:`Executor` calls."""
+
+    def __init__(self, trainer_: SlotTrainer):
+        self.trainer, self.size = trainer_, trainer_.size
+        self._pending: Any = None
+
+    def send(self, placed, snapshot) -> None:
+        self.trainer.load(placed)
+        self._pending = self.trainer.run(snapshot)
+
+    def receive(self) -> Round:
+        return self._pending
+
+    def send_evaluate(self, agents, policies) -> None:
+        self._pending = self.trainer.evaluate(agents, policies)
+
+    def receive_evaluate(self):
+        return self._pending
+
+
+@dataclasses.dataclass(frozen=True)
+class Progress:
+    """The run's progress after a round.
+
+    Attributes:
+        episodes: Episodes done (complete agents counted in full).
+        active: Agents in a slot.
+        steps: Agent-steps trained in this session.
+        train_s, compile_s: Seconds training and compiling so far, slowest executor.
+    """
+
+    episodes: int
+    active: int
+    steps: int
+    train_s: float
+    compile_s: float
+
+
+CHECKPOINT_FILE = "stream.npz"
+CHECKPOINT_FORMAT = 4
+"""Version of the checkpoint file; 4: one streaming checkpoint per run."""
+
+
+def _stack_states(states: Sequence[State], paths: Sequence[str], prefix: str) -> dict[str, np.ndarray]:
+    if not states:
+        return {}
+    return {f"{prefix}/{p}": np.stack([s[p] for s in states]) for p in paths}
+
+
+def _unstack(arrays: dict[str, np.ndarray], prefix: str, n: int) -> list[State]:
+    mine = {k[len(prefix) + 1 :]: v for k, v in arrays.items() if k.startswith(prefix + "/")}
+    return [{p: v[i] for p, v in mine.items()} for i in range(n)]
+
+
+@dataclasses.dataclass
+class Outcome:
+    """What a streamed run leaves: complete agents' results, and timings."""
+
+    finished: dict[int, Finished]
+    stops: list[Stop]
+    train_s: float
+    compile_s: float
+    steps: int
+
+
+def drive(
+    source: Source,
+    executors: Sequence[Executor],
+    *,
+    hparams: HParams,
+    paths: Sequence[str],
+    layout: Sequence[str],
+    checkpoint_dir: Path | None,
+    checkpoint_seconds: float,
+    resume: bool,
+    report: Callable[[Progress], None] | None = None,
+) -> Outcome:
+    """Train what ``source`` hands out on ``executors`` until it is done.
+
+    Args:
+        source: The work (the grid, a search).
+        executors: Where it trains, in lockstep rounds.
+        hparams: Every agent's hyperparameters, stacked, NumPy leaves.
+        paths: The state's field paths (checkpoint keys).
+        layout: One agent's state as ``"path shape dtype"`` lines: a
+            checkpoint of another layout is refused.
+        checkpoint_dir: Folder of the checkpoint (None: none).
+        checkpoint_seconds: Wall-clock seconds between checkpoints.
+        resume: Continue from the checkpoint in ``checkpoint_dir``, if any.
+        report: Called after every round.
+
+    Returns:
+        Every complete agent's results, every stop in order, and timings.
+    """
+    max_episodes = np.asarray(hparams.max_episodes)
+    finished: dict[int, Finished] = {}
+    paused: dict[int, State] = {}
+    stops: list[Stop] = []
+    occupant = [np.full(e.size, -1, np.int64) for e in executors]
+    restart: list[tuple[int, int, Work, State]] = []
+    path = None if checkpoint_dir is None else Path(checkpoint_dir) / CHECKPOINT_FILE
+    if resume and path is not None and distributed.agree(distributed.is_coordinator() and _older(path.parent)):
+        raise CheckpointError(
+            f"{path.parent}: these checkpoints were written by another version of cartq_jax and cannot be "
+            "resumed; run again with --overwrite"
+        )
+    if resume and path is not None and distributed.agree(distributed.is_coordinator() and path.exists()):
+        restart = _restore(path, source, finished, paused, stops, paths, layout)
+    episodes_known = np.zeros(len(max_episodes), np.int64)
+    for a in finished:
+        episodes_known[a] = max_episodes[a]
+    for s in stops:
+        episodes_known[s.agent] = max(episodes_known[s.agent], max_episodes[s.agent] if s.complete else s.episode)
+    steps_start = sum(s.step for s in stops if s.complete or s.agent not in paused)
+    steps_now = 0
+    saved_at = time.monotonic()
+    last: list[Round | None] = [None] * len(executors)
+
+    def place(e: int) -> list[tuple[int, Work, State | None]]:
+        placed = []
+        for ex, slot, work, state in restart:
+            if ex == e and occupant[e][slot] < 0:
+                placed.append((slot, work, state))
+                occupant[e][slot] = work.agent
+        free = np.flatnonzero(occupant[e] < 0)
+        for slot, work in zip(free, source.take(len(free)), strict=False):
+            placed.append((int(slot), work, paused.pop(work.agent, None)))
+            occupant[e][slot] = work.agent
+        return placed
+
+    # Checkpointed slots go back where they were (if this layout has them).
+    fits = [ex < len(executors) and slot < executors[ex].size for ex, slot, _, _ in restart]
+    restart_spill = [(w, s) for (_, _, w, s), fit in zip(restart, fits, strict=True) if not fit]
+    restart = [r for r, fit in zip(restart, fits, strict=True) if fit]
+    while True:
+        due = checkpoint_dir is not None and distributed.agree(time.monotonic() - saved_at >= checkpoint_seconds)
+        for e, executor in enumerate(executors):
+            placed = place(e)
+            if restart_spill:
+                free = [s for s in np.flatnonzero(occupant[e] < 0)]
+                while free and restart_spill:
+                    work, state = restart_spill.pop(0)
+                    slot = int(free.pop(0))
+                    placed.append((slot, work, state))
+                    occupant[e][slot] = work.agent
+            executor.send(placed, due)
+        restart = []
+        rounds = [executor.receive() for executor in executors]
+        round_stops: list[Stop] = []
+        for e, r in enumerate(rounds):
+            last[e] = r
+            for (slot, state), (final_mean, policy) in zip(r.stopped, r.summaries, strict=True):
+                agent = int(occupant[e][slot])
+                occupant[e][slot] = -1
+                stop = _stop_of(agent, state, final_mean, hparams)
+                round_stops.append(stop)
+                steps_now += stop.step
+                if stop.complete:
+                    finished[agent] = Finished(
+                        records=state["records"],
+                        episode=stop.episode,
+                        step=stop.step,
+                        episodes_to_threshold=int(state["episodes_to_threshold"]),
+                        steps_to_threshold=int(state["steps_to_threshold"]),
+                        final_mean=final_mean,
+                        policy=policy,
+                    )
+                    episodes_known[agent] = max_episodes[agent]
+                else:
+                    paused[agent] = state
+                    episodes_known[agent] = stop.episode
+            for agent, episode, _ in r.progress:
+                episodes_known[agent] = episode
+        stops.extend(round_stops)
+        if round_stops:
+            source.stopped(round_stops)
+            for agent in [a for a in paused if not source.resumable(a)]:
+                del paused[agent]
+        busy = sum(int((o >= 0).sum()) for o in occupant)
+        in_slots = sum(int(r.progress[:, 2].sum()) for r in rounds)
+        if report is not None:
+            report(
+                Progress(
+                    episodes=int(episodes_known.sum()),
+                    active=busy,
+                    steps=steps_now + in_slots - steps_start,
+                    train_s=max(r.train_s for r in rounds),
+                    compile_s=max(r.compile_s for r in rounds),
+                )
+            )
+        if due and path is not None:
+            snapshot = [(e, *shot) for e, r in enumerate(rounds) for shot in (r.snapshot or [])]
+            if distributed.is_coordinator():
+                _save(path, source, finished, paused, stops, snapshot, paths, layout)
+            saved_at = time.monotonic()
+        if not busy and source.done() and not restart_spill:
+            if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
+                _save(path, source, finished, paused, stops, [], paths, layout)
+            break
+    train_s = max((r.train_s for r in last if r is not None), default=0.0)
+    compile_s = max((r.compile_s for r in last if r is not None), default=0.0)
+    return Outcome(finished, stops, train_s, compile_s, steps_now - steps_start)
+
+
+def _older(folder: Path) -> bool:
+    """Whether ``folder`` holds checkpoints of an older format (batches)."""
+    return not (folder / CHECKPOINT_FILE).exists() and any(folder.glob("*.json")) | any(folder.glob("*.npz"))
+
+
+def _stop_of(agent: int, state: State, final_mean: float, hparams: HParams) -> Stop:
+    """An agent that stopped is complete unless it stopped at its work's limit
+    alone: it would still train with its full budget."""
+    episode, steps = int(state["episode"]), int(state["step"])
+    reached = bool(hparams.stop_on_threshold[agent]) and int(state["episodes_to_threshold"]) >= 0
+    resumable = episode < int(hparams.max_episodes[agent]) and steps < int(hparams.total_steps[agent]) and not reached
+    return Stop(agent=agent, episode=episode, step=steps, rolling_mean=final_mean, complete=not resumable)
+
+
+def _save(path, source, finished, paused, stops, snapshot, paths, layout) -> None:
+    arrays: dict[str, np.ndarray] = {}
+    done = sorted(finished)
+    if done:
+        arrays["finished/agent"] = np.asarray(done, np.int64)
+        for f in dataclasses.fields(Finished):
+            arrays[f"finished/{f.name}"] = np.stack([np.asarray(getattr(finished[a], f.name)) for a in done])
+    held = sorted(paused)
+    arrays["paused/agent"] = np.asarray(held, np.int64)
+    arrays.update(_stack_states([paused[a] for a in held], paths, "paused"))
+    arrays["slots/where"] = np.asarray([(e, slot, agent, limit) for e, slot, agent, limit, _ in snapshot], np.int64)
+    arrays.update(_stack_states([s for *_, s in snapshot], paths, "slots"))
+    arrays["stops"] = np.asarray(
+        [(s.agent, s.episode, s.step, s.rolling_mean, s.complete) for s in stops], np.float64
+    ).reshape(-1, 5)
+    meta = {"format": CHECKPOINT_FORMAT, "layout": list(layout), "source": source.to_json()}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    _files.write_npz(path, arrays)
+
+
+def _restore(path, source, finished, paused, stops, paths, layout) -> list[tuple[int, int, Work, State]]:
+    if distributed.is_coordinator():
+        arrays = _files.read_npz(path)
+        text = bytes(arrays.pop("meta")).decode()
+    else:
+        arrays, text = {}, None
+    text = distributed.broadcast_text(text)
+    meta = json.loads(text)
+    if meta.get("format") != CHECKPOINT_FORMAT or meta.get("layout") != list(layout):
+        raise CheckpointError(
+            f"{path}: this checkpoint holds a training state of another layout (written by another version of "
+            "cartq_jax) and cannot be resumed; run again with --overwrite"
+        )
+    arrays = distributed.broadcast(arrays) if distributed.multi_process() else arrays
+    source.restore(meta["source"])
+    if "finished/agent" in arrays:
+        names = [f.name for f in dataclasses.fields(Finished)]
+        for i, a in enumerate(arrays["finished/agent"]):
+            values = {n: arrays[f"finished/{n}"][i] for n in names}
+            scalar = {n: values[n].item() for n in names if values[n].ndim == 0}
+            finished[int(a)] = Finished(**{**values, **scalar})
+    for a, state in zip(arrays["paused/agent"], _unstack(arrays, "paused", len(arrays["paused/agent"])), strict=True):
+        paused[int(a)] = state
+    for agent, episode, steps, mean, complete in arrays["stops"]:
+        stops.append(Stop(int(agent), int(episode), int(steps), float(mean), bool(complete)))
+    where = arrays["slots/where"].reshape(-1, 4)
+    states = _unstack(arrays, "slots", len(where))
+    return [
+        (int(e), int(slot), Work(int(agent), int(limit)), s)
+        for (e, slot, agent, limit), s in zip(where, states, strict=True)
+    ]

@@ -216,7 +216,7 @@ def test_resume_after_kill_9_gives_identical_results(tmp_path, resume_processes)
         stderr=subprocess.DEVNULL,
     )
     deadline = time.time() + 120
-    while not list(out.glob("checkpoint/state-*.npz")) and time.time() < deadline and proc.poll() is None:
+    while not list(out.glob("checkpoint/stream.npz")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.01)
     time.sleep(0.2)
     assert proc.poll() is None, "the run finished before it could be killed"
@@ -353,7 +353,7 @@ max_episodes = 40
 window = 10
 eval_episodes = 2
 chunk_steps = 100
-checkpoint_seconds = 1e9  # state copied back only when a batch compacts or ends
+checkpoint_seconds = 1e9  # no checkpoint: slots are refilled on the device alone
 save_q_tables = true
 
 [grid]
@@ -365,18 +365,17 @@ bounds = [[[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665
 """
 
 
-def test_large_sweep_takes_every_batch_path_and_equals_one_batch(tmp_path):
-    # 160 agents on one device: the CPU cap of 128 agents per device splits them
-    # into two batches of 80 (make_plan), each batch compacts to a bucket of 20
-    # as its agents finish and writes the compacted agents back. The files must
-    # hold what one uncompacted batch of all 160 agents gives (train_batch).
+def test_a_long_stream_through_few_slots_equals_one_batch(tmp_path):
+    # 160 agents stream through the 16 slots of one device: each slot is refilled
+    # about ten times as agents finish at different steps, mid-chunk. The files
+    # must hold what one batch of all 160 agents gives (train_batch).
     grid = tmp_path / "large.toml"
     grid.write_text(LARGE_GRID)
     out = tmp_path / "large"
     result = sweep("--config", grid, "--out", out, "--workers", 1, "--devices", 1)
     assert result.returncode == 0, result.stderr
     results = cq.open_results(out)
-    assert results.metadata["batches"] == 2 and results.metadata["batch_size"] == 128  # 80 + 80, dealt in turn
+    assert results.metadata["batches"] == 1 and results.metadata["batch_size"] == 16  # one executor, 16 slots
 
     import jax
 
@@ -388,7 +387,7 @@ def test_large_sweep_takes_every_batch_path_and_equals_one_batch(tmp_path):
     train_keys = jax.random.wrap_key_data(key_data(config.run.seed, 2, 80)[0])
     state = cq.train_batch(train_keys, cq.stack(agents), chunk_steps=5000)
     steps = np.asarray(state.step)
-    assert len(np.unique(steps)) > 100  # agents finish at different steps: compaction is exercised
+    assert len(np.unique(steps)) > 100  # agents finish at different steps: every refill path is exercised
     np.testing.assert_array_equal(results.dataset["episode_return"].values.reshape(160, -1), np.asarray(state.returns))
     np.testing.assert_array_equal(results.dataset["steps"].values.reshape(160), steps)
     for c in range(2):
@@ -462,18 +461,20 @@ def test_resume_of_a_finished_run_changes_nothing(finished):
     assert {p: p.read_bytes() for p in finished.rglob("*") if p.is_file()} == before
 
 
-def test_saved_batches_that_do_not_cover_the_agents_are_refused(finished, tmp_path):
-    from cartq_jax.engine.batches import CHECKPOINT_FORMAT, state_layout
+def test_a_checkpoint_of_other_agents_is_refused(finished, tmp_path):
+    from cartq_jax.engine import stream
+    from cartq_jax.engine.batches import state_layout
+    from cartq_jax.engine.workers import GridSource
 
     out = tmp_path / "partial"
     (out / "checkpoint").mkdir(parents=True)
     shutil.copy(finished / "config.toml", out / "config.toml")
     shapes = cq.Shapes(num_states=324, max_edges=11, max_episodes=120, window=10)
-    plan = {"batches": [list(range(10))], "state_layout": state_layout(shapes), "format": CHECKPOINT_FORMAT}
-    (out / "checkpoint" / "plan.json").write_text(json.dumps(plan))
+    path = out / "checkpoint" / stream.CHECKPOINT_FILE
+    stream._save(path, GridSource(np.full(10, 120)), {}, {}, [], [], [], state_layout(shapes), 10)  # 10 of 12 agents
     result = sweep("--resume", "--out", out)
     assert result.returncode == 2, result.stderr
-    assert "do not cover this run's agents" in result.stderr and "Traceback" not in result.stderr
+    assert "do not cover this run's 12" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_a_failed_join_gets_one_line_and_exit_2(tmp_path):

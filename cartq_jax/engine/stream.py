@@ -296,6 +296,8 @@ class SlotTrainer:
     def run(self, snapshot: bool) -> Round:
         """Train one chunk if any slot is busy, then report (and free) the
         agents that stopped; ``snapshot``: also return every busy slot's state."""
+        if self.state is None:  # never loaded: nothing to train or report
+            return Round([], [], np.zeros((0, 3), np.int64), [] if snapshot else None, 0.0, 0.0)
         busy = self.busy()
         if len(busy):
             t0 = time.perf_counter()
@@ -472,11 +474,11 @@ def drive(
     path = None if checkpoint_dir is None else Path(checkpoint_dir) / CHECKPOINT_FILE
     if resume and path is not None and distributed.agree(distributed.is_coordinator() and _older(path.parent)):
         raise CheckpointError(
-            f"{path.parent}: these checkpoints were written by another version of cartq_jax and cannot be "
-            "resumed; run again with --overwrite"
+            f"{path.parent}: these checkpoints hold a training state of another layout (written by another "
+            "version of cartq_jax) and cannot be resumed; run again with --overwrite"
         )
     if resume and path is not None and distributed.agree(distributed.is_coordinator() and path.exists()):
-        restart = _restore(path, source, finished, paused, stops, paths, layout)
+        restart = _restore(path, source, finished, paused, stops, paths, layout, len(max_episodes))
     episodes_known = np.zeros(len(max_episodes), np.int64)
     for a in finished:
         episodes_known[a] = max_episodes[a]
@@ -487,15 +489,22 @@ def drive(
     saved_at = time.monotonic()
     last: list[Round | None] = [None] * len(executors)
 
-    def place(e: int) -> list[tuple[int, Work, State | None]]:
-        placed = []
+    def place() -> list[list[tuple[int, Work, State | None]]]:
+        """Each executor's loads: checkpointed slots back where they were,
+        then new work dealt over the free slots in turn (slot 0 of every
+        executor, then slot 1, ...), so small runs spread over all executors."""
+        placed: list[list[tuple[int, Work, State | None]]] = [[] for _ in executors]
         for ex, slot, work, state in restart:
-            if ex == e and occupant[e][slot] < 0:
-                placed.append((slot, work, state))
-                occupant[e][slot] = work.agent
-        free = np.flatnonzero(occupant[e] < 0)
-        for slot, work in zip(free, source.take(len(free)), strict=False):
-            placed.append((int(slot), work, paused.pop(work.agent, None)))
+            placed[ex].append((slot, work, state))
+            occupant[ex][slot] = work.agent
+        free = sorted((slot, e) for e in range(len(executors)) for slot in np.flatnonzero(occupant[e] < 0))
+        while free and restart_spill:  # checkpointed slots this layout lacks
+            work, state = restart_spill.pop(0)
+            slot, e = free.pop(0)
+            placed[e].append((int(slot), work, state))
+            occupant[e][slot] = work.agent
+        for (slot, e), work in zip(free, source.take(len(free)), strict=False):
+            placed[e].append((int(slot), work, paused.pop(work.agent, None)))
             occupant[e][slot] = work.agent
         return placed
 
@@ -505,15 +514,7 @@ def drive(
     restart = [r for r, fit in zip(restart, fits, strict=True) if fit]
     while True:
         due = checkpoint_dir is not None and distributed.agree(time.monotonic() - saved_at >= checkpoint_seconds)
-        for e, executor in enumerate(executors):
-            placed = place(e)
-            if restart_spill:
-                free = [s for s in np.flatnonzero(occupant[e] < 0)]
-                while free and restart_spill:
-                    work, state = restart_spill.pop(0)
-                    slot = int(free.pop(0))
-                    placed.append((slot, work, state))
-                    occupant[e][slot] = work.agent
+        for executor, placed in zip(executors, place(), strict=True):
             executor.send(placed, due)
         restart = []
         rounds = [executor.receive() for executor in executors]
@@ -562,11 +563,11 @@ def drive(
         if due and path is not None:
             snapshot = [(e, *shot) for e, r in enumerate(rounds) for shot in (r.snapshot or [])]
             if distributed.is_coordinator():
-                _save(path, source, finished, paused, stops, snapshot, paths, layout)
+                _save(path, source, finished, paused, stops, snapshot, paths, layout, len(max_episodes))
             saved_at = time.monotonic()
         if not busy and source.done() and not restart_spill:
             if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
-                _save(path, source, finished, paused, stops, [], paths, layout)
+                _save(path, source, finished, paused, stops, [], paths, layout, len(max_episodes))
             break
     train_s = max((r.train_s for r in last if r is not None), default=0.0)
     compile_s = max((r.compile_s for r in last if r is not None), default=0.0)
@@ -587,7 +588,7 @@ def _stop_of(agent: int, state: State, final_mean: float, hparams: HParams) -> S
     return Stop(agent=agent, episode=episode, step=steps, rolling_mean=final_mean, complete=not resumable)
 
 
-def _save(path, source, finished, paused, stops, snapshot, paths, layout) -> None:
+def _save(path, source, finished, paused, stops, snapshot, paths, layout, num_agents: int) -> None:
     arrays: dict[str, np.ndarray] = {}
     done = sorted(finished)
     if done:
@@ -602,12 +603,12 @@ def _save(path, source, finished, paused, stops, snapshot, paths, layout) -> Non
     arrays["stops"] = np.asarray(
         [(s.agent, s.episode, s.step, s.rolling_mean, s.complete) for s in stops], np.float64
     ).reshape(-1, 5)
-    meta = {"format": CHECKPOINT_FORMAT, "layout": list(layout), "source": source.to_json()}
+    meta = {"format": CHECKPOINT_FORMAT, "layout": list(layout), "agents": num_agents, "source": source.to_json()}
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     _files.write_npz(path, arrays)
 
 
-def _restore(path, source, finished, paused, stops, paths, layout) -> list[tuple[int, int, Work, State]]:
+def _restore(path, source, finished, paused, stops, paths, layout, num_agents: int) -> list:
     if distributed.is_coordinator():
         arrays = _files.read_npz(path)
         text = bytes(arrays.pop("meta")).decode()
@@ -620,6 +621,9 @@ def _restore(path, source, finished, paused, stops, paths, layout) -> list[tuple
             f"{path}: this checkpoint holds a training state of another layout (written by another version of "
             "cartq_jax) and cannot be resumed; run again with --overwrite"
         )
+    if meta.get("agents") != num_agents:
+        saved = meta.get("agents")
+        raise CheckpointError(f"{path}: the checkpoint's {saved} agents do not cover this run's {num_agents}")
     arrays = distributed.broadcast(arrays) if distributed.multi_process() else arrays
     source.restore(meta["source"])
     if "finished/agent" in arrays:

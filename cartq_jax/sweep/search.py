@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from cartq_jax import _files, stats
+from cartq_jax._errors import InputError
 from cartq_jax.engine import distributed
 from cartq_jax.engine.batches import Settings
 from cartq_jax.engine.workers import Overall, make_pool, stream_agents, train_agents
@@ -98,7 +99,10 @@ def check(config: SweepConfig) -> None:
     run on this grid (before anything is written)."""
     s = config.search
     if s.method == "halving":
-        halving.check(config.num_configs, s.min_episodes, s.reduction_factor, config.run.max_episodes, s.brackets)
+        try:
+            halving.check(config.num_configs, s.min_episodes, s.reduction_factor, config.run.max_episodes, s.brackets)
+        except InputError as exc:
+            raise InputError(f"{config.source}: {exc}") from None
 
 
 def search_table(source: halving.HalvingSource, configs: list[dict[str, Any]], labels: list[str]) -> list[dict]:
@@ -287,6 +291,12 @@ def finish(prepared, *, source, winner, history, rows, agent_steps_search, timin
     ]
     if anytime:
         anytime[-1]["agent_steps"] = max(anytime[-1]["agent_steps"], agent_steps_search)
+    # Several leads taken in one round share its agent-steps: the last one stands.
+    anytime = [
+        a
+        for a, b in zip(anytime, [*anytime[1:], None], strict=True)
+        if b is None or b["agent_steps"] > a["agent_steps"]
+    ]
     incumbents_s = time.perf_counter() - t0
     _write_csv(out / "anytime.csv", anytime)
     agent_steps_heldout = int(heldout.metadata["agent_steps"]) + other_steps

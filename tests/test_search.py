@@ -1,0 +1,222 @@
+"""Searches inside the compiled sweep: successive halving, Hyperband brackets
+and ASHA over a grid's configurations, streamed through fixed slots, and the
+held-out ending every search shares."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cartq_jax as cq
+from cartq_jax.sweep import agents as agents_lib
+from cartq_jax.sweep import halving
+from cartq_jax.sweep.config import load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# 6 configurations of coarse bins (they learn in tens of episodes) x 3 tuning seeds.
+GRID = """
+[run]
+seed = 11
+seeds = 3
+max_episodes = 90
+window = 10
+threshold = 70.0
+eval_episodes = 3
+chunk_steps = {chunk}
+checkpoint_seconds = 0
+
+[search]
+method = "{method}"
+min_episodes = 10
+reduction_factor = 3
+heldout_seeds = 4
+{extra}
+
+[grid]
+alpha = [0.5, {{schedule = "log", minimum = 0.1, divisor = 25}}, 0.1]
+epsilon = [{{schedule = "log", minimum = 0.1, divisor = 25}}]
+gamma = [1.0]
+bootstrap_terminal = [true]
+discretizer = [
+    {{bins = [1, 1, 6, 12], bounds = [[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]}},
+    {{bins = [3, 3, 6, 6], bounds = [[-2.4, 2.4], [-2, 2], [-0.2095, 0.2095], [-2, 2]]}},
+]
+"""
+
+
+def _grid(tmp_path: Path, method="halving", chunk=300, extra="", name="grid.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(GRID.format(method=method, chunk=chunk, extra=extra))
+    return path
+
+
+def sweep(*args) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+SEARCH_FILES = ("search.csv", "anytime.csv", "heldout/summary.csv", "heldout/stats.csv")
+
+
+@pytest.fixture(scope="module")
+def searched(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("search")
+    out = tmp / "halving"
+    result = sweep("--config", _grid(tmp), "--out", out, "--workers", 1)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def full_grid(tmp_path_factory) -> Path:
+    """The same grid trained in full on the same tuning seeds (method grid)."""
+    tmp = tmp_path_factory.mktemp("grid")
+    out = tmp / "grid"
+    result = sweep("--config", _grid(tmp, method="grid"), "--out", out, "--workers", 1)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_a_search_writes_every_file(searched):
+    for name in (*SEARCH_FILES, "best.toml", "config.toml", "metadata.json", "report.md", "plots/anytime.png"):
+        assert (searched / name).exists(), name
+    assert not (searched / "checkpoint").exists()
+    rows = _rows(searched / "search.csv")
+    assert [int(r["config"]) for r in rows] == list(range(6))
+    # 6 configurations at rung 10 -> 2 at 30 -> 1 at 90 (the last rung, R).
+    reached = sorted(int(r["rung_reached"]) for r in rows)
+    assert reached == [10, 10, 10, 10, 30, 90]
+    assert sum(r["status"] == "finished" for r in rows) == 1
+    meta = cq.open_results(searched / "heldout").metadata
+    import json
+
+    top = json.loads((searched / "metadata.json").read_text())
+    assert top["agent_steps_search"] == sum(int(r["agent_steps"]) for r in rows)
+    assert top["agent_steps_heldout"] >= meta["agent_steps"] > 0
+    assert top["agent_steps"] == top["agent_steps_search"] + top["agent_steps_heldout"]
+    assert "What won" in (searched / "report.md").read_text()
+
+
+def test_halving_decides_what_the_full_curves_say(searched, full_grid):
+    # Paused agents resume exactly where they stopped, so the search's rung
+    # scores are those of the same agents trained straight through, and
+    # replaying the scheduler on the full grid's curves makes the same choices.
+    grid = cq.open_results(full_grid)
+    returns = grid.dataset["episode_return"].values.reshape(18, -1)
+    lengths = grid.dataset["episode_length"].values.reshape(18, -1)
+    source = halving.replay(halving.HalvingSource(6, 3, 90, 10, 3, seed=11), returns, lengths, 10, 16)
+    rows = _rows(searched / "search.csv")
+    for c, row in enumerate(rows):
+        assert row["status"] == source.configs[c].status
+        for episodes, score in source.configs[c].scores.items():
+            np.testing.assert_allclose(float(row[f"score_at_{episodes}"]), score, rtol=1e-5)
+    # The search costs less than the grid.
+    assert sum(int(r["agent_steps"]) for r in rows) < int(grid.metadata["agent_steps"])
+
+
+def test_held_out_seeds_never_overlap_tuning_seeds_and_best_toml_reruns_them(searched, tmp_path):
+    config = load_config(searched / "config.toml")
+    best = load_config(searched / "best.toml")
+    assert best.run.first_seed == config.run.first_seed + config.run.seeds and best.run.seeds == 4
+    tuning = agents_lib.key_data(config.run.seed, 1, config.run.seeds, config.run.first_seed)[0]
+    held = agents_lib.key_data(best.run.seed, 1, best.run.seeds, best.run.first_seed)[0]
+    assert not {tuple(k) for k in tuning} & {tuple(k) for k in held}
+    # `--config best.toml` gives the held-out folder again.
+    result = sweep("--config", searched / "best.toml", "--out", tmp_path / "again")
+    assert result.returncode == 0, result.stderr
+    for name in ("summary.csv", "stats.csv"):
+        assert (tmp_path / "again" / name).read_bytes() == (searched / "heldout" / name).read_bytes()
+
+
+@pytest.mark.parametrize("layout", [("--workers", 2), ("--workers", 1, "--run.chunk-steps", 77)])
+def test_a_search_does_not_depend_on_workers_or_chunks(searched, tmp_path, layout):
+    out = tmp_path / "other"
+    result = sweep("--config", searched / "config.toml", "--out", out, *layout)
+    assert result.returncode == 0, result.stderr
+    for name in SEARCH_FILES:
+        assert (out / name).read_bytes() == (searched / name).read_bytes(), name
+    assert load_config(out / "best.toml").grid == load_config(searched / "best.toml").grid
+
+
+def test_a_search_resumed_after_kill_9_gives_identical_files(searched, tmp_path):
+    grid = _grid(tmp_path, chunk=50)
+    reference = tmp_path / "reference"
+    assert sweep("--config", grid, "--out", reference, "--workers", 1).returncode == 0
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", str(grid), "--out", str(out),
+         "--workers", "1"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    checkpoint = out / "checkpoint" / "stream.npz"
+    while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.3)
+    assert proc.poll() is None, "the search finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "search.csv").exists()
+    result = sweep("--resume", "--out", out)
+    assert result.returncode == 0, result.stderr
+    for name in SEARCH_FILES:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert load_config(out / "best.toml") == load_config(reference / "best.toml")
+
+
+def test_asha_and_brackets_run_and_promote_by_their_rules(tmp_path):
+    out = tmp_path / "asha"
+    result = sweep("--config", _grid(tmp_path, extra="asynchronous = true\nbrackets = 2"), "--out", out)
+    assert result.returncode == 0, result.stderr
+    rows = _rows(out / "search.csv")
+    assert {r["bracket"] for r in rows} == {"0", "1"}
+    # Bracket 1 starts at the second rung.
+    assert all(r["score_at_10"] == "" for r in rows if r["bracket"] == "1")
+    assert (out / "heldout" / "summary.csv").exists()
+
+
+def test_successive_halving_keeps_the_top_third_with_ties_by_index():
+    # 9 configurations, 2 seeds, scores known: rung 10 keeps 3, rung 30 keeps 1.
+    quality = np.array([3.0, 1.0, 5.0, 5.0, 0.0, 2.0, 4.0, 5.0, 1.0])
+    returns = np.repeat(quality, 2)[:, None] * np.ones((18, 90))
+    source = halving.replay(halving.HalvingSource(9, 2, 90, 10, 3), returns, np.ones((18, 90)), 10, 4)
+    assert [c.status for c in source.configs].count("finished") == 1
+    assert [sorted(c.scores) for c in source.configs][2] == [10, 30, 90]  # 2, 3, 7 tie at 5: 2 wins
+    assert {c for c, s in enumerate(source.configs) if 30 in s.scores} == {2, 3, 7}
+    assert source.winner() == 2
+    assert source.steps == 18 * 10 + 6 * 20 + 2 * 60
+
+
+def test_asha_stops_below_the_cutoff_of_what_was_recorded():
+    # One seed each, one slot: configurations reach rung 10 in index order.
+    quality = np.array([1.0, 2.0, 0.5, 3.0])
+    returns = quality[:, None] * np.ones((4, 90))
+    source = halving.replay(halving.HalvingSource(4, 1, 90, 10, 3, asynchronous=True), returns, np.ones((4, 90)), 10, 1)
+    # 0 is first (no cutoff): goes on; 1 beats the 67th percentile of [1]: on;
+    # 2 is below that of [1, 2]: stops; 3 beats that of [1, 2, 0.5]: on.
+    assert [c.status for c in source.configs][2] == "stopped"
+    assert all(10 in c.scores for c in source.configs)
+    assert 30 in source.configs[3].scores and 30 in source.configs[0].scores
+
+
+def test_brackets_beyond_the_rungs_are_refused(tmp_path):
+    out = tmp_path / "r"
+    result = sweep("--config", _grid(tmp_path, extra="brackets = 4"), "--out", out)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "search.brackets must be <= 3" in lines[0], result.stderr
+    assert not out.exists()

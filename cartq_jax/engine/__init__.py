@@ -4,7 +4,8 @@ Everything here computes exactly what :mod:`cartq_jax.trainer` computes (tested
 bit for bit) and holds every device-specific choice: the per-agent scalar
 layout and the on-demand episode-end branch of the step (:mod:`.step`),
 XLA:CPU compiler settings applied by the engine itself (:mod:`.xla_cpu`),
-batching, compaction and checkpoints (:mod:`.batches`), one pinned worker
+streaming agents through fixed slots with checkpoints (:mod:`.stream`), the
+shared settings and results (:mod:`.batches`), one pinned worker
 process per core (:mod:`.workers`), and multi-process runs (:mod:`.distributed`).
 
 Importing this package adds XLA:CPU's small-loop flag to ``XLA_FLAGS`` if JAX

@@ -45,7 +45,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cartq_jax import _files, trainer
 from cartq_jax.engine import distributed, step
-from cartq_jax.engine.batches import CheckpointError
+from cartq_jax.engine.batches import CheckpointError, field_paths, is_key
 from cartq_jax.env import EnvParams
 from cartq_jax.evaluation import evaluate_batch
 from cartq_jax.hparams import HParams, Shapes, take
@@ -146,19 +146,11 @@ class Round:
     compile_s: float
 
 
-def _field_paths(like: Any) -> list[str]:
-    return [jax.tree_util.keystr(p, simple=True, separator=".") for p, _ in jax.tree.leaves_with_path(like)]
-
-
-def _is_key(x: Any) -> bool:
-    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
 def _select(mask: jax.Array, new: Any, old: Any) -> Any:
     """``where(mask, new, old)`` per agent over a state, typed keys included."""
 
     def pick(a, b):
-        if _is_key(a):
+        if is_key(a):
             return jax.random.wrap_key_data(pick(jax.random.key_data(a), jax.random.key_data(b)))
         return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
 
@@ -233,7 +225,7 @@ class SlotTrainer:
         )
         self._compiled = None
         self.like = jax.eval_shape(lambda k, h: trainer.init(k, h, shapes), jax.random.key(0), take(hparams, 0))
-        self.paths = _field_paths(self.like)
+        self.paths = field_paths(self.like)
         # Empty slots hold agent 0 with no budget: frozen, never reported.
         self.hp_host = jax.tree.map(np.copy, take(hparams, np.zeros(self.size, np.int64)))
         self.hp_host.max_episodes[:] = 0
@@ -246,13 +238,13 @@ class SlotTrainer:
     # ------------------------------------------------------------ host <-> device
 
     def _to_host(self) -> State:
-        leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(self.state)]
+        leaves = [jax.random.key_data(x) if is_key(x) else x for x in jax.tree.leaves(self.state)]
         return {k: np.array(v) for k, v in zip(self.paths, distributed.to_host(leaves), strict=True)}
 
     def _from_host(self, host: State) -> trainer.TrainState:
         leaves, treedef = jax.tree.flatten(self.like)
         arrays = distributed.to_global([host[p] for p in self.paths], self.sharding)
-        restored = [jax.random.wrap_key_data(a) if _is_key(ref) else a for a, ref in zip(arrays, leaves, strict=True)]
+        restored = [jax.random.wrap_key_data(a) if is_key(ref) else a for a, ref in zip(arrays, leaves, strict=True)]
         return jax.tree.unflatten(treedef, restored)
 
     def _put(self, tree: Any) -> Any:

@@ -1,12 +1,14 @@
 """Train a list of agents in this process or in one pinned process per CPU core.
 
-:func:`train_agents` is the engine's entry point for sweeps. With one worker,
-batches train in this process, sharded over all its JAX devices (over every
-process's devices in a ``jax.distributed`` run). With more, each batch trains
-in one of the worker processes, each pinned to its own CPU core with one CPU
-device: XLA:CPU hands a hot loop's many small kernels between the cores of a
-shared thread pool, and one pinned process per core avoids that. Results are
-identical either way.
+:func:`train_agents` is the engine's entry point for sweeps (every agent to
+its budget, :class:`GridSource`) and :func:`stream_agents` for any
+:class:`~cartq_jax.engine.stream.Source` (a search). With one worker, the
+slots live in this process, sharded over all its JAX devices (over every
+process's devices in a ``jax.distributed`` run). With more, each worker
+process holds its own slots, pinned to its own CPU core with one CPU device,
+and this process drives them in lockstep rounds over queues: XLA:CPU hands a
+hot loop's many small kernels between the cores of a shared thread pool, and
+one pinned process per core avoids that. Results are identical either way.
 """
 
 from __future__ import annotations
@@ -141,8 +143,8 @@ def stream_agents(
     """
     settings = pool.settings
     args = (shapes, settings.chunk_steps, hparams, keys[0], keys[1], pool.slots_per_device, settings.eval_episodes)
-    like = batches._state_shapes(shapes)
-    paths = batches._field_paths(like)
+    like = batches.state_shapes(shapes)
+    paths = batches.field_paths(like)
     with _executors(pool.workers, args) as executors:
         outcome = stream.drive(
             source,

@@ -155,9 +155,12 @@ def _run_folder(config: SweepConfig, out: Path, *, workers, on_progress, log):
     return run_lib.run_sweep(config, out, resume=resume, workers=workers, on_progress=on_progress, log=log)
 
 
-def retrain_incumbents(config, incumbents, *, workers, budget_bytes) -> tuple[dict[int, dict], int]:
+def retrain_incumbents(
+    config, incumbents, checkpoint_dir: Path, *, workers, budget_bytes
+) -> tuple[dict[int, dict], int]:
     """Held-out scores of ``incumbents`` (configurations), retrained in one
-    streamed run without files; and the agent-steps it took."""
+    streamed run (checkpointed in ``checkpoint_dir``, no other files); and the
+    agent-steps it took."""
     if not incumbents:
         return {}, 0
     held = [heldout_config(config, c) for c in incumbents]
@@ -168,11 +171,11 @@ def retrain_incumbents(config, incumbents, *, workers, budget_bytes) -> tuple[di
     results, timings, _ = train_agents(
         agents,
         keys,
-        dataclasses.replace(_settings(run), checkpoint_seconds=float("inf"), eval_episodes=0),
-        Path("."),
+        dataclasses.replace(_settings(run), eval_episodes=0),
+        checkpoint_dir,
         window=run.window,
         memory_budget_bytes=budget_bytes,
-        resume=False,
+        resume=(checkpoint_dir / "stream.npz").exists(),
         workers=workers,
     )
     scores = {}
@@ -276,7 +279,13 @@ def finish(prepared, *, source, winner, history, rows, agent_steps_search, timin
     scores["success_rate"] = float(heldout.configs.loc[0, "success_rate"])
     incumbents = list(dict.fromkeys(h["config"] for h in history if h["config"] != winner))
     t0 = time.perf_counter()
-    others, other_steps = retrain_incumbents(config, incumbents, workers=workers, budget_bytes=prepared.budget_bytes)
+    others, other_steps = retrain_incumbents(
+        config,
+        incumbents,
+        out / results_lib.CHECKPOINT_DIR / "incumbents",
+        workers=workers,
+        budget_bytes=prepared.budget_bytes,
+    )
     others[winner] = scores
     anytime = [
         {

@@ -3,8 +3,8 @@ Q-learning agents on CartPole, trained as one compiled program per batch.
 
 With no arguments it runs the embedded default grid
 (``experiments/configs/default.toml``) and writes a results folder that it
-names on screen. ``--help`` documents every option; ``--run.FIELD`` overrides
-any ``[run]`` field of the grid file.
+names on screen. ``--help`` documents every option; ``--run.FIELD`` and
+``--search.FIELD`` override any ``[run]`` or ``[search]`` field of the grid file.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import tyro
 
 from cartq_jax.engine import distributed
 from cartq_jax.sweep import config as config_lib
-from cartq_jax.sweep.config import RunConfig, SweepConfig
+from cartq_jax.sweep.config import RunConfig, SearchConfig, SweepConfig
 from experiments import _cli, presets
 
 
@@ -57,23 +57,45 @@ class Args:
     """This process's index in [0, --num-processes); default: $JAX_PROCESS_ID, or detected."""
     run: RunConfig = dataclasses.field(default_factory=RunConfig)
     """[run] settings; defaults come from the grid file."""
+    search: SearchConfig = dataclasses.field(default_factory=SearchConfig)
+    """[search] settings; defaults come from the grid file (with --resume and no --config, from the run's
+    saved config.toml). Resuming with a changed [search] is an error."""
 
 
 def parse_args(
     argv: list[str], preset: str = "default", description: str = __doc__, args_type: type[Args] = Args
 ) -> tuple[Args, SweepConfig]:
     """Parse the command line into ``args_type``; the grid file (default:
-    ``preset``) supplies the ``--run.*`` defaults."""
-    parser = argparse.ArgumentParser(add_help=False)
+    ``preset``; with ``--resume`` and no ``--config``, the ``--out`` folder's
+    saved ``config.toml`` when there is one) supplies the ``--run.*`` and
+    ``--search.*`` defaults. ``[search]`` is checked against ``[run]`` after
+    the overrides."""
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     parser.add_argument("--config", type=Path, default=None)
-    path = parser.parse_known_args(argv)[0].config
-    file_config = config_lib.load_config(path) if path else presets.load_preset(preset)
-    default = args_type(config=path, run=file_config.run)
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--resume", action="store_true")
+    known = parser.parse_known_args(argv)[0]
+    path, saved = known.config, None if known.out is None else known.out / "config.toml"
+    if path:
+        file_config = config_lib.load_config(path, check_search=False)
+    elif known.resume and saved is not None and saved.is_file():
+        file_config = config_lib.load_config(saved)
+    else:
+        file_config = presets.load_preset(preset)
+    default = args_type(config=path, run=file_config.run, search=file_config.search)
     args = tyro.cli(args_type, args=argv, default=default, description=description)
     overrides = dataclasses.asdict(args.run)
     if args.seeds is not None:
         overrides["seeds"] = args.seeds
-    return args, config_lib.with_run_overrides(file_config, **overrides)
+    search = dataclasses.asdict(args.search)
+    return args, config_lib.with_overrides(file_config, run=overrides, search=search)
+
+
+def given_search(argv: list[str], args: Args, config: SweepConfig) -> SearchConfig | None:
+    """The ``[search]`` the user asked for, None if they gave neither ``--config``
+    nor a ``--search.*`` flag (the preset's is nobody's choice)."""
+    flagged = any(arg.startswith("--search.") for arg in argv)
+    return config.search if args.config is not None or flagged else None
 
 
 def start_process(args: Args) -> distributed.Cluster:
@@ -153,14 +175,23 @@ def main(argv: list[str]) -> int:
     from cartq_jax.sweep import run as run_lib
 
     args, config = parse_args(argv)
+    search = given_search(argv, args, config)
     start_process(args)
     out = args.out
+    name = args.config.stem if args.config else "default"
     if distributed.agree(args.resume and out is not None and run_lib.is_complete(out)):
+        if search is not None:  # raises for a changed [search]; writes nothing
+            run_lib.prepare(config, out, name=name, resume=True, memory_budget_mb=args.memory_budget_mb, search=search)
         print(f"{out}: already complete; nothing to resume", file=sys.stderr)
         return 0
-    name = args.config.stem if args.config else "default"
     prepared = run_lib.prepare(
-        config, out, name=name, resume=args.resume, overwrite=args.overwrite, memory_budget_mb=args.memory_budget_mb
+        config,
+        out,
+        name=name,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        memory_budget_mb=args.memory_budget_mb,
+        search=search,
     )
     results = train(args, prepared)
     if results is None:

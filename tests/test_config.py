@@ -426,7 +426,7 @@ def test_unknown_grid_key():
 def test_unknown_run_key():
     message = error_of("[run]\nseed = 1\nsteps = 5\n")
     assert message.startswith("sweep.toml:3: [run] unknown key 'steps'")
-    assert "valid keys: seed, seeds, max_episodes, total_steps" in message
+    assert "valid keys: seed, seeds, first_seed, max_episodes, total_steps" in message
 
 
 def test_unknown_section():

@@ -167,6 +167,13 @@ def _refill(state: trainer.TrainState, key_data: jax.Array, hparams: HParams, ma
     return _select(mask, _init(key_data, hparams, shapes), state)
 
 
+@jax.jit
+def _status(state: trainer.TrainState, hparams: HParams) -> jax.Array:
+    """Whether each agent is active, its steps and its episodes: (3, agents) int32."""
+    active = step.active_batch(state, hparams).astype(jnp.int32)
+    return jnp.stack([active, state.step, state.episode])
+
+
 def _summaries(state: trainer.TrainState, hparams: HParams, shapes: Shapes) -> tuple[jax.Array, jax.Array]:
     """Rolling mean and policy table of every agent."""
     return trainer.rolling_mean(state, shapes), trainer.policy_table(state, hparams, shapes)
@@ -298,13 +305,13 @@ class SlotTrainer:
                 self._compiled = step.compile_chunk(self._chunk, self.state, self.hp_dev, per_device)
                 self.compile_s += time.perf_counter() - t0
                 t0 = time.perf_counter()
-            active = distributed.to_host(step.active_batch(self.state, self.hp_dev))
-            if active[busy].any():
-                self.state = self._compiled(self.state, self.hp_dev)
-                active = distributed.to_host(step.active_batch(self.state, self.hp_dev))
+            self.state = self._compiled(self.state, self.hp_dev)
+            active, steps, episodes = distributed.to_host(_status(self.state, self.hp_dev))
+            active = active.astype(bool)
             self.train_s += time.perf_counter() - t0
         else:
             active = np.zeros(self.size, bool)
+            steps = episodes = np.zeros(self.size, np.int32)
         stopping = busy[~active[busy]]
         stopped, summaries, host = [], [], None
         if len(stopping) or snapshot:
@@ -314,10 +321,6 @@ class SlotTrainer:
             for slot in stopping:
                 stopped.append((int(slot), {p: host[p][slot].copy() for p in self.paths}))
                 summaries.append((float(means[slot]), np.asarray(policies[slot]).copy()))
-        if len(busy):
-            progress_steps, progress_episodes = distributed.to_host([self.state.step, self.state.episode])
-        else:
-            progress_steps = progress_episodes = np.zeros(self.size, np.int32)
         shots = None
         if snapshot:
             still = np.setdiff1d(busy, stopping)
@@ -331,7 +334,7 @@ class SlotTrainer:
         if len(stopping):
             self.hp_dev = self._put(self.hp_host)
         still = self.busy()
-        progress = np.stack([self.agent[still], progress_episodes[still], progress_steps[still]], axis=1)
+        progress = np.stack([self.agent[still], episodes[still], steps[still]], axis=1)
         return Round(stopped, summaries, progress, shots, self.train_s, self.compile_s)
 
     def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,10 +1,12 @@
 """From a sweep configuration to agents: hyperparameters, keys, validation.
 
-Agents are ordered configuration-major: agent ``c * seeds + s`` is seed ``s``
-of configuration ``c``. Seed ``s`` has the key ``fold_in(key(master_seed), s)``
-in every configuration (common random numbers across configurations), split
-once into a training key and an evaluation key. An agent's results depend only
-on that key and its own hyperparameters.
+Agents are ordered configuration-major: agent ``c * seeds + s`` is seed
+``first_seed + s`` of configuration ``c``. Seed ``i`` has the key
+``fold_in(key(master_seed), i)`` in every configuration (common random numbers
+across configurations), split once into a training key and an evaluation key;
+``first_seed`` (``[run] first_seed``) lets held-out retraining use seeds after
+the tuning seeds. An agent's results depend only on that key and its own
+hyperparameters.
 """
 
 from __future__ import annotations
@@ -50,16 +52,18 @@ def hparams_for(config: dict[str, Any], run: RunConfig) -> HParams:
     )
 
 
-def agent_keys(master_seed: int, num_configs: int, seeds: int) -> tuple[jax.Array, jax.Array]:
-    """Training and evaluation keys per agent, each shape (configs * seeds,)."""
-    per_seed = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(master_seed), s))(np.arange(seeds))
+def agent_keys(master_seed: int, num_configs: int, seeds: int, first_seed: int = 0) -> tuple[jax.Array, jax.Array]:
+    """Training and evaluation keys per agent, each shape (configs * seeds,): seeds
+    ``first_seed .. first_seed + seeds - 1`` of every configuration."""
+    indices = np.arange(first_seed, first_seed + seeds, dtype=np.uint32)  # (seeds,)
+    per_seed = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(master_seed), s))(indices)
     train_key, eval_key = jax.vmap(jax.random.split, out_axes=1)(per_seed)
     return jax.numpy.tile(train_key, num_configs), jax.numpy.tile(eval_key, num_configs)
 
 
-def key_data(master_seed: int, num_configs: int, seeds: int) -> tuple[np.ndarray, np.ndarray]:
+def key_data(master_seed: int, num_configs: int, seeds: int, first_seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """:func:`agent_keys` as key data, each (agents, 2) uint32."""
-    train, evaluation = agent_keys(master_seed, num_configs, seeds)
+    train, evaluation = agent_keys(master_seed, num_configs, seeds, first_seed)
     return np.asarray(jax.random.key_data(train)), np.asarray(jax.random.key_data(evaluation))
 
 

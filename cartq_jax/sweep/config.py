@@ -1,7 +1,8 @@
 """Sweep grid files: parse, validate, expand and re-emit TOML sweep configurations.
 
-A grid file has two optional tables, ``[run]`` (the fields of :class:`RunConfig`) and ``[grid]``
-(lists of choices whose cartesian product is swept)::
+A grid file has three optional tables, ``[run]`` (the fields of :class:`RunConfig`), ``[grid]``
+(lists of choices whose cartesian product is swept) and ``[search]`` (how that product is searched,
+the fields of :class:`SearchConfig`; by default every configuration is trained in full)::
 
     [run]
     seeds = 16
@@ -83,20 +84,28 @@ from cartq_jax.hparams import (
 
 __all__ = [
     "AXES",
+    "DEFAULT_HELDOUT_SEEDS",
     "ENV_PARAMS",
     "GRID_DEFAULTS",
     "GRID_KEYS",
     "PARAMS",
     "SCHEDULES",
+    "SEARCH_METHODS",
+    "SEARCH_METRICS",
     "ConfigError",
     "RunConfig",
+    "SearchConfig",
     "SweepConfig",
     "expand",
     "grid_entry",
+    "heldout_count",
     "load_config",
     "parse_config",
+    "search_changes",
     "to_toml",
+    "with_overrides",
     "with_run_overrides",
+    "with_search_overrides",
 ]
 
 
@@ -364,6 +373,9 @@ class RunConfig:
     """Master seed; every agent's key is derived from it (0 <= seed < 2**32)."""
     seeds: Annotated[_Int, Field(ge=1)] = 16
     """Seeds (independent agents) per configuration (>= 1)."""
+    first_seed: Annotated[_Int, Field(ge=0, le=2**32 - 1)] = 0
+    """Index of the first seed: the agents use seeds first_seed .. first_seed + seeds - 1 (held-out retraining
+    starts after the tuning seeds, so the two never overlap)."""
     max_episodes: Annotated[_Int, Field(ge=1)] = _HPARAMS["max_episodes"].default
     """Episode budget per agent (>= 1); also sizes the per-episode record arrays."""
     total_steps: Annotated[_Int, Field(ge=1)] | None = _HPARAMS["total_steps"].default
@@ -391,9 +403,107 @@ class RunConfig:
     def _keys(cls, data: Any) -> Any:
         return _check_keys(cls, data)
 
+    @model_validator(mode="after")
+    def _seed_indices(self) -> RunConfig:
+        if self.first_seed + self.seeds > 2**32:  # seed indices are folded into the keys as uint32
+            limit = 2**32 - self.seeds
+            raise _invalid(f"must be <= 2**32 - run.seeds ({limit}), got {self.first_seed}", self, "first_seed")
+        return self
+
 
 _RUN_FIELDS = tuple(f.name for f in dataclasses.fields(RunConfig))
 _RUN = TypeAdapter(RunConfig)
+
+# ------------------------------------------------------------------------ [search]
+
+SEARCH_METHODS = ("grid", "halving")
+"""Values of ``[search] method``: ``"grid"`` trains every configuration in full; ``"halving"`` is
+successive halving (Hyperband with ``brackets > 1``, ASHA with ``asynchronous``)."""
+
+SEARCH_METRICS = ("iqm", "mean", "median")
+"""Values of ``[search] metric``: the statistic over a configuration's tuning seeds."""
+
+DEFAULT_HELDOUT_SEEDS = 32
+"""Held-out seeds that retrain a halving search's best configuration when ``heldout_seeds`` is not set."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchConfig:
+    """How the grid is searched (the ``[search]`` table); the defaults train every configuration in full.
+
+    Like :class:`RunConfig`, a plain frozen dataclass (a nested tyro argument of the CLIs) whose field
+    types carry pydantic constraints: ``parse_config`` and ``with_search_overrides`` validate it,
+    constructing it does not. ``min_episodes < run.max_episodes`` is checked for ``method = "halving"``.
+    """
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    method: Annotated[str, BeforeValidator(_name_of("method", SEARCH_METHODS))] = "grid"
+    """"grid": train every configuration for run.max_episodes; "halving": successive halving (Hyperband with
+    brackets > 1, ASHA with asynchronous)."""
+    min_episodes: Annotated[_Int, Field(ge=1)] = 100
+    """Episodes of the first rung r, after which the first configurations are dropped (>= 1; with halving,
+    < run.max_episodes)."""
+    reduction_factor: Annotated[_Int, Field(ge=2)] = 3
+    """The reduction factor eta: each rung keeps the best 1/eta of its configurations and trains them eta times
+    as long (>= 2)."""
+    brackets: Annotated[_Int, Field(ge=1)] = 1
+    """Hyperband brackets, each starting its configurations at a later rung (>= 1; 1 is successive halving)."""
+    asynchronous: _Flag = False
+    """ASHA semantics: promote a configuration as soon as it is in the best 1/eta of those that reached its rung,
+    instead of waiting for the whole rung."""
+    metric: Annotated[str, BeforeValidator(_name_of("metric", SEARCH_METRICS))] = "iqm"
+    """Statistic over a configuration's tuning seeds of the rolling mean return at the rung: "iqm", "mean" or
+    "median"."""
+    heldout_seeds: Annotated[_Int, Field(ge=2)] | None = None
+    """Seeds that retrain the best configuration after the search, after the tuning seeds (>= 2); None: 32 for
+    halving, no retraining for grid (a value asks grid to retrain its best too)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _keys(cls, data: Any) -> Any:
+        return _check_keys(cls, data)
+
+
+_SEARCH_FIELDS = tuple(f.name for f in dataclasses.fields(SearchConfig))
+_SEARCH = TypeAdapter(SearchConfig)
+
+
+def heldout_count(search: SearchConfig) -> int:
+    """Held-out seeds that retrain the best configuration: ``heldout_seeds``, else
+    :data:`DEFAULT_HELDOUT_SEEDS` for halving and 0 (no retraining) for grid."""
+    if search.heldout_seeds is not None:
+        return search.heldout_seeds
+    return DEFAULT_HELDOUT_SEEDS if search.method == "halving" else 0
+
+
+def _search_problem(run: RunConfig, search: SearchConfig) -> str | None:
+    """What is wrong between ``[run]`` and ``[search]`` (one line), or None."""
+    if search.method == "halving" and not search.min_episodes < run.max_episodes:
+        return f"search.min_episodes must be < run.max_episodes ({run.max_episodes}), got {search.min_episodes}"
+    return None
+
+
+def _search_line(text: str) -> int | None:
+    """The line of ``search.min_episodes``, else of the ``[search]`` table."""
+    return _find_line(text, "search.min_episodes") or _find_line(text, "search")
+
+
+def search_changes(saved: SearchConfig, given: SearchConfig) -> str:
+    """How ``given`` differs from ``saved``, e.g. ``"method: halving -> grid"``; empty when they search
+    alike (an unset ``heldout_seeds`` equals its :func:`heldout_count`)."""
+    changes = []
+    for name in _SEARCH_FIELDS:
+        before, after = getattr(saved, name), getattr(given, name)
+        same = before == after or (name == "heldout_seeds" and heldout_count(saved) == heldout_count(given))
+        if not same:
+            changes.append(f"{name}: {_plain(before)} -> {_plain(after)}")
+    return ", ".join(changes)
+
+
+def _plain(value: Any) -> str:
+    return value if isinstance(value, str) else _show(value)
+
 
 # --------------------------------------------------------------------------- [grid]
 
@@ -421,6 +531,7 @@ _Grid = create_model(
 class _File(BaseModel):
     run: RunConfig = Field(default_factory=RunConfig)
     grid: _Grid = Field(default_factory=_Grid)  # type: ignore[valid-type]
+    search: SearchConfig = Field(default_factory=SearchConfig)
 
 
 def _library_default(name: str) -> Any:
@@ -457,6 +568,7 @@ class SweepConfig:
         varied: names from ``PARAMS`` that take more than one value across the
             grid, in ``PARAMS`` order (``bins``/``bounds`` rather than
             ``discretizer``); use them to label configurations.
+        search: how the grid is searched (the ``[search]`` table).
         source: where the config came from (file path or ``"<string>"``); not
             compared by ``==``.
     """
@@ -464,6 +576,7 @@ class SweepConfig:
     run: RunConfig
     grid: dict[str, tuple[Any, ...]]
     varied: tuple[str, ...]
+    search: SearchConfig = SearchConfig()
     source: str = dataclasses.field(default="<string>", compare=False)
 
     @property
@@ -599,13 +712,16 @@ def _accepts(key: str, value: Any) -> bool:
     return True
 
 
-def parse_config(text: str, source: str = "<string>") -> SweepConfig:
+def parse_config(text: str, source: str = "<string>", *, check_search: bool = True) -> SweepConfig:
     """Parses TOML sweep-configuration text.
 
     Args:
         text: the TOML text.
         source: the file name used in error messages and kept as
             ``SweepConfig.source``.
+        check_search: check ``[search]`` against ``[run]`` (``min_episodes <
+            max_episodes`` for halving); False leaves that to :func:`with_overrides`,
+            for a caller (the CLI) that applies overrides first.
 
     Returns:
         The validated config, every default filled in.
@@ -619,14 +735,16 @@ def parse_config(text: str, source: str = "<string>") -> SweepConfig:
         line = _find_line(text, target)
         return ConfigError((f"{source}:{line}: {message}" if line else f"{source}: {message}").replace("\n", " "))
 
-    sections = ("run", "grid")
+    sections = ("run", "grid", "search")
+    tables = (("grid", GRID_KEYS), ("search", _SEARCH_FIELDS), ("run", _RUN_FIELDS))
+    owners = {key: table for table, keys in tables for key in keys}  # where a stray top-level key belongs
     for key, value in data.items():
         if key not in sections:
             kind = "section" if isinstance(value, dict) else "top-level key"
             hint = _suggest(key, sections)
-            if not hint and kind == "top-level key" and (key in _RUN_FIELDS or key in GRID_KEYS):
-                hint = f" (put it under [{'run' if key in _RUN_FIELDS else 'grid'}])"
-            raise error(f"unknown {kind} '{key}'{hint}; valid sections: [run], [grid]", key)
+            if not hint and kind == "top-level key" and key in owners:
+                hint = f" (put it under [{owners[key]}])"
+            raise error(f"unknown {kind} '{key}'{hint}; valid sections: [run], [grid], [search]", key)
         if not isinstance(value, dict):
             raise error(f"{key} must be a table [{key}], got {_show(value)}", key)
     grid = data.get("grid", {})
@@ -641,11 +759,17 @@ def parse_config(text: str, source: str = "<string>") -> SweepConfig:
         if loc[0] == "grid" and 2 <= len(loc) <= 3 and loc[1] in GRID_KEYS and _accepts(loc[1], [grid[loc[1]]]):
             message += f" (write {loc[1]} = [{_show(grid[loc[1]])}] for a single value)"
         raise error(message, ".".join(map(str, loc[:2]))) from None
+    problem = _search_problem(parsed.run, parsed.search) if check_search else None
+    if problem:
+        line = _search_line(text)
+        raise ConfigError(f"{source}:{line}: {problem}" if line else f"{source}: {problem}")
     choices = {key: values for key, values in parsed.grid if values is not None}
-    return _build(parsed.run, choices, source)
+    return _build(parsed.run, choices, source, parsed.search)
 
 
-def _build(run: RunConfig, choices: dict[str, tuple[Any, ...]], source: str) -> SweepConfig:
+def _build(
+    run: RunConfig, choices: dict[str, tuple[Any, ...]], source: str, search: SearchConfig = SearchConfig()
+) -> SweepConfig:
     """Assembles a SweepConfig from normalised choices (missing keys -> defaults)."""
     if "discretizer" not in choices:
         bins = choices.get("bins", (GRID_DEFAULTS["bins"],))
@@ -660,14 +784,15 @@ def _build(run: RunConfig, choices: dict[str, tuple[Any, ...]], source: str) -> 
         **{key: len({d[key] for d in discretizers}) for key in _REPRESENTATION},
     }
     varied = tuple(p for p in PARAMS if counts[p] > 1)
-    return SweepConfig(run=run, grid=grid, varied=varied, source=source)
+    return SweepConfig(run=run, grid=grid, varied=varied, search=search, source=source)
 
 
-def load_config(path: str | Path) -> SweepConfig:
+def load_config(path: str | Path, *, check_search: bool = True) -> SweepConfig:
     """Reads and parses a TOML sweep-configuration file.
 
     Args:
         path: the file; its name (as given) appears in error messages.
+        check_search: as for :func:`parse_config`.
 
     Raises:
         ConfigError: if the file cannot be read or is not a valid configuration.
@@ -678,24 +803,65 @@ def load_config(path: str | Path) -> SweepConfig:
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         raise ConfigError(f"{source}: cannot read config file: {reason}") from None
-    return parse_config(text, source)
+    return parse_config(text, source, check_search=check_search)
+
+
+def with_overrides(
+    config: SweepConfig, *, run: dict[str, Any] | None = None, search: dict[str, Any] | None = None
+) -> SweepConfig:
+    """Returns ``config`` with some ``[run]`` and ``[search]`` fields replaced (e.g. from the CLI).
+
+    Pass only the fields to change; they are checked like the file's values, and
+    then ``[search]`` against ``[run]`` (with both sets of overrides applied).
+
+    Raises:
+        ConfigError: for an unknown field or an invalid value, with a message
+            starting ``override:``; for a ``[search]`` that does not fit ``[run]``,
+            starting ``override:`` when an override changed the fields involved and
+            with the file and line otherwise.
+    """
+    tables = {}
+    for table, adapter, given, fields in (("run", _RUN, config.run, run), ("search", _SEARCH, config.search, search)):
+        try:
+            tables[table] = adapter.validate_python({**dataclasses.asdict(given), **(fields or {})})
+        except ValidationError as exc:
+            raise ConfigError(f"override: {_describe(exc, table)[1]}".replace("\n", " ")) from None
+    new_run, new_search = tables["run"], tables["search"]
+    problem = _search_problem(new_run, new_search)
+    if problem:
+        before = (config.run.max_episodes, config.search.method, config.search.min_episodes)
+        if before != (new_run.max_episodes, new_search.method, new_search.min_episodes):
+            raise ConfigError(f"override: {problem}")
+        try:
+            line = _search_line(Path(config.source).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError):
+            line = None
+        raise ConfigError(f"{config.source}:{line}: {problem}" if line else f"{config.source}: {problem}")
+    return dataclasses.replace(config, run=new_run, search=new_search)
 
 
 def with_run_overrides(config: SweepConfig, **fields: Any) -> SweepConfig:
     """Returns ``config`` with some ``[run]`` fields replaced (e.g. from the CLI).
 
     Pass only the fields to change; they are checked like the file's values
-    (``total_steps=None`` removes the step budget).
+    (``total_steps=None`` removes the step budget), and ``[search]`` against them.
 
     Raises:
         ConfigError: for an unknown field or an invalid value, with a message
             starting ``override:``.
     """
-    try:
-        run = _RUN.validate_python({**dataclasses.asdict(config.run), **fields})
-    except ValidationError as exc:
-        raise ConfigError(f"override: {_describe(exc, 'run')[1]}".replace("\n", " ")) from None
-    return dataclasses.replace(config, run=run)
+    return with_overrides(config, run=fields)
+
+
+def with_search_overrides(config: SweepConfig, **fields: Any) -> SweepConfig:
+    """Returns ``config`` with some ``[search]`` fields replaced, checked like
+    the file's values and against ``[run]`` (``heldout_seeds=None`` unsets it).
+
+    Raises:
+        ConfigError: for an unknown field or an invalid value, with a message
+            starting ``override:``.
+    """
+    return with_overrides(config, search=fields)
 
 
 # ---------------------------------------------------------------------- expanding
@@ -756,7 +922,8 @@ def _toml_choices(key: str, values: Iterable[Any], width: int = 88) -> str:
 
 
 def to_toml(config: SweepConfig) -> str:
-    """The resolved config as TOML text: every ``[run]`` field and every grid axis.
+    """The resolved config as TOML text: every ``[run]`` field, every ``[search]``
+    field unless all are defaults (then no ``[search]`` table), and every grid axis.
 
     ``parse_config(to_toml(config)) == config``. Constant schedules are written as
     bare numbers; the discretizer as ``bins``/``bounds`` lists when it is their
@@ -773,6 +940,12 @@ def to_toml(config: SweepConfig) -> str:
     for name in _RUN_FIELDS:
         value = getattr(config.run, name)
         lines.append(f"# {name} is not set (no limit)" if value is None else f"{name} = {_toml_value(value)}")
+    if config.search != SearchConfig():
+        lines += ["", "[search]"]
+        for name in _SEARCH_FIELDS:
+            value = getattr(config.search, name)
+            unset = f"# {name} is not set ({heldout_count(config.search)} held-out seeds)"
+            lines.append(unset if value is None else f"{name} = {_toml_value(value)}")
     lines += ["", "[grid]"]
     for axis, values in config.grid.items():
         if axis in _SCHEDULE_AXES:

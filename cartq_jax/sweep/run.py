@@ -28,7 +28,7 @@ from cartq_jax.hparams import HParams, Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import results as results_lib
-from cartq_jax.sweep.config import SweepConfig
+from cartq_jax.sweep.config import SearchConfig, SweepConfig
 from cartq_jax.sweep.results import CHECKPOINT_DIR, RESULT_FILES, Results
 
 DEFAULT_MEMORY_BUDGET_MB = 2048.0
@@ -70,15 +70,32 @@ def is_complete(out: Path) -> bool:
     return (out / "metadata.json").exists() and not (out / CHECKPOINT_DIR).exists()
 
 
-def _resolve_output(config: SweepConfig, out: Path | None, name: str, resume: bool, overwrite: bool):
-    """The results folder and the config to run (the saved one when resuming); writes nothing."""
+def _resolve_output(
+    config: SweepConfig,
+    out: Path | None,
+    name: str,
+    resume: bool,
+    overwrite: bool,
+    search: SearchConfig | None = None,
+):
+    """The results folder and the config to run (the saved one when resuming); writes nothing.
+
+    ``search``: the ``[search]`` the caller asked for (None: not given); resuming
+    a run saved with another one is an error."""
     if resume:
         if out is None:
             raise InputError("resuming needs the results folder of the run to continue (--out DIR)")
         saved = out / "config.toml"
         if not saved.exists():
             raise InputError(f"{out}: nothing to resume (no config.toml)")
-        return out, config_lib.load_config(saved)
+        saved_config = config_lib.load_config(saved)
+        changes = "" if search is None else config_lib.search_changes(saved_config.search, search)
+        if changes:
+            raise InputError(
+                f"{out}: --resume with a changed [search] ({changes}); "
+                "resume with the saved settings or pass --overwrite"
+            )
+        return out, saved_config
     out = out or default_out(name)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
@@ -105,20 +122,25 @@ def prepare(
     resume: bool = False,
     overwrite: bool = False,
     memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
+    search: SearchConfig | None = None,
 ) -> Prepared:
     """Check everything, then initialise the results folder (clear replaced
     results, save the resolved config). In a multi-process run process 0
     does this and the others receive its folder and config (or its error).
 
+    ``search``: the ``[search]`` the user gave explicitly (a grid file or
+    ``--search.*`` flags), None if none; with ``resume``, one that differs
+    from the saved run's is an error.
+
     Raises:
         InputError: bad input, before anything is written.
     """
     if not distributed.multi_process():
-        return _prepare_here(config, out, name, resume, overwrite, memory_budget_mb)
+        return _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search)
     prepared, message, failure = None, {}, None
     if distributed.is_coordinator():
         try:
-            prepared = _prepare_here(config, out, name, resume, overwrite, memory_budget_mb)
+            prepared = _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search)
             message = {"out": str(prepared.out), "config": config_lib.to_toml(prepared.config), "source": config.source}
         except Exception as exc:  # every process must hear of it, or the others wait forever
             failure, message = exc, {"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
@@ -135,13 +157,16 @@ def prepare(
     return Prepared(Path(message["out"]), config, configs, agents, budget, resume)
 
 
-def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb) -> Prepared:
+def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search=None) -> Prepared:
     if not memory_budget_mb > 0:
         raise InputError(f"--memory-budget-mb must be > 0, got {memory_budget_mb}")
     budget = int(memory_budget_mb * 2**20)
-    out, config = _resolve_output(config, None if out is None else Path(out), name, resume, overwrite)
+    out, config = _resolve_output(config, None if out is None else Path(out), name, resume, overwrite, search)
     configs, agents = agents_lib.build_agents(config, budget)
     _check_budget(config, agents, budget)
+    from cartq_jax.sweep import search
+
+    search.check(config)
     if not resume:
         for fname in RESULT_FILES:
             (out / fname).unlink(missing_ok=True)
@@ -207,10 +232,14 @@ def train_prepared(
         eval_episodes=run.eval_episodes,
         keep_q_tables=run.save_q_tables,
     )
+    if prepared.config.search.method == "halving":
+        from cartq_jax.sweep import search
+
+        return search.run_search(prepared, workers=workers, on_progress=on_progress, log=log)
     started = time.perf_counter()
     results, timings, shapes = train_agents(
         prepared.agents,
-        agents_lib.key_data(run.seed, len(prepared.configs), run.seeds),
+        agents_lib.key_data(run.seed, len(prepared.configs), run.seeds, run.first_seed),
         settings,
         out / CHECKPOINT_DIR,
         window=run.window,
@@ -222,6 +251,11 @@ def train_prepared(
     if results is None:
         return None
     _write_results(prepared, results, timings, shapes, workers, time.perf_counter() - started)
+    results = results_lib.open_results(out)
+    if config_lib.heldout_count(prepared.config.search):
+        from cartq_jax.sweep import search
+
+        search.finish_grid(prepared, results, workers=workers, log=log)
     shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
     return results_lib.open_results(out)
 
@@ -276,6 +310,7 @@ def run_sweep(
         out: Results folder; default ``results/<grid name>-<UTC time>``.
         resume: Continue the run in ``out`` from its last checkpoint (its
             saved ``config.toml`` is used); a finished run is just read back.
+            ``config``'s ``[search]`` must be the saved run's.
         overwrite: Replace the results already in ``out``.
         workers: Training processes, each pinned to one CPU core; default one
             per core on a CPU host, 1 elsewhere.
@@ -297,7 +332,10 @@ def run_sweep(
     name = Path(config.source).stem if config.source != "<string>" else "sweep"
     check_workers(workers)
     if resume and out is not None and distributed.agree(is_complete(Path(out))):
-        return results_lib.open_results(out) if distributed.is_coordinator() else None
+        if not distributed.is_coordinator():
+            return None
+        _resolve_output(config, Path(out), name, resume, overwrite, config.search)  # the same [search]
+        return results_lib.open_results(out)
     prepared = prepare(
         config,
         None if out is None else Path(out),
@@ -305,5 +343,6 @@ def run_sweep(
         resume=resume,
         overwrite=overwrite,
         memory_budget_mb=memory_budget_mb,
+        search=config.search if resume else None,
     )
     return train_prepared(prepared, workers=workers, on_progress=on_progress, log=log)

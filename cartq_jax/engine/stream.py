@@ -619,7 +619,14 @@ def _restore(path, source, finished, paused, stops, paths, layout, num_agents: i
     if meta.get("agents") != num_agents:
         saved = meta.get("agents")
         raise CheckpointError(f"{path}: the checkpoint's {saved} agents do not cover this run's {num_agents}")
-    arrays = distributed.broadcast(arrays) if distributed.multi_process() else arrays
+    if distributed.multi_process():  # every process needs the arrays: their layout first, then the data
+        header = distributed.broadcast_text(
+            json.dumps({k: [list(v.shape), v.dtype.str] for k, v in arrays.items()})
+            if distributed.is_coordinator()
+            else None
+        )
+        like = {k: np.zeros(shape, np.dtype(dtype)) for k, (shape, dtype) in json.loads(header).items()}
+        arrays = distributed.broadcast(arrays if distributed.is_coordinator() else like)
     source.restore(meta["source"])
     if "finished/agent" in arrays:
         names = [f.name for f in dataclasses.fields(Finished)]

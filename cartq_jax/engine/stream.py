@@ -366,24 +366,26 @@ class Executor(Protocol):
 
 
 class LocalExecutor:
-    """A :class:`SlotTrainer` in this process behind the :class:`Executor` calls."""
+    """A :class:`SlotTrainer` in this process behind the :class:`Executor`
+    calls; evaluations run when received, in the order sent."""
 
     def __init__(self, trainer_: SlotTrainer):
         self.trainer, self.size = trainer_, trainer_.size
-        self._pending: Any = None
+        self._round: Round | None = None
+        self._evaluations: list[tuple[np.ndarray, np.ndarray]] = []
 
     def send(self, placed, snapshot) -> None:
         self.trainer.load(placed)
-        self._pending = self.trainer.run(snapshot)
+        self._round = self.trainer.run(snapshot)
 
     def receive(self) -> Round:
-        return self._pending
+        return self._round
 
     def send_evaluate(self, agents, policies) -> None:
-        self._pending = self.trainer.evaluate(agents, policies)
+        self._evaluations.append((agents, policies))
 
     def receive_evaluate(self):
-        return self._pending
+        return self.trainer.evaluate(*self._evaluations.pop(0))
 
 
 @dataclasses.dataclass(frozen=True)

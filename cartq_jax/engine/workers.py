@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import os
 import queue as queue_lib
 import sys
@@ -122,6 +123,7 @@ def stream_agents(
     resume: bool,
     on_progress: Callable[[stream.Progress], None] | None = None,
     evaluate: bool = True,
+    meanwhile: Callable[[stream.Outcome], None] | None = None,
 ) -> tuple[stream.Outcome, dict[int, tuple[float, float]], float]:
     """Train what ``source`` hands out, then evaluate every complete agent.
 
@@ -135,6 +137,8 @@ def stream_agents(
         resume: Continue from the checkpoint there.
         on_progress: Called after every round.
         evaluate: Evaluate the complete agents (``settings.eval_episodes`` greedy episodes).
+        meanwhile: Called with the outcome once training is done, while the
+            workers evaluate (e.g. to draw plots that need no evaluation).
 
     Returns:
         ``(outcome, evaluations, eval_s)``: the stream's outcome, each
@@ -158,17 +162,42 @@ def stream_agents(
             report=on_progress,
         )
         t0 = time.perf_counter()
+        hook = None if meanwhile is None else functools.partial(meanwhile, outcome)
         agents = np.asarray(sorted(outcome.finished), np.int64)
         evaluations = {int(a): (np.nan, np.nan) for a in agents}
         if evaluate and settings.eval_episodes > 0 and len(agents):
-            parts = [p for p in np.array_split(agents, len(executors)) if len(p)]
-            for part, executor in zip(parts, executors, strict=False):
-                executor.send_evaluate(part, np.stack([outcome.finished[a].policy for a in part]))
-            for part, executor in zip(parts, executors, strict=False):
-                means, stds = executor.receive_evaluate()
-                evaluations.update({int(a): (m, s) for a, m, s in zip(part, means, stds, strict=True)})
+            evaluations.update(_evaluate(executors, agents, outcome.finished, hook))
+        elif hook is not None:
+            hook()
         eval_s = time.perf_counter() - t0
     return outcome, evaluations, eval_s
+
+
+EVAL_GROUP = 64
+"""Agents per evaluation program: a group's episodes run in lockstep, and
+smaller groups keep their tables in cache (``docs/performance.md``)."""
+
+
+def _evaluate(executors, agents: np.ndarray, finished: dict, meanwhile: Callable[[], None] | None) -> dict:
+    """Greedy evaluation of ``agents`` in groups of at most :data:`EVAL_GROUP`,
+    dealt over the executors, every group one program of the same size; all
+    groups are queued first, so ``meanwhile`` (e.g. drawing the plots) runs
+    in this process while the workers evaluate."""
+    groups = -(-len(agents) // EVAL_GROUP)
+    groups = -(-groups // len(executors)) * len(executors)
+    sent = []
+    for i, part in enumerate(np.array_split(agents, groups)):
+        if len(part):
+            executor = executors[i % len(executors)]
+            executor.send_evaluate(part, np.stack([finished[a].policy for a in part]))
+            sent.append((part, executor))
+    if meanwhile is not None:
+        meanwhile()
+    out = {}
+    for part, executor in sent:
+        means, stds = executor.receive_evaluate()
+        out.update({int(a): (m, s) for a, m, s in zip(part, means, stds, strict=True)})
+    return out
 
 
 def results_of(outcome: stream.Outcome, evaluations: dict, agents: np.ndarray, keep_q_tables: bool) -> AgentResults:
@@ -201,6 +230,7 @@ def train_agents(
     workers: int = 1,
     slots: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
+    while_evaluating: Callable[[AgentResults], None] | None = None,
 ) -> tuple[AgentResults | None, Timings, Shapes]:
     """Train, evaluate and collect every agent, streamed through fixed slots.
 
@@ -216,6 +246,9 @@ def train_agents(
         workers: Training processes (see the module docstring).
         slots: Slots per device (default :data:`DEFAULT_SLOTS_PER_DEVICE`).
         on_progress: Called after every round.
+        while_evaluating: Called on process 0 with the results before
+            evaluation (``eval_mean`` and ``eval_std`` NaN) while the
+            workers evaluate.
 
     Returns:
         ``(results, timings, shapes)``; ``results`` is None on processes other
@@ -232,13 +265,28 @@ def train_agents(
     slots = pool.slots_per_device * (jax.device_count() if executors == 1 else 1)
     timings = Timings(batch_size=slots, batches=executors, resumed=resume)
     report = None if on_progress is None else _overall(on_progress, total)
+    everyone = np.arange(len(hparams))
+
+    def meanwhile(outcome: stream.Outcome) -> None:
+        if while_evaluating is not None and distributed.is_coordinator():
+            nan = {int(a): (np.nan, np.nan) for a in everyone}
+            while_evaluating(results_of(outcome, nan, everyone, settings.keep_q_tables))
+
     outcome, evaluations, eval_s = stream_agents(
-        GridSource(stacked.max_episodes), stacked, keys, shapes, pool, checkpoint_dir, resume=resume, on_progress=report
+        GridSource(stacked.max_episodes),
+        stacked,
+        keys,
+        shapes,
+        pool,
+        checkpoint_dir,
+        resume=resume,
+        on_progress=report,
+        meanwhile=meanwhile,
     )
     timings.compile_s, timings.train_s, timings.eval_s = outcome.compile_s, outcome.train_s, eval_s
     if not distributed.is_coordinator():
         return None, timings, shapes
-    results = results_of(outcome, evaluations, np.arange(len(hparams)), settings.keep_q_tables)
+    results = results_of(outcome, evaluations, everyone, settings.keep_q_tables)
     timings.agent_steps = int(results.steps.sum())
     return results, timings, shapes
 
@@ -283,11 +331,15 @@ def _executors(workers: int, args: tuple):
         for w in range(workers):
             core = cores[w % len(cores)] if cores else None
             inbox, outbox = context.Queue(), context.Queue()
-            process = context.Process(target=_worker_main, args=(w, core, args, inbox, outbox), daemon=True)
+            # The process gets only small arguments: spawn blocks the parent
+            # while the child unpickles them; the rest follows over its inbox.
+            process = context.Process(target=_worker_main, args=(w, core, inbox, outbox), daemon=True)
             remotes.append(RemoteExecutor(w, process, inbox, outbox, args[5]))
         with _main_module_hidden():
             for r in remotes:
                 r.process.start()
+        for r in remotes:
+            r.inbox.put(("init", args))
     finally:
         os.environ["XLA_FLAGS"] = env_flags
     try:
@@ -357,7 +409,7 @@ def _main_module_hidden():
         main.__dict__.update(saved)
 
 
-def _worker_main(worker, core, args, inbox, outbox) -> None:
+def _worker_main(worker, core, inbox, outbox) -> None:
     """Entry point of a worker process: pinned to one core, one CPU device,
     one :class:`~cartq_jax.engine.stream.SlotTrainer` driven by the parent."""
     import ctypes
@@ -371,6 +423,7 @@ def _worker_main(worker, core, args, inbox, outbox) -> None:
     try:
         import cartq_jax.engine  # noqa: F401  (sets XLA:CPU's flags before JAX starts)
 
+        kind, args = inbox.get()
         slot_trainer = stream.SlotTrainer(*args)
         while True:
             kind, payload = inbox.get()

@@ -247,6 +247,9 @@ def train_prepared(
         resume=prepared.resume,
         workers=workers,
         on_progress=on_progress,
+        while_evaluating=lambda trained: results_lib.write_plots(
+            out, prepared.configs, prepared.config.varied, trained, run
+        ),
     )
     if results is None:
         return None
@@ -287,7 +290,6 @@ def _write_results(prepared: Prepared, results, timings: Timings, shapes: Shapes
     )
     if run.save_q_tables:
         results_lib.write_q_tables(out / "q_tables.npz", configs, results, run.seeds)
-    results_lib.write_plots(out, configs, config.varied, results, run)
     _files.write_json(out / "metadata.json", meta)
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import tyro
 
+from cartq_jax._errors import InputError
 from cartq_jax.engine import distributed
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep.config import RunConfig, SearchConfig, SweepConfig
@@ -40,6 +41,9 @@ class Args:
     """Device memory for one batch's training state, MiB; larger sweeps run in several batches."""
     workers: int | None = None
     """Training processes, each pinned to its own CPU core; default: one per core on a CPU host, 1 elsewhere."""
+    slots: int | None = None
+    """Slots per device (agents training at once; a slot takes the next agent when its agent stops); default 16
+    (docs/performance.md), at least 8 (16 for batches with the new methods)."""
     devices: int | None = None
     """CPU devices per training process, agents sharded over them with jax.sharding; default 1."""
     progress: bool = True
@@ -105,6 +109,8 @@ def start_process(args: Args) -> distributed.Cluster:
     from cartq_jax.sweep.run import check_workers
 
     check_workers(args.workers, cluster.multi_process)  # before JAX starts
+    if args.slots is not None and args.slots < 1:
+        raise InputError(f"--slots must be >= 1, got {args.slots}")
     _cli.set_device_count(args.devices)
     _cli.set_compile_cache(_cli.compile_cache_dir(args.compile_cache, args.no_compile_cache))
     distributed.initialize(cluster)
@@ -145,6 +151,7 @@ def train(args: Args, prepared):
         return run_lib.train_prepared(
             prepared,
             workers=args.workers,
+            slots=args.slots,
             on_progress=bar,
             log=lambda line: print(line, file=sys.stderr),
         )

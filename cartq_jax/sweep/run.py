@@ -207,6 +207,7 @@ def train_prepared(
     prepared: Prepared,
     *,
     workers: int | None = None,
+    slots: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> Results | None:
@@ -235,7 +236,7 @@ def train_prepared(
     if prepared.config.search.method == "halving":
         from cartq_jax.sweep import search
 
-        return search.run_search(prepared, workers=workers, on_progress=on_progress, log=log)
+        return search.run_search(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)
     started = time.perf_counter()
     results, timings, shapes = train_agents(
         prepared.agents,
@@ -246,6 +247,7 @@ def train_prepared(
         memory_budget_bytes=prepared.budget_bytes,
         resume=prepared.resume,
         workers=workers,
+        slots=slots,
         on_progress=on_progress,
         while_evaluating=lambda trained: results_lib.write_plots(
             out, prepared.configs, prepared.config.varied, trained, run
@@ -300,6 +302,7 @@ def run_sweep(
     resume: bool = False,
     overwrite: bool = False,
     workers: int | None = None,
+    slots: int | None = None,
     memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
@@ -316,6 +319,8 @@ def run_sweep(
         overwrite: Replace the results already in ``out``.
         workers: Training processes, each pinned to one CPU core; default one
             per core on a CPU host, 1 elsewhere.
+        slots: Slots per device (agents training at once); default
+            :data:`~cartq_jax.engine.workers.DEFAULT_SLOTS_PER_DEVICE`.
         memory_budget_mb: Memory for one batch's training state, MiB.
         on_progress: Called after every chunk with the run's
             :class:`~cartq_jax.engine.workers.Overall` progress.
@@ -347,4 +352,4 @@ def run_sweep(
         memory_budget_mb=memory_budget_mb,
         search=config.search if resume else None,
     )
-    return train_prepared(prepared, workers=workers, on_progress=on_progress, log=log)
+    return train_prepared(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)

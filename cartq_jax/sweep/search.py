@@ -188,6 +188,7 @@ def run_search(
     prepared,
     *,
     workers: int,
+    slots: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> results_lib.Results | None:
@@ -200,7 +201,7 @@ def run_search(
     stacked = stack(prepared.agents)
     shapes = Shapes.for_batch(stacked, window=run.window)
     settings = dataclasses.replace(_settings(run), eval_episodes=0)
-    pool = make_pool(shapes, len(prepared.agents), settings, prepared.budget_bytes, workers, None)
+    pool = make_pool(shapes, len(prepared.agents), settings, prepared.budget_bytes, workers, slots)
     keys = agents_lib.key_data(run.seed, len(prepared.configs), run.seeds, run.first_seed)
     report = None
     if on_progress is not None:

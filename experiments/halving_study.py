@@ -1,0 +1,230 @@
+"""``python -m experiments.halving_study``: does successive halving find the
+default grid's best configuration for a fraction of the grid's compute, and
+how often does early stopping drop the configuration the full grid ranks best?
+
+Three runs of the default grid (``experiments/configs/default.toml``), each a
+normal results folder under ``--out``:
+
+* ``grid/``: the full grid on the 16 tuning seeds, its best configuration
+  retrained on 32 held-out seeds (``[search] method = "grid"``,
+  ``heldout_seeds = 32``);
+* ``halving/``: successive halving on the same tuning seeds
+  (``min_episodes = 100``, ``reduction_factor = 3``), its winner retrained on
+  the same 32 held-out seeds;
+* ``caveat/``: the full grid on ``--caveat-seeds`` further seeds (default
+  256), disjoint from both, no evaluation episodes. Its curves are cut into
+  groups of 16 seeds and the halving scheduler is replayed on each group
+  (:func:`cartq_jax.sweep.halving.replay`: pausing never changes a curve, so
+  the replay makes the choices a search on those seeds makes). Each group's
+  pick is then scored on the other seeds of the study (Hertel et al. 2020's
+  question, with hundreds of seeds).
+
+It writes ``report.md`` with the numbers: each search's held-out IQM [95% CI]
+and agent-steps, halving's share of the grid's agent-steps, whether its winner
+lies within the grid best's CI, and how often halving (and a 16-seed grid)
+drops the configuration that all ``--caveat-seeds`` seeds rank best.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cartq_jax import _files, stats
+from cartq_jax._errors import InputError
+from experiments import _cli, presets
+
+TUNING_SEEDS = 16
+HELDOUT_SEEDS = 32
+GROUP = 16
+"""Seeds per replayed search in the caveat study (as many as the tuning seeds)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Successive halving against the full default grid, and how often early stopping drops the best."""
+
+    config: Path | None = None
+    """Grid file to study; default: experiments/configs/default.toml."""
+    out: Path = Path("results/halving-study")
+    """Folder of the study (three results folders and report.md)."""
+    caveat_seeds: int = 256
+    """Seeds of the caveat study's full grid, a multiple of 16 (>= 32)."""
+    min_episodes: int = 100
+    """The first rung of the halving run."""
+    reduction_factor: int = 3
+    """eta of the halving run."""
+    overwrite: bool = False
+    """Replace the study's results."""
+    workers: int | None = None
+    """Training processes (default: one per core)."""
+
+
+def _configs(args: Args):
+    from cartq_jax.sweep import config as config_lib
+    from cartq_jax.sweep.config import load_config
+
+    base = load_config(args.config) if args.config else presets.load_preset("default")
+    run = dataclasses.replace(base.run, seeds=TUNING_SEEDS)
+    grid = dataclasses.replace(
+        base, run=run, search=config_lib.SearchConfig(method="grid", heldout_seeds=HELDOUT_SEEDS)
+    )
+    halving = dataclasses.replace(
+        grid,
+        search=config_lib.SearchConfig(
+            method="halving",
+            min_episodes=args.min_episodes,
+            reduction_factor=args.reduction_factor,
+            heldout_seeds=HELDOUT_SEEDS,
+        ),
+    )
+    caveat_run = dataclasses.replace(
+        base.run, seeds=args.caveat_seeds, first_seed=TUNING_SEEDS + HELDOUT_SEEDS, eval_episodes=0
+    )
+    caveat = dataclasses.replace(base, run=caveat_run, search=config_lib.SearchConfig())
+    for c in (grid, halving, caveat):
+        config_lib.parse_config(config_lib.to_toml(c))  # the same checks as a grid file
+    return grid, halving, caveat
+
+
+def _run(config, out: Path, args: Args):
+    from cartq_jax.sweep import run as run_lib
+
+    resume = (out / "config.toml").exists() and not args.overwrite
+    return run_lib.run_sweep(
+        config,
+        out,
+        resume=resume,
+        overwrite=args.overwrite,
+        workers=args.workers,
+        log=lambda s: print(s, file=sys.stderr),
+    )
+
+
+def caveat_study(caveat_dir: Path, min_episodes: int, reduction_factor: int) -> dict:
+    """Replay halving on each group of 16 seeds of the caveat grid; score each
+    group's pick (and a 16-seed grid's pick) on the seeds outside the group."""
+    from cartq_jax.sweep import halving
+    from cartq_jax.sweep.results import open_results
+
+    results = open_results(caveat_dir)
+    run = results.config.run
+    returns = results.dataset["episode_return"].values  # (config, seed, episode)
+    lengths = results.dataset["episode_length"].values
+    final = results.dataset["final_mean"].values  # (config, seed)
+    n_configs, seeds = final.shape
+    best = int(np.argmax(stats.iqm(final, axis=1)))
+    groups = []
+    for g in range(seeds // GROUP):
+        inside = np.arange(g * GROUP, (g + 1) * GROUP)
+        outside = np.setdiff1d(np.arange(seeds), inside)
+        curves = returns[:, inside].reshape(n_configs * GROUP, -1)
+        steps = lengths[:, inside].reshape(n_configs * GROUP, -1)
+        source = halving.HalvingSource(n_configs, GROUP, run.max_episodes, min_episodes, reduction_factor)
+        halving.replay(source, curves, steps, run.window, 2 * GROUP)
+        pick = source.winner()
+        grid_pick = int(np.argmax(stats.iqm(final[:, inside], axis=1)))
+        dropped_at = None
+        if best != pick:
+            reached = sorted(source.configs[best].scores)
+            dropped_at = reached[-1] if source.configs[best].status == "stopped" else None
+        groups.append(
+            {
+                "group": g,
+                "halving_pick": pick,
+                "grid_pick": grid_pick,
+                "best_dropped_at": dropped_at,
+                "halving_pick_iqm_outside": float(stats.iqm(final[pick, outside])),
+                "grid_pick_iqm_outside": float(stats.iqm(final[grid_pick, outside])),
+                "best_iqm_outside": float(stats.iqm(final[best, outside])),
+                "halving_agent_steps": int(source.steps),
+                "grid_agent_steps": int(lengths[:, inside].sum()),
+            }
+        )
+    return {"best": best, "best_iqm": float(stats.iqm(final[best])), "seeds": seeds, "groups": groups}
+
+
+def _ci_text(score: dict) -> str:
+    return f"{score['iqm']:.1f} [{score['iqm_ci'][0]:.1f}, {score['iqm_ci'][1]:.1f}]"
+
+
+def report(out: Path, grid_dir: Path, halving_dir: Path, caveat: dict, labels: list[str]) -> str:
+    grid = json.loads((grid_dir / "metadata.json").read_text())
+    halv = json.loads((halving_dir / "metadata.json").read_text())
+    share = halv["agent_steps_search"] / grid["agent_steps_search"]
+    g, h = grid["heldout"], halv["heldout"]
+    within = g["iqm_ci"][0] <= h["iqm"] <= g["iqm_ci"][1]
+    groups = caveat["groups"]
+    n = len(groups)
+    dropped = [x for x in groups if x["halving_pick"] != caveat["best"]]
+    grid_missed = [x for x in groups if x["grid_pick"] != caveat["best"]]
+    lines = [
+        "# Successive halving against the full default grid",
+        "",
+        f"Grid: {len(labels)} configurations x {TUNING_SEEDS} tuning seeds, {HELDOUT_SEEDS} held-out seeds "
+        f"(seeds {TUNING_SEEDS} to {TUNING_SEEDS + HELDOUT_SEEDS - 1}).",
+        "",
+        "| search | winner | held-out IQM [95% CI] | agent-steps (search) | share of the grid |",
+        "|---|---|---:|---:|---:|",
+        f"| grid | {labels[grid['winner']]} | {_ci_text(g)} | {grid['agent_steps_search']:,} | 100% |",
+        f"| halving | {labels[halv['winner']]} | {_ci_text(h)} | {halv['agent_steps_search']:,} | {share:.1%} |",
+        "",
+        f"Halving's winner {'lies' if within else 'does not lie'} within the grid best's held-out CI, "
+        f"for {share:.1%} of the grid's agent-steps.",
+        "",
+        f"## The pruning caveat, over {caveat['seeds']} seeds",
+        "",
+        f"The configuration all {caveat['seeds']} seeds rank best: {labels[caveat['best']]} "
+        f"(IQM {caveat['best_iqm']:.1f}). Halving replayed on {n} disjoint groups of {GROUP} seeds:",
+        "",
+        f"- halving dropped it in {len(dropped)} of {n} groups ({len(dropped) / n:.0%}); rungs where it was "
+        f"dropped: {sorted({x['best_dropped_at'] for x in dropped if x['best_dropped_at']}) or 'none'}",
+        f"- a full {GROUP}-seed grid missed it in {len(grid_missed)} of {n} groups ({len(grid_missed) / n:.0%})",
+        f"- IQM of the picks on the other seeds: halving median "
+        f"{np.median([x['halving_pick_iqm_outside'] for x in groups]):.1f}, grid median "
+        f"{np.median([x['grid_pick_iqm_outside'] for x in groups]):.1f}, the best "
+        f"{np.median([x['best_iqm_outside'] for x in groups]):.1f}",
+        f"- halving's agent-steps per group: median "
+        f"{np.median([x['halving_agent_steps'] / x['grid_agent_steps'] for x in groups]):.1%} of the grid's",
+        "",
+        "| group | halving pick | grid pick | best dropped at rung | halving pick IQM (other seeds) |",
+        "|---:|---|---|---:|---:|",
+        *(
+            f"| {x['group']} | {x['halving_pick']} | {x['grid_pick']} | {x['best_dropped_at'] or ''} | "
+            f"{x['halving_pick_iqm_outside']:.1f} |"
+            for x in groups
+        ),
+        "",
+    ]
+    text = "\n".join(lines)
+    _files.write_text(out / "report.md", text)
+    _files.write_json(out / "caveat.json", caveat)
+    return text
+
+
+@_cli.entry_point
+def main(argv: list[str]) -> int:
+    import tyro
+
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    if args.caveat_seeds < 2 * GROUP or args.caveat_seeds % GROUP:
+        raise InputError(f"--caveat-seeds must be a multiple of {GROUP} and >= {2 * GROUP}, got {args.caveat_seeds}")
+    grid, halving, caveat = _configs(args)
+    _cli.set_compile_cache(_cli.compile_cache_dir(None, False))
+    _run(grid, args.out / "grid", args)
+    _run(halving, args.out / "halving", args)
+    _run(caveat, args.out / "caveat", args)
+    from cartq_jax.sweep.results import open_results
+
+    labels = open_results(args.out / "caveat").labels()
+    study = caveat_study(args.out / "caveat", args.min_episodes, args.reduction_factor)
+    print(report(args.out, args.out / "grid", args.out / "halving", study, labels))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

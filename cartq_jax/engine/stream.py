@@ -45,7 +45,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cartq_jax import _files, trainer
 from cartq_jax.engine import distributed, step
-from cartq_jax.engine.batches import CheckpointError, field_paths, is_key
+from cartq_jax.engine.batches import (
+    CheckpointError,
+    field_paths,
+    is_key,
+    state_from_arrays,
+    state_shapes,
+    state_to_arrays,
+)
 from cartq_jax.env import EnvParams
 from cartq_jax.evaluation import evaluate_batch
 from cartq_jax.hparams import HParams, Shapes, take
@@ -231,7 +238,7 @@ class SlotTrainer:
             )
         )
         self._compiled = None
-        self.like = jax.eval_shape(lambda k, h: trainer.init(k, h, shapes), jax.random.key(0), take(hparams, 0))
+        self.like = state_shapes(shapes)
         self.paths = field_paths(self.like)
         # Empty slots hold agent 0 with no budget: frozen, never reported.
         self.hp_host = jax.tree.map(np.copy, take(hparams, np.zeros(self.size, np.int64)))
@@ -245,14 +252,11 @@ class SlotTrainer:
     # ------------------------------------------------------------ host <-> device
 
     def _to_host(self) -> State:
-        leaves = [jax.random.key_data(x) if is_key(x) else x for x in jax.tree.leaves(self.state)]
-        return {k: np.array(v) for k, v in zip(self.paths, distributed.to_host(leaves), strict=True)}
+        """Every slot's state as writable host arrays keyed by field path."""
+        return {k: np.array(v) for k, v in state_to_arrays(self.state).items()}
 
     def _from_host(self, host: State) -> trainer.TrainState:
-        leaves, treedef = jax.tree.flatten(self.like)
-        arrays = distributed.to_global([host[p] for p in self.paths], self.sharding)
-        restored = [jax.random.wrap_key_data(a) if is_key(ref) else a for a, ref in zip(arrays, leaves, strict=True)]
-        return jax.tree.unflatten(treedef, restored)
+        return state_from_arrays(self._put(host), self.like)
 
     def _put(self, tree: Any) -> Any:
         return distributed.to_global(tree, self.sharding)

@@ -185,6 +185,10 @@ def _evaluate(executors, agents: np.ndarray, finished: dict, meanwhile: Callable
     in this process while the workers evaluate."""
     groups = -(-len(agents) // EVAL_GROUP)
     groups = -(-groups // len(executors)) * len(executors)
+    # A group plays until its longest episode ends: grouping agents by their
+    # final training mean (how long their episodes last) ends short groups early.
+    # An agent's evaluation does not depend on its group (evaluate_batch).
+    agents = agents[np.argsort([finished[a].final_mean for a in agents], kind="stable")]
     sent = []
     for i, part in enumerate(np.array_split(agents, groups)):
         if len(part):

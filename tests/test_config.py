@@ -146,7 +146,7 @@ def test_run_defaults():
     assert (run.window, run.eval_episodes, run.chunk_steps, run.save_q_tables) == (
         100,
         100,
-        20000,
+        10000,
         False,
     )
     assert dataclasses.is_dataclass(run)

@@ -390,7 +390,7 @@ class RunConfig:
     """Rolling-mean window in episodes (>= 1)."""
     eval_episodes: Annotated[_Int, Field(ge=0)] = 100
     """Greedy evaluation episodes per agent under the official CartPole-v1 rules (>= 0)."""
-    chunk_steps: Annotated[_Int, Field(ge=1)] = 20000
+    chunk_steps: Annotated[_Int, Field(ge=1)] = 10000
     """Env steps per compiled chunk; progress and checkpoints happen between chunks (>= 1)."""
     checkpoint_seconds: Annotated[_Number, Field(ge=0)] = 30.0
     """Wall-clock seconds between checkpoints, written at the end of the first chunk past them (>= 0; 0: after

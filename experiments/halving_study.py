@@ -58,6 +58,9 @@ class Args:
     """The first rung of the halving run."""
     reduction_factor: int = 3
     """eta of the halving run."""
+    caveat_min_episodes: tuple[int, ...] = (30, 50, 100)
+    """First rungs (with --reduction-factor) the caveat study also replays, to show where early stopping starts to
+    drop the best configuration."""
     overwrite: bool = False
     """Replace the study's results."""
     workers: int | None = None
@@ -148,11 +151,32 @@ def caveat_study(caveat_dir: Path, min_episodes: int, reduction_factor: int) -> 
     return {"best": best, "best_iqm": float(stats.iqm(final[best])), "seeds": seeds, "groups": groups}
 
 
+def rung_sensitivity(caveat_dir: Path, min_episodes: tuple[int, ...], reduction_factor: int) -> list[dict]:
+    """For each first rung: halving's median share of the grid's agent-steps
+    over the 16-seed groups, and in how many groups it dropped the best."""
+    out = []
+    for r in min_episodes:
+        study = caveat_study(caveat_dir, r, reduction_factor)
+        groups = study["groups"]
+        shares = [x["halving_agent_steps"] / x["grid_agent_steps"] for x in groups]
+        out.append(
+            {
+                "min_episodes": r,
+                "share_median": float(np.median(shares)),
+                "share_range": [float(min(shares)), float(max(shares))],
+                "dropped": sum(x["halving_pick"] != study["best"] for x in groups),
+                "groups": len(groups),
+                "pick_iqm_median": float(np.median([x["halving_pick_iqm_outside"] for x in groups])),
+            }
+        )
+    return out
+
+
 def _ci_text(score: dict) -> str:
     return f"{score['iqm']:.1f} [{score['iqm_ci'][0]:.1f}, {score['iqm_ci'][1]:.1f}]"
 
 
-def report(out: Path, grid_dir: Path, halving_dir: Path, caveat: dict, labels: list[str]) -> str:
+def report(out: Path, grid_dir: Path, halving_dir: Path, caveat: dict, labels: list[str], rungs: list[dict]) -> str:
     grid = json.loads((grid_dir / "metadata.json").read_text())
     halv = json.loads((halving_dir / "metadata.json").read_text())
     share = halv["agent_steps_search"] / grid["agent_steps_search"]
@@ -191,6 +215,16 @@ def report(out: Path, grid_dir: Path, halving_dir: Path, caveat: dict, labels: l
         f"- halving's agent-steps per group: median "
         f"{np.median([x['halving_agent_steps'] / x['grid_agent_steps'] for x in groups]):.1%} of the grid's",
         "",
+        "By first rung (reduction factor as above), over the same groups:",
+        "",
+        "| min_episodes | share of the grid's agent-steps, median [range] | best dropped | pick's IQM on other seeds |",
+        "|---:|---:|---:|---:|",
+        *(
+            f"| {x['min_episodes']} | {x['share_median']:.1%} [{x['share_range'][0]:.1%}, {x['share_range'][1]:.1%}] | "
+            f"{x['dropped']} of {x['groups']} | {x['pick_iqm_median']:.1f} |"
+            for x in rungs
+        ),
+        "",
         "| group | halving pick | grid pick | best dropped at rung | halving pick IQM (other seeds) |",
         "|---:|---|---|---:|---:|",
         *(
@@ -202,7 +236,7 @@ def report(out: Path, grid_dir: Path, halving_dir: Path, caveat: dict, labels: l
     ]
     text = "\n".join(lines)
     _files.write_text(out / "report.md", text)
-    _files.write_json(out / "caveat.json", caveat)
+    _files.write_json(out / "caveat.json", {**caveat, "by_min_episodes": rungs})
     return text
 
 
@@ -222,7 +256,8 @@ def main(argv: list[str]) -> int:
 
     labels = open_results(args.out / "caveat").labels()
     study = caveat_study(args.out / "caveat", args.min_episodes, args.reduction_factor)
-    print(report(args.out, args.out / "grid", args.out / "halving", study, labels))
+    rungs = rung_sensitivity(args.out / "caveat", args.caveat_min_episodes, args.reduction_factor)
+    print(report(args.out, args.out / "grid", args.out / "halving", study, labels, rungs))
     return 0
 
 

@@ -204,9 +204,28 @@ def main(argv: list[str]) -> int:
     if results is None:
         print(f"process {distributed.process_index()}: training done; process 0 writes the results", file=sys.stderr)
         return 0
-    print_best(results)
-    print(f"results: {results.path}", file=sys.stderr)
+    if prepared.config.search.method == "grid":
+        print_best(results)
+    if (prepared.out / "search.csv").exists() or prepared.config.search.heldout_seeds:
+        print_search(prepared.out)
+    print(f"results: {prepared.out}", file=sys.stderr)
     return 0
+
+
+def print_search(out: Path) -> None:
+    """A search's cost and its winner's held-out score."""
+    import json
+
+    meta = json.loads((out / "metadata.json").read_text())
+    held = meta["heldout"]
+    print(
+        f"search: {meta['agent_steps_search']:,} agent-steps, held-out retraining {meta['agent_steps_heldout']:,}",
+        file=sys.stderr,
+    )
+    print(
+        f"winner: configuration {meta['winner']}, held-out IQM {held['iqm']:.1f} "
+        f"[{held['iqm_ci'][0]:.1f}, {held['iqm_ci'][1]:.1f}] on {held['n']} seeds ({out / 'report.md'})"
+    )
 
 
 if __name__ == "__main__":

@@ -64,14 +64,14 @@ class PausingSource(workers.GridSource):
 
     def __init__(self, max_episodes, limits):
         super().__init__(max_episodes)
-        self.limits, self.pending = limits, []
+        self.limits, self.waiting = limits, []
         self.stage = {a: 0 for a in range(len(max_episodes))}
         self.pauses = 0
 
     def take(self, n):
         work = []
-        while self.pending and len(work) < n:
-            a = self.pending.pop()
+        while self.waiting and len(work) < n:
+            a = self.waiting.pop()
             work.append(stream.Work(a, self._limit(a)))
         fresh = super().take(n - len(work))
         return work + [stream.Work(w.agent, self._limit(w.agent)) for w in fresh]
@@ -85,11 +85,14 @@ class PausingSource(workers.GridSource):
             if not s.complete:
                 self.pauses += 1
                 self.stage[s.agent] += 1
-                self.pending.append(s.agent)
+                self.waiting.append(s.agent)
         self.running.difference_update(s.agent for s in stops if s.complete)
 
     def done(self):
-        return super().done() and not self.pending
+        return super().done() and not self.waiting
+
+    def pending(self):  # a stop brings the agent back
+        return not self.done()
 
     def resumable(self, agent):
         return True

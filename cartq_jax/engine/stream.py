@@ -110,6 +110,10 @@ class Source(Protocol):
     def done(self) -> bool:
         """Nothing is running and no more work will come."""
 
+    def pending(self) -> bool:
+        """Whether work may come before everything running has stopped (a stop
+        may bring it); if not, the driver lets rounds run longer."""
+
     def resumable(self, agent: int) -> bool:
         """Whether a paused agent may still be resumed (else its state is dropped)."""
 
@@ -296,9 +300,10 @@ class SlotTrainer:
                     host[p][slot] = state[p]
             self.state = self._from_host(host)
 
-    def run(self, snapshot: bool) -> Round:
-        """Train one chunk if any slot is busy, then report (and free) the
-        agents that stopped; ``snapshot``: also return every busy slot's state."""
+    def run(self, snapshot: bool, seconds: float = 0.0) -> Round:
+        """Train one chunk if any slot is busy (more, for about ``seconds``,
+        while some slot is active), then report (and free) the agents that
+        stopped; ``snapshot``: also return every busy slot's state."""
         if self.state is None:  # never loaded: nothing to train or report
             return Round([], [], np.zeros((0, 3), np.int64), [] if snapshot else None, 0.0, 0.0)
         busy = self.busy()
@@ -309,9 +314,14 @@ class SlotTrainer:
                 self._compiled = step.compile_chunk(self._chunk, self.state, self.hp_dev, per_device)
                 self.compile_s += time.perf_counter() - t0
                 t0 = time.perf_counter()
-            self.state = self._compiled(self.state, self.hp_dev)
-            active, steps, episodes = distributed.to_host(_status(self.state, self.hp_dev))
-            active = active.astype(bool)
+            deadline = t0 + seconds
+            while True:
+                self.state = self._compiled(self.state, self.hp_dev)
+                active, steps, episodes = distributed.to_host(_status(self.state, self.hp_dev))
+                active = active.astype(bool)
+                # Process 0's clock decides for every process (the status read is a collective).
+                if seconds <= 0 or not active[busy].any() or not distributed.agree(time.perf_counter() < deadline):
+                    break
             self.train_s += time.perf_counter() - t0
         else:
             active = np.zeros(self.size, bool)
@@ -360,7 +370,7 @@ class Executor(Protocol):
 
     size: int
 
-    def send(self, placed: Sequence[tuple[int, Work, State | None]], snapshot: bool) -> None: ...
+    def send(self, placed: Sequence[tuple[int, Work, State | None]], snapshot: bool, seconds: float) -> None: ...
 
     def receive(self) -> Round: ...
 
@@ -378,9 +388,9 @@ class LocalExecutor:
         self._round: Round | None = None
         self._evaluations: list[tuple[np.ndarray, np.ndarray]] = []
 
-    def send(self, placed, snapshot) -> None:
+    def send(self, placed, snapshot, seconds) -> None:
         self.trainer.load(placed)
-        self._round = self.trainer.run(snapshot)
+        self._round = self.trainer.run(snapshot, seconds)
 
     def receive(self) -> Round:
         return self._round
@@ -409,6 +419,9 @@ class Progress:
     train_s: float
     compile_s: float
 
+
+ROUND_SECONDS = 0.5
+"""Seconds a round lasts while no new work can come (otherwise one chunk)."""
 
 CHECKPOINT_FILE = "stream.npz"
 CHECKPOINT_FORMAT = 4
@@ -515,8 +528,11 @@ def drive(
     restart = [r for r, fit in zip(restart, fits, strict=True) if fit]
     while True:
         due = checkpoint_dir is not None and distributed.agree(time.monotonic() - saved_at >= checkpoint_seconds)
+        # While no stop can bring new work, rounds last about ROUND_SECONDS
+        # instead of one chunk: nothing waits on a round trip to the driver.
+        seconds = 0.0 if source.pending() else min(ROUND_SECONDS, checkpoint_seconds)
         for executor, placed in zip(executors, place(), strict=True):
-            executor.send(placed, due)
+            executor.send(placed, due, seconds)
         restart = []
         rounds = [executor.receive() for executor in executors]
         round_stops: list[Stop] = []

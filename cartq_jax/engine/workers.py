@@ -102,6 +102,9 @@ class GridSource:
     def done(self) -> bool:
         return self.next >= len(self.max_episodes) and not self.running
 
+    def pending(self) -> bool:
+        return self.next < len(self.max_episodes)
+
     def resumable(self, agent: int) -> bool:
         return False
 
@@ -364,8 +367,8 @@ class RemoteExecutor:
     def __init__(self, worker: int, process, inbox, outbox, slots: int):
         self.worker, self.process, self.inbox, self.outbox, self.size = worker, process, inbox, outbox, slots
 
-    def send(self, placed, snapshot) -> None:
-        self.inbox.put(("round", (list(placed), snapshot)))
+    def send(self, placed, snapshot, seconds) -> None:
+        self.inbox.put(("round", (list(placed), snapshot, seconds)))
 
     def receive(self):
         return self._get("round")
@@ -435,7 +438,7 @@ def _worker_main(worker, core, inbox, outbox) -> None:
                 return
             if kind == "round":
                 slot_trainer.load(payload[0])
-                outbox.put(("round", slot_trainer.run(payload[1])))
+                outbox.put(("round", slot_trainer.run(payload[1], payload[2])))
             elif kind == "evaluate":
                 outbox.put(("evaluate", slot_trainer.evaluate(*payload)))
     except BaseException:

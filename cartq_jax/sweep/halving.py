@@ -269,6 +269,9 @@ class HalvingSource:
     def done(self) -> bool:
         return not self.queue and not self.running
 
+    def pending(self) -> bool:
+        return not self.done()  # any stop may complete a rung and promote
+
     def resumable(self, agent: int) -> bool:
         return self.configs[agent // self.seeds].status in ("running", "waiting")
 

@@ -14,10 +14,12 @@ Contenders (:data:`CONTENDERS`):
 * ``cartq_jax``: as ``python -m experiments.sweep`` runs it on a CPU host:
   one process per core, each pinned to its core with one CPU device, the
   agents split between them; each process cuts its share into batches with
-  the sweep's own planner (:func:`cartq_jax.engine.batches.make_plan`, at most
+  the planner (:func:`cartq_jax.engine.batches.make_plan`, at most
   :data:`cartq_jax.engine.xla_cpu.MAX_BATCH_AGENTS` agents per batch) and
   trains them one after another (:func:`run_per_core`); the concurrent
-  processes' rates are summed.
+  processes' rates are summed. A sweep streams its agents through 16 slots
+  per core instead (:mod:`cartq_jax.engine.stream`): the row at 16 agents
+  per core (``--agents 32`` on 2 cores) is the rate its full slots train at.
 * ``cartq_jax-1device``: the engine's chunk (:func:`cartq_jax.engine.step.chunk_program`,
   compiled by :func:`cartq_jax.engine.step.compile_chunk`, state donated) on
   one device in one unpinned process, all agents in one batch.
@@ -1380,7 +1382,7 @@ def combine_per_core(n: int, rows: Sequence[dict], contender: str = REFERENCE) -
     method = method_of(contender)
     where = (
         f"{len(rows)} pinned process(es) x 1 cpu device, agents split {split}, each share cut into "
-        f"batches and run one after another as experiments.sweep does (batches x agents: {batching})"
+        f"batches and run one after another (batches x agents: {batching})"
     )
     if method is not None:
         where = (

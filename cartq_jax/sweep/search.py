@@ -224,7 +224,7 @@ def run_search(
     search_s = time.perf_counter() - started
     if not distributed.is_coordinator():
         return None
-    return finish(
+    return _finish(
         prepared,
         source=source,
         winner=source.winner(),
@@ -243,9 +243,9 @@ def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=Non
     on held-out seeds, with the same files as a search."""
     best = results.best_config()
     steps = int(results.metadata["agent_steps"])
-    history = [{"config": best, "episodes": prepared.config.run.max_episodes, "score": float(
-        results.configs.loc[best, "final_iqm"]), "agent_steps": steps}]  # fmt: skip
-    return finish(
+    score = float(results.configs.loc[best, "final_iqm"])
+    history = [{"config": best, "episodes": prepared.config.run.max_episodes, "score": score, "agent_steps": steps}]
+    return _finish(
         prepared,
         source=None,
         winner=best,
@@ -259,8 +259,22 @@ def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=Non
     )
 
 
-def finish(prepared, *, source, winner, history, rows, agent_steps_search, timings, workers, log, started):
-    """Retrain on held-out seeds and write the search's files."""
+def _finish(
+    prepared,
+    *,
+    source: halving.HalvingSource | None,
+    winner: int,
+    history: list[dict[str, Any]],
+    rows: Callable[[list[str]], list[dict]] | None,
+    agent_steps_search: int,
+    timings: dict[str, float],
+    workers: int,
+    log: Callable[[str], None] | None,
+    started: float,
+) -> results_lib.Results:
+    """Retrain the winner and the incumbents on held-out seeds and write the
+    search's files (``rows``: the ``search.csv`` rows from the labels; None
+    for a grid, which has its own files)."""
     from cartq_jax.sweep import search_report
 
     config, out, run = prepared.config, prepared.out, prepared.config.run

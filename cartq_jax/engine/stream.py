@@ -138,19 +138,38 @@ class Finished:
 
 
 @dataclasses.dataclass
+class Stopped:
+    """An agent that stopped in a slot, as the executor reports it.
+
+    Attributes:
+        slot: Its slot.
+        state: Its whole state.
+        final_mean: Its rolling mean return.
+        policy: Its policy table (:func:`cartq_jax.trainer.policy_table`).
+        complete: It would not train on even with its full budget
+            (:func:`cartq_jax.trainer.is_active`); else it is paused at its
+            work's limit.
+    """
+
+    slot: int
+    state: State
+    final_mean: float
+    policy: np.ndarray
+    complete: bool
+
+
+@dataclasses.dataclass
 class Round:
     """One executor's report of a round.
 
     Attributes:
-        stopped: ``(slot, state)`` of each agent that stopped, slot order.
-        summaries: ``(final_mean, policy table)`` of each of them.
+        stopped: Each agent that stopped, slot order.
         progress: ``(agent, episode, step)`` of every busy slot after the round.
         snapshot: ``(slot, agent, limit, state)`` of every busy slot, when asked.
         train_s, compile_s: Seconds spent training and compiling so far.
     """
 
-    stopped: list[tuple[int, State]]
-    summaries: list[tuple[float, np.ndarray]]
+    stopped: list[Stopped]
     progress: np.ndarray  # (busy, 3)
     snapshot: list[tuple[int, int, int, State]] | None
     train_s: float
@@ -185,9 +204,12 @@ def _status(state: trainer.TrainState, hparams: HParams) -> jax.Array:
     return jnp.stack([active, state.step, state.episode])
 
 
-def _summaries(state: trainer.TrainState, hparams: HParams, shapes: Shapes) -> tuple[jax.Array, jax.Array]:
-    """Rolling mean and policy table of every agent."""
-    return trainer.rolling_mean(state, shapes), trainer.policy_table(state, hparams, shapes)
+def _summaries(state: trainer.TrainState, hparams: HParams, budget: jax.Array, shapes: Shapes):
+    """Rolling mean, policy table and whether each agent is done even with
+    its full episode ``budget`` (not merely at its work's limit)."""
+    full = dataclasses.replace(hparams, max_episodes=budget)
+    done = jnp.logical_not(jax.vmap(trainer.is_active)(state, full))
+    return trainer.rolling_mean(state, shapes), trainer.policy_table(state, hparams, shapes), done
 
 
 class SlotTrainer:
@@ -231,7 +253,7 @@ class SlotTrainer:
         )
         self._init = jax.jit(sharded(functools.partial(_init, shapes=shapes), 2))
         self._refill = jax.jit(sharded(functools.partial(_refill, shapes=shapes), 4), donate_argnums=0)
-        self._summaries = jax.jit(sharded(functools.partial(_summaries, shapes=shapes), 2, 2))
+        self._summaries = jax.jit(sharded(functools.partial(_summaries, shapes=shapes), 3, 3))
         self._evaluate = jax.jit(
             sharded(
                 functools.partial(
@@ -249,7 +271,6 @@ class SlotTrainer:
         self.hp_host.max_episodes[:] = 0
         self.key_host = train_keys[np.zeros(self.size, np.int64)].copy()
         self.agent = np.full(self.size, -1, np.int64)
-        self.limit = np.zeros(self.size, np.int64)
         self.state = None
         self.train_s = self.compile_s = 0.0
 
@@ -279,7 +300,7 @@ class SlotTrainer:
         resumed = []
         for slot, work, state in placed:
             assert self.agent[slot] < 0, f"slot {slot} is busy"
-            self.agent[slot], self.limit[slot] = work.agent, work.limit
+            self.agent[slot] = work.agent
             for dst, src in zip(jax.tree.leaves(self.hp_host), jax.tree.leaves(self.hparams), strict=True):
                 dst[slot] = src[work.agent]
             self.hp_host.max_episodes[slot] = work.limit
@@ -305,7 +326,7 @@ class SlotTrainer:
         while some slot is active), then report (and free) the agents that
         stopped; ``snapshot``: also return every busy slot's state."""
         if self.state is None:  # never loaded: nothing to train or report
-            return Round([], [], np.zeros((0, 3), np.int64), [] if snapshot else None, 0.0, 0.0)
+            return Round([], np.zeros((0, 3), np.int64), [] if snapshot else None, 0.0, 0.0)
         busy = self.busy()
         if len(busy):
             t0 = time.perf_counter()
@@ -327,19 +348,27 @@ class SlotTrainer:
             active = np.zeros(self.size, bool)
             steps = episodes = np.zeros(self.size, np.int32)
         stopping = busy[~active[busy]]
-        stopped, summaries, host = [], [], None
+        stopped, host = [], None
         if len(stopping) or snapshot:
             host = self._to_host()
         if len(stopping):
-            means, policies = distributed.to_host(self._summaries(self.state, self.hp_dev))
+            budget = self._put(np.asarray(self.hparams.max_episodes)[np.maximum(self.agent, 0)])
+            means, policies, done = distributed.to_host(self._summaries(self.state, self.hp_dev, budget))
             for slot in stopping:
-                stopped.append((int(slot), {p: host[p][slot].copy() for p in self.paths}))
-                summaries.append((float(means[slot]), np.asarray(policies[slot]).copy()))
+                state = {p: host[p][slot].copy() for p in self.paths}
+                stopped.append(
+                    Stopped(int(slot), state, float(means[slot]), np.array(policies[slot]), bool(done[slot]))
+                )
         shots = None
         if snapshot:
             still = np.setdiff1d(busy, stopping)
             shots = [
-                (int(s), int(self.agent[s]), int(self.limit[s]), {p: host[p][s].copy() for p in self.paths})
+                (
+                    int(s),
+                    int(self.agent[s]),
+                    int(self.hp_host.max_episodes[s]),
+                    {p: host[p][s].copy() for p in self.paths},
+                )
                 for s in still
             ]
         for slot in stopping:
@@ -349,7 +378,7 @@ class SlotTrainer:
             self.hp_dev = self._put(self.hp_host)
         still = self.busy()
         progress = np.stack([self.agent[still], episodes[still], steps[still]], axis=1)
-        return Round(stopped, summaries, progress, shots, self.train_s, self.compile_s)
+        return Round(stopped, progress, shots, self.train_s, self.compile_s)
 
     def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Greedy returns of ``agents`` with tables ``policies`` under the
@@ -444,10 +473,8 @@ class Outcome:
     """What a streamed run leaves: complete agents' results, and timings."""
 
     finished: dict[int, Finished]
-    stops: list[Stop]
     train_s: float
     compile_s: float
-    steps: int
 
 
 def drive(
@@ -477,14 +504,14 @@ def drive(
         report: Called after every round.
 
     Returns:
-        Every complete agent's results, every stop in order, and timings.
+        Every complete agent's results, and timings.
     """
     max_episodes = np.asarray(hparams.max_episodes)
     finished: dict[int, Finished] = {}
     paused: dict[int, State] = {}
     stops: list[Stop] = []
     occupant = [np.full(e.size, -1, np.int64) for e in executors]
-    restart: list[tuple[int, int, Work, State]] = []
+    saved: list[tuple[int, int, Work, State]] = []
     path = None if checkpoint_dir is None else Path(checkpoint_dir) / CHECKPOINT_FILE
     if resume and path is not None and distributed.agree(distributed.is_coordinator() and _older(path.parent)):
         raise CheckpointError(
@@ -492,14 +519,14 @@ def drive(
             "version of cartq_jax) and cannot be resumed; run again with --overwrite"
         )
     if resume and path is not None and distributed.agree(distributed.is_coordinator() and path.exists()):
-        restart = _restore(path, source, finished, paused, stops, paths, layout, len(max_episodes))
+        saved = _restore(path, source, finished, paused, stops, paths, layout, len(max_episodes))
+    # Every agent's episodes (complete ones in full) and steps, for progress.
     episodes_known = np.zeros(len(max_episodes), np.int64)
-    for a in finished:
-        episodes_known[a] = max_episodes[a]
+    steps_known = np.zeros(len(max_episodes), np.int64)
     for s in stops:
-        episodes_known[s.agent] = max(episodes_known[s.agent], max_episodes[s.agent] if s.complete else s.episode)
-    steps_start = sum(s.step for s in stops if s.complete or s.agent not in paused)
-    steps_now = 0
+        episodes_known[s.agent] = max_episodes[s.agent] if s.complete else s.episode
+        steps_known[s.agent] = s.step
+    steps_start = int(steps_known.sum())
     saved_at = time.monotonic()
     last: list[Round | None] = [None] * len(executors)
 
@@ -508,24 +535,26 @@ def drive(
         then new work dealt over the free slots in turn (slot 0 of every
         executor, then slot 1, ...), so small runs spread over all executors."""
         placed: list[list[tuple[int, Work, State | None]]] = [[] for _ in executors]
-        for ex, slot, work, state in restart:
-            placed[ex].append((slot, work, state))
-            occupant[ex][slot] = work.agent
-        free = sorted((slot, e) for e in range(len(executors)) for slot in np.flatnonzero(occupant[e] < 0))
-        while free and restart_spill:  # checkpointed slots this layout lacks
-            work, state = restart_spill.pop(0)
-            slot, e = free.pop(0)
+
+        def put(e: int, slot: int, work: Work, state: State | None) -> None:
             placed[e].append((int(slot), work, state))
             occupant[e][slot] = work.agent
+
+        while home:
+            put(*home.pop())
+        free = sorted((slot, e) for e in range(len(executors)) for slot in np.flatnonzero(occupant[e] < 0))
+        while free and carried:
+            slot, e = free.pop(0)
+            put(e, slot, *carried.pop(0))
         for (slot, e), work in zip(free, source.take(len(free)), strict=False):
-            placed[e].append((int(slot), work, paused.pop(work.agent, None)))
-            occupant[e][slot] = work.agent
+            put(e, slot, work, paused.pop(work.agent, None))
         return placed
 
-    # Checkpointed slots go back where they were (if this layout has them).
-    fits = [ex < len(executors) and slot < executors[ex].size for ex, slot, _, _ in restart]
-    restart_spill = [(w, s) for (_, _, w, s), fit in zip(restart, fits, strict=True) if not fit]
-    restart = [r for r, fit in zip(restart, fits, strict=True) if fit]
+    # Checkpointed agents go back to their own slots where this layout has
+    # them; the others take the first free slots.
+    fits = [ex < len(executors) and slot < executors[ex].size for ex, slot, _, _ in saved]
+    home = [item for item, fit in zip(saved, fits, strict=True) if fit]
+    carried = [(w, s) for (_, _, w, s), fit in zip(saved, fits, strict=True) if not fit]
     while True:
         due = checkpoint_dir is not None and distributed.agree(time.monotonic() - saved_at >= checkpoint_seconds)
         # While no stop can bring new work, rounds last about ROUND_SECONDS
@@ -533,17 +562,17 @@ def drive(
         seconds = 0.0 if source.pending() else min(ROUND_SECONDS, checkpoint_seconds)
         for executor, placed in zip(executors, place(), strict=True):
             executor.send(placed, due, seconds)
-        restart = []
         rounds = [executor.receive() for executor in executors]
         round_stops: list[Stop] = []
         for e, r in enumerate(rounds):
             last[e] = r
-            for (slot, state), (final_mean, policy) in zip(r.stopped, r.summaries, strict=True):
-                agent = int(occupant[e][slot])
-                occupant[e][slot] = -1
-                stop = _stop_of(agent, state, final_mean, hparams)
+            for out in r.stopped:
+                agent = int(occupant[e][out.slot])
+                occupant[e][out.slot] = -1
+                state = out.state
+                stop = Stop(agent, int(state["episode"]), int(state["step"]), out.final_mean, out.complete)
                 round_stops.append(stop)
-                steps_now += stop.step
+                steps_known[agent] = stop.step
                 if stop.complete:
                     finished[agent] = Finished(
                         records=state["records"],
@@ -551,28 +580,27 @@ def drive(
                         step=stop.step,
                         episodes_to_threshold=int(state["episodes_to_threshold"]),
                         steps_to_threshold=int(state["steps_to_threshold"]),
-                        final_mean=final_mean,
-                        policy=policy,
+                        final_mean=out.final_mean,
+                        policy=out.policy,
                     )
                     episodes_known[agent] = max_episodes[agent]
                 else:
                     paused[agent] = state
                     episodes_known[agent] = stop.episode
-            for agent, episode, _ in r.progress:
-                episodes_known[agent] = episode
+            for agent, episode, steps in r.progress:
+                episodes_known[agent], steps_known[agent] = episode, steps
         stops.extend(round_stops)
         if round_stops:
             source.stopped(round_stops)
             for agent in [a for a in paused if not source.resumable(a)]:
                 del paused[agent]
         busy = sum(int((o >= 0).sum()) for o in occupant)
-        in_slots = sum(int(r.progress[:, 2].sum()) for r in rounds)
         if report is not None:
             report(
                 Progress(
                     episodes=int(episodes_known.sum()),
                     active=busy,
-                    steps=steps_now + in_slots - steps_start,
+                    steps=int(steps_known.sum()) - steps_start,
                     train_s=max(r.train_s for r in rounds),
                     compile_s=max(r.compile_s for r in rounds),
                 )
@@ -582,27 +610,18 @@ def drive(
             if distributed.is_coordinator():
                 _save(path, source, finished, paused, stops, snapshot, paths, layout, len(max_episodes))
             saved_at = time.monotonic()
-        if not busy and source.done() and not restart_spill:
+        if not busy and source.done() and not carried:
             if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
                 _save(path, source, finished, paused, stops, [], paths, layout, len(max_episodes))
             break
     train_s = max((r.train_s for r in last if r is not None), default=0.0)
     compile_s = max((r.compile_s for r in last if r is not None), default=0.0)
-    return Outcome(finished, stops, train_s, compile_s, steps_now - steps_start)
+    return Outcome(finished, train_s, compile_s)
 
 
 def _older(folder: Path) -> bool:
     """Whether ``folder`` holds checkpoints of an older format (batches)."""
     return not (folder / CHECKPOINT_FILE).exists() and any(folder.glob("*.json")) | any(folder.glob("*.npz"))
-
-
-def _stop_of(agent: int, state: State, final_mean: float, hparams: HParams) -> Stop:
-    """An agent that stopped is complete unless it stopped at its work's limit
-    alone: it would still train with its full budget."""
-    episode, steps = int(state["episode"]), int(state["step"])
-    reached = bool(hparams.stop_on_threshold[agent]) and int(state["episodes_to_threshold"]) >= 0
-    resumable = episode < int(hparams.max_episodes[agent]) and steps < int(hparams.total_steps[agent]) and not reached
-    return Stop(agent=agent, episode=episode, step=steps, rolling_mean=final_mean, complete=not resumable)
 
 
 def _save(path, source, finished, paused, stops, snapshot, paths, layout, num_agents: int) -> None:

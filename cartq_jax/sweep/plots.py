@@ -421,6 +421,22 @@ def _title_room(figure: Bbox, title: Bbox, ha: str) -> float:
     return 2.0 * min(centre - left, right - centre)
 
 
+def _bottom_legend(fig: Figure, title: str, handles: Sequence[Artist] | None = None) -> None:
+    """The figure's legend in one column below the axes, ``title`` (what the
+    marks mean) wrapped above its entries."""
+    kwargs = {} if handles is None else {"handles": handles}
+    fig.legend(
+        **kwargs,
+        loc="outside lower center",
+        ncols=1,
+        fontsize=8,
+        title=_wrap(title, 140),
+        title_fontsize=8,
+        frameon=False,
+        alignment="left",
+    )
+
+
 def _fit_title(fig: Figure, title: Text) -> None:
     """Re-wrap ``title`` (with :func:`_wrap`) so that it lies within the figure's width.
 
@@ -586,16 +602,7 @@ def _decorate_curves(
         )
     else:
         legend_title = f"{n_cfg} configurations, none highlighted"
-    fig.legend(
-        handles=handles,
-        loc="outside lower center",
-        ncols=1,
-        fontsize=8,
-        title=_wrap(legend_title, 140),
-        title_fontsize=8,
-        frameon=False,
-        alignment="left",
-    )
+    _bottom_legend(fig, legend_title, handles)
     return title_text
 
 
@@ -1114,16 +1121,7 @@ def comparison_curves_figure(
     title_text = ax.set_title(title)
     band = "; CI and shaded band: 95% bootstrap confidence interval over seeds" if n_seeds > 1 else ""
     legend_title = f"Ranked by the final {statistic.upper()} (the value at the last recorded episode, dot){band}"
-    fig.legend(
-        handles=handles,
-        loc="outside lower center",
-        ncols=1,
-        fontsize=8,
-        title=_wrap(legend_title, 140),
-        title_fontsize=8,
-        frameon=False,
-        alignment="left",
-    )
+    _bottom_legend(fig, legend_title, handles)
     _fit_title(fig, title_text)
     return fig
 

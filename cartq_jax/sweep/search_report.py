@@ -36,7 +36,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from cartq_jax._files import write_text
-from cartq_jax.sweep.plots import _HIGHLIGHT_COLORS, _fit_title, _new_figure, _save, _wrap
+from cartq_jax.sweep.plots import _HIGHLIGHT_COLORS, _bottom_legend, _fit_title, _new_figure, _save
 
 __all__ = ["plot_anytime", "write_report"]
 
@@ -152,15 +152,7 @@ def _anytime_figure(
         "Each point: the held-out IQM of the configuration the search held as its best once it had spent that "
         "many agent-steps; the line stays flat until the incumbent changes; shaded: 95% confidence interval"
     )
-    fig.legend(
-        loc="outside lower center",
-        ncols=1,
-        fontsize=8,
-        title=_wrap(caption, 140),
-        title_fontsize=8,
-        frameon=False,
-        alignment="left",
-    )
+    _bottom_legend(fig, caption)
     _fit_title(fig, title_text)
     return fig
 

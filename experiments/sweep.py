@@ -146,7 +146,8 @@ def train(args: Args, prepared):
     (None on processes other than 0)."""
     from cartq_jax.sweep import run as run_lib
 
-    bar = ProgressBar(args.progress, len(prepared.agents), prepared.config.run.max_episodes)
+    agents = run_lib.searched_configs(prepared.config) * prepared.config.run.seeds
+    bar = ProgressBar(args.progress, agents, prepared.config.run.max_episodes)
     try:
         return run_lib.train_prepared(
             prepared,
@@ -201,7 +202,7 @@ def main(argv: list[str]) -> int:
         search=search,
     )
     results = train(args, prepared)
-    if results is None:
+    if not distributed.is_coordinator():
         print(f"process {distributed.process_index()}: training done; process 0 writes the results", file=sys.stderr)
         return 0
     if prepared.config.search.method == "grid":

@@ -69,10 +69,18 @@ class Work:
         agent: The agent's index in the run.
         limit: Train until this many episodes are done (a rung), at most the
             agent's ``max_episodes``.
+        hparams: New hyperparameters of the agent (one agent's, NumPy
+            leaves), in force from now on; None keeps its current ones. A
+            source that makes up configurations as it goes (a sampler) or
+            changes them during training (PBT) sets them. The schedules'
+            values of the episode running when an agent paused were fixed
+            when the episode before it ended, so a change of ``alpha``,
+            ``epsilon`` or ``temperature`` shows from the next episode on.
     """
 
     agent: int
     limit: int
+    hparams: HParams | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,6 +124,12 @@ class Source(Protocol):
 
     def resumable(self, agent: int) -> bool:
         """Whether a paused agent may still be resumed (else its state is dropped)."""
+
+    def copies(self) -> list[tuple[int, int]]:
+        """``(dst, src)`` pairs of paused agents: ``dst`` takes a copy of
+        ``src``'s learner (:data:`COPIED_FIELDS`; PBT's exploit). Asked right
+        after :meth:`stopped`; every copy is taken from the states as they
+        were before any."""
 
     def to_json(self) -> Any:
         """The source's state, for a checkpoint."""
@@ -185,6 +199,12 @@ def _select(mask: jax.Array, new: Any, old: Any) -> Any:
         return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
 
     return jax.tree.map(pick, new, old)
+
+
+def _set_row(table: HParams, agent: int, row: HParams) -> None:
+    """Write one agent's hyperparameters into row ``agent`` of a stacked table."""
+    for dst, src in zip(jax.tree.leaves(table), jax.tree.leaves(row), strict=True):
+        dst[agent] = src
 
 
 def _init(key_data: jax.Array, hparams: HParams, shapes: Shapes) -> trainer.TrainState:
@@ -301,6 +321,8 @@ class SlotTrainer:
         for slot, work, state in placed:
             assert self.agent[slot] < 0, f"slot {slot} is busy"
             self.agent[slot] = work.agent
+            if work.hparams is not None:
+                _set_row(self.hparams, work.agent, work.hparams)
             for dst, src in zip(jax.tree.leaves(self.hp_host), jax.tree.leaves(self.hparams), strict=True):
                 dst[slot] = src[work.agent]
             self.hp_host.max_episodes[slot] = work.limit
@@ -494,7 +516,9 @@ def drive(
     Args:
         source: The work (the grid, a search).
         executors: Where it trains, in lockstep rounds.
-        hparams: Every agent's hyperparameters, stacked, NumPy leaves.
+        hparams: Every agent's hyperparameters, stacked, NumPy leaves; rows
+            are updated in place from work items that carry new ones (and
+            from the checkpoint on resume).
         paths: The state's field paths (checkpoint keys).
         layout: One agent's state as ``"path shape dtype"`` lines: a
             checkpoint of another layout is refused.
@@ -519,7 +543,7 @@ def drive(
             "version of cartq_jax) and cannot be resumed; run again with --overwrite"
         )
     if resume and path is not None and distributed.agree(distributed.is_coordinator() and path.exists()):
-        saved = _restore(path, source, finished, paused, stops, paths, layout, len(max_episodes))
+        saved = _restore(path, source, finished, paused, stops, paths, layout, hparams)
     # Every agent's episodes (complete ones in full) and steps, for progress.
     episodes_known = np.zeros(len(max_episodes), np.int64)
     steps_known = np.zeros(len(max_episodes), np.int64)
@@ -537,6 +561,11 @@ def drive(
         placed: list[list[tuple[int, Work, State | None]]] = [[] for _ in executors]
 
         def put(e: int, slot: int, work: Work, state: State | None) -> None:
+            # The agent's row of the run's table goes with its work, so any
+            # executor (a fresh one after a resume too) trains it as it is now.
+            if work.hparams is not None:
+                _set_row(hparams, work.agent, work.hparams)
+            work = dataclasses.replace(work, hparams=take(hparams, work.agent))
             placed[e].append((int(slot), work, state))
             occupant[e][slot] = work.agent
 
@@ -592,6 +621,10 @@ def drive(
         stops.extend(round_stops)
         if round_stops:
             source.stopped(round_stops)
+            pairs = source.copies()
+            copied = {src: _learner(paused[src]) for _, src in pairs}
+            for dst, src in pairs:
+                paused[dst] = {**paused[dst], **{p: v.copy() for p, v in copied[src].items()}}
             for agent in [a for a in paused if not source.resumable(a)]:
                 del paused[agent]
         busy = sum(int((o >= 0).sum()) for o in occupant)
@@ -608,15 +641,28 @@ def drive(
         if due and path is not None:
             snapshot = [(e, *shot) for e, r in enumerate(rounds) for shot in (r.snapshot or [])]
             if distributed.is_coordinator():
-                _save(path, source, finished, paused, stops, snapshot, paths, layout, len(max_episodes))
+                _save(path, source, finished, paused, stops, snapshot, paths, layout, hparams)
             saved_at = time.monotonic()
         if not busy and source.done() and not carried:
             if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
-                _save(path, source, finished, paused, stops, [], paths, layout, len(max_episodes))
+                _save(path, source, finished, paused, stops, [], paths, layout, hparams)
             break
     train_s = max((r.train_s for r in last if r is not None), default=0.0)
     compile_s = max((r.compile_s for r in last if r is not None), default=0.0)
     return Outcome(finished, train_s, compile_s)
+
+
+COPIED_FIELDS = ("q_table", "env_state", "state_row", "next_action", "buffer", "epsilon", "alpha", "temperature")
+"""What an agent takes from another in :meth:`Source.copies` (PBT's exploit:
+loading the better member's checkpoint): its tables, where it stands (the
+start state of its next episode, the action drawn for it, recent
+transitions) and the rates of that episode. The agent keeps its own key, step
+and episode counters, and records."""
+
+
+def _learner(state: State) -> State:
+    """The :data:`COPIED_FIELDS` of a paused agent's state, copied."""
+    return {p: v.copy() for p, v in state.items() if p.split(".")[0] in COPIED_FIELDS}
 
 
 def _older(folder: Path) -> bool:
@@ -624,8 +670,17 @@ def _older(folder: Path) -> bool:
     return not (folder / CHECKPOINT_FILE).exists() and any(folder.glob("*.json")) | any(folder.glob("*.npz"))
 
 
-def _save(path, source, finished, paused, stops, snapshot, paths, layout, num_agents: int) -> None:
-    arrays: dict[str, np.ndarray] = {}
+def _hparams_arrays(hparams: HParams) -> dict[str, np.ndarray]:
+    """The run's hyperparameter table as arrays keyed ``hparams/<path>``."""
+    return {
+        "hparams/" + jax.tree_util.keystr(p, simple=True, separator="."): np.asarray(v)
+        for p, v in jax.tree.leaves_with_path(hparams)
+    }
+
+
+def _save(path, source, finished, paused, stops, snapshot, paths, layout, hparams: HParams) -> None:
+    num_agents = len(np.asarray(hparams.max_episodes))
+    arrays: dict[str, np.ndarray] = _hparams_arrays(hparams)
     done = sorted(finished)
     if done:
         arrays["finished/agent"] = np.asarray(done, np.int64)
@@ -644,7 +699,8 @@ def _save(path, source, finished, paused, stops, snapshot, paths, layout, num_ag
     _files.write_npz(path, arrays)
 
 
-def _restore(path, source, finished, paused, stops, paths, layout, num_agents: int) -> list:
+def _restore(path, source, finished, paused, stops, paths, layout, hparams: HParams) -> list:
+    num_agents = len(np.asarray(hparams.max_episodes))
     if distributed.is_coordinator():
         arrays = _files.read_npz(path)
         text = bytes(arrays.pop("meta")).decode()
@@ -669,6 +725,9 @@ def _restore(path, source, finished, paused, stops, paths, layout, num_agents: i
         like = {k: np.zeros(shape, np.dtype(dtype)) for k, (shape, dtype) in json.loads(header).items()}
         arrays = distributed.broadcast(arrays if distributed.is_coordinator() else like)
     source.restore(meta["source"])
+    for name, leaf in _hparams_arrays(hparams).items():
+        if name in arrays:
+            np.copyto(leaf, arrays[name])
     if "finished/agent" in arrays:
         names = [f.name for f in dataclasses.fields(Finished)]
         for i, a in enumerate(arrays["finished/agent"]):

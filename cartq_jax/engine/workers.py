@@ -108,6 +108,9 @@ class GridSource:
     def resumable(self, agent: int) -> bool:
         return False
 
+    def copies(self) -> list[tuple[int, int]]:
+        return []
+
     def to_json(self):
         return {"next": self.next, "running": sorted(self.running)}
 

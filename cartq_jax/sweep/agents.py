@@ -87,3 +87,28 @@ def build_agents(config: SweepConfig, max_table_bytes: int) -> tuple[list[dict[s
             raise InputError(f"{config_lib.place(config, entry)}: {where}{exc}") from None
         per_config.append(hp)
     return configs, [hp for hp in per_config for _ in range(config.run.seeds)]
+
+
+def validate_space(config: SweepConfig, max_table_bytes: int) -> list[HParams]:
+    """The hyperparameters of :func:`cartq_jax.sweep.config.space_probes`' configurations (one each), every
+    one validated like :func:`build_agents`' (each choice and range end of ``[space]``, and its corners):
+    stack them for ``Shapes.for_batch`` to size the program every sample of the space fits.
+
+    Raises:
+        InputError: for a probe that is invalid, naming the file and the ``[space]`` key whose value made it
+            fail (``sweep.toml:5: space.gamma: gamma must be in [0, 1], got 1.5``), or the grid entry where
+            the grid's own values do.
+    """
+    limit = min(hparams_lib.MAX_TABLE_BYTES, max_table_bytes)
+    probes = []
+    for values in config_lib.space_probes(config):
+        hp = hparams_for(values, config.run)
+        try:
+            hparams_lib.validate(hp, max_table_bytes=limit)
+        except hparams_lib.HParamsError as exc:
+            entry = config_lib.space_entry(config, exc.field, values)
+            entry = entry or config_lib.grid_entry(config, exc.field, values)
+            where = f"{entry}: " if entry else ""
+            raise InputError(f"{config_lib.place(config, entry)}: {where}{exc}") from None
+        probes.append(hp)
+    return probes

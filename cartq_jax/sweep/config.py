@@ -1,8 +1,9 @@
 """Sweep grid files: parse, validate, expand and re-emit TOML sweep configurations.
 
-A grid file has three optional tables, ``[run]`` (the fields of :class:`RunConfig`), ``[grid]``
-(lists of choices whose cartesian product is swept) and ``[search]`` (how that product is searched,
-the fields of :class:`SearchConfig`; by default every configuration is trained in full)::
+A grid file has four optional tables, ``[run]`` (the fields of :class:`RunConfig`), ``[grid]``
+(lists of choices whose cartesian product is swept), ``[search]`` (how that product is searched,
+the fields of :class:`SearchConfig`; by default every configuration is trained in full) and ``[space]``
+(what ``search.method = "optuna"`` or ``"pbt"`` samples over the grid's single values)::
 
     [run]
     seeds = 16
@@ -24,6 +25,12 @@ defaults. A ``[grid]`` value is a non-empty list of distinct choices; a missing 
 ``discretizer = [{bins = [...], bounds = [...]}, ...]`` (or ``[[grid.discretizer]]`` tables) zips them,
 where separate ``bins`` and ``bounds`` lists pair every bins with every bounds. Internally this is one
 axis, ``SweepConfig.grid["discretizer"]``; ``expand`` and ``SweepConfig.varied`` say ``bins``/``bounds``.
+
+A ``[space]`` key is a ``[grid]`` axis (or ``bins``, bin lists on the grid's one ``bounds``) and its value
+a table: ``{low = ..., high = ...}`` (optionally ``log = true``; a :class:`Range`) for a number, an integer
+or a constant schedule, ``{choices = [...]}`` (a :class:`Choices` of ``[grid]`` values) for any axis, or, for
+a schedule, ``{schedule = KIND, ...}`` with a number or a range per parameter (a :class:`ScheduleSpace`).
+:func:`space_values` turns a sample into a configuration dict, :func:`space_probes` lists the corners.
 
 Types are strict (booleans are not numbers, floats not integers; integers are numbers), numbers finite,
 and values normalised to floats, tuples and canonical schedule dicts (``{"schedule": "constant", "value":
@@ -89,11 +96,18 @@ __all__ = [
     "GRID_DEFAULTS",
     "GRID_KEYS",
     "PARAMS",
+    "PRUNERS",
+    "SAMPLERS",
     "SCHEDULES",
     "SEARCH_METHODS",
     "SEARCH_METRICS",
+    "SPACE_KEYS",
+    "Choices",
     "ConfigError",
+    "Dimension",
+    "Range",
     "RunConfig",
+    "ScheduleSpace",
     "SearchConfig",
     "SweepConfig",
     "expand",
@@ -102,6 +116,10 @@ __all__ = [
     "load_config",
     "parse_config",
     "search_changes",
+    "space_entry",
+    "space_params",
+    "space_probes",
+    "space_values",
     "to_toml",
     "with_overrides",
     "with_run_overrides",
@@ -341,15 +359,16 @@ def _axis_type(name: str) -> Any:
     return _AXIS_TYPES.get(name) or {float: _Number, bool: _Flag, int: _Int}[_HINTS[name]]
 
 
-def _distinct(key: str) -> AfterValidator:
-    """A ``[grid]`` list's check: not empty, no value twice; makes it a tuple."""
+def _distinct(key: str, table: str = "grid") -> AfterValidator:
+    """A ``[grid]`` list's check (or ``[space]``'s ``choices``, ``key`` ending ``.choices``): not empty, no
+    value twice; makes it a tuple."""
 
     def check(values: list[Any]) -> tuple[Any, ...]:
         if not values:
             raise _invalid("is empty; give at least one value", values)
         for j, value in enumerate(values):
             if value in values[:j]:
-                same = f"grid.{key}[{values.index(value)}]"
+                same = f"{table}.{key}[{values.index(value)}]"
                 raise _invalid(f"duplicate value {_show(value)} (same as {same})", value, j)
         return tuple(values)
 
@@ -416,15 +435,26 @@ _RUN = TypeAdapter(RunConfig)
 
 # ------------------------------------------------------------------------ [search]
 
-SEARCH_METHODS = ("grid", "halving")
+SEARCH_METHODS = ("grid", "halving", "optuna", "pbt")
 """Values of ``[search] method``: ``"grid"`` trains every configuration in full; ``"halving"`` is
-successive halving (Hyperband with ``brackets > 1``, ASHA with ``asynchronous``)."""
+successive halving (Hyperband with ``brackets > 1``, ASHA with ``asynchronous``); ``"optuna"`` asks an
+Optuna sampler for ``trials`` configurations of ``[space]``; ``"pbt"`` is population-based training of
+``trials`` configurations of ``[space]``."""
+
+SAMPLERS = ("tpe", "cmaes", "random", "qmc")
+"""Values of ``[search] sampler``, Optuna's ``TPESampler``, ``CmaEsSampler``, ``RandomSampler`` and
+``QMCSampler``."""
+
+PRUNERS = ("none", "halving", "hyperband")
+"""Values of ``[search] pruner``: none, Optuna's ``SuccessiveHalvingPruner`` or ``HyperbandPruner``, with
+``min_episodes`` as their ``min_resource`` and ``reduction_factor`` as their ``reduction_factor``."""
 
 SEARCH_METRICS = ("iqm", "mean", "median")
 """Values of ``[search] metric``: the statistic over a configuration's tuning seeds."""
 
 DEFAULT_HELDOUT_SEEDS = 32
-"""Held-out seeds that retrain a halving search's best configuration when ``heldout_seeds`` is not set."""
+"""Held-out seeds that retrain a halving, optuna or pbt search's best configuration when ``heldout_seeds``
+is not set."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -433,14 +463,17 @@ class SearchConfig:
 
     Like :class:`RunConfig`, a plain frozen dataclass (a nested tyro argument of the CLIs) whose field
     types carry pydantic constraints: ``parse_config`` and ``with_search_overrides`` validate it,
-    constructing it does not. ``min_episodes < run.max_episodes`` is checked for ``method = "halving"``.
+    constructing it does not. ``min_episodes < run.max_episodes`` is checked for ``method = "halving"`` and
+    for ``"optuna"`` with a pruner, ``interval < run.max_episodes`` for ``"pbt"``, and ``[space]`` against
+    the method and ``[grid]``.
     """
 
     __pydantic_config__ = ConfigDict(extra="forbid")
 
     method: Annotated[str, BeforeValidator(_name_of("method", SEARCH_METHODS))] = "grid"
     """"grid": train every configuration for run.max_episodes; "halving": successive halving (Hyperband with
-    brackets > 1, ASHA with asynchronous)."""
+    brackets > 1, ASHA with asynchronous); "optuna": an Optuna study of [space]; "pbt": population-based
+    training of [space]."""
     min_episodes: Annotated[_Int, Field(ge=1)] = 100
     """Episodes of the first rung r, after which the first configurations are dropped (>= 1; with halving,
     < run.max_episodes)."""
@@ -457,7 +490,28 @@ class SearchConfig:
     "median"."""
     heldout_seeds: Annotated[_Int, Field(ge=2)] | None = None
     """Seeds that retrain the best configuration after the search, after the tuning seeds (>= 2); None: 32 for
-    halving, no retraining for grid (a value asks grid to retrain its best too)."""
+    halving, optuna and pbt, no retraining for grid (a value asks grid to retrain its best too)."""
+    sampler: Annotated[str, BeforeValidator(_name_of("sampler", SAMPLERS))] = "tpe"
+    """Optuna's sampler: "tpe" (TPESampler), "cmaes" (CmaEsSampler), "random" (RandomSampler) or "qmc"
+    (QMCSampler)."""
+    trials: Annotated[_Int, Field(ge=1)] = 64
+    """optuna: the trials (configurations asked of the sampler); pbt: the population size (configurations, each
+    trained on run.seeds seeds) (>= 1)."""
+    pruner: Annotated[str, BeforeValidator(_name_of("pruner", PRUNERS))] = "none"
+    """Optuna's pruner: "none", "halving" (SuccessiveHalvingPruner) or "hyperband" (HyperbandPruner), with
+    min_episodes as min_resource and reduction_factor as reduction_factor (with a pruner, min_episodes <
+    run.max_episodes)."""
+    interval: Annotated[_Int, Field(ge=1)] = 100
+    """pbt: episodes between exploit/explore steps (>= 1, < run.max_episodes)."""
+    quantile: Annotated[_Number, Field(gt=0, le=0.5)] = 0.25
+    """pbt: the fraction of the population in the bottom quantile (which copies) and in the top one (which is
+    copied), Ray Tune's quantile_fraction (0 < quantile <= 0.5)."""
+    resample_probability: Annotated[_Number, Field(ge=0, le=1)] = 0.25
+    """pbt: the chance that explore resamples a hyperparameter from [space] instead of perturbing it (0 to 1;
+    Ray Tune's default 0.25)."""
+    agent_steps: Annotated[_Int, Field(ge=1)] | None = None
+    """optuna: ask no new trial once the search has spent this many agent-steps (>= 1; None: trials alone bound
+    it); the trials running then finish, so the search spends a little more."""
 
     @model_validator(mode="before")
     @classmethod
@@ -471,22 +525,55 @@ _SEARCH = TypeAdapter(SearchConfig)
 
 def heldout_count(search: SearchConfig) -> int:
     """Held-out seeds that retrain the best configuration: ``heldout_seeds``, else
-    :data:`DEFAULT_HELDOUT_SEEDS` for halving and 0 (no retraining) for grid."""
+    :data:`DEFAULT_HELDOUT_SEEDS` for halving, optuna and pbt and 0 (no retraining) for grid."""
     if search.heldout_seeds is not None:
         return search.heldout_seeds
-    return DEFAULT_HELDOUT_SEEDS if search.method == "halving" else 0
+    return 0 if search.method == "grid" else DEFAULT_HELDOUT_SEEDS
 
 
-def _search_problem(run: RunConfig, search: SearchConfig) -> str | None:
-    """What is wrong between ``[run]`` and ``[search]`` (one line), or None."""
-    if search.method == "halving" and not search.min_episodes < run.max_episodes:
+_SPACE_METHODS = ("optuna", "pbt")
+"""The methods that search ``[space]`` (and need it)."""
+
+
+def _search_problem(
+    run: RunConfig, search: SearchConfig, space: dict[str, Dimension], grid: dict[str, tuple[Any, ...]]
+) -> str | None:
+    """What is wrong between ``[search]`` and ``[run]``, ``[space]`` or ``[grid]`` (one line, starting with
+    the key that :func:`_search_line` looks up), or None."""
+    method = search.method
+    if space and method not in _SPACE_METHODS:
+        return f'[space] needs search.method = "optuna" or "pbt", got {_show(method)}'
+    if method in _SPACE_METHODS and not space:
+        return f"search.method = {_show(method)} needs a [space] table"
+    pruned = method == "halving" or (method == "optuna" and search.pruner != "none")
+    if pruned and not search.min_episodes < run.max_episodes:
         return f"search.min_episodes must be < run.max_episodes ({run.max_episodes}), got {search.min_episodes}"
+    if method == "pbt" and not search.interval < run.max_episodes:
+        return f"search.interval must be < run.max_episodes ({run.max_episodes}), got {search.interval}"
+    for axis, values in grid.items() if method in _SPACE_METHODS else ():
+        if len(values) > 1 and axis not in space:  # [space] overrides its axes
+            advice = f"with search.method = {_show(method)} give one, or search it in [space]"
+            return f"grid.{_grid_name(axis, values)} has {len(values)} values; {advice}"
     return None
 
 
-def _search_line(text: str) -> int | None:
-    """The line of ``search.min_episodes``, else of the ``[search]`` table."""
-    return _find_line(text, "search.min_episodes") or _find_line(text, "search")
+def _grid_name(axis: str, values: tuple[Any, ...]) -> str:
+    """The ``[grid]`` key that gives ``axis`` its ``values``: ``bins`` or ``bounds`` for a discretizer that is
+    their product (the one that varies), else the axis."""
+    product = _product(values) if axis == "discretizer" else None
+    return axis if product is None else "bins" if len(product[0]) > 1 else "bounds"
+
+
+def _search_line(text: str, problem: str) -> int | None:
+    """The line of the key that ``problem`` (of :func:`_search_problem`) starts with, e.g.
+    ``search.min_episodes`` or ``grid.gamma``, else of its table."""
+    key = problem.split(" ", 1)[0].strip("[]")
+    discretizer = ("grid.discretizer", "grid.bins", "grid.bounds")
+    for target in (*(discretizer if key in discretizer else (key,)), key.split(".")[0]):
+        line = _find_line(text, target)
+        if line:
+            return line
+    return None
 
 
 def search_changes(saved: SearchConfig, given: SearchConfig) -> str:
@@ -528,10 +615,166 @@ _Grid = create_model(
 )
 
 
+# -------------------------------------------------------------------------- [space]
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """A searched interval, ``{low = ..., high = ...}`` (optionally ``log = true``): a ``[space]`` number, a
+    constant schedule's value, or a parameter of a :class:`ScheduleSpace`.
+
+    Attributes:
+        low: the lower end (< high; > 0 for ``log``); an int for an ``integer`` range.
+        high: the upper end; an int for an ``integer`` range.
+        log: sample on a log scale.
+        integer: an integer parameter (``n_step``): Optuna's ``suggest_int``.
+    """
+
+    low: float
+    high: float
+    log: bool = False
+    integer: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Choices:
+    """A ``[space]`` key's ``{choices = [...]}``: values normalised like that axis' ``[grid]`` values
+    (canonical schedule dicts, ``{"bins", "bounds", "tilings", "edges"}`` discretizer dicts, floats, ints,
+    bools, strings)."""
+
+    values: tuple[Any, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleSpace:
+    """A schedule key's ``{schedule = KIND, ...}`` whose parameters may be searched, e.g. ``{schedule =
+    "log", minimum = {low = 0.05, high = 0.5}, divisor = 25}``.
+
+    Attributes:
+        schedule: a kind of ``cartq_jax.schedules.KIND_NAMES``.
+        params: every parameter of that kind, in ``SCHEDULES[schedule]`` order, with a number (fixed) or a
+            :class:`Range` (searched).
+    """
+
+    schedule: str
+    params: tuple[tuple[str, float | Range], ...]
+
+
+Dimension = Range | Choices | ScheduleSpace
+"""What one ``[space]`` key searches (the values of ``SweepConfig.space``)."""
+
+SPACE_KEYS = tuple(key for axis in AXES for key in (("bins", "discretizer") if axis == "discretizer" else (axis,)))
+"""Keys allowed in a file's ``[space]`` table: the axes, and ``bins`` (bin lists on ``[grid]``'s one
+``bounds``) beside ``discretizer``."""
+
+
+class _Ends(_Table):
+    """A range table's check: low < high, and low > 0 on a log scale."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> _Ends:
+        low, high = self.low, self.high  # type: ignore[attr-defined]
+        if not low < high:
+            raise _invalid(f"low must be < high, got low {_show(low)}, high {_show(high)}", None)
+        if self.log and not low > 0:  # type: ignore[attr-defined]
+            raise _invalid(f"log = true needs low > 0, got {_show(low)}", None)
+        return self
+
+
+def _range_table(item: Any) -> type[BaseModel]:
+    """``{low = ..., high = ...}`` (and ``log``), both ends of type ``item``."""
+    return create_model("Range", __base__=_Ends, low=(item, ...), high=(item, ...), log=(_Flag, False))
+
+
+_NUMBER = TypeAdapter(_Number)
+_NUMBER_RANGE = _range_table(_Number)
+
+
+def _schedule_param(value: Any) -> float | Range:
+    """A schedule parameter in ``[space]``: a number (fixed) or ``{low = ..., high = ...}`` (searched)."""
+    if isinstance(value, dict):
+        ends = _NUMBER_RANGE.model_validate(value)
+        return Range(ends.low, ends.high, ends.log)  # type: ignore[attr-defined]
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        raise _invalid(f"expected a number or {{low = ..., high = ...}}, got {_show(value)}", value)
+    return _NUMBER.validate_python(value)
+
+
+_SCHEDULE_SPACES = {
+    kind: create_model(
+        f"{kind.capitalize()}ScheduleSpace",
+        __base__=_Table,
+        __cls_kwargs__={"title": f"schedule '{kind}'"},
+        schedule=(str, ...),
+        **{name: (Annotated[Any, BeforeValidator(_schedule_param)], ...) for name in params},
+    )
+    for kind, params in SCHEDULES.items()
+}
+
+
+def _schedule_space(value: dict[str, Any]) -> ScheduleSpace:
+    """A schedule key's ``{schedule = KIND, ...}``: every parameter of the kind, a number or a range."""
+    kind = value["schedule"]
+    if not isinstance(kind, str) or kind not in SCHEDULES:
+        kinds = ", ".join(SCHEDULES)
+        raise _invalid(f"unknown schedule {_show(kind)}{_suggest(kind, SCHEDULES)}; valid schedules: {kinds}", value)
+    table = _SCHEDULE_SPACES[kind].model_validate(value)
+    return ScheduleSpace(kind, tuple((name, getattr(table, name)) for name in SCHEDULES[kind]))
+
+
+def _dimension(key: str) -> BeforeValidator:
+    """Reads ``[space]`` entry ``key``: ``{choices = [...]}`` (each a ``[grid]`` value of the axis), a range
+    (numbers, integers, a constant schedule's value) or, for a schedule, ``{schedule = KIND, ...}``."""
+    item = _Bins if key == "bins" else _axis_type(key)
+    schedule = _AXIS_TYPES.get(key) is _Schedule
+    hint = None if schedule or key in ("bins", "discretizer") else _HINTS[key]
+    ends = _range_table(_Number if schedule else item) if schedule or hint in (float, int) else None
+    choices = create_model(
+        "Choices", __base__=_Table, choices=(Annotated[list[item], _distinct(f"{key}.choices", "space")], ...)
+    )
+    forms = ("{low = ..., high = ...}", "{schedule = ..., ...}") if schedule else ("{low = ..., high = ...}",)
+    expected = " or ".join((", ".join(forms), "{choices = [...]}")) if ends else "{choices = [...]}"
+
+    def parse(value: Any) -> Dimension:
+        if isinstance(value, dict) and "choices" in value:
+            return Choices(choices.model_validate(value).choices)  # type: ignore[attr-defined]
+        if schedule and isinstance(value, dict) and "schedule" in value:
+            return _schedule_space(value)
+        if ends is None or not isinstance(value, dict):
+            raise _invalid(f"expected {expected}, got {_show(value)}", value)
+        table = ends.model_validate(value)
+        return Range(table.low, table.high, table.log, integer=hint is int)  # type: ignore[attr-defined]
+
+    return BeforeValidator(parse)
+
+
+_Space = create_model(
+    "Space",
+    __base__=_Table,
+    **{key: (Annotated[Any, _dimension(key)], None) for key in SPACE_KEYS},
+)
+
+
+def _space(table: BaseModel, grid: dict[str, tuple[Any, ...]]) -> tuple[dict[str, Dimension], str | None]:
+    """``SweepConfig.space`` from the parsed table (``bins`` -> ``discretizer`` choices on the grid's one
+    ``bounds``), and what is wrong with ``space.bins`` (one line), if anything."""
+    given = {key: getattr(table, key) for key in SPACE_KEYS if getattr(table, key) is not None}
+    if "bins" in given:
+        bounds = list(dict.fromkeys(d["bounds"] for d in grid["discretizer"]))
+        if len(bounds) != 1 or bounds[0] is None:
+            got = "explicit edges" if bounds == [None] else f"{len(bounds)} bounds"
+            advice = "give space.discretizer = {choices = [{bins = [...], bounds = [...]}, ...]} instead"
+            return {}, f"space.bins needs one grid.bounds to put the bins on, got {got}; {advice}"
+        entries = ({"bins": b, "bounds": bounds[0], "tilings": 1, "edges": None} for b in given.pop("bins").values)
+        given["discretizer"] = Choices(tuple(entries))
+    return {axis: given[axis] for axis in AXES if axis in given}, None
+
+
 class _File(BaseModel):
     run: RunConfig = Field(default_factory=RunConfig)
     grid: _Grid = Field(default_factory=_Grid)  # type: ignore[valid-type]
     search: SearchConfig = Field(default_factory=SearchConfig)
+    space: _Space = Field(default_factory=_Space)  # type: ignore[valid-type]
 
 
 def _library_default(name: str) -> Any:
@@ -569,6 +812,11 @@ class SweepConfig:
             grid, in ``PARAMS`` order (``bins``/``bounds`` rather than
             ``discretizer``); use them to label configurations.
         search: how the grid is searched (the ``[search]`` table).
+        space: what ``search.method = "optuna"`` or ``"pbt"`` searches (the
+            ``[space]`` table): axes of ``AXES`` (in that order, ``discretizer``
+            for ``bins``) -> :class:`Range`, :class:`Choices` or
+            :class:`ScheduleSpace`, drawn over the grid's single values; empty
+            without ``[space]``.
         source: where the config came from (file path or ``"<string>"``); not
             compared by ``==``.
     """
@@ -577,6 +825,7 @@ class SweepConfig:
     grid: dict[str, tuple[Any, ...]]
     varied: tuple[str, ...]
     search: SearchConfig = SearchConfig()
+    space: dict[str, Dimension] = dataclasses.field(default_factory=dict)
     source: str = dataclasses.field(default="<string>", compare=False)
 
     @property
@@ -608,8 +857,9 @@ def grid_entry(config: SweepConfig, field: str, values: dict[str, Any]) -> str |
 
 
 def place(config: SweepConfig, entry: str | None) -> str:
-    """``source:line`` of a grid entry such as ``"grid.gamma[1]"`` in the file
-    the config came from, or just ``source`` where the line is unknown."""
+    """``source:line`` of a grid entry such as ``"grid.gamma[1]"`` (or a
+    ``[space]`` key such as ``"space.gamma"``) in the file the config came
+    from, or just ``source`` where the line is unknown."""
     if entry is None:
         return config.source
     try:
@@ -620,6 +870,8 @@ def place(config: SweepConfig, entry: str | None) -> str:
     line = _find_line(text, target)
     if line is None and target == "grid.discretizer":
         line = _find_line(text, "grid.bins") or _find_line(text, "grid.bounds")
+    if line is None and target in ("space.bins", "space.discretizer"):
+        line = _find_line(text, "space.discretizer" if target == "space.bins" else "space.bins")
     return f"{config.source}:{line}" if line else config.source
 
 
@@ -632,6 +884,7 @@ _EXPECTED = {
     "finite_number": "expected a finite number",
     "list_type": "expected a list of values",
     "model_type": "expected a table",
+    "greater_than": "must be > {gt}",
     "greater_than_equal": "must be >= {ge}",
     "less_than_equal": "must be <= {le}",
 }
@@ -719,8 +972,9 @@ def parse_config(text: str, source: str = "<string>", *, check_search: bool = Tr
         text: the TOML text.
         source: the file name used in error messages and kept as
             ``SweepConfig.source``.
-        check_search: check ``[search]`` against ``[run]`` (``min_episodes <
-            max_episodes`` for halving); False leaves that to :func:`with_overrides`,
+        check_search: check ``[search]`` against ``[run]``, ``[space]`` and
+            ``[grid]`` (``min_episodes < max_episodes`` for halving, a ``[space]``
+            for optuna and pbt, ...); False leaves that to :func:`with_overrides`,
             for a caller (the CLI) that applies overrides first.
 
     Returns:
@@ -735,7 +989,7 @@ def parse_config(text: str, source: str = "<string>", *, check_search: bool = Tr
         line = _find_line(text, target)
         return ConfigError((f"{source}:{line}: {message}" if line else f"{source}: {message}").replace("\n", " "))
 
-    sections = ("run", "grid", "search")
+    sections = ("run", "grid", "search", "space")
     tables = (("grid", GRID_KEYS), ("search", _SEARCH_FIELDS), ("run", _RUN_FIELDS))
     owners = {key: table for table, keys in tables for key in keys}  # where a stray top-level key belongs
     for key, value in data.items():
@@ -744,7 +998,10 @@ def parse_config(text: str, source: str = "<string>", *, check_search: bool = Tr
             hint = _suggest(key, sections)
             if not hint and kind == "top-level key" and key in owners:
                 hint = f" (put it under [{owners[key]}])"
-            raise error(f"unknown {kind} '{key}'{hint}; valid sections: [run], [grid], [search]", key)
+            elif not hint and kind == "section" and key in SPACE_KEYS:  # e.g. gamma = {low = 0.9, high = 1}
+                hint = " (put it under [space])"
+            valid = ", ".join(f"[{name}]" for name in sections)
+            raise error(f"unknown {kind} '{key}'{hint}; valid sections: {valid}", key)
         if not isinstance(value, dict):
             raise error(f"{key} must be a table [{key}], got {_show(value)}", key)
     grid = data.get("grid", {})
@@ -752,6 +1009,9 @@ def parse_config(text: str, source: str = "<string>", *, check_search: bool = Tr
         if key in grid and "discretizer" in grid:
             advice = "give bins and bounds inside each discretizer entry"
             raise error(f"grid.{key} cannot be combined with grid.discretizer; {advice}", f"grid.{key}")
+    if "bins" in data.get("space", {}) and "discretizer" in data["space"]:
+        advice = "give bins and bounds inside each discretizer choice"
+        raise error(f"space.bins cannot be combined with space.discretizer; {advice}", "space.bins")
     try:
         parsed = _File.model_validate(data)
     except ValidationError as exc:
@@ -759,12 +1019,17 @@ def parse_config(text: str, source: str = "<string>", *, check_search: bool = Tr
         if loc[0] == "grid" and 2 <= len(loc) <= 3 and loc[1] in GRID_KEYS and _accepts(loc[1], [grid[loc[1]]]):
             message += f" (write {loc[1]} = [{_show(grid[loc[1]])}] for a single value)"
         raise error(message, ".".join(map(str, loc[:2]))) from None
-    problem = _search_problem(parsed.run, parsed.search) if check_search else None
-    if problem:
-        line = _search_line(text)
-        raise ConfigError(f"{source}:{line}: {problem}" if line else f"{source}: {problem}")
     choices = {key: values for key, values in parsed.grid if values is not None}
-    return _build(parsed.run, choices, source, parsed.search)
+    config = _build(parsed.run, choices, source, parsed.search)
+    space, problem = _space(parsed.space, config.grid)
+    if problem:
+        raise error(problem, "space.bins")
+    config = dataclasses.replace(config, space=space)
+    problem = _search_problem(config.run, config.search, space, config.grid) if check_search else None
+    if problem:
+        line = _search_line(text, problem)
+        raise ConfigError(f"{source}:{line}: {problem}" if line else f"{source}: {problem}")
+    return config
 
 
 def _build(
@@ -812,13 +1077,14 @@ def with_overrides(
     """Returns ``config`` with some ``[run]`` and ``[search]`` fields replaced (e.g. from the CLI).
 
     Pass only the fields to change; they are checked like the file's values, and
-    then ``[search]`` against ``[run]`` (with both sets of overrides applied).
+    then ``[search]`` against ``[run]``, ``[space]`` and ``[grid]`` (with both sets
+    of overrides applied).
 
     Raises:
         ConfigError: for an unknown field or an invalid value, with a message
-            starting ``override:``; for a ``[search]`` that does not fit ``[run]``,
-            starting ``override:`` when an override changed the fields involved and
-            with the file and line otherwise.
+            starting ``override:``; for a ``[search]`` that does not fit the rest,
+            starting ``override:`` when the overrides made the problem and with the
+            file and line when the file's own values have it.
     """
     tables = {}
     for table, adapter, given, fields in (("run", _RUN, config.run, run), ("search", _SEARCH, config.search, search)):
@@ -827,13 +1093,12 @@ def with_overrides(
         except ValidationError as exc:
             raise ConfigError(f"override: {_describe(exc, table)[1]}".replace("\n", " ")) from None
     new_run, new_search = tables["run"], tables["search"]
-    problem = _search_problem(new_run, new_search)
+    problem = _search_problem(new_run, new_search, config.space, config.grid)
     if problem:
-        before = (config.run.max_episodes, config.search.method, config.search.min_episodes)
-        if before != (new_run.max_episodes, new_search.method, new_search.min_episodes):
+        if problem != _search_problem(config.run, config.search, config.space, config.grid):
             raise ConfigError(f"override: {problem}")
         try:
-            line = _search_line(Path(config.source).read_text(encoding="utf-8"))
+            line = _search_line(Path(config.source).read_text(encoding="utf-8"), problem)
         except (OSError, UnicodeDecodeError):
             line = None
         raise ConfigError(f"{config.source}:{line}: {problem}" if line else f"{config.source}: {problem}")
@@ -875,13 +1140,100 @@ def expand(config: SweepConfig) -> list[dict[str, Any]]:
     (fresh copies), ``bins`` as a tuple of 4 ints, ``bounds`` as 4 ``(low, high)``
     float tuples, numbers as floats, flags as bools.
     """
-    configs = []
-    for combo in itertools.product(*config.grid.values()):
-        params: dict[str, Any] = {}
-        for axis, value in zip(config.grid, combo, strict=True):
-            params.update(value if axis == "discretizer" else {axis: dict(value) if isinstance(value, dict) else value})
-        configs.append({name: params[name] for name in PARAMS})
-    return configs
+    return [
+        _configuration(dict(zip(config.grid, combo, strict=True))) for combo in itertools.product(*config.grid.values())
+    ]
+
+
+def _configuration(values: dict[str, Any]) -> dict[str, Any]:
+    """One configuration dict (as :func:`expand`'s) from one value per axis of ``AXES``."""
+    params: dict[str, Any] = {}
+    for axis, value in values.items():
+        params.update(value if axis == "discretizer" else {axis: dict(value) if isinstance(value, dict) else value})
+    return {name: params[name] for name in PARAMS}
+
+
+def space_params(config: SweepConfig) -> dict[str, Range | Choices]:
+    """What a sampler draws, under the names :func:`space_values` takes: each :class:`Range` and
+    :class:`Choices` of ``config.space`` under its key, and the searched parameters of a
+    :class:`ScheduleSpace` as ``"alpha.minimum"`` (its fixed ones are not drawn)."""
+    params: dict[str, Range | Choices] = {}
+    for key, dimension in config.space.items():
+        if isinstance(dimension, ScheduleSpace):
+            params.update({f"{key}.{name}": p for name, p in dimension.params if isinstance(p, Range)})
+        else:
+            params[key] = dimension
+    return params
+
+
+def space_values(config: SweepConfig, sample: dict[str, Any]) -> dict[str, Any]:
+    """One configuration dict, like an element of :func:`expand`'s: the grid's values (the first of an axis
+    with several, which a checked optuna or pbt config does not have) with ``sample`` drawn over them.
+
+    Args:
+        config: the sweep.
+        sample: a value for every name of :func:`space_params`: a number for a :class:`Range` (an int for an
+            ``integer`` one; a constant schedule on a schedule key), the chosen normalised value itself for a
+            :class:`Choices`, a number for a :class:`ScheduleSpace`'s ``"alpha.minimum"``.
+
+    Raises:
+        KeyError: for a name of :func:`space_params` missing from ``sample``, or a name in it that is none.
+    """
+    unknown = [name for name in sample if name not in space_params(config)]
+    if unknown:
+        raise KeyError(f"not [space] parameters: {', '.join(map(str, unknown))}")
+    values = {axis: choices[0] for axis, choices in config.grid.items()}
+    for key, dimension in config.space.items():
+        if isinstance(dimension, ScheduleSpace):
+            params = {n: float(sample[f"{key}.{n}"]) if isinstance(p, Range) else p for n, p in dimension.params}
+            values[key] = {"schedule": dimension.schedule, **params}
+        elif isinstance(dimension, Range):
+            value = int(sample[key]) if dimension.integer else float(sample[key])
+            values[key] = {"schedule": "constant", "value": value} if key in _SCHEDULE_AXES else value
+        else:
+            values[key] = sample[key]
+    return _configuration(values)
+
+
+def _corner(params: dict[str, Range | Choices], high: bool) -> dict[str, Any]:
+    """The sample at every low end and first choice, or (``high``) every high end and last choice."""
+    index = -1 if high else 0
+    return {n: d.values[index] if isinstance(d, Choices) else (d.high if high else d.low) for n, d in params.items()}
+
+
+def space_probes(config: SweepConfig) -> list[dict[str, Any]]:
+    """Configuration dicts (as :func:`expand`'s, distinct) that hold every choice and both ends of every range
+    of ``config.space``: first the all-low corner (every range at its low end, every choice list at its first),
+    then each other choice and high end alone over it, then the all-high corner (high ends, last choices). They
+    validate a space and size its compiled program (the largest table, every algorithm and feature)."""
+    params = space_params(config)
+    low = _corner(params, high=False)
+    samples = [low]
+    for name, dimension in params.items():
+        others = dimension.values[1:] if isinstance(dimension, Choices) else (dimension.high,)
+        samples += [{**low, name: value} for value in others]
+    samples.append(_corner(params, high=True))
+    probes: list[dict[str, Any]] = []
+    for sample in samples:
+        probe = space_values(config, sample)
+        if probe not in probes:
+            probes.append(probe)
+    return probes
+
+
+def space_entry(config: SweepConfig, field: str, values: dict[str, Any]) -> str | None:
+    """The ``[space]`` key, e.g. ``"space.gamma"``, that gives configuration ``values`` (one of
+    :func:`space_probes`) its invalid ``field`` (a dotted field of :func:`cartq_jax.hparams.validate`'s errors,
+    as for :func:`grid_entry`): the field's own key when ``[space]`` searches it, else the first key whose value
+    in ``values`` is not the all-low corner's; None if neither (the grid's values are at fault)."""
+    parts = field.split(".")
+    axis = parts[1] if parts[0] == "env" and len(parts) > 1 else parts[0]
+    axis = "discretizer" if axis in _REPRESENTATION else axis
+    if axis not in config.space:
+        low = space_values(config, _corner(space_params(config), high=False))
+        fields = {key: _REPRESENTATION if key == "discretizer" else (key,) for key in config.space}
+        axis = next((key for key in config.space if any(values[f] != low[f] for f in fields[key])), None)
+    return None if axis is None else f"space.{_space_key(config, axis)}"
 
 
 # --------------------------------------------------------------------- emitting
@@ -948,29 +1300,75 @@ def to_toml(config: SweepConfig) -> str:
             lines.append(unset if value is None else f"{name} = {_toml_value(value)}")
     lines += ["", "[grid]"]
     for axis, values in config.grid.items():
+        product = _product(values) if axis == "discretizer" else None
         if axis in _SCHEDULE_AXES:
-            lines.append(_toml_choices(axis, [v["value"] if v["schedule"] == "constant" else v for v in values]))
+            lines.append(_toml_choices(axis, _schedule_entries(values)))
+        elif product:
+            lines.append(_toml_choices("bins", product[0]))
+            lines.append(_toml_choices("bounds", product[1]))
         elif axis == "discretizer":
-            bins = list(dict.fromkeys(d["bins"] for d in values))
-            bounds = list(dict.fromkeys(d["bounds"] for d in values))
-            product = [
-                {"bins": b, "bounds": d, "tilings": 1, "edges": None} for b, d in itertools.product(bins, bounds)
-            ]
-            if list(values) == product:
-                lines.append(_toml_choices("bins", bins))
-                lines.append(_toml_choices("bounds", bounds))
-            else:
-                entries = [
-                    {"edges": d["edges"]}
-                    if d["edges"] is not None
-                    else {
-                        "bins": d["bins"],
-                        "bounds": d["bounds"],
-                        **({"tilings": d["tilings"]} if d["tilings"] != 1 else {}),
-                    }
-                    for d in values
-                ]
-                lines.append(_toml_choices(axis, entries, width=0))
+            lines.append(_toml_choices(axis, _discretizer_entries(values), width=0))
         else:
             lines.append(_toml_choices(axis, values))
+    if config.space:
+        lines += ["", "[space]"]
+        for axis, dimension in config.space.items():
+            key = _space_key(config, axis)
+            lines.append(f"{key} = {_toml_value(_space_table(axis, key, dimension))}")
     return "\n".join(lines) + "\n"
+
+
+def _product(values: Iterable[dict[str, Any]]) -> tuple[list[Any], list[Any]] | None:
+    """The distinct bins and bounds of discretizer choices ``values``, if ``values`` are their cartesian
+    product (in order, plain bins: the ``[grid]`` file's ``bins`` and ``bounds`` lists)."""
+    values = list(values)
+    bins = list(dict.fromkeys(d["bins"] for d in values))
+    bounds = list(dict.fromkeys(d["bounds"] for d in values))
+    product = [{"bins": b, "bounds": d, "tilings": 1, "edges": None} for b, d in itertools.product(bins, bounds)]
+    return (bins, bounds) if values == product else None
+
+
+def _schedule_entries(values: Iterable[dict[str, Any]]) -> list[Any]:
+    """Schedule choices as written: constants as bare numbers."""
+    return [v["value"] if v["schedule"] == "constant" else v for v in values]
+
+
+def _discretizer_entries(values: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Discretizer choices as written: ``{edges = ...}`` or ``{bins = ..., bounds = ...}`` (and ``tilings``)."""
+    return [
+        {"edges": d["edges"]}
+        if d["edges"] is not None
+        else {"bins": d["bins"], "bounds": d["bounds"], **({"tilings": d["tilings"]} if d["tilings"] != 1 else {})}
+        for d in values
+    ]
+
+
+def _space_key(config: SweepConfig, axis: str) -> str:
+    """The ``[space]`` key of ``config.space[axis]``: ``bins`` for discretizer choices that are plain bins on
+    the grid's one ``bounds`` (what a ``bins`` entry reads as), else the axis."""
+    dimension = config.space.get(axis)
+    if axis != "discretizer" or not isinstance(dimension, Choices):
+        return axis
+    bounds = list(dict.fromkeys(d["bounds"] for d in config.grid["discretizer"]))
+    plain = [{"bins": d["bins"], "bounds": bounds[0], "tilings": 1, "edges": None} for d in dimension.values]
+    return "bins" if len(bounds) == 1 and bounds[0] is not None and list(dimension.values) == plain else axis
+
+
+def _range_entry(ends: Range) -> dict[str, Any]:
+    """A :class:`Range` as written: ``{low = ..., high = ...}``, ``log = true`` only when set."""
+    cast = int if ends.integer else float
+    return {"low": cast(ends.low), "high": cast(ends.high), **({"log": True} if ends.log else {})}
+
+
+def _space_table(axis: str, key: str, dimension: Dimension) -> dict[str, Any]:
+    """``config.space[axis]`` as its ``[space]`` entry ``key`` (a TOML inline table)."""
+    if isinstance(dimension, Range):
+        return _range_entry(dimension)
+    if isinstance(dimension, ScheduleSpace):
+        params = {name: _range_entry(p) if isinstance(p, Range) else p for name, p in dimension.params}
+        return {"schedule": dimension.schedule, **params}
+    if key == "bins":
+        return {"choices": [d["bins"] for d in dimension.values]}
+    if axis == "discretizer":
+        return {"choices": _discretizer_entries(dimension.values)}
+    return {"choices": _schedule_entries(dimension.values) if axis in _SCHEDULE_AXES else list(dimension.values)}

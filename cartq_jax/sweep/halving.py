@@ -243,6 +243,22 @@ class HalvingSource:
         finished = [o for o, s in enumerate(self.configs) if s.status == "finished"]
         return self.rank(finished, self.ladder[-1])[0]
 
+    def rows(self) -> list[dict[str, Any]]:
+        """``search.csv``'s columns of every configuration (besides its hyperparameters)."""
+        steps = np.zeros(len(self.configs), np.int64)
+        for agent, stop in self.last.items():
+            steps[agent // self.seeds] += stop.step
+        return [
+            {
+                "bracket": state.bracket,
+                "status": state.status,
+                "rung_reached": max(state.scores) if state.scores else 0,
+                "agent_steps": int(steps[c]),
+                **{f"score_at_{e}": state.scores.get(e, float("nan")) for e in self.ladder},
+            }
+            for c, state in enumerate(self.configs)
+        ]
+
     # --------------------------------------------------------- Source protocol
 
     def take(self, n: int) -> list[Work]:
@@ -274,6 +290,9 @@ class HalvingSource:
 
     def resumable(self, agent: int) -> bool:
         return self.configs[agent // self.seeds].status in ("running", "waiting")
+
+    def copies(self) -> list[tuple[int, int]]:
+        return []
 
     def to_json(self) -> dict[str, Any]:
         return {

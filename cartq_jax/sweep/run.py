@@ -176,6 +176,12 @@ def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search
     return Prepared(out, config, configs, agents, budget, resume)
 
 
+def searched_configs(config: SweepConfig) -> int:
+    """Configurations a run trains: the grid's, or ``[search] trials`` for
+    a sampler or PBT, which make theirs up from ``[space]``."""
+    return config.search.trials if config.search.method in ("optuna", "pbt") else config.num_configs
+
+
 def default_workers() -> int:
     """One training process per usable core on a CPU host, 1 elsewhere (and in
     a multi-process run, where every process is one worker)."""
@@ -223,9 +229,11 @@ def train_prepared(
     else:
         layout = f"{workers} process(es) x {jax.device_count()} {jax.default_backend()} device(s)"
     if log:
+        configs, what = searched_configs(prepared.config), "configurations"
+        if prepared.config.search.method in ("optuna", "pbt"):
+            what = "trials" if prepared.config.search.method == "optuna" else "members"
         log(
-            f"cartq_jax sweep: {len(prepared.configs)} configurations x {run.seeds} seeds = "
-            f"{len(prepared.agents)} agents in {layout} -> {out}"
+            f"cartq_jax sweep: {configs} {what} x {run.seeds} seeds = {configs * run.seeds} agents in {layout} -> {out}"
         )
     settings = Settings(
         chunk_steps=run.chunk_steps,
@@ -233,7 +241,7 @@ def train_prepared(
         eval_episodes=run.eval_episodes,
         keep_q_tables=run.save_q_tables,
     )
-    if prepared.config.search.method == "halving":
+    if prepared.config.search.method in ("halving", "optuna", "pbt"):
         from cartq_jax.sweep import search
 
         return search.run_search(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)

@@ -49,24 +49,28 @@ SEARCH_FILES = ("search.csv", "best.toml", "anytime.csv", "report.md")
 """Files a search adds to a results folder, besides ``heldout/``."""
 
 
-def single(config: SweepConfig, c: int) -> SweepConfig:
-    """Configuration ``c`` of ``config``'s grid as a grid of one."""
-    axes = list(config.grid)
-    index = np.unravel_index(c, [len(config.grid[a]) for a in axes])
-    grid = {a: (config.grid[a][int(i)],) for a, i in zip(axes, index, strict=True)}
-    return dataclasses.replace(config, grid=grid, varied=())
+def single(config: SweepConfig, values: dict[str, Any]) -> SweepConfig:
+    """One configuration (a dict of :func:`~cartq_jax.sweep.config.expand`'s)
+    as a grid of one, with no ``[space]``."""
+    representation = {k: values[k] for k in ("bins", "bounds", "tilings", "edges")}
+    grid = {a: (representation if a == "discretizer" else values[a],) for a in config.grid}
+    return dataclasses.replace(config, grid=grid, varied=(), space={})
 
 
-def heldout_config(config: SweepConfig, c: int) -> SweepConfig:
-    """Configuration ``c`` retrained on the held-out seeds, which start right
-    after the tuning seeds (so the two never overlap), as a plain grid."""
-    run = dataclasses.replace(
+def heldout_run(config: SweepConfig):
+    """``[run]`` of the held-out retraining: ``heldout_seeds`` seeds right
+    after the tuning seeds (so the two never overlap)."""
+    return dataclasses.replace(
         config.run,
         seeds=config_lib.heldout_count(config.search),
         first_seed=config.run.first_seed + config.run.seeds,
         save_q_tables=False,
     )
-    return dataclasses.replace(single(config, c), run=run, search=SearchConfig(), source=config.source)
+
+
+def heldout_config(config: SweepConfig, values: dict[str, Any]) -> SweepConfig:
+    """Configuration ``values`` retrained on the held-out seeds, as a plain grid."""
+    return dataclasses.replace(single(config, values), run=heldout_run(config), search=SearchConfig())
 
 
 def _settings(run) -> Settings:
@@ -105,23 +109,15 @@ def check(config: SweepConfig) -> None:
             raise InputError(f"{config.source}: {exc}") from None
 
 
-def search_table(source: halving.HalvingSource, configs: list[dict[str, Any]], labels: list[str]) -> list[dict]:
-    """One row per configuration: hyperparameters, bracket, status, rung
-    reached, agent-steps spent and the score at every rung."""
-    steps = np.zeros(len(configs), np.int64)
-    for agent, stop in source.last.items():
-        steps[agent // source.seeds] += stop.step
+def search_table(source: Any, configs: list[dict[str, Any]], labels: list[str]) -> list[dict]:
+    """One row per configuration: hyperparameters, then the source's own
+    columns (bracket, status, rung reached, agent-steps spent, the score at
+    every rung)."""
     rows = []
-    for c, (values, state) in enumerate(zip(configs, source.configs, strict=True)):
+    for c, (values, extra) in enumerate(zip(configs, source.rows(), strict=True)):
         row = {"config": c, "label": labels[c]}
         row.update({k: results_lib._fmt(v) for k, v in values.items()})
-        row.update(
-            bracket=state.bracket,
-            status=state.status,
-            rung_reached=max(state.scores) if state.scores else 0,
-            agent_steps=int(steps[c]),
-        )
-        row.update({f"score_at_{e}": state.scores.get(e, float("nan")) for e in source.ladder})
+        row.update(extra)
         rows.append(row)
     return rows
 
@@ -129,8 +125,20 @@ def search_table(source: halving.HalvingSource, configs: list[dict[str, Any]], l
 def _labels(config: SweepConfig, configs: list[dict[str, Any]]) -> list[str]:
     from cartq_jax.sweep import plots
 
-    axes = list(config.varied) or ["alpha"]
+    searched = ["bins" if k == "discretizer" else k for k in config.space]
+    axes = list(dict.fromkeys([*config.varied, *searched])) or ["alpha"]
+    if config.space:  # sampled numbers: 4 significant digits are enough to tell them apart
+        configs = [_rounded(c) for c in configs]
     return [plots.short_label(c, axes) for c in configs]
+
+
+def _rounded(value: Any) -> Any:
+    """``value`` with every float rounded to 4 significant digits (for labels)."""
+    if isinstance(value, float):
+        return float(f"{value:.4g}")
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return value
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
@@ -156,14 +164,14 @@ def _run_folder(config: SweepConfig, out: Path, *, workers, on_progress, log):
 
 
 def retrain_incumbents(
-    config, incumbents, checkpoint_dir: Path, *, workers, budget_bytes
+    config, configs, incumbents, checkpoint_dir: Path, *, workers, budget_bytes
 ) -> tuple[dict[int, dict], int]:
-    """Held-out scores of ``incumbents`` (configurations), retrained in one
-    streamed run (checkpointed in ``checkpoint_dir``, no other files); and the
-    agent-steps it took."""
+    """Held-out scores of ``incumbents`` (indices into ``configs``), retrained
+    in one streamed run (checkpointed in ``checkpoint_dir``, no other files);
+    and the agent-steps it took."""
     if not incumbents:
         return {}, 0
-    held = [heldout_config(config, c) for c in incumbents]
+    held = [heldout_config(config, configs[c]) for c in incumbents]
     run = held[0].run
     agents = [hp for h in held for _, hps in [agents_lib.build_agents(h, budget_bytes)] for hp in hps]
     train, evaluation = agents_lib.key_data(run.seed, 1, run.seeds, run.first_seed)
@@ -192,27 +200,45 @@ def run_search(
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> results_lib.Results | None:
-    """Search ``prepared``'s grid (its ``[search]``), retrain the winner and the
-    incumbents on held-out seeds and write every file (module docstring);
-    returns the held-out folder read back (None off process 0)."""
+    """Search ``prepared``'s grid or space (its ``[search]``), retrain the
+    winner and the incumbents on held-out seeds and write every file (module
+    docstring); returns the held-out folder read back (None off process 0)."""
     started = time.perf_counter()
     config, out, run = prepared.config, prepared.out, prepared.config.run
-    source = make_source(config)
-    stacked = stack(prepared.agents)
-    shapes = Shapes.for_batch(stacked, window=run.window)
+    method = config.search.method
+    if method == "halving":
+        source = make_source(config)
+        table = stack(prepared.agents)
+        shapes = Shapes.for_batch(table, window=run.window)
+        count = len(prepared.configs)
+    else:
+        from cartq_jax.sweep import pbt, samplers
+
+        def build(sample: dict[str, Any]):
+            return agents_lib.hparams_for(config_lib.space_values(config, sample), run)
+
+        probes = agents_lib.validate_space(config, prepared.budget_bytes)
+        shapes = Shapes.for_batch(stack([*prepared.agents[:1], *probes]), window=run.window)
+        if method == "optuna":
+            source = samplers.OptunaSource(config, build, out / samplers.STUDY_FILE)
+        else:
+            source = pbt.PBTSource(config, build)
+        count = config.search.trials
+        # Rows are filled in as the source makes up its configurations.
+        table = stack([prepared.agents[0]] * (count * run.seeds))
     settings = dataclasses.replace(_settings(run), eval_episodes=0)
-    pool = make_pool(shapes, len(prepared.agents), settings, prepared.budget_bytes, workers, slots)
-    keys = agents_lib.key_data(run.seed, len(prepared.configs), run.seeds, run.first_seed)
+    pool = make_pool(shapes, count * run.seeds, settings, prepared.budget_bytes, workers, slots)
+    keys = agents_lib.key_data(run.seed, count, run.seeds, run.first_seed)
     report = None
     if on_progress is not None:
-        total = len(prepared.agents) * run.max_episodes
+        total = count * run.seeds * run.max_episodes
 
         def report(p):
             on_progress(Overall(p.episodes, total, p.active, p.steps / max(p.train_s, 1e-9)))
 
     outcome, _, _ = stream_agents(
         source,
-        stacked,
+        table,
         keys,
         shapes,
         pool,
@@ -224,18 +250,215 @@ def run_search(
     search_s = time.perf_counter() - started
     if not distributed.is_coordinator():
         return None
+    timings = {"search_compile": outcome.compile_s, "search_train": outcome.train_s, "search": search_s}
+    timings.update(getattr(source, "overhead_s", {}))
+    agent_steps = int(sum(s.step for s in source.last.values()))
+    if method == "pbt":
+        return _finish_pbt(prepared, source, outcome, agent_steps, timings, workers=workers, log=log, started=started)
+    if method == "optuna":
+        source.write_study()
+        configs = [config_lib.space_values(config, sample) for sample in source.samples()]
+    else:
+        configs = prepared.configs
     return _finish(
         prepared,
+        configs=configs,
         source=source,
         winner=source.winner(),
         history=source.history,
-        rows=lambda labels: search_table(source, prepared.configs, labels),
-        agent_steps_search=int(sum(s.step for s in source.last.values())),
-        timings={"search_compile": outcome.compile_s, "search_train": outcome.train_s, "search": search_s},
+        rows=lambda labels: search_table(source, configs, labels),
+        agent_steps_search=agent_steps,
+        timings=timings,
         workers=workers,
         log=log,
         started=started,
     )
+
+
+def replay_schedule(config: SweepConfig, schedule, checkpoint_dir: Path, *, workers: int, budget_bytes: int):
+    """A PBT schedule (``(first episode, sample)`` per segment) replayed from
+    scratch on the held-out seeds; the stream's outcome and the agents' final means."""
+    from cartq_jax.sweep import pbt
+
+    run = heldout_run(config)
+    segments = [
+        (episode, agents_lib.hparams_for(config_lib.space_values(config, sample), run)) for episode, sample in schedule
+    ]
+    table = stack([segments[0][1]] * run.seeds)
+    shapes = Shapes.for_batch(stack([hp for _, hp in segments]), window=run.window)
+    settings = dataclasses.replace(_settings(run), eval_episodes=0)
+    pool = make_pool(shapes, run.seeds, settings, budget_bytes, workers, None)
+    keys = agents_lib.key_data(run.seed, 1, run.seeds, run.first_seed)
+    outcome, _, _ = stream_agents(
+        pbt.ScheduleSource(segments, run.seeds, run.max_episodes),
+        table,
+        keys,
+        shapes,
+        pool,
+        checkpoint_dir,
+        resume=(checkpoint_dir / "stream.npz").exists(),
+        evaluate=False,
+    )
+    finals = np.asarray([outcome.finished[a].final_mean for a in range(run.seeds)], float)
+    return outcome, finals
+
+
+def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers, log, started):
+    """PBT's ending: the winner's schedule replayed on held-out seeds, and
+    ``lineage.csv``, ``schedule.csv``, ``search.csv``, ``results.nc``,
+    ``heldout.csv``, ``anytime.csv``, ``plots/anytime.png``, ``report.md``,
+    ``metadata.json``."""
+    import jax
+    import xarray as xr
+
+    from cartq_jax.engine.batches import Timings
+    from cartq_jax.sweep import pbt as pbt_lib
+    from cartq_jax.sweep import search_report
+
+    config, out, run = prepared.config, prepared.out, prepared.config.run
+    winner = source.winner()
+    schedule = source.schedule(winner)
+    columns = [name for name, _ in source.encoding.columns]
+    if log:
+        log(f"winner: member {winner}; replaying its schedule on {heldout_run(config).seeds} held-out seeds")
+    t0 = time.perf_counter()
+    held, finals = replay_schedule(
+        config,
+        schedule,
+        out / results_lib.CHECKPOINT_DIR / "heldout",
+        workers=workers,
+        budget_bytes=prepared.budget_bytes,
+    )
+    heldout_s = time.perf_counter() - t0
+    scores = heldout_scores(finals, run.seed)
+    heldout_steps = int(sum(f.step for f in held.finished.values()))
+    _write_csv(out / "lineage.csv", [{k: results_lib._fmt(v) for k, v in r.items()} for r in source.lineage])
+    _write_csv(
+        out / "schedule.csv",
+        [{"first_episode": e, **source.encoding.text(sample)} for e, sample in schedule],
+    )
+    final_scores = source.scores[-1]
+    _write_csv(
+        out / "search.csv",
+        [
+            {
+                "member": m,
+                "score": final_scores[m],
+                "agent_steps": int(sum(source.last[a].step for a in source._agents(m))),
+                **source.encoding.text(source.encoding.sample(source.values[m])),
+            }
+            for m in range(source.members)
+        ],
+    )
+    _write_csv(
+        out / "heldout.csv",
+        [
+            {"seed": heldout_run(config).first_seed + i, "final_mean": float(f), "episodes": held.finished[i].episode}
+            for i, f in enumerate(finals)
+        ],
+    )
+    generations = len(source.scores)
+    lineage = {(r["generation"], r["member"]): r for r in source.lineage}
+    grid = (generations, source.members)
+
+    def field(name, dtype):
+        return np.asarray([[lineage[(g, m)][name] for m in range(source.members)] for g in range(generations)], dtype)
+
+    trace = np.asarray(source.trace, np.float64)  # (generations, members, D)
+
+    def column(d: int, name: str):
+        """Column ``d`` of the trace: numbers as they are, choices as their labels."""
+        if source.encoding.dims.kind[d] in (pbt_lib.ORDINAL, pbt_lib.FIXED):
+            return field(name, object).astype(str)
+        return trace[..., d]
+
+    records = np.stack([outcome.finished[a].records for a in range(source.members * run.seeds)])
+    records = records.reshape(source.members, run.seeds, *records.shape[1:])
+    dataset = xr.Dataset(
+        {
+            "parent": (("generation", "member"), field("parent", np.int32)),
+            "exploited": (("generation", "member"), field("exploited", bool)),
+            "first_episode": (("generation",), field("first_episode", np.int64)[:, 0]),
+            "score": (("generation", "member"), np.asarray(source.scores, float).reshape(grid)),
+            **{f"value_{k}": (("generation", "member"), column(d, k)) for d, k in enumerate(columns)},
+            "returns": (("member", "seed", "episode"), records[..., 0]),
+            "lengths": (("member", "seed", "episode"), records[..., 1].astype(np.int32)),
+            "heldout_final_mean": (("heldout_seed",), finals),
+        },
+        attrs={"winner": winner, "method": "pbt", "metric": config.search.metric},
+    )
+    with _files.atomic_path(out / "results.nc") as tmp:
+        dataset.to_netcdf(tmp, engine="h5netcdf")
+    anytime = [
+        {
+            "config": winner,
+            "label": f"member {winner}",
+            "agent_steps": agent_steps,
+            "iqm": scores["iqm"],
+            "ci_low": scores["iqm_ci"][0],
+            "ci_high": scores["iqm_ci"][1],
+        }
+    ]
+    _write_csv(out / "anytime.csv", anytime)
+    search_report.plot_anytime(
+        out / "plots" / "anytime.png",
+        [{"label": "pbt", **{k: [a[k] for a in anytime] for k in ("agent_steps", "iqm", "ci_low", "ci_high")}}],
+    )
+    wall_s = time.perf_counter() - started
+    timings = {**timings, "heldout": heldout_s}
+    _files.write_text(
+        out / "report.md", _pbt_report(config, source, winner, schedule, scores, agent_steps, heldout_steps)
+    )
+    done = Timings(
+        compile_s=timings.get("search_compile", 0.0),
+        train_s=timings.get("search_train", 0.0),
+        agent_steps=agent_steps + heldout_steps,
+        resumed=prepared.resume,
+    )
+    meta = results_lib.metadata(run, done, jax.devices(), source.members, {})
+    meta.update(
+        wall_s=round(wall_s, 3),
+        workers=workers,
+        search=dataclasses.asdict(config.search),
+        agent_steps_search=agent_steps,
+        agent_steps_heldout=heldout_steps,
+        winner=winner,
+        heldout=scores,
+        search_timings_s={k: round(v, 3) for k, v in timings.items()},
+        search_wall_s=round(wall_s, 3),
+    )
+    _files.write_json(out / "metadata.json", meta)
+    shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
+    return None
+
+
+def _pbt_report(config, source, winner, schedule, scores, agent_steps, heldout_steps) -> str:
+    s = config.search
+    lines = [
+        f"# PBT on {config.source}",
+        "",
+        f"{source.members} members x {config.run.seeds} tuning seeds, exploit/explore every {s.interval} episodes "
+        f"(quantile {s.quantile:g}, resample probability {s.resample_probability:g}), metric {s.metric}.",
+        "",
+        f"Winner: member {winner}, with a training {s.metric} of {source.scores[-1][winner]:.1f}.",
+        "",
+        f"Held-out ({scores['n']} seeds, its schedule replayed from scratch): IQM {scores['iqm']:.1f} "
+        f"[{scores['iqm_ci'][0]:.1f}, {scores['iqm_ci'][1]:.1f}], mean {scores['mean']:.1f}, "
+        f"median {scores['median']:.1f} (95% stratified bootstrap CIs).",
+        "",
+        f"Agent-steps: {agent_steps:,} in the search, {heldout_steps:,} in the held-out replay.",
+        "",
+        "## The winner's schedule",
+        "",
+        "| from episode | " + " | ".join(k for k, _ in source.encoding.columns) + " |",
+        "|---:|" + "---|" * len(source.encoding.columns),
+    ]
+    for episode, sample in schedule:
+        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in source.encoding.text(sample).values()]
+        lines.append(f"| {episode} | " + " | ".join(cells) + " |")
+    exploits = sum(r["exploited"] for r in source.lineage)
+    lines += ["", f"{exploits} exploit steps over {len(source.scores) - 1} generations (`lineage.csv`)."]
+    return "\n".join(lines) + "\n"
 
 
 def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=None) -> results_lib.Results:
@@ -247,6 +470,7 @@ def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=Non
     history = [{"config": best, "episodes": prepared.config.run.max_episodes, "score": score, "agent_steps": steps}]
     return _finish(
         prepared,
+        configs=prepared.configs,
         source=None,
         winner=best,
         history=history,
@@ -262,7 +486,8 @@ def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=Non
 def _finish(
     prepared,
     *,
-    source: halving.HalvingSource | None,
+    configs: list[dict[str, Any]],
+    source: Any,
     winner: int,
     history: list[dict[str, Any]],
     rows: Callable[[list[str]], list[dict]] | None,
@@ -278,10 +503,10 @@ def _finish(
     from cartq_jax.sweep import search_report
 
     config, out, run = prepared.config, prepared.out, prepared.config.run
-    labels = _labels(config, prepared.configs)
+    labels = _labels(config, configs)
     if rows is not None:
         _write_csv(out / "search.csv", rows(labels))
-    best = heldout_config(config, winner)
+    best = heldout_config(config, configs[winner])
     header = f"# The winner of {config.source}, on held-out seeds\n"
     _files.write_text(out / "best.toml", header + config_lib.to_toml(best))
     if log:
@@ -296,6 +521,7 @@ def _finish(
     t0 = time.perf_counter()
     others, other_steps = retrain_incumbents(
         config,
+        configs,
         incumbents,
         out / results_lib.CHECKPOINT_DIR / "incumbents",
         workers=workers,
@@ -344,7 +570,7 @@ def _finish(
         "method": config.search.method,
         "settings": dataclasses.asdict(config.search),
         "rungs": source.ladder if source is not None else [run.max_episodes],
-        "configs": config.num_configs,
+        "configs": len(configs),
         "seeds": run.seeds,
         "heldout_seeds": best.run.seeds,
         "first_heldout_seed": best.run.first_seed,
@@ -373,7 +599,7 @@ def _finish(
             agent_steps=agent_steps_search + agent_steps_heldout,
             resumed=prepared.resume,
         )
-        meta = results_lib.metadata(run, done, jax.devices(), len(prepared.configs), {})
+        meta = results_lib.metadata(run, done, jax.devices(), len(configs), {})
         meta.update(wall_s=round(wall_s, 3), workers=workers)
     meta.update(
         search=dataclasses.asdict(config.search),

@@ -1,0 +1,428 @@
+"""Optuna's samplers and pruners over the compiled batch, as a
+:class:`~cartq_jax.engine.stream.Source` of the streaming engine.
+
+``[search] method = "optuna"`` asks Optuna (ask-and-tell) for a configuration
+whenever slots free up and nothing else waits for them, so the whole
+population trains together in one compiled program instead of one process per
+trial. A trial is one configuration drawn from ``[space]``, trained on the
+tuning seeds; its seeds always move together, and its score is ``metric``
+(IQM, mean or median) over the seeds of the rolling mean return.
+
+* ``pruner = "none"``: every trial trains to ``max_episodes`` and is told its
+  final score.
+* ``pruner = "halving"`` / ``"hyperband"``: Optuna's
+  ``SuccessiveHalvingPruner(min_resource=min_episodes,
+  reduction_factor=η)`` / ``HyperbandPruner(min_resource, max_resource=
+  max_episodes, reduction_factor=η)``. A trial's seeds pause at every rung
+  ``r·η^k`` below ``R``; there the trial reports its score
+  (``trial.report(score, step=episodes)``) and asks ``trial.should_prune()``:
+  a pruned trial is told ``PRUNED`` and its agents are dropped, the others
+  resume exactly where they paused.
+
+Reproducibility: the sampler is seeded from ``[run] seed``, and the rounds run
+in lockstep, so the order in which trials report, and so every trial the
+sampler asks for, is the same on every run of the same layout (slots per
+device, workers, chunk size); like ASHA, a different layout can ask for other
+trials. A resumed search continues bit for bit: the checkpoint holds the study
+and the pickled sampler (Optuna's own advice for resuming a seeded sampler).
+
+The study is kept in memory while the search runs, and written to
+``study.db`` (SQLite, one Optuna trial per configuration, readable by
+``optuna-dashboard sqlite:///<results>/study.db``) at every checkpoint and at
+the end, through a temporary file and a rename: the database on disk is always
+the study of a checkpoint, with no trial half-recorded.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import json
+import math
+import pickle
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cartq_jax import _files
+from cartq_jax.engine.stream import Stop, Work
+from cartq_jax.hparams import HParams
+from cartq_jax.sweep import halving
+from cartq_jax.sweep.config import Choices, Range, ScheduleSpace, SweepConfig
+
+STUDY_NAME = "cartq_jax"
+"""Name of the study in ``study.db``."""
+
+STUDY_FILE = "study.db"
+
+
+def _optuna():
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    return optuna
+
+
+def make_sampler(name: str, seed: int):
+    """Optuna's sampler ``name`` (``tpe``, ``cmaes``, ``random``, ``qmc``) with
+    its defaults, seeded with ``seed``."""
+    optuna = _optuna()
+    samplers = optuna.samplers
+    if name == "tpe":
+        return samplers.TPESampler(seed=seed)
+    if name == "cmaes":
+        # Categorical dimensions are sampled independently (randomly), as
+        # Optuna does; the warning would repeat for every trial.
+        return samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+    if name == "random":
+        return samplers.RandomSampler(seed=seed)
+    if name == "qmc":
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return samplers.QMCSampler(seed=seed, warn_independent_sampling=False)
+    raise ValueError(f"unknown sampler {name!r}")
+
+
+def make_pruner(name: str, min_episodes: int, reduction_factor: int, max_episodes: int):
+    """Optuna's pruner for ``[search] pruner`` (None for ``"none"``)."""
+    optuna = _optuna()
+    if name == "none":
+        return optuna.pruners.NopPruner()
+    if name == "halving":
+        return optuna.pruners.SuccessiveHalvingPruner(min_resource=min_episodes, reduction_factor=reduction_factor)
+    if name == "hyperband":
+        return optuna.pruners.HyperbandPruner(
+            min_resource=min_episodes, max_resource=max_episodes, reduction_factor=reduction_factor
+        )
+    raise ValueError(f"unknown pruner {name!r}")
+
+
+def _choice_label(value: Any) -> Any:
+    """A choice as Optuna stores categorical values (None, bool, int, float, str)."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return json.dumps(value, separators=(",", ":"))
+
+
+def suggest(trial, space: dict[str, Any]) -> dict[str, Any]:
+    """Draw one configuration from ``space`` through Optuna's define-by-run
+    calls; returns the sample :func:`cartq_jax.sweep.config.space_values` takes
+    (a choice's own value, not its label)."""
+    sample: dict[str, Any] = {}
+
+    def draw(name: str, dim: Range) -> float | int:
+        if dim.integer:
+            return int(trial.suggest_int(name, int(dim.low), int(dim.high), log=dim.log))
+        return float(trial.suggest_float(name, dim.low, dim.high, log=dim.log))
+
+    for name, dim in space.items():
+        if isinstance(dim, Range):
+            sample[name] = draw(name, dim)
+        elif isinstance(dim, Choices):
+            labels = [_choice_label(v) for v in dim.values]
+            sample[name] = dim.values[labels.index(trial.suggest_categorical(name, labels))]
+        elif isinstance(dim, ScheduleSpace):
+            for pname, p in dim.params:
+                if isinstance(p, Range):
+                    sample[f"{name}.{pname}"] = draw(f"{name}.{pname}", p)
+        else:  # pragma: no cover - config.py makes only these
+            raise TypeError(f"space.{name}: {type(dim).__name__}")
+    return sample
+
+
+def _trial_json(frozen) -> dict[str, Any]:
+    optuna = _optuna()
+    return {
+        "state": frozen.state.name,
+        "value": frozen.value,
+        "params": frozen.params,
+        "distributions": {k: optuna.distributions.distribution_to_json(d) for k, d in frozen.distributions.items()},
+        "intermediate_values": [[int(k), v] for k, v in frozen.intermediate_values.items()],
+        "user_attrs": frozen.user_attrs,
+        "system_attrs": frozen.system_attrs,
+    }
+
+
+def _trial_from_json(saved: dict[str, Any]):
+    optuna = _optuna()
+    return optuna.trial.create_trial(
+        state=optuna.trial.TrialState[saved["state"]],
+        value=saved["value"],
+        params=saved["params"],
+        distributions={k: optuna.distributions.json_to_distribution(d) for k, d in saved["distributions"].items()},
+        intermediate_values={int(k): v for k, v in saved["intermediate_values"]},
+        user_attrs=saved["user_attrs"],
+        system_attrs=saved["system_attrs"],
+    )
+
+
+def write_study(study, path: Path) -> None:
+    """``study`` as a fresh SQLite database at ``path``, atomically."""
+    optuna = _optuna()
+    with _files.atomic_path(path) as tmp:
+        tmp.unlink()  # SQLite makes its own file
+        storage = optuna.storages.RDBStorage(f"sqlite:///{tmp}")
+        copy = optuna.create_study(storage=storage, study_name=STUDY_NAME, direction="maximize")
+        copy.add_trials(study.get_trials(deepcopy=False))
+        for key, value in study.user_attrs.items():
+            copy.set_user_attr(key, value)
+        storage.engine.dispose()
+
+
+@dataclasses.dataclass
+class TrialState:
+    """One trial (configuration) of the search.
+
+    Attributes:
+        number: Optuna's trial number (also the configuration's index).
+        sample: What it drew from ``[space]``.
+        rung: Index of the rung its seeds train to now.
+        scores: Score at every rung reached, by episodes.
+        status: ``"running"``, ``"pruned"`` or ``"complete"``.
+        arrived: Its agents that reached the current rung.
+    """
+
+    number: int
+    sample: dict[str, Any]
+    rung: int = 0
+    scores: dict[int, float] = dataclasses.field(default_factory=dict)
+    status: str = "running"
+    arrived: list[int] = dataclasses.field(default_factory=list)
+
+
+def _json_sample(sample: dict[str, Any]) -> dict[str, Any]:
+    return json.loads(json.dumps(sample))
+
+
+class OptunaSource:
+    """Optuna's ask-and-tell as a stream source.
+
+    Args:
+        config: The search (its ``[space]``, ``[search]`` and ``[run]``).
+        build: One agent's hyperparameters from a sample of ``[space]``.
+        study_path: Where ``study.db`` is written (None: nowhere).
+
+    Agent ``t * seeds + s`` is seed ``s`` of trial ``t``.
+    """
+
+    def __init__(self, config: SweepConfig, build: Callable[[dict[str, Any]], HParams], study_path: Path | None):
+        optuna = _optuna()
+        s, run = config.search, config.run
+        self.space, self.build, self.study_path = config.space, build, study_path
+        self.seeds, self.trials_wanted, self.metric = run.seeds, s.trials, s.metric
+        self.budget = s.agent_steps
+        self.max_episodes = run.max_episodes
+        pruned = s.pruner != "none"
+        self.ladder = (
+            halving.rungs(s.min_episodes, s.reduction_factor, run.max_episodes) if pruned else [run.max_episodes]
+        )
+        self._pruner = lambda: make_pruner(s.pruner, s.min_episodes, s.reduction_factor, run.max_episodes)
+        self.study = optuna.create_study(
+            sampler=make_sampler(s.sampler, run.seed),
+            pruner=self._pruner(),
+            direction="maximize",
+            study_name=STUDY_NAME,
+        )
+        self.study.set_user_attr("metric", s.metric)
+        self.study.set_user_attr("seeds", run.seeds)
+        self.trials: list[TrialState] = []
+        self._live: dict[int, Any] = {}  # trial number -> optuna.trial.Trial, while it runs
+        self.queue: list[Work] = []
+        self.running: set[int] = set()
+        self.last: dict[int, Stop] = {}
+        self.steps = 0
+        self.history: list[dict[str, Any]] = []
+
+    # ------------------------------------------------------------- trials
+
+    def _agents(self, t: int) -> range:
+        return range(t * self.seeds, (t + 1) * self.seeds)
+
+    def _ask(self) -> None:
+        trial = self.study.ask()
+        sample = suggest(trial, self.space)
+        state = TrialState(number=trial.number, sample=sample)
+        self.trials.append(state)
+        self._live[trial.number] = trial
+        hparams = self.build(sample)
+        limit = self.ladder[0]
+        self.queue.extend(Work(a, limit, hparams) for a in self._agents(trial.number))
+
+    def _score(self, t: int) -> float:
+        means = np.asarray([self.last[a].rolling_mean for a in self._agents(t)], float)
+        return float(halving.METRICS[self.metric](means))
+
+    def _reached(self, t: int) -> None:
+        """Trial ``t``'s seeds all reached its current rung."""
+        optuna = _optuna()
+        state = self.trials[t]
+        episodes = self.ladder[state.rung]
+        state.scores[episodes] = score = self._score(t)
+        trial = self._live[t]
+        trial.set_user_attr("agent_steps", int(sum(self.last[a].step for a in self._agents(t))))
+        finished = state.rung == len(self.ladder) - 1 or all(self.last[a].complete for a in self._agents(t))
+        if not finished:
+            trial.report(score, step=episodes)
+            if trial.should_prune():
+                state.status = "pruned"
+                self.study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+                del self._live[t]
+                return
+            state.rung += 1
+            state.arrived = []
+            # Promotions jump the queue: they are what the pruner is waiting on.
+            self.queue[:0] = [Work(a, self.ladder[state.rung]) for a in self._agents(t)]
+            return
+        state.status = "complete"
+        value = score if math.isfinite(score) else None
+        self.study.tell(trial, value, state=None if value is not None else optuna.trial.TrialState.FAIL)
+        del self._live[t]
+        best = self.incumbent()
+        if best is not None and (not self.history or self.history[-1]["config"] != best):
+            self.history.append(
+                {
+                    "config": best,
+                    "episodes": self.max_episodes,
+                    "score": self.final_score(best),
+                    "agent_steps": self.steps,
+                }
+            )
+
+    def final_score(self, t: int) -> float:
+        return self.trials[t].scores.get(self.max_episodes, self.trials[t].scores[max(self.trials[t].scores)])
+
+    def incumbent(self) -> int | None:
+        """The best complete trial so far (ties: the lower number)."""
+        done = [s.number for s in self.trials if s.status == "complete" and math.isfinite(self.final_score(s.number))]
+        if not done:
+            return None
+        return min(done, key=lambda t: (-self.final_score(t), t))
+
+    def winner(self) -> int:
+        best = self.incumbent()
+        if best is None:
+            raise RuntimeError("no trial completed")
+        return best
+
+    def samples(self) -> list[dict[str, Any]]:
+        return [s.sample for s in self.trials]
+
+    def rows(self) -> list[dict[str, Any]]:
+        """``search.csv``'s columns for every trial (besides its hyperparameters)."""
+        steps = np.zeros(len(self.trials), np.int64)
+        for agent, stop in self.last.items():
+            steps[agent // self.seeds] += stop.step
+        return [
+            {
+                "bracket": 0,
+                "status": s.status,
+                "rung_reached": max(s.scores) if s.scores else 0,
+                "agent_steps": int(steps[s.number]),
+                **{f"score_at_{e}": s.scores.get(e, float("nan")) for e in self.ladder},
+            }
+            for s in self.trials
+        ]
+
+    def write_study(self) -> None:
+        if self.study_path is not None:
+            write_study(self.study, self.study_path)
+
+    # --------------------------------------------------------- Source protocol
+
+    def take(self, n: int) -> list[Work]:
+        while len(self.queue) < n and len(self.trials) < self.trials_wanted and not self._spent():
+            self._ask()
+        work, self.queue = self.queue[:n], self.queue[n:]
+        self.running.update(w.agent for w in work)
+        return work
+
+    def stopped(self, stops: Sequence[Stop]) -> None:
+        for stop in stops:
+            self.running.discard(stop.agent)
+            previous = self.last.get(stop.agent)
+            self.steps += stop.step - (previous.step if previous else 0)
+            self.last[stop.agent] = stop
+        for stop in stops:
+            t = stop.agent // self.seeds
+            state = self.trials[t]
+            state.arrived.append(stop.agent)
+            if len(state.arrived) == self.seeds:
+                self._reached(t)
+
+    def _spent(self) -> bool:
+        return self.budget is not None and self.steps >= self.budget
+
+    def done(self) -> bool:
+        return not self.queue and not self.running and (len(self.trials) >= self.trials_wanted or self._spent())
+
+    def pending(self) -> bool:
+        return not self.done()
+
+    def resumable(self, agent: int) -> bool:
+        return self.trials[agent // self.seeds].status == "running"
+
+    def copies(self) -> list[tuple[int, int]]:
+        return []
+
+    def to_json(self) -> dict[str, Any]:
+        self.write_study()  # the database on disk follows the checkpoints
+        return {
+            "trials": [
+                {
+                    **dataclasses.asdict(s),
+                    "sample": _json_sample(s.sample),
+                    "scores": [[e, v] for e, v in s.scores.items()],
+                }
+                for s in self.trials
+            ],
+            "study": [_trial_json(t) for t in self.study.get_trials(deepcopy=False)],
+            "sampler": base64.b64encode(pickle.dumps(self.study.sampler)).decode(),
+            "queue": [[w.agent, w.limit] for w in self.queue],
+            "running": sorted(self.running),
+            "last": [[s.agent, s.episode, s.step, s.rolling_mean, s.complete] for s in self.last.values()],
+            "steps": self.steps,
+            "history": self.history,
+        }
+
+    def restore(self, saved: dict[str, Any]) -> None:
+        optuna = _optuna()
+        sampler = pickle.loads(base64.b64decode(saved["sampler"]))
+        self.study = optuna.create_study(
+            sampler=sampler, pruner=self._pruner(), direction="maximize", study_name=STUDY_NAME
+        )
+        for key, value in saved.get("user_attrs", {}).items():
+            self.study.set_user_attr(key, value)
+        self.study.set_user_attr("metric", self.metric)
+        self.study.set_user_attr("seeds", self.seeds)
+        self.study.add_trials([_trial_from_json(t) for t in saved["study"]])
+        frozen = self.study.get_trials(deepcopy=False)
+        self.trials = []
+        for s in saved["trials"]:
+            self.trials.append(TrialState(**{**s, "scores": {int(e): float(v) for e, v in s["scores"]}}))
+        # JSON turned tuples into lists: the sample's choices are the space's own values again.
+        for state in self.trials:
+            state.sample = _match_sample(self.space, state.sample)
+        self._live = {
+            s.number: optuna.trial.Trial(self.study, frozen[s.number]._trial_id)
+            for s in self.trials
+            if s.status == "running"
+        }
+        self.queue = [Work(a, limit) for a, limit in saved["queue"]]
+        self.running = set(saved["running"])
+        self.last = {int(a): Stop(int(a), int(e), int(st), float(m), bool(c)) for a, e, st, m, c in saved["last"]}
+        self.steps = saved["steps"]
+        self.history = saved["history"]
+
+
+def _match_sample(space: dict[str, Any], sample: dict[str, Any]) -> dict[str, Any]:
+    """``sample`` read back from JSON, with each choice replaced by the
+    space's own value it stands for."""
+    out = dict(sample)
+    for name, dim in space.items():
+        if isinstance(dim, Choices) and name in out:
+            plain = [json.loads(json.dumps(v)) for v in dim.values]
+            out[name] = dim.values[plain.index(out[name])]
+    return out

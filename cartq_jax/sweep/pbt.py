@@ -556,7 +556,9 @@ class PBTSource:
         self.values = np.asarray(saved["values"], np.asarray(self.values).dtype)
         self.generation, self.lineage, self.scores = saved["generation"], saved["lineage"], saved["scores"]
         self.trace = saved["trace"]
-        self.queue = [Work(a, limit) for a, limit in saved["queue"]]
+        # Queued work carries its member's hyperparameters again: the driver's
+        # table only holds those of agents placed before the checkpoint.
+        self.queue = [Work(a, limit, self.hparams_of(a // self.seeds)) for a, limit in saved["queue"]]
         self.running, self.arrived = set(saved["running"]), set(saved["arrived"])
         self.last = {int(a): Stop(int(a), int(e), int(st), float(m), bool(c)) for a, e, st, m, c in saved["last"]}
         self.steps, self.history = saved["steps"], saved["history"]
@@ -614,5 +616,5 @@ class ScheduleSource:
 
     def restore(self, saved):
         self.segment = np.asarray(saved["segment"], np.int64)
-        self.queue = [Work(a, limit) for a, limit in saved["queue"]]
+        self.queue = [Work(a, limit, self.hparams[self.segment[a]]) for a, limit in saved["queue"]]
         self.running = set(saved["running"])

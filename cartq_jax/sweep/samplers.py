@@ -410,7 +410,9 @@ class OptunaSource:
             for s in self.trials
             if s.status == "running"
         }
-        self.queue = [Work(a, limit) for a, limit in saved["queue"]]
+        # Queued work carries its trial's hyperparameters again: the driver's
+        # table only holds those of agents placed before the checkpoint.
+        self.queue = [Work(a, limit, self.build(self.trials[a // self.seeds].sample)) for a, limit in saved["queue"]]
         self.running = set(saved["running"])
         self.last = {int(a): Stop(int(a), int(e), int(st), float(m), bool(c)) for a, e, st, m, c in saved["last"]}
         self.steps = saved["steps"]

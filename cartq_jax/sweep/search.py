@@ -82,20 +82,33 @@ def _settings(run) -> Settings:
     )
 
 
-def make_source(config: SweepConfig) -> halving.HalvingSource:
-    """The search's scheduler for ``config``."""
+def make_source(config: SweepConfig, out: Path | None = None):
+    """The search's scheduler for ``config``: a
+    :class:`~cartq_jax.sweep.halving.HalvingSource`,
+    :class:`~cartq_jax.sweep.samplers.OptunaSource` (its study written to
+    ``out / study.db``, if ``out`` is given) or
+    :class:`~cartq_jax.sweep.pbt.PBTSource`."""
     s, run = config.search, config.run
-    return halving.HalvingSource(
-        num_configs=config.num_configs,
-        seeds=run.seeds,
-        max_episodes=run.max_episodes,
-        min_episodes=s.min_episodes,
-        reduction_factor=s.reduction_factor,
-        brackets=s.brackets,
-        asynchronous=s.asynchronous,
-        metric=s.metric,
-        seed=run.seed,
-    )
+    if s.method == "halving":
+        return halving.HalvingSource(
+            num_configs=config.num_configs,
+            seeds=run.seeds,
+            max_episodes=run.max_episodes,
+            min_episodes=s.min_episodes,
+            reduction_factor=s.reduction_factor,
+            brackets=s.brackets,
+            asynchronous=s.asynchronous,
+            metric=s.metric,
+            seed=run.seed,
+        )
+    from cartq_jax.sweep import pbt, samplers
+
+    def build(sample: dict[str, Any]):
+        return agents_lib.hparams_for(config_lib.space_values(config, sample), run)
+
+    if s.method == "optuna":
+        return samplers.OptunaSource(config, build, None if out is None else out / samplers.STUDY_FILE)
+    return pbt.PBTSource(config, build)
 
 
 def check(config: SweepConfig) -> None:
@@ -212,17 +225,9 @@ def run_search(
         shapes = Shapes.for_batch(table, window=run.window)
         count = len(prepared.configs)
     else:
-        from cartq_jax.sweep import pbt, samplers
-
-        def build(sample: dict[str, Any]):
-            return agents_lib.hparams_for(config_lib.space_values(config, sample), run)
-
+        source = make_source(config, out)
         probes = agents_lib.validate_space(config, prepared.budget_bytes)
         shapes = Shapes.for_batch(stack([*prepared.agents[:1], *probes]), window=run.window)
-        if method == "optuna":
-            source = samplers.OptunaSource(config, build, out / samplers.STUDY_FILE)
-        else:
-            source = pbt.PBTSource(config, build)
         count = config.search.trials
         # Rows are filled in as the source makes up its configurations.
         table = stack([prepared.agents[0]] * (count * run.seeds))

@@ -1,0 +1,319 @@
+"""Optuna's samplers and pruners, and population-based training, inside the
+compiled sweep: real searches through the CLI, their study database,
+lineage, held-out replays, reproducibility and kill -9 resumes."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pytest
+import xarray as xr
+
+from cartq_jax.engine import stream, workers
+from cartq_jax.hparams import Shapes, stack
+from cartq_jax.sweep import agents as agents_lib
+from cartq_jax.sweep import config as config_lib
+from cartq_jax.sweep import pbt, search
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SPACE = """
+[run]
+seed = 5
+seeds = 3
+max_episodes = 60
+window = 10
+threshold = 50.0
+chunk_steps = {chunk}
+checkpoint_seconds = 0
+
+[search]
+method = "{method}"
+min_episodes = 10
+reduction_factor = 3
+heldout_seeds = 3
+{extra}
+
+[grid]
+bootstrap_terminal = [true]
+bounds = [[[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]]
+
+[space]
+alpha = {{low = 0.05, high = 0.5, log = true}}
+gamma = {{low = 0.9, high = 1.0}}
+epsilon = {{schedule = "log", minimum = {{low = 0.02, high = 0.3}}, divisor = 25}}
+bins = {{choices = [[1, 1, 6, 12], [1, 1, 3, 6]]}}
+"""
+
+OPTUNA = 'sampler = "tpe"\ntrials = 8\npruner = "halving"'
+PBT = "trials = 8\ninterval = 20"
+
+
+def _config(tmp_path: Path, method: str, extra: str, chunk: int = 400, name: str = "space.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(SPACE.format(method=method, extra=extra, chunk=chunk))
+    return path
+
+
+def sweep(*args) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _study(out: Path):
+    return optuna.load_study(study_name="cartq_jax", storage=f"sqlite:///{out / 'study.db'}")
+
+
+@pytest.fixture(scope="module")
+def tpe(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("tpe")
+    out = tmp / "tpe"
+    result = sweep("--config", _config(tmp, "optuna", OPTUNA, chunk=40), "--out", out, "--workers", 1)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def population(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("pbt")
+    out = tmp / "pbt"
+    result = sweep("--config", _config(tmp, "pbt", PBT), "--out", out, "--workers", 1)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+# ------------------------------------------------------------------ optuna
+
+
+def test_an_optuna_search_keeps_its_study_in_study_db(tpe):
+    for name in ("study.db", "search.csv", "best.toml", "heldout/summary.csv", "report.md", "plots/anytime.png"):
+        assert (tpe / name).exists(), name
+    assert not (tpe / "checkpoint").exists()
+    study = _study(tpe)
+    rows = _rows(tpe / "search.csv")
+    assert len(study.trials) == len(rows) == 8  # one Optuna trial per configuration
+    states = {"complete": "COMPLETE", "pruned": "PRUNED"}
+    assert [t.state.name for t in study.trials] == [states[r["status"]] for r in rows]
+    pruned = [t for t in study.trials if t.state.name == "PRUNED"]
+    assert pruned, "the pruner pruned nothing"
+    for trial, row in zip(study.trials, rows, strict=True):
+        # Intermediate values are the rung scores the search recorded.
+        for step, value in trial.intermediate_values.items():
+            assert value == pytest.approx(float(row[f"score_at_{step}"]))
+        assert float(row["gamma"]) == pytest.approx(trial.params["gamma"])
+        assert set(trial.intermediate_values) <= {10, 30}
+    # The winner is the best complete trial, and best.toml is that configuration.
+    assert study.best_trial.number == int(_rows(tpe / "anytime.csv")[-1]["config"])
+    best = config_lib.load_config(tpe / "best.toml")
+    assert best.grid["gamma"] == (pytest.approx(study.best_trial.params["gamma"]),)
+    assert best.run.first_seed == 3 and best.run.seeds == 3 and not best.space
+
+
+def test_samplers_are_seeded_and_differ(tmp_path):
+    params = {}
+    for sampler in ("random", "cmaes", "qmc"):
+        extra = f'sampler = "{sampler}"\ntrials = 4\npruner = "none"'
+        config = config_lib.load_config(_config(tmp_path, "optuna", extra, name=f"{sampler}.toml"))
+        drawn = []
+        for _ in range(2):
+            source = search.make_source(config)
+            drawn.append([w.agent for w in source.take(12)] and [t.sample for t in source.trials])
+        assert drawn[0] == drawn[1], sampler  # the same seed draws the same trials
+        params[sampler] = drawn[0]
+    assert params["random"] != params["cmaes"] or params["random"] != params["qmc"]
+
+
+def test_an_optuna_search_resumed_after_kill_9_reopens_the_same_study(tpe, tmp_path):
+    """A second run of the same command, killed and resumed, asks for the
+    same trials and makes the same decisions as the first."""
+    config = _config(tmp_path, "optuna", OPTUNA, chunk=40)
+    reference = tpe
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", str(config), "--out", str(out),
+         "--workers", "1"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while not (out / "study.db").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.3)
+    assert proc.poll() is None, "the search finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    # The database on disk is a checkpoint's study: every trial whole, none told twice.
+    killed = _study(out)
+    assert all(t.state.name in ("RUNNING", "COMPLETE", "PRUNED") for t in killed.trials)
+    result = sweep("--resume", "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert (out / "search.csv").read_bytes() == (reference / "search.csv").read_bytes()
+    assert [(t.params, t.value, t.state) for t in _study(out).trials] == [
+        (t.params, t.value, t.state) for t in _study(reference).trials
+    ]
+
+
+# --------------------------------------------------------------------- pbt
+
+
+def test_pbt_writes_its_lineage_and_exploits_by_the_rules(population):
+    for name in ("lineage.csv", "schedule.csv", "search.csv", "results.nc", "heldout.csv", "report.md"):
+        assert (population / name).exists(), name
+    rows = _rows(population / "lineage.csv")
+    generations = 3  # steps at episodes 20 and 40, then the last stretch to 60
+    assert len(rows) == generations * 8
+    by = {(int(r["generation"]), int(r["member"])): r for r in rows}
+    n = pbt.quantile_size(8, 0.25)
+    exploits = 0
+    for g in range(1, generations):
+        before = np.asarray([float(by[(g - 1, m)]["score"]) for m in range(8)])
+        order = sorted(range(8), key=lambda m: (-before[m], m))
+        top, bottom = set(order[:n]), set(order[-n:])
+        for m in range(8):
+            row = by[(g, m)]
+            if row["exploited"] == "true":
+                exploits += 1
+                assert m in bottom and int(row["parent"]) in top
+                assert (
+                    row["discretizer"] == by[(g - 1, int(row["parent"]))]["discretizer"]
+                )  # the table's shape comes along
+            else:
+                assert (int(row["parent"]) == m and m not in bottom) or int(row["parent"]) == m
+                assert {k: row[k] for k in ("alpha", "gamma", "discretizer")} == {
+                    k: by[(g - 1, m)][k] for k in ("alpha", "gamma", "discretizer")
+                }
+    assert exploits == n * (generations - 1)  # one group: every bottom member finds a parent
+    data = xr.open_dataset(population / "results.nc")
+    assert data["parent"].shape == (generations, 8)
+    assert data["returns"].shape == (8, 3, 60)
+    winner = int(data.attrs["winner"])
+    assert float(data["score"][-1, winner]) == float(np.nanmax(data["score"][-1]))
+
+
+def test_pbt_schedule_follows_the_winners_lineage(population):
+    rows = _rows(population / "lineage.csv")
+    by = {(int(r["generation"]), int(r["member"])): r for r in rows}
+    schedule = _rows(population / "schedule.csv")
+    member = int(xr.open_dataset(population / "results.nc").attrs["winner"])
+    expected = []
+    for g in (2, 1, 0):
+        expected.append(by[(g, member)])
+        member = int(by[(g, member)]["parent"])
+    for got, want in zip(schedule, expected[::-1], strict=True):
+        assert got["first_episode"] == want["first_episode"]
+        assert {k: got[k] for k in ("alpha", "gamma", "discretizer")} == {
+            k: want[k] for k in ("alpha", "gamma", "discretizer")
+        }
+
+
+def test_a_constant_schedule_replays_as_plain_training(tmp_path):
+    """Pausing at every segment and resuming with the same hyperparameters
+    changes nothing: the replay equals the configuration trained straight."""
+    config = config_lib.load_config(_config(tmp_path, "pbt", PBT))
+    sample = {"alpha": 0.3, "gamma": 0.97, "epsilon.minimum": 0.1, "discretizer": config.space["discretizer"].values[0]}
+    values = config_lib.space_values(config, sample)
+    _, finals = search.replay_schedule(
+        config, [(0, sample), (20, sample), (40, sample)], tmp_path / "ckpt", workers=1, budget_bytes=1 << 28
+    )
+    held = search.heldout_config(config, values)
+    _, hps = agents_lib.build_agents(held, 1 << 28)
+    results, _, _ = workers.train_agents(
+        hps,
+        agents_lib.key_data(held.run.seed, 1, held.run.seeds, held.run.first_seed),
+        search._settings(held.run),
+        tmp_path / "plain",
+        window=held.run.window,
+        memory_budget_bytes=1 << 28,
+        resume=False,
+    )
+    np.testing.assert_array_equal(finals, results.final_mean.astype(float))
+
+
+def test_pbt_resumed_after_kill_9_gives_identical_files(population, tmp_path):
+    config = _config(tmp_path, "pbt", PBT, chunk=40)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", str(config), "--out", str(out),
+         "--workers", "1"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    checkpoint = out / "checkpoint" / "stream.npz"
+    while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.5)
+    assert proc.poll() is None, "the search finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    result = sweep("--resume", "--out", out)
+    assert result.returncode == 0, result.stderr
+    # Chunk size does not change a run (tests/test_stream.py), so the module's run is the reference.
+    for name in ("lineage.csv", "schedule.csv", "search.csv", "heldout.csv"):
+        assert (out / name).read_bytes() == (population / name).read_bytes(), name
+
+
+# ------------------------------------------------------------ the driver's copies
+
+
+class CopyingSource(workers.GridSource):
+    """Agents 0 and 1 pause at episode 5; agent 1 takes agent 0's learner,
+    and both end there (their budget cut to 5 episodes)."""
+
+    def __init__(self, max_episodes, ending):
+        super().__init__(max_episodes)
+        self.paused, self.pairs, self.ending = set(), [], ending
+
+    def take(self, n):
+        if self.next == 0:
+            self.next = 2
+            self.running.update((0, 1))
+            return [stream.Work(0, 5), stream.Work(1, 5)][:n]
+        if self.paused == {0, 1}:
+            self.paused = {"resumed"}
+            self.running.update((0, 1))
+            return [stream.Work(a, 5, hp) for a, hp in enumerate(self.ending)]  # done: they stop at once
+        return []
+
+    def stopped(self, stops):
+        super().stopped(stops)
+        if self.paused != {"resumed"}:
+            self.paused.update(s.agent for s in stops if not s.complete)
+        self.pairs = [(1, 0)] if self.paused == {0, 1} else []
+
+    def copies(self):
+        return self.pairs
+
+    def done(self):
+        return self.paused == {"resumed"} and not self.running
+
+    def resumable(self, agent):
+        return True
+
+
+def test_a_copy_gives_the_agent_the_others_tables():
+    from cartq_jax.hparams import make_hparams
+
+    hps = [make_hparams(bins=(1, 1, 6, 12), max_episodes=10, alpha=a) for a in (0.5, 0.1)]
+    ending = [make_hparams(bins=(1, 1, 6, 12), max_episodes=5, alpha=a) for a in (0.5, 0.1)]
+    table = stack(hps)
+    shapes = Shapes.for_batch(table)
+    keys = agents_lib.key_data(3, 1, 2)
+    pool = workers.make_pool(shapes, 2, search._settings(config_lib.RunConfig(eval_episodes=0)), 1 << 28, 1, 8)
+    outcome, _, _ = workers.stream_agents(
+        CopyingSource(table.max_episodes, ending), table, keys, shapes, pool, None, resume=False, evaluate=False
+    )
+    first, second = outcome.finished[0], outcome.finished[1]
+    np.testing.assert_array_equal(second.policy, first.policy)  # agent 0's table, in agent 1
+    assert not np.array_equal(second.records, first.records)  # its own history

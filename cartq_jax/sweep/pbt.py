@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -406,6 +407,7 @@ class PBTSource:
         self.steps = 0
         self.pairs: list[tuple[int, int]] = []
         self.history: list[dict[str, Any]] = []
+        self.overhead_s = {"pbt_step": 0.0}  # seconds in the exploit/explore steps (this session)
         self._send(changed=range(self.members))
         self._log(np.arange(self.members), np.zeros(self.members, bool))
 
@@ -469,6 +471,7 @@ class PBTSource:
         if self.generation == len(self.boundaries) - 1:
             self.generation += 1
             return
+        t0 = time.perf_counter()
         step = exploit_explore(
             jax.random.fold_in(self.key, self.generation + 1),
             jnp.asarray(scores, jnp.float32),
@@ -491,6 +494,7 @@ class PBTSource:
         self.arrived = set()
         self._log(parent, exploited)
         self._send(changed=np.flatnonzero(exploited).tolist())
+        self.overhead_s["pbt_step"] += time.perf_counter() - t0
 
     def winner(self) -> int:
         return self.history[-1]["config"]

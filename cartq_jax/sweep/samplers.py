@@ -40,6 +40,7 @@ import dataclasses
 import json
 import math
 import pickle
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -162,14 +163,25 @@ def _trial_from_json(saved: dict[str, Any]):
 def write_study(study, path: Path) -> None:
     """``study`` as a fresh SQLite database at ``path``, atomically."""
     optuna = _optuna()
+    import sqlalchemy
+
     with _files.atomic_path(path) as tmp:
         tmp.unlink()  # SQLite makes its own file
         storage = optuna.storages.RDBStorage(f"sqlite:///{tmp}")
+        # A fresh file renamed into place when whole (and fsynced then): no
+        # journal or per-commit sync is needed while it is written.
+        storage.engine.dispose()
+        sqlalchemy.event.listen(storage.engine, "connect", _unsynced)
         copy = optuna.create_study(storage=storage, study_name=STUDY_NAME, direction="maximize")
         copy.add_trials(study.get_trials(deepcopy=False))
         for key, value in study.user_attrs.items():
             copy.set_user_attr(key, value)
         storage.engine.dispose()
+
+
+def _unsynced(connection, _record) -> None:
+    connection.execute("PRAGMA synchronous=OFF")
+    connection.execute("PRAGMA journal_mode=MEMORY")
 
 
 @dataclasses.dataclass
@@ -235,6 +247,10 @@ class OptunaSource:
         self.last: dict[int, Stop] = {}
         self.steps = 0
         self.history: list[dict[str, Any]] = []
+        # Seconds in Optuna (ask and suggest, report, should_prune, tell) and
+        # writing study.db, for the overhead the search costs (this session).
+        self.overhead_s = {"optuna_ask_tell": 0.0, "optuna_study_db": 0.0}
+        self._changes, self._written = 0, None
 
     # ------------------------------------------------------------- trials
 
@@ -242,6 +258,7 @@ class OptunaSource:
         return range(t * self.seeds, (t + 1) * self.seeds)
 
     def _ask(self) -> None:
+        t0 = time.perf_counter()
         trial = self.study.ask()
         sample = suggest(trial, self.space)
         state = TrialState(number=trial.number, sample=sample)
@@ -250,6 +267,7 @@ class OptunaSource:
         hparams = self.build(sample)
         limit = self.ladder[0]
         self.queue.extend(Work(a, limit, hparams) for a in self._agents(trial.number))
+        self.overhead_s["optuna_ask_tell"] += time.perf_counter() - t0
 
     def _score(self, t: int) -> float:
         means = np.asarray([self.last[a].rolling_mean for a in self._agents(t)], float)
@@ -263,6 +281,7 @@ class OptunaSource:
         state.scores[episodes] = score = self._score(t)
         trial = self._live[t]
         trial.set_user_attr("agent_steps", int(sum(self.last[a].step for a in self._agents(t))))
+        self._changes += 1
         finished = state.rung == len(self.ladder) - 1 or all(self.last[a].complete for a in self._agents(t))
         if not finished:
             trial.report(score, step=episodes)
@@ -327,8 +346,16 @@ class OptunaSource:
         ]
 
     def write_study(self) -> None:
-        if self.study_path is not None:
+        """Write ``study.db`` if the study changed since it was last written."""
+        if self.study_path is not None and self._written != self._version():
+            t0 = time.perf_counter()
             write_study(self.study, self.study_path)
+            self._written = self._version()
+            self.overhead_s["optuna_study_db"] += time.perf_counter() - t0
+
+    def _version(self) -> tuple[int, int]:
+        """Changes to the study so far: trials asked, and reports and tells."""
+        return len(self.trials), self._changes
 
     # --------------------------------------------------------- Source protocol
 
@@ -345,12 +372,14 @@ class OptunaSource:
             previous = self.last.get(stop.agent)
             self.steps += stop.step - (previous.step if previous else 0)
             self.last[stop.agent] = stop
+        t0 = time.perf_counter()
         for stop in stops:
             t = stop.agent // self.seeds
             state = self.trials[t]
             state.arrived.append(stop.agent)
             if len(state.arrived) == self.seeds:
                 self._reached(t)
+        self.overhead_s["optuna_ask_tell"] += time.perf_counter() - t0
 
     def _spent(self) -> bool:
         return self.budget is not None and self.steps >= self.budget

@@ -252,6 +252,8 @@ def run_search(
         on_progress=report,
         evaluate=False,
     )
+    if method == "optuna" and distributed.is_coordinator():
+        source.write_study()
     search_s = time.perf_counter() - started
     if not distributed.is_coordinator():
         return None
@@ -261,7 +263,6 @@ def run_search(
     if method == "pbt":
         return _finish_pbt(prepared, source, outcome, agent_steps, timings, workers=workers, log=log, started=started)
     if method == "optuna":
-        source.write_study()
         configs = [config_lib.space_values(config, sample) for sample in source.samples()]
     else:
         configs = prepared.configs

@@ -157,7 +157,7 @@ def test_an_optuna_search_resumed_after_kill_9_reopens_the_same_study(tpe, tmp_p
     # The database on disk is a checkpoint's study: every trial whole, none told twice.
     killed = _study(out)
     assert all(t.state.name in ("RUNNING", "COMPLETE", "PRUNED") for t in killed.trials)
-    result = sweep("--resume", "--out", out)
+    result = sweep("--resume", "--out", out, "--workers", 1)  # the same layout: the same order of reports
     assert result.returncode == 0, result.stderr
     assert (out / "search.csv").read_bytes() == (reference / "search.csv").read_bytes()
     assert [(t.params, t.value, t.state) for t in _study(out).trials] == [

@@ -74,14 +74,17 @@ def test_every_method_runs_at_a_matched_budget_and_complete_runs_are_reused(tmp_
     config = tmp_path / "compare.toml"
     config.write_text(RUN + GRID + SPACE + SEARCH)
     out = tmp_path / "study"
-    flags = ("--config", config, "--out", out, "--repeats", 2, "--workers", 1)
+    # A sampler and PBT against the grid (halving and the other samplers run the same code paths and have their
+    # own tests: tests/test_search.py, tests/test_samplers.py).
+    methods = ("grid", "tpe", "pbt")
+    flags = ("--config", config, "--out", out, "--repeats", 2, "--workers", 1, "--methods", *methods)
     done = _compare(*flags)
     assert done.returncode == 0, done.stderr[-3000:]
     for name in ("compare.csv", "summary.csv", "report.md", "plots/anytime.png"):
         assert (out / name).stat().st_size > 0, name
 
     rows = _rows(out / "compare.csv")
-    assert {(r["method"], int(r["repeat"])) for r in rows} == {(m, r) for m in search_compare.METHODS for r in (0, 1)}
+    assert {(r["method"], int(r["repeat"])) for r in rows} == {(m, r) for m in methods for r in (0, 1)}
     metas = {}
     for r in rows:
         assert math.isfinite(float(r["heldout_iqm"]))
@@ -96,26 +99,31 @@ def test_every_method_runs_at_a_matched_budget_and_complete_runs_are_reused(tmp_
         assert float(r["share_of_grid"]) == pytest.approx(int(r["agent_steps_search"]) / grid, rel=1e-5)
     for repeat in (0, 1):
         # The Optuna studies stop asking at a quarter of the grid's agent-steps; PBT gets the matched population.
-        for method in ("random", "tpe", "cmaes"):
-            search = metas[method, repeat]["search"]
-            if "agent_steps" in search:
-                assert search["agent_steps"] == int(0.25 * metas["grid", repeat]["agent_steps_search"])
+        search = metas["tpe", repeat]["search"]
+        assert search["agent_steps"] == int(0.25 * metas["grid", repeat]["agent_steps_search"])
         assert metas["pbt", repeat]["search"]["trials"] == 4 and metas["pbt", repeat]["search"]["interval"] == 20
         assert metas["tpe", repeat]["search"]["pruner"] == "halving"
     summary = {r["method"]: r for r in _rows(out / "summary.csv")}
-    assert list(summary) == list(search_compare.METHODS)
+    assert list(summary) == list(methods)
     assert summary["grid"]["meets_target"] == "reference"
-    assert all(summary[m]["meets_target"].endswith("/2") for m in search_compare.METHODS[1:])
+    assert all(summary[m]["meets_target"].endswith("/2") for m in methods[1:])
+    for r in rows:  # the target is read off the anytime curve at a quarter of the grid's agent-steps
+        budget = 0.25 * metas["grid", int(r["repeat"])]["agent_steps_search"]
+        anytime = _rows(out / r["method"] / f"repeat-{r['repeat']}" / "anytime.csv")
+        early = [float(a["iqm"]) for a in anytime if float(a["agent_steps"]) <= budget]
+        assert (early[-1] if early else math.nan) == pytest.approx(float(r["iqm_at_target_share"]), nan_ok=True)
+        if r["method"] != "grid":
+            assert (r["meets_target"] == "true") == bool(early and early[-1] >= float(r["grid_iqm_ci_low"]))
     report = (out / "report.md").read_text()
     assert "plots/anytime.png" in report and "## Verdict" in report
-    assert all(f"**{m}**" in report for m in search_compare.METHODS[1:])
+    assert all(f"**{m}**" in report for m in methods[1:])
 
     # A second invocation reads every complete folder back: no training.
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/repeat-*/metadata.json")}
-    assert len(stamps) == 12
+    assert len(stamps) == 6
     again = _compare(*flags)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stderr.count("reusing") == 12 and "training ->" not in again.stderr
+    assert again.stderr.count("reusing") == 6 and "training ->" not in again.stderr
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert _rows(out / "compare.csv") == rows
 

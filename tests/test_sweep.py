@@ -471,7 +471,8 @@ def test_a_checkpoint_of_other_agents_is_refused(finished, tmp_path):
     shutil.copy(finished / "config.toml", out / "config.toml")
     shapes = cq.Shapes(num_states=324, max_edges=11, max_episodes=120, window=10)
     path = out / "checkpoint" / stream.CHECKPOINT_FILE
-    stream._save(path, GridSource(np.full(10, 120)), {}, {}, [], [], [], state_layout(shapes), 10)  # 10 of 12 agents
+    ten = cq.hparams.stack([cq.make_hparams(max_episodes=120)] * 10)  # 10 of 12 agents
+    stream._save(path, GridSource(np.full(10, 120)), {}, {}, [], [], [], state_layout(shapes), ten)
     result = sweep("--resume", "--out", out)
     assert result.returncode == 2, result.stderr
     assert "do not cover this run's 12" in result.stderr and "Traceback" not in result.stderr

@@ -163,18 +163,36 @@ def has_agent_step_budget() -> bool:
     return "agent_steps" in {f.name for f in dataclasses.fields(SearchConfig)}
 
 
-def budget_search(method: str, grid_steps: int, grid_configs: int, fraction: float, trials: int | None):
+def member_cost(grid_dir: Path) -> float:
+    """Agent-steps one configuration of the grid's best quarter (by the IQM of its seeds' final means) cost:
+    what a PBT member costs, as the population moves to the good configurations, whose episodes last longest."""
+    import pandas as pd
+
+    from cartq_jax import stats
+
+    table = pd.read_csv(grid_dir / "summary.csv")
+    per = table.groupby("config").agg(steps=("steps", "sum"), iqm=("final_mean", lambda v: stats.iqm(v.to_numpy())))
+    best = per.sort_values("iqm", ascending=False, kind="stable").head(max(1, len(per) // 4))
+    return float(best["steps"].mean())
+
+
+def budget_search(
+    method: str, grid_steps: int, grid_configs: int, fraction: float, trials: int | None, member: float | None = None
+):
     """The ``[search]`` fields that give ``method`` about ``fraction`` of the grid's ``grid_steps`` agent-steps:
     an Optuna study stops at that budget where ``[search]`` has ``agent_steps`` (trials then only a cap), else
-    gets the number of grid configurations that many agent-steps train on average, as does PBT's population;
-    ``trials`` (``--trials``) replaces both."""
+    gets the number of grid configurations that many agent-steps train on average; PBT's population is the
+    budget over ``member`` (:func:`member_cost`; the grid's average configuration without it); ``trials``
+    (``--trials``) replaces all of them."""
     budget = fraction * grid_steps
     if trials is not None:  # --trials: that many, no agent-step budget
         return {"trials": trials}
-    matched = max(MIN_TRIALS, round(budget / (grid_steps / grid_configs)))
-    if method != "pbt" and has_agent_step_budget():
+    average = grid_steps / grid_configs
+    if method == "pbt":
+        return {"trials": max(MIN_TRIALS, round(budget / (member or average)))}
+    if has_agent_step_budget():
         return {"trials": TRIALS_CAP, "agent_steps": max(1, int(budget))}
-    return {"trials": matched}
+    return {"trials": max(MIN_TRIALS, round(budget / average))}
 
 
 # ------------------------------------------------------------------ running
@@ -269,7 +287,12 @@ def run_all(args: Args, config, methods: tuple[str, ...], out: Path) -> tuple[li
                 c = method_config(config, method, repeat)
                 if method in SPACE_METHODS:
                     fields = budget_search(
-                        method, grid["agent_steps_search"], grid_configs, args.budget_fraction, args.trials
+                        method,
+                        grid["agent_steps_search"],
+                        grid_configs,
+                        args.budget_fraction,
+                        args.trials,
+                        member_cost(grid_dir) if method == "pbt" else None,
                     )
                     from cartq_jax.sweep import config as config_lib
 
@@ -436,9 +459,9 @@ def _budget_text(args: Args) -> str:
     )
     return (
         f"Budget: B, the grid's search agent-steps in the same repeat (--budget-fraction {f:g}). {optuna}; pbt "
-        f"gets as members the number of grid configurations that {f:g}·B agent-steps train on average (a member "
-        "costs what a configuration costs, so its real share depends on how fast it learns). Halving spends what "
-        "it spends. The shares below are measured."
+        f"gets as members {f:g}·B over what one of the grid's best quarter of configurations cost (its members "
+        "move to the good configurations, whose episodes last longest; its real share depends on how fast they "
+        "get there). Halving spends what it spends. The shares below are measured."
     )
 
 

@@ -317,3 +317,42 @@ def test_a_copy_gives_the_agent_the_others_tables():
     first, second = outcome.finished[0], outcome.finished[1]
     np.testing.assert_array_equal(second.policy, first.policy)  # agent 0's table, in agent 1
     assert not np.array_equal(second.records, first.records)  # its own history
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (("sampler = \"tpe\"", "sampler = \"sobol\""), 'search.sampler: unknown sampler "sobol"; valid: tpe, cmaes'),
+        (("pruner = \"halving\"", "pruner = \"median\""), 'unknown pruner "median"; valid: none, halving, hyperband'),
+        (("method = \"optuna\"", "method = \"grid\""), '[space] needs search.method = "optuna" or "pbt", got "grid"'),
+        (("gamma = {low = 0.9, high = 1.0}", "gamma = {low = 1.0, high = 0.9}"), "space.gamma: low must be < high"),
+        (("high = 1.0}", "high = 1.5}"), "space.gamma: gamma must be in [0, 1]"),
+        (("alpha = {low = 0.05,", "alpha = {low = 0.0,"), "space.alpha: log = true needs low > 0, got 0.0"),
+        (("gamma = {low", "gama = {low"), "[space] unknown key 'gama' (did you mean 'gamma'?)"),
+        (("trials = 8", "trials = 0"), "search.trials must be >= 1, got 0"),
+    ],
+)  # fmt: skip
+def test_bad_input_gets_one_line_and_exit_2_before_anything_is_written(tmp_path, change, message):
+    path = _config(tmp_path, "optuna", OPTUNA)
+    path.write_text(path.read_text().replace(*change))
+    result = sweep("--config", path, "--out", tmp_path / "out")
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1 and message in result.stderr, result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (("interval = 20", "interval = 0"), "search.interval must be >= 1, got 0"),
+        (("interval = 20", "interval = 60"), "search.interval must be < run.max_episodes (60), got 60"),
+        (("interval = 20", "interval = 20\nquantile = 0.6"), "search.quantile must be <= 0.5, got 0.6"),
+    ],
+)  # fmt: skip
+def test_bad_pbt_settings_get_one_line_and_exit_2(tmp_path, change, message):
+    path = _config(tmp_path, "pbt", PBT)
+    path.write_text(path.read_text().replace(*change))
+    result = sweep("--config", path, "--out", tmp_path / "out")
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1 and message in result.stderr, result.stderr
+    assert not (tmp_path / "out").exists()

@@ -262,6 +262,10 @@ def exploit_explore(
 
 # ------------------------------------------------------------------ the source
 
+_exploit_explore = jax.jit(exploit_explore, static_argnames=("quantile", "factors"))
+"""One compiled program (kept by the compilation cache) instead of an
+eager op-by-op first call, which compiles every operation on its own."""
+
 
 def initial_values(key: jax.Array, dims: Dims, members: int) -> jax.Array:
     """The first population: every dim drawn from its range or choices as
@@ -472,7 +476,7 @@ class PBTSource:
             self.generation += 1
             return
         t0 = time.perf_counter()
-        step = exploit_explore(
+        step = _exploit_explore(
             jax.random.fold_in(self.key, self.generation + 1),
             jnp.asarray(scores, jnp.float32),
             jnp.asarray(self.values),

@@ -164,6 +164,8 @@ def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search
     out, config = _resolve_output(config, None if out is None else Path(out), name, resume, overwrite, search)
     configs, agents = agents_lib.build_agents(config, budget)
     _check_budget(config, agents, budget)
+    if config.space:  # every value [space] can give, before anything is written
+        agents_lib.validate_space(config, budget)
     from cartq_jax.sweep import search
 
     search.check(config)

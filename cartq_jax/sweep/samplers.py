@@ -44,7 +44,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -53,6 +53,9 @@ from cartq_jax.engine.stream import Stop, Work
 from cartq_jax.hparams import HParams
 from cartq_jax.sweep import halving
 from cartq_jax.sweep.config import Choices, Range, ScheduleSpace, SweepConfig
+
+if TYPE_CHECKING:  # Optuna is imported when a search starts, not with cartq_jax
+    import optuna
 
 STUDY_NAME = "cartq_jax"
 """Name of the study in ``study.db``."""
@@ -67,7 +70,7 @@ def _optuna():
     return optuna
 
 
-def make_sampler(name: str, seed: int):
+def make_sampler(name: str, seed: int) -> optuna.samplers.BaseSampler:
     """Optuna's sampler ``name`` (``tpe``, ``cmaes``, ``random``, ``qmc``) with
     its defaults, seeded with ``seed``."""
     optuna = _optuna()
@@ -87,8 +90,8 @@ def make_sampler(name: str, seed: int):
     raise ValueError(f"unknown sampler {name!r}")
 
 
-def make_pruner(name: str, min_episodes: int, reduction_factor: int, max_episodes: int):
-    """Optuna's pruner for ``[search] pruner`` (None for ``"none"``)."""
+def make_pruner(name: str, min_episodes: int, reduction_factor: int, max_episodes: int) -> optuna.pruners.BasePruner:
+    """Optuna's pruner for ``[search] pruner`` (``NopPruner`` for ``"none"``)."""
     optuna = _optuna()
     if name == "none":
         return optuna.pruners.NopPruner()
@@ -108,7 +111,7 @@ def _choice_label(value: Any) -> Any:
     return json.dumps(value, separators=(",", ":"))
 
 
-def suggest(trial, space: dict[str, Any]) -> dict[str, Any]:
+def suggest(trial: optuna.trial.Trial, space: dict[str, Any]) -> dict[str, Any]:
     """Draw one configuration from ``space`` through Optuna's define-by-run
     calls; returns the sample :func:`cartq_jax.sweep.config.space_values` takes
     (a choice's own value, not its label)."""
@@ -160,7 +163,7 @@ def _trial_from_json(saved: dict[str, Any]):
     )
 
 
-def write_study(study, path: Path) -> None:
+def write_study(study: optuna.Study, path: Path) -> None:
     """``study`` as a fresh SQLite database at ``path``, atomically."""
     optuna = _optuna()
     import sqlalchemy
@@ -311,6 +314,7 @@ class OptunaSource:
             )
 
     def final_score(self, t: int) -> float:
+        """Trial ``t``'s score at ``max_episodes`` (or at the rung where all its seeds ended early)."""
         return self.trials[t].scores.get(self.max_episodes, self.trials[t].scores[max(self.trials[t].scores)])
 
     def incumbent(self) -> int | None:
@@ -321,12 +325,14 @@ class OptunaSource:
         return min(done, key=lambda t: (-self.final_score(t), t))
 
     def winner(self) -> int:
+        """The best complete trial."""
         best = self.incumbent()
         if best is None:
             raise RuntimeError("no trial completed")
         return best
 
     def samples(self) -> list[dict[str, Any]]:
+        """Every trial's sample of ``[space]``, by trial number."""
         return [s.sample for s in self.trials]
 
     def rows(self) -> list[dict[str, Any]]:

@@ -332,12 +332,14 @@ def test_a_copy_gives_the_agent_the_others_tables():
         (("trials = 8", "trials = 0"), "search.trials must be >= 1, got 0"),
     ],
 )  # fmt: skip
-def test_bad_input_gets_one_line_and_exit_2_before_anything_is_written(tmp_path, change, message):
+def test_bad_input_gets_one_line_and_exit_2_before_anything_is_written(tmp_path, capsys, change, message):
+    from experiments import sweep as sweep_cli
+
     path = _config(tmp_path, "optuna", OPTUNA)
     path.write_text(path.read_text().replace(*change))
-    result = sweep("--config", path, "--out", tmp_path / "out")
-    assert result.returncode == 2
-    assert len(result.stderr.strip().splitlines()) == 1 and message in result.stderr, result.stderr
+    assert sweep_cli.main(["--no-progress", "--config", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and message in err, err
     assert not (tmp_path / "out").exists()
 
 
@@ -350,6 +352,7 @@ def test_bad_input_gets_one_line_and_exit_2_before_anything_is_written(tmp_path,
     ],
 )  # fmt: skip
 def test_bad_pbt_settings_get_one_line_and_exit_2(tmp_path, change, message):
+    """Through the real command line, as a user meets them."""
     path = _config(tmp_path, "pbt", PBT)
     path.write_text(path.read_text().replace(*change))
     result = sweep("--config", path, "--out", tmp_path / "out")

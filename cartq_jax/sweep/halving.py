@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -106,7 +106,81 @@ class ConfigState:
     arrived: list[int] = dataclasses.field(default_factory=list)
 
 
-class HalvingSource:
+class SeedGroups:
+    """What every search source keeps of configurations whose seeds move
+    together: agent ``c * seeds + s`` is seed ``s`` of configuration ``c``,
+    and a configuration's score is ``metric`` over its seeds' rolling means.
+
+    Attributes:
+        queue: Work waiting for a slot, in order.
+        running: Agents in a slot.
+        last: Every agent's latest stop.
+        steps: Agent-steps trained so far, all agents.
+    """
+
+    def __init__(self, seeds: int, metric: str):
+        self.seeds, self.metric = seeds, metric
+        self.queue: list[Work] = []
+        self.running: set[int] = set()
+        self.last: dict[int, Stop] = {}
+        self.steps = 0
+
+    def agents(self, c: int) -> range:
+        """Configuration ``c``'s agents, one per seed."""
+        return range(c * self.seeds, (c + 1) * self.seeds)
+
+    def score(self, c: int) -> float:
+        """``metric`` over configuration ``c``'s seeds of their latest rolling means."""
+        means = np.asarray([self.last[a].rolling_mean for a in self.agents(c)], float)
+        return float(METRICS[self.metric](means))
+
+    def steps_per_config(self, count: int) -> np.ndarray:
+        """(count,) agent-steps each configuration has trained."""
+        steps = np.zeros(count, np.int64)
+        for agent, stop in self.last.items():
+            steps[agent // self.seeds] += stop.step
+        return steps
+
+    def record(self, stops: Sequence[Stop]) -> None:
+        """Note the agents that stopped (before acting on them)."""
+        for stop in stops:
+            self.running.discard(stop.agent)
+            previous = self.last.get(stop.agent)
+            self.steps += stop.step - (previous.step if previous else 0)
+            self.last[stop.agent] = stop
+
+    def pop(self, n: int) -> list[Work]:
+        """The first ``n`` queued work items, now running."""
+        work, self.queue = self.queue[:n], self.queue[n:]
+        self.running.update(w.agent for w in work)
+        return work
+
+    def copies(self) -> list[tuple[int, int]]:
+        return []
+
+    def groups_json(self) -> dict[str, Any]:
+        """This bookkeeping, for a checkpoint."""
+        return {
+            "queue": [[w.agent, w.limit] for w in self.queue],
+            "running": sorted(self.running),
+            "last": [[s.agent, s.episode, s.step, s.rolling_mean, s.complete] for s in self.last.values()],
+            "steps": self.steps,
+        }
+
+    def restore_groups(self, saved: dict[str, Any], hparams_of: Callable[[int], Any] | None = None) -> None:
+        """Continue from :meth:`groups_json`'s value. ``hparams_of(c)``: the
+        hyperparameters queued work carries again, for a source that makes
+        up its configurations (the driver's table only holds those of agents
+        placed before the checkpoint)."""
+        self.queue = [
+            Work(a, limit, None if hparams_of is None else hparams_of(a // self.seeds)) for a, limit in saved["queue"]
+        ]
+        self.running = set(saved["running"])
+        self.last = {int(a): Stop(int(a), int(e), int(st), float(m), bool(c)) for a, e, st, m, c in saved["last"]}
+        self.steps = saved["steps"]
+
+
+class HalvingSource(SeedGroups):
     """Successive halving (or Hyperband, or ASHA) as a stream source.
 
     Args:
@@ -135,7 +209,8 @@ class HalvingSource:
         seed: int = 0,
     ):
         check(num_configs, min_episodes, reduction_factor, max_episodes, brackets)
-        self.seeds, self.eta, self.asynchronous, self.metric = seeds, reduction_factor, asynchronous, metric
+        super().__init__(seeds, metric)
+        self.eta, self.asynchronous = reduction_factor, asynchronous
         self.ladder = rungs(min_episodes, reduction_factor, max_episodes)
         order = np.arange(num_configs)
         if brackets > 1:
@@ -143,11 +218,7 @@ class HalvingSource:
         sizes = bracket_sizes(num_configs, brackets, len(self.ladder), reduction_factor)
         bracket_of = np.repeat(np.arange(brackets), sizes)[np.argsort(order, kind="stable")]
         self.configs = [ConfigState(bracket=int(b)) for b in bracket_of]
-        self.queue: list[Work] = []
-        self.running: set[int] = set()
-        self.last: dict[int, Stop] = {}
         self.recorded: list[dict[int, list[int]]] = [{} for _ in range(brackets)]  # rung -> arrival order
-        self.steps = 0
         self.history: list[dict[str, Any]] = []
         for c in range(num_configs):
             self._start(c)
@@ -158,15 +229,12 @@ class HalvingSource:
         """Episodes of configuration ``c``'s rungs (its bracket's)."""
         return self.ladder[self.configs[c].bracket :]
 
-    def _agents(self, c: int) -> range:
-        return range(c * self.seeds, (c + 1) * self.seeds)
-
     def _start(self, c: int) -> None:
         """Send configuration ``c``'s seeds to its current rung."""
         state = self.configs[c]
         state.status, state.arrived = "running", []
         limit = self.rungs_of(c)[state.rung]
-        for a in self._agents(c):
+        for a in self.agents(c):
             last = self.last.get(a)
             if last is not None and last.complete:
                 state.arrived.append(a)  # finished early: it stays where it is
@@ -175,15 +243,11 @@ class HalvingSource:
         if len(state.arrived) == self.seeds:
             self._reached(c)
 
-    def _score(self, c: int) -> float:
-        means = np.asarray([self.last[a].rolling_mean for a in self._agents(c)], float)
-        return float(METRICS[self.metric](means))
-
     def _reached(self, c: int) -> None:
         """Configuration ``c``'s seeds all reached its current rung."""
         state = self.configs[c]
         episodes = self.rungs_of(c)[state.rung]
-        state.scores[episodes] = score = self._score(c)
+        state.scores[episodes] = score = self.score(c)
         last_rung = state.rung == len(self.rungs_of(c)) - 1
         state.status = "finished" if last_rung else "waiting"
         if last_rung or self.asynchronous:
@@ -245,9 +309,7 @@ class HalvingSource:
 
     def rows(self) -> list[dict[str, Any]]:
         """``search.csv``'s columns of every configuration (besides its hyperparameters)."""
-        steps = np.zeros(len(self.configs), np.int64)
-        for agent, stop in self.last.items():
-            steps[agent // self.seeds] += stop.step
+        steps = self.steps_per_config(len(self.configs))
         return [
             {
                 "bracket": state.bracket,
@@ -265,16 +327,10 @@ class HalvingSource:
         # Asynchronous: promotions jump the queue (deeper rungs first, as ASHA).
         if self.asynchronous:
             self.queue.sort(key=lambda w: -w.limit)
-        work, self.queue = self.queue[:n], self.queue[n:]
-        self.running.update(w.agent for w in work)
-        return work
+        return self.pop(n)
 
     def stopped(self, stops: Sequence[Stop]) -> None:
-        for stop in stops:
-            self.running.discard(stop.agent)
-            previous = self.last.get(stop.agent)
-            self.steps += stop.step - (previous.step if previous else 0)
-            self.last[stop.agent] = stop
+        self.record(stops)
         for stop in stops:
             c = stop.agent // self.seeds
             state = self.configs[c]
@@ -291,19 +347,13 @@ class HalvingSource:
     def resumable(self, agent: int) -> bool:
         return self.configs[agent // self.seeds].status in ("running", "waiting")
 
-    def copies(self) -> list[tuple[int, int]]:
-        return []
-
     def to_json(self) -> dict[str, Any]:
         return {
+            **self.groups_json(),
             "configs": [
                 {**dataclasses.asdict(s), "scores": [[e, v] for e, v in s.scores.items()]} for s in self.configs
             ],
-            "queue": [[w.agent, w.limit] for w in self.queue],
-            "running": sorted(self.running),
-            "last": [[s.agent, s.episode, s.step, s.rolling_mean, s.complete] for s in self.last.values()],
             "recorded": [[[k, v] for k, v in r.items()] for r in self.recorded],
-            "steps": self.steps,
             "history": self.history,
         }
 
@@ -311,11 +361,8 @@ class HalvingSource:
         self.configs = [
             ConfigState(**{**s, "scores": {int(e): float(v) for e, v in s["scores"]}}) for s in saved["configs"]
         ]
-        self.queue = [Work(a, limit) for a, limit in saved["queue"]]
-        self.running = set(saved["running"])
-        self.last = {int(a): Stop(int(a), int(e), int(st), float(m), bool(c)) for a, e, st, m, c in saved["last"]}
+        self.restore_groups(saved)
         self.recorded = [{int(k): list(v) for k, v in r} for r in saved["recorded"]]
-        self.steps = saved["steps"]
         self.history = saved["history"]
 
 

@@ -39,7 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from cartq_jax._struct import pytree_dataclass
-from cartq_jax.engine.stream import Stop, Work
+from cartq_jax.engine.stream import Work
+from cartq_jax.sweep.halving import SeedGroups
 
 CONTINUOUS, INTEGER, ORDINAL, FIXED = 0, 1, 2, 3
 KIND_NAMES = ("continuous", "integer", "ordinal", "fixed")
@@ -358,7 +359,7 @@ SHAPING_KEYS = ("discretizer", "bins", "tilings")
 """``[space]`` keys whose choices shape the Q-table, which PBT never changes."""
 
 
-class PBTSource:
+class PBTSource(SeedGroups):
     """Synchronous population-based training as a stream source.
 
     Every member is one configuration trained on the tuning seeds (agent
@@ -388,9 +389,10 @@ class PBTSource:
 
     def __init__(self, config, build):
         s, run = config.search, config.run
+        super().__init__(run.seeds, s.metric)
         self.encoding = Encoding.of(config.space)
         self.build = build
-        self.seeds, self.members, self.metric = run.seeds, s.trials, s.metric
+        self.members = s.trials
         self.quantile, self.resample_probability = s.quantile, s.resample_probability
         self.max_episodes = run.max_episodes
         self.boundaries = [*range(s.interval, run.max_episodes, s.interval), run.max_episodes]
@@ -404,21 +406,15 @@ class PBTSource:
         self.lineage: list[dict[str, Any]] = []
         self.trace: list[list[list[float]]] = []  # per generation, (M, D) values trained with
         self.scores: list[list[float]] = []  # per generation, (M,)
-        self.queue: list[Work] = []
-        self.running: set[int] = set()
         self.arrived: set[int] = set()
-        self.last: dict[int, Stop] = {}
-        self.steps = 0
         self.pairs: list[tuple[int, int]] = []
         self.history: list[dict[str, Any]] = []
         self.overhead_s = {"pbt_step": 0.0}  # seconds in the exploit/explore steps (this session)
         self._send(changed=range(self.members))
         self._log(np.arange(self.members), np.zeros(self.members, bool))
 
-    def _agents(self, m: int) -> range:
-        return range(m * self.seeds, (m + 1) * self.seeds)
-
     def hparams_of(self, m: int):
+        """Member ``m``'s hyperparameters now."""
         return self.build(self.encoding.sample(self.values[m]))
 
     def _send(self, changed) -> None:
@@ -426,7 +422,7 @@ class PBTSource:
         changed = set(changed)
         for m in range(self.members):
             hp = self.hparams_of(m) if m in changed else None
-            for a in self._agents(m):
+            for a in self.agents(m):
                 last = self.last.get(a)
                 if last is not None and last.complete:
                     self.arrived.add(a)  # finished early (threshold or step budget): it stays
@@ -451,14 +447,8 @@ class PBTSource:
                 }
             )
 
-    def _score(self, m: int) -> float:
-        from cartq_jax.sweep import halving
-
-        means = np.asarray([self.last[a].rolling_mean for a in self._agents(m)], float)
-        return float(halving.METRICS[self.metric](means))
-
     def _generation_done(self) -> None:
-        scores = np.asarray([self._score(m) for m in range(self.members)], np.float64)
+        scores = np.asarray([self.score(m) for m in range(self.members)], np.float64)
         self.scores.append(scores.tolist())
         for row in self.lineage[-self.members :]:
             row["score"] = float(scores[row["member"]])
@@ -487,11 +477,11 @@ class PBTSource:
         )
         parent, exploited = np.asarray(step.parent), np.asarray(step.exploited)
         self.values = np.asarray(step.values)
-        paused = [a for a, stop in self.last.items() if not stop.complete]
+        paused = {a for a, stop in self.last.items() if not stop.complete}
         self.pairs = [
             (dst, src)
             for m in np.flatnonzero(exploited)
-            for dst, src in zip(self._agents(int(m)), self._agents(int(parent[m])), strict=True)
+            for dst, src in zip(self.agents(int(m)), self.agents(int(parent[m])), strict=True)
             if dst in paused and src in paused
         ]
         self.generation += 1
@@ -501,6 +491,7 @@ class PBTSource:
         self.overhead_s["pbt_step"] += time.perf_counter() - t0
 
     def winner(self) -> int:
+        """The best member at ``max_episodes``."""
         return self.history[-1]["config"]
 
     def schedule(self, m: int) -> list[tuple[int, dict[str, Any]]]:
@@ -518,18 +509,12 @@ class PBTSource:
     # --------------------------------------------------------- Source protocol
 
     def take(self, n: int) -> list[Work]:
-        work, self.queue = self.queue[:n], self.queue[n:]
-        self.running.update(w.agent for w in work)
-        return work
+        return self.pop(n)
 
     def stopped(self, stops) -> None:
         self.pairs = []
-        for stop in stops:
-            self.running.discard(stop.agent)
-            previous = self.last.get(stop.agent)
-            self.steps += stop.step - (previous.step if previous else 0)
-            self.last[stop.agent] = stop
-            self.arrived.add(stop.agent)
+        self.record(stops)
+        self.arrived.update(stop.agent for stop in stops)
         if len(self.arrived) == self.members * self.seeds and not self.queue and not self.running:
             self._generation_done()
 
@@ -540,7 +525,8 @@ class PBTSource:
         return self.generation >= len(self.boundaries) and not self.queue and not self.running
 
     def pending(self) -> bool:
-        return False  # nothing new comes before the whole population has stopped
+        # Within a generation a stop brings work only while some waits for a slot.
+        return bool(self.queue)
 
     def resumable(self, agent: int) -> bool:
         return self.generation < len(self.boundaries)
@@ -552,11 +538,8 @@ class PBTSource:
             "lineage": self.lineage,
             "trace": self.trace,
             "scores": self.scores,
-            "queue": [[w.agent, w.limit] for w in self.queue],
-            "running": sorted(self.running),
+            **self.groups_json(),
             "arrived": sorted(self.arrived),
-            "last": [[s.agent, s.episode, s.step, s.rolling_mean, s.complete] for s in self.last.values()],
-            "steps": self.steps,
             "history": self.history,
         }
 
@@ -564,12 +547,8 @@ class PBTSource:
         self.values = np.asarray(saved["values"], np.asarray(self.values).dtype)
         self.generation, self.lineage, self.scores = saved["generation"], saved["lineage"], saved["scores"]
         self.trace = saved["trace"]
-        # Queued work carries its member's hyperparameters again: the driver's
-        # table only holds those of agents placed before the checkpoint.
-        self.queue = [Work(a, limit, self.hparams_of(a // self.seeds)) for a, limit in saved["queue"]]
-        self.running, self.arrived = set(saved["running"]), set(saved["arrived"])
-        self.last = {int(a): Stop(int(a), int(e), int(st), float(m), bool(c)) for a, e, st, m, c in saved["last"]}
-        self.steps, self.history = saved["steps"], saved["history"]
+        self.restore_groups(saved, self.hparams_of)
+        self.arrived, self.history = set(saved["arrived"]), saved["history"]
         self.pairs = []
 
 

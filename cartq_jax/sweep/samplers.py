@@ -46,8 +46,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from cartq_jax import _files
 from cartq_jax.engine.stream import Stop, Work
 from cartq_jax.hparams import HParams
@@ -212,7 +210,7 @@ def _json_sample(sample: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(sample))
 
 
-class OptunaSource:
+class OptunaSource(halving.SeedGroups):
     """Optuna's ask-and-tell as a stream source.
 
     Args:
@@ -226,8 +224,9 @@ class OptunaSource:
     def __init__(self, config: SweepConfig, build: Callable[[dict[str, Any]], HParams], study_path: Path | None):
         optuna = _optuna()
         s, run = config.search, config.run
+        super().__init__(run.seeds, s.metric)
         self.space, self.build, self.study_path = config.space, build, study_path
-        self.seeds, self.trials_wanted, self.metric = run.seeds, s.trials, s.metric
+        self.trials_wanted = s.trials
         self.budget = s.agent_steps
         self.max_episodes = run.max_episodes
         pruned = s.pruner != "none"
@@ -245,10 +244,6 @@ class OptunaSource:
         self.study.set_user_attr("seeds", run.seeds)
         self.trials: list[TrialState] = []
         self._live: dict[int, Any] = {}  # trial number -> optuna.trial.Trial, while it runs
-        self.queue: list[Work] = []
-        self.running: set[int] = set()
-        self.last: dict[int, Stop] = {}
-        self.steps = 0
         self.history: list[dict[str, Any]] = []
         # Seconds in Optuna (ask and suggest, report, should_prune, tell) and
         # writing study.db, for the overhead the search costs (this session).
@@ -256,9 +251,6 @@ class OptunaSource:
         self._changes, self._written = 0, None
 
     # ------------------------------------------------------------- trials
-
-    def _agents(self, t: int) -> range:
-        return range(t * self.seeds, (t + 1) * self.seeds)
 
     def _ask(self) -> None:
         t0 = time.perf_counter()
@@ -269,23 +261,19 @@ class OptunaSource:
         self._live[trial.number] = trial
         hparams = self.build(sample)
         limit = self.ladder[0]
-        self.queue.extend(Work(a, limit, hparams) for a in self._agents(trial.number))
+        self.queue.extend(Work(a, limit, hparams) for a in self.agents(trial.number))
         self.overhead_s["optuna_ask_tell"] += time.perf_counter() - t0
-
-    def _score(self, t: int) -> float:
-        means = np.asarray([self.last[a].rolling_mean for a in self._agents(t)], float)
-        return float(halving.METRICS[self.metric](means))
 
     def _reached(self, t: int) -> None:
         """Trial ``t``'s seeds all reached its current rung."""
         optuna = _optuna()
         state = self.trials[t]
         episodes = self.ladder[state.rung]
-        state.scores[episodes] = score = self._score(t)
+        state.scores[episodes] = score = self.score(t)
         trial = self._live[t]
-        trial.set_user_attr("agent_steps", int(sum(self.last[a].step for a in self._agents(t))))
+        trial.set_user_attr("agent_steps", int(sum(self.last[a].step for a in self.agents(t))))
         self._changes += 1
-        finished = state.rung == len(self.ladder) - 1 or all(self.last[a].complete for a in self._agents(t))
+        finished = state.rung == len(self.ladder) - 1 or all(self.last[a].complete for a in self.agents(t))
         if not finished:
             trial.report(score, step=episodes)
             if trial.should_prune():
@@ -296,7 +284,7 @@ class OptunaSource:
             state.rung += 1
             state.arrived = []
             # Promotions jump the queue: they are what the pruner is waiting on.
-            self.queue[:0] = [Work(a, self.ladder[state.rung]) for a in self._agents(t)]
+            self.queue[:0] = [Work(a, self.ladder[state.rung]) for a in self.agents(t)]
             return
         state.status = "complete"
         value = score if math.isfinite(score) else None
@@ -337,9 +325,7 @@ class OptunaSource:
 
     def rows(self) -> list[dict[str, Any]]:
         """``search.csv``'s columns for every trial (besides its hyperparameters)."""
-        steps = np.zeros(len(self.trials), np.int64)
-        for agent, stop in self.last.items():
-            steps[agent // self.seeds] += stop.step
+        steps = self.steps_per_config(len(self.trials))
         return [
             {
                 "bracket": 0,
@@ -368,16 +354,10 @@ class OptunaSource:
     def take(self, n: int) -> list[Work]:
         while len(self.queue) < n and len(self.trials) < self.trials_wanted and not self._spent():
             self._ask()
-        work, self.queue = self.queue[:n], self.queue[n:]
-        self.running.update(w.agent for w in work)
-        return work
+        return self.pop(n)
 
     def stopped(self, stops: Sequence[Stop]) -> None:
-        for stop in stops:
-            self.running.discard(stop.agent)
-            previous = self.last.get(stop.agent)
-            self.steps += stop.step - (previous.step if previous else 0)
-            self.last[stop.agent] = stop
+        self.record(stops)
         t0 = time.perf_counter()
         for stop in stops:
             t = stop.agent // self.seeds
@@ -399,9 +379,6 @@ class OptunaSource:
     def resumable(self, agent: int) -> bool:
         return self.trials[agent // self.seeds].status == "running"
 
-    def copies(self) -> list[tuple[int, int]]:
-        return []
-
     def to_json(self) -> dict[str, Any]:
         self.write_study()  # the database on disk follows the checkpoints
         return {
@@ -415,10 +392,7 @@ class OptunaSource:
             ],
             "study": [_trial_json(t) for t in self.study.get_trials(deepcopy=False)],
             "sampler": base64.b64encode(pickle.dumps(self.study.sampler)).decode(),
-            "queue": [[w.agent, w.limit] for w in self.queue],
-            "running": sorted(self.running),
-            "last": [[s.agent, s.episode, s.step, s.rolling_mean, s.complete] for s in self.last.values()],
-            "steps": self.steps,
+            **self.groups_json(),
             "history": self.history,
         }
 
@@ -445,12 +419,7 @@ class OptunaSource:
             for s in self.trials
             if s.status == "running"
         }
-        # Queued work carries its trial's hyperparameters again: the driver's
-        # table only holds those of agents placed before the checkpoint.
-        self.queue = [Work(a, limit, self.build(self.trials[a // self.seeds].sample)) for a, limit in saved["queue"]]
-        self.running = set(saved["running"])
-        self.last = {int(a): Stop(int(a), int(e), int(st), float(m), bool(c)) for a, e, st, m, c in saved["last"]}
-        self.steps = saved["steps"]
+        self.restore_groups(saved, lambda t: self.build(self.trials[t].sample))
         self.history = saved["history"]
 
 

@@ -309,6 +309,19 @@ def replay_schedule(config: SweepConfig, schedule, checkpoint_dir: Path, *, work
     return outcome, finals
 
 
+def _search_metadata(config, agent_steps_search, agent_steps_heldout, winner, scores, timings, wall_s) -> dict:
+    """What every search adds to ``metadata.json``."""
+    return {
+        "search": dataclasses.asdict(config.search),
+        "agent_steps_search": agent_steps_search,
+        "agent_steps_heldout": agent_steps_heldout,
+        "winner": winner,
+        "heldout": scores,
+        "search_timings_s": {k: round(v, 3) for k, v in timings.items()},
+        "search_wall_s": round(wall_s, 3),
+    }
+
+
 def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers, log, started):
     """PBT's ending: the winner's schedule replayed on held-out seeds, and
     ``lineage.csv``, ``schedule.csv``, ``search.csv``, ``results.nc``,
@@ -350,7 +363,7 @@ def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers
             {
                 "member": m,
                 "score": final_scores[m],
-                "agent_steps": int(sum(source.last[a].step for a in source._agents(m))),
+                "agent_steps": int(sum(source.last[a].step for a in source.agents(m))),
                 **source.encoding.text(source.encoding.sample(source.values[m])),
             }
             for m in range(source.members)
@@ -422,17 +435,8 @@ def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers
         resumed=prepared.resume,
     )
     meta = results_lib.metadata(run, done, jax.devices(), source.members, {})
-    meta.update(
-        wall_s=round(wall_s, 3),
-        workers=workers,
-        search=dataclasses.asdict(config.search),
-        agent_steps_search=agent_steps,
-        agent_steps_heldout=heldout_steps,
-        winner=winner,
-        heldout=scores,
-        search_timings_s={k: round(v, 3) for k, v in timings.items()},
-        search_wall_s=round(wall_s, 3),
-    )
+    meta.update(wall_s=round(wall_s, 3), workers=workers)
+    meta.update(_search_metadata(config, agent_steps, heldout_steps, winner, scores, timings, wall_s))
     _files.write_json(out / "metadata.json", meta)
     shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
     return None
@@ -607,15 +611,7 @@ def _finish(
         )
         meta = results_lib.metadata(run, done, jax.devices(), len(configs), {})
         meta.update(wall_s=round(wall_s, 3), workers=workers)
-    meta.update(
-        search=dataclasses.asdict(config.search),
-        agent_steps_search=agent_steps_search,
-        agent_steps_heldout=agent_steps_heldout,
-        winner=winner,
-        heldout=scores,
-        search_timings_s={k: round(v, 3) for k, v in timings.items()},
-        search_wall_s=round(wall_s, 3),
-    )
+    meta.update(_search_metadata(config, agent_steps_search, agent_steps_heldout, winner, scores, timings, wall_s))
     _files.write_json(meta_path, meta)
     shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
     return heldout

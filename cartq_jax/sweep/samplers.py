@@ -28,9 +28,10 @@ and the pickled sampler (Optuna's own advice for resuming a seeded sampler).
 
 The study is kept in memory while the search runs, and written to
 ``study.db`` (SQLite, one Optuna trial per configuration, readable by
-``optuna-dashboard sqlite:///<results>/study.db``) at every checkpoint and at
-the end, through a temporary file and a rename: the database on disk is always
-the study of a checkpoint, with no trial half-recorded.
+``optuna-dashboard sqlite:///<results>/study.db``) at every checkpoint where it
+changed and at the end: a snapshot of the study, written in a background
+thread into a temporary file that is then renamed. The database on disk is
+always the study of a checkpoint, with no trial half-recorded.
 """
 
 from __future__ import annotations
@@ -161,8 +162,8 @@ def _trial_from_json(saved: dict[str, Any]):
     )
 
 
-def write_study(study: optuna.Study, path: Path) -> None:
-    """``study`` as a fresh SQLite database at ``path``, atomically."""
+def write_study(trials: Sequence[optuna.trial.FrozenTrial], user_attrs: dict[str, Any], path: Path) -> None:
+    """A study of ``trials`` as a fresh SQLite database at ``path``, atomically."""
     optuna = _optuna()
     import sqlalchemy
 
@@ -174,10 +175,33 @@ def write_study(study: optuna.Study, path: Path) -> None:
         storage.engine.dispose()
         sqlalchemy.event.listen(storage.engine, "connect", _unsynced)
         copy = optuna.create_study(storage=storage, study_name=STUDY_NAME, direction="maximize")
-        copy.add_trials(study.get_trials(deepcopy=False))
-        for key, value in study.user_attrs.items():
+        copy.add_trials(trials)
+        for key, value in user_attrs.items():
             copy.set_user_attr(key, value)
         storage.engine.dispose()
+
+
+class StudyWriter:
+    """Writes snapshots of a study to ``study.db`` in a background thread, in
+    the order given: Optuna's SQLite storage takes about 15 ms a trial, which
+    the search need not wait for (its own thread mostly waits on the workers)."""
+
+    def __init__(self, path: Path):
+        import concurrent.futures
+
+        self.path = path
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="study.db")
+        self._last = None
+
+    def submit(self, study: optuna.Study) -> None:
+        """Queue a write of ``study`` as it is now."""
+        snapshot = study.get_trials(deepcopy=True)
+        self._last = self._pool.submit(write_study, snapshot, dict(study.user_attrs), self.path)
+
+    def flush(self) -> None:
+        """Wait until every queued write is on disk (and raise its error, if any)."""
+        if self._last is not None:
+            self._last.result()
 
 
 def _unsynced(connection, _record) -> None:
@@ -248,7 +272,7 @@ class OptunaSource(halving.SeedGroups):
         # Seconds in Optuna (ask and suggest, report, should_prune, tell) and
         # writing study.db, for the overhead the search costs (this session).
         self.overhead_s = {"optuna_ask_tell": 0.0, "optuna_study_db": 0.0}
-        self._changes, self._written = 0, None
+        self._changes, self._written, self._writer = 0, None, None
 
     # ------------------------------------------------------------- trials
 
@@ -337,13 +361,20 @@ class OptunaSource(halving.SeedGroups):
             for s in self.trials
         ]
 
-    def write_study(self) -> None:
-        """Write ``study.db`` if the study changed since it was last written."""
-        if self.study_path is not None and self._written != self._version():
-            t0 = time.perf_counter()
-            write_study(self.study, self.study_path)
+    def write_study(self, wait: bool = False) -> None:
+        """Queue a write of ``study.db`` if the study changed since it was last
+        written; ``wait``: until every write is done."""
+        if self.study_path is None:
+            return
+        t0 = time.perf_counter()
+        if self._written != self._version():
+            if self._writer is None:
+                self._writer = StudyWriter(self.study_path)
+            self._writer.submit(self.study)
             self._written = self._version()
-            self.overhead_s["optuna_study_db"] += time.perf_counter() - t0
+        if wait and self._writer is not None:
+            self._writer.flush()
+        self.overhead_s["optuna_study_db"] += time.perf_counter() - t0
 
     def _version(self) -> tuple[int, int]:
         """Changes to the study so far: trials asked, and reports and tells."""

@@ -253,14 +253,14 @@ def run_search(
         evaluate=False,
     )
     if method == "optuna" and distributed.is_coordinator():
-        source.write_study()
+        source.write_study()  # in the background, while the held-out retraining runs
     search_s = time.perf_counter() - started
     if not distributed.is_coordinator():
         return None
     timings = {"search_compile": outcome.compile_s, "search_train": outcome.train_s, "search": search_s}
-    timings.update(getattr(source, "overhead_s", {}))
     agent_steps = int(sum(s.step for s in source.last.values()))
     if method == "pbt":
+        timings.update(source.overhead_s)
         return _finish_pbt(prepared, source, outcome, agent_steps, timings, workers=workers, log=log, started=started)
     if method == "optuna":
         configs = [config_lib.space_values(config, sample) for sample in source.samples()]
@@ -278,6 +278,7 @@ def run_search(
         workers=workers,
         log=log,
         started=started,
+        settle=None if method != "optuna" else lambda: (source.write_study(wait=True), source.overhead_s)[1],
     )
 
 
@@ -506,10 +507,13 @@ def _finish(
     workers: int,
     log: Callable[[str], None] | None,
     started: float,
+    settle: Callable[[], dict[str, float]] | None = None,
 ) -> results_lib.Results:
     """Retrain the winner and the incumbents on held-out seeds and write the
     search's files (``rows``: the ``search.csv`` rows from the labels; None
-    for a grid, which has its own files)."""
+    for a grid, which has its own files; ``settle``: called before the
+    metadata is written, e.g. to wait for ``study.db``, and returns more
+    timings)."""
     from cartq_jax.sweep import search_report
 
     config, out, run = prepared.config, prepared.out, prepared.config.run
@@ -569,8 +573,10 @@ def _finish(
             }
         ],
     )
-    wall_s = time.perf_counter() - started
     timings = {**timings, "heldout": heldout_s, "incumbents": incumbents_s}
+    if settle is not None:
+        timings.update(settle())
+    wall_s = time.perf_counter() - started
     table = None
     if rows is not None:
         import pandas as pd

@@ -2,12 +2,6 @@
 compiled sweep: real searches through the CLI, their study database,
 lineage, held-out replays, reproducibility and kill -9 resumes."""
 
-import csv
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +14,8 @@ from cartq_jax.hparams import Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import pbt, search
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests._cli import kill_once_written, sweep
+from tests._cli import rows as _rows
 
 SPACE = """
 [run]
@@ -59,18 +53,6 @@ def _config(tmp_path: Path, method: str, extra: str, chunk: int = 400, name: str
     path = tmp_path / name
     path.write_text(SPACE.format(method=method, extra=extra, chunk=chunk))
     return path
-
-
-def sweep(*args) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-
-
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def _study(out: Path):
@@ -142,18 +124,7 @@ def test_an_optuna_search_resumed_after_kill_9_reopens_the_same_study(tpe, tmp_p
     config = _config(tmp_path, "optuna", OPTUNA, chunk=40)
     reference = tpe
     out = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", str(config), "--out", str(out),
-         "--workers", "1"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    deadline = time.time() + 120
-    while not (out / "study.db").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    time.sleep(0.3)
-    assert proc.poll() is None, "the search finished before it could be killed"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_once_written(out / "study.db", "--config", config, "--out", out, "--workers", 1)
     # The database on disk is a checkpoint's study: every trial whole, none told twice.
     killed = _study(out)
     assert all(t.state.name in ("RUNNING", "COMPLETE", "PRUNED") for t in killed.trials)
@@ -244,19 +215,7 @@ def test_a_constant_schedule_replays_as_plain_training(tmp_path):
 def test_pbt_resumed_after_kill_9_gives_identical_files(population, tmp_path):
     config = _config(tmp_path, "pbt", PBT, chunk=40)
     out = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", str(config), "--out", str(out),
-         "--workers", "1"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    deadline = time.time() + 120
-    checkpoint = out / "checkpoint" / "stream.npz"
-    while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    time.sleep(0.5)
-    assert proc.poll() is None, "the search finished before it could be killed"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_once_written(out / "checkpoint" / "stream.npz", "--config", config, "--out", out, "--workers", 1, settle=0.5)
     result = sweep("--resume", "--out", out)
     assert result.returncode == 0, result.stderr
     # Chunk size does not change a run (tests/test_stream.py), so the module's run is the reference.

@@ -2,12 +2,6 @@
 and ASHA over a grid's configurations, streamed through fixed slots, and the
 held-out ending every search shares."""
 
-import csv
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +11,8 @@ import cartq_jax as cq
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import halving
 from cartq_jax.sweep.config import load_config
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests._cli import kill_once_written, sweep
+from tests._cli import rows as _rows
 
 # 6 configurations of coarse bins (they learn in tens of episodes) x 3 tuning seeds.
 GRID = """
@@ -55,18 +49,6 @@ def _grid(tmp_path: Path, method="halving", chunk=300, extra="", name="grid.toml
     path = tmp_path / name
     path.write_text(GRID.format(method=method, chunk=chunk, extra=extra))
     return path
-
-
-def sweep(*args) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-
-
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 SEARCH_FILES = ("search.csv", "anytime.csv", "heldout/summary.csv", "heldout/stats.csv")
@@ -157,19 +139,7 @@ def test_a_search_resumed_after_kill_9_gives_identical_files(searched, tmp_path)
     reference = tmp_path / "reference"
     assert sweep("--config", grid, "--out", reference, "--workers", 1).returncode == 0
     out = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", str(grid), "--out", str(out),
-         "--workers", "1"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    deadline = time.time() + 120
-    checkpoint = out / "checkpoint" / "stream.npz"
-    while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    time.sleep(0.3)
-    assert proc.poll() is None, "the search finished before it could be killed"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 1)
     assert not (out / "search.csv").exists()
     result = sweep("--resume", "--out", out)
     assert result.returncode == 0, result.stderr

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -148,6 +148,16 @@ class SeedGroups:
             previous = self.last.get(stop.agent)
             self.steps += stop.step - (previous.step if previous else 0)
             self.last[stop.agent] = stop
+
+    def arrivals(self, stops: Sequence[Stop], states: Sequence[Any]) -> Iterator[int]:
+        """The configurations whose seeds have now all arrived where they were
+        sent (``states[c].arrived`` collects them), as each completes: the
+        caller acts on one before the next stop is counted."""
+        for stop in stops:
+            c = stop.agent // self.seeds
+            states[c].arrived.append(stop.agent)
+            if len(states[c].arrived) == self.seeds:
+                yield c
 
     def pop(self, n: int) -> list[Work]:
         """The first ``n`` queued work items, now running."""
@@ -331,12 +341,8 @@ class HalvingSource(SeedGroups):
 
     def stopped(self, stops: Sequence[Stop]) -> None:
         self.record(stops)
-        for stop in stops:
-            c = stop.agent // self.seeds
-            state = self.configs[c]
-            state.arrived.append(stop.agent)
-            if len(state.arrived) == self.seeds:
-                self._reached(c)
+        for c in self.arrivals(stops, self.configs):
+            self._reached(c)
 
     def done(self) -> bool:
         return not self.queue and not self.running

@@ -390,12 +390,8 @@ class OptunaSource(halving.SeedGroups):
     def stopped(self, stops: Sequence[Stop]) -> None:
         self.record(stops)
         t0 = time.perf_counter()
-        for stop in stops:
-            t = stop.agent // self.seeds
-            state = self.trials[t]
-            state.arrived.append(stop.agent)
-            if len(state.arrived) == self.seeds:
-                self._reached(t)
+        for t in self.arrivals(stops, self.trials):
+            self._reached(t)
         self.overhead_s["optuna_ask_tell"] += time.perf_counter() - t0
 
     def _spent(self) -> bool:

@@ -1,0 +1,42 @@
+"""What the end-to-end tests of the searches share: the sweep CLI as a
+subprocess, CSV rows, and a run killed with SIGKILL once it has written a file."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def sweep(*args) -> subprocess.CompletedProcess:
+    """``python -m experiments.sweep --no-progress ARGS`` from the repository root."""
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def kill_once_written(marker: Path, *args, settle: float = 0.3) -> None:
+    """Start ``experiments.sweep ARGS``, wait until ``marker`` exists (and
+    ``settle`` seconds more), then kill it with SIGKILL; fails if the run
+    ended first."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while not marker.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(settle)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()

@@ -3,7 +3,10 @@
 Follows Agarwal et al. 2021, "Deep Reinforcement Learning at the Edge of the
 Statistical Precipice" (the ``rliable`` library): point estimates of the
 interquartile mean (IQM), mean, median and success rate, each with a
-stratified percentile-bootstrap confidence interval.
+stratified percentile-bootstrap confidence interval; and rliable's comparisons
+(:func:`probability_of_improvement`, :func:`performance_profile`,
+:func:`optimality_gap`, :func:`rank_distribution`), whose correspondence with
+rliable is set out above their definitions.
 
 Pure numpy; no jax and no I/O, so it can be used on saved results anywhere.
 
@@ -56,6 +59,11 @@ __all__ = [
     "iqm",
     "iqm_curve",
     "iqm_with_ci",
+    "optimality_gap",
+    "performance_profile",
+    "probability_of_improvement",
+    "probability_of_improvement_matrix",
+    "rank_distribution",
     "rolling_mean",
     "summarize",
 ]
@@ -483,3 +491,349 @@ def intervals_overlap(low: ArrayLike, high: ArrayLike) -> NDArray[np.bool_]:
     if lo.ndim != 1 or lo.shape != hi.shape:
         raise ValueError(f"low and high must be 1-D of equal length, got {lo.shape} and {hi.shape}")
     return (lo[:, None] <= hi[None, :]) & (lo[None, :] <= hi[:, None])
+
+
+# --------------------------------------------------------------------------
+# rliable's comparisons: probability of improvement, performance profiles,
+# optimality gap and rank distributions, each with a stratified bootstrap CI.
+#
+# Correspondence with rliable (Agarwal et al. 2021, ``rliable`` 1.2):
+#   * scores are ``(runs,)`` (one task, e.g. the seeds of one configuration)
+#     or ``(runs, tasks)``, rliable's layout; a 1-D vector is one task;
+#   * resampling is stratified: each task's runs are resampled with
+#     replacement independently (rliable's ``StratifiedBootstrap``); when a
+#     statistic takes several score arrays (probability of improvement, ranks)
+#     each array is resampled independently as well
+#     (``StratifiedIndependentBootstrap``);
+#   * CIs are percentile intervals of the bootstrap distribution, as
+#     :func:`bootstrap_ci` (rliable's default ``method='percentile'``);
+#   * the resample indices come from the ``rng`` passed in, drawn at once as
+#     ``rng.integers(0, runs, size=(reps, runs, tasks))`` per array, in
+#     argument order; rliable draws the same index arrays from NumPy's global
+#     legacy generator one replicate at a time, so the two agree exactly when
+#     given the same indices (the tests do that) and otherwise up to Monte Carlo
+#     error;
+#   * NaN is rejected with ``ValueError`` (as :func:`bootstrap_ci`); empty
+#     scores give NaN.
+# --------------------------------------------------------------------------
+
+
+def _scores_2d(scores: ArrayLike, name: str = "scores") -> NDArray[np.float64]:
+    """``scores`` as ``(runs, tasks)`` float64 (a 1-D vector is one task)."""
+    x = np.asarray(scores, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2:
+        raise ValueError(f"{name} must be (runs,) or (runs, tasks), got shape {x.shape}")
+    if np.isnan(x).any():
+        raise ValueError(f"{name} contain NaN; drop or impute missing values first")
+    return x
+
+
+def _resample_counts(rng: np.random.Generator, reps: int, runs: int, tasks: int) -> NDArray[np.float64]:
+    """How often each run is drawn in each stratified resample: shape
+    ``(reps, runs, tasks)``, every ``[r, :, t]`` summing to ``runs``. The
+    indices are ``rng.integers(0, runs, size=(reps, runs, tasks))``, the same
+    draw as :func:`bootstrap_ci` makes."""
+    idx = rng.integers(0, runs, size=(reps, runs, tasks))  # (reps, runs, tasks)
+    cell = (np.arange(reps)[:, None, None] * tasks + np.arange(tasks)[None, None, :]) * runs + idx
+    counts = np.bincount(cell.reshape(-1), minlength=reps * tasks * runs).reshape(reps, tasks, runs)
+    return np.swapaxes(counts, 1, 2).astype(np.float64)
+
+
+def _win_matrix(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``[t, a, b]``: 1 if ``x[a, t] > y[b, t]``, 1/2 if equal, else 0; shape (tasks, runs_x, runs_y)."""
+    xa, yb = x.T[:, :, None], y.T[:, None, :]
+    return (xa > yb) + 0.5 * (xa == yb)
+
+
+def probability_of_improvement(
+    x: ArrayLike,
+    y: ArrayLike,
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+) -> tuple[float, float, float]:
+    """Probability that a run of X scores higher than a run of Y, with its CI.
+
+    ``P(X > Y) + ½ P(X = Y)`` for one run drawn from each, per task, averaged
+    over tasks: the Mann–Whitney U statistic over ``runs_x · runs_y``, exactly
+    rliable's ``metrics.probability_of_improvement`` (which also gives 0.5 for
+    identical score arrays, as this formula does). 0.5 means neither is
+    better; ``P(Y > X) = 1 - P(X > Y)``.
+
+    Args:
+        x, y: Shapes ``(runs_x,)``/``(runs_y,)`` or ``(runs_x, tasks)`` /
+            ``(runs_y, tasks)``; the number of runs may differ, the tasks
+            must not. NaN-free.
+        reps, confidence: As :func:`bootstrap_ci`.
+        rng: Draws X's resample indices first, then Y's
+            (``StratifiedIndependentBootstrap``).
+
+    Returns:
+        ``(probability, low, high)`` in [0, 1]; NaN for empty input.
+    """
+    _check_confidence(confidence, reps)
+    a, b = _scores_2d(x, "x"), _scores_2d(y, "y")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"x and y must have the same tasks, got shapes {a.shape} and {b.shape}")
+    if a.size == 0 or b.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    wins = _win_matrix(a, b)  # (tasks, runs_x, runs_y)
+    point = float(wins.mean(axis=(1, 2)).mean())
+    wx = _resample_counts(rng, reps, a.shape[0], a.shape[1])  # (reps, runs_x, tasks)
+    wy = _resample_counts(rng, reps, b.shape[0], b.shape[1])  # (reps, runs_y, tasks)
+    boot = np.einsum("rat,tab,rbt->r", wx, wins, wy) / (a.shape[0] * b.shape[0] * a.shape[1])
+    low, high = _percentile_interval(boot, confidence)
+    return point, float(low), float(high)
+
+
+def probability_of_improvement_matrix(
+    scores: Sequence[ArrayLike],
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`probability_of_improvement` of every ordered pair of methods.
+
+    Each method's runs are resampled once per replicate and that resample
+    serves all its pairs (common random numbers: the marginal bootstrap of
+    each pair is the one :func:`probability_of_improvement` makes), so
+    ``P[j, i] = 1 - P[i, j]`` holds for the estimates and the CIs alike.
+
+    Args:
+        scores: ``K`` arrays, each ``(runs_k,)`` or ``(runs_k, tasks)``.
+        reps, confidence: As :func:`bootstrap_ci`.
+        rng: Draws method 0's indices, then method 1's, and so on.
+
+    Returns:
+        ``(probability, low, high)``, each ``(K, K)``: ``[i, j]`` is
+        ``P(X_i > X_j)``; the diagonal is 0.5 with a collapsed interval.
+    """
+    _check_confidence(confidence, reps)
+    arrays = [_scores_2d(s, f"scores[{k}]") for k, s in enumerate(scores)]
+    if len({a.shape[1] for a in arrays}) > 1:
+        raise ValueError("every score array must have the same tasks")
+    k = len(arrays)
+    point = np.full((k, k), 0.5)
+    low, high = point.copy(), point.copy()
+    if any(a.size == 0 for a in arrays):
+        nan = np.full((k, k), np.nan)
+        return nan, nan.copy(), nan.copy()
+    counts = [_resample_counts(rng, reps, a.shape[0], a.shape[1]) for a in arrays]  # (reps, runs_k, tasks)
+    for i in range(k):
+        for j in range(i + 1, k):
+            wins = _win_matrix(arrays[i], arrays[j])  # (tasks, runs_i, runs_j)
+            scale = arrays[i].shape[0] * arrays[j].shape[0] * arrays[i].shape[1]
+            point[i, j] = wins.mean(axis=(1, 2)).mean()
+            boot = np.einsum("rat,tab,rbt->r", counts[i], wins, counts[j]) / scale
+            lo, hi = _percentile_interval(boot, confidence)
+            low[i, j], high[i, j] = lo, hi
+            point[j, i] = 1.0 - point[i, j]
+            low[j, i], high[j, i] = 1.0 - hi, 1.0 - lo
+    return point, low, high
+
+
+def performance_profile(
+    scores: ArrayLike,
+    taus: ArrayLike,
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Score distribution: the fraction of runs (over all tasks) scoring
+    strictly above each threshold τ, with pointwise CIs.
+
+    rliable's ``create_performance_profile`` with its default
+    ``use_score_distribution=True`` (``np.mean(scores > tau)`` over the whole
+    ``(runs, tasks)`` matrix). One resample per replicate serves every τ, as
+    in rliable, so each band is a pointwise interval.
+
+    Args:
+        scores: ``(runs,)`` or ``(runs, tasks)``, NaN-free (e.g. returns, no
+            normalisation needed for a single task).
+        taus: ``(thresholds,)``, in the units of ``scores``.
+        reps, confidence, rng: As :func:`bootstrap_ci` (the same index draw).
+
+    Returns:
+        ``(profile, low, high)``, each ``(thresholds,)``, fractions in [0, 1],
+        non-increasing in τ; NaN for empty scores.
+    """
+    _check_confidence(confidence, reps)
+    x = _scores_2d(scores)
+    t = np.asarray(taus, dtype=np.float64).reshape(-1)
+    if x.size == 0:
+        nan = np.full(t.shape, np.nan)
+        return nan, nan.copy(), nan.copy()
+    above = (x[:, :, None] > t[None, None, :]).astype(np.float64)  # (runs, tasks, thresholds)
+    point = above.mean(axis=(0, 1))
+    counts = _resample_counts(rng, reps, x.shape[0], x.shape[1])  # (reps, runs, tasks)
+    boot = np.einsum("rnt,ntk->rk", counts, above) / x.size  # (reps, thresholds)
+    low, high = _percentile_interval(boot, confidence, axis=0)
+    return point, np.asarray(low), np.asarray(high)
+
+
+def optimality_gap(
+    scores: ArrayLike,
+    target: float,
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+) -> tuple[float, float, float]:
+    """How far the runs fall short of ``target``: ``target - mean(min(scores,
+    target))`` over all runs and tasks, with its CI.
+
+    rliable's ``metrics.aggregate_optimality_gap`` with ``gamma = target``
+    (rliable works on human-normalised scores and defaults to ``gamma = 1``;
+    here scores stay in return units, and the natural target is the most a
+    CartPole episode can return, ``max_episode_steps``). Scores above the
+    target count as the target: a gap of 0 means every run reached it.
+
+    Args:
+        scores: ``(runs,)`` or ``(runs, tasks)``, NaN-free.
+        target: The score that counts as optimal, in the units of ``scores``.
+        reps, confidence, rng: As :func:`bootstrap_ci` (the same index draw).
+
+    Returns:
+        ``(gap, low, high)``, in the units of ``scores``, each in
+        ``[0, target - min(scores)]``; NaN for empty scores.
+    """
+    x = np.asarray(scores, dtype=np.float64)
+    if x.size == 0:
+        return float("nan"), float("nan"), float("nan")
+
+    def gap(a: NDArray[np.float64], axis: Axis) -> Any:
+        return target - np.mean(np.minimum(a, target), axis=axis)
+
+    low, high = bootstrap_ci(x, gap, reps=reps, confidence=confidence, rng=rng)
+    return float(gap(x, None)), low, high
+
+
+def _poisson_binomial(q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``P(sum of independent Bernoulli(q[j]) = r)`` for ``q`` of shape ``(J, ...)``:
+    shape ``(J + 1, ...)``, the count first (contiguous rows for the recursion)."""
+    dist = np.zeros((q.shape[0] + 1, *q.shape[1:]))
+    dist[0] = 1.0
+    for j in range(q.shape[0]):
+        moved = dist[: j + 1] * q[j]
+        dist[: j + 2] *= 1.0 - q[j]
+        dist[1 : j + 2] += moved
+    return dist
+
+
+def _shared_counts(values: NDArray[np.float64], owner: NDArray[np.int_], k: int) -> NDArray[np.int_]:
+    """For each value, how many other methods have a run equal to it (in the data, so in every
+    resample at most as many): shape ``(values,)``."""
+    equal = values[:, None] == values[None, :]  # (values, values)
+    methods = equal.astype(np.float64) @ (owner[:, None] == np.arange(k)[None, :])  # (values, K)
+    methods[np.arange(values.size), owner] = 0.0
+    return (methods > 0).sum(axis=1)
+
+
+def _rank_point(arrays: list[NDArray[np.float64]], weights: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """Rank probabilities ``(reps, K, K)`` (``[r, i, rank]``, averaged over
+    tasks) of methods whose runs carry ``weights[k]`` of shape ``(reps, runs_k,
+    tasks)`` (resample counts, or ones for the data itself).
+
+    Method ``i`` with run value ``v`` and tie-breaking key ``u ~ U(0, 1)`` is
+    beaten by method ``j`` with probability ``q_j = P(X_j > v) + P(X_j = v)(1 -
+    u)`` (random keys order tied methods uniformly), independently over ``j``;
+    its rank is then Poisson-binomial in ``q``, and integrating over ``u`` is
+    exact with ``ceil(K / 2)`` Gauss–Legendre nodes (the integrand is a
+    polynomial of degree ``K - 1``). Values that no other method shares need
+    one node: their ``q`` does not depend on ``u``.
+    """
+    k = len(arrays)
+    reps, tasks = weights[0].shape[0], arrays[0].shape[1]
+    out = np.zeros((reps, k, k))
+    for t in range(tasks):
+        values = np.concatenate([a[:, t] for a in arrays])  # (values,)
+        owner = np.concatenate([np.full(a.shape[0], i) for i, a in enumerate(arrays)])  # (values,)
+        vweight = np.concatenate([w[:, :, t] / a.shape[0] for a, w in zip(arrays, weights, strict=True)], axis=1)
+        others = (owner[None, :] != np.arange(k)[:, None]).astype(np.float64)  # (K, values)
+        # P(X_j > v) and P(X_j = v) for every method j and value v: (K, reps, values)
+        greater = (
+            np.stack(
+                [
+                    w[:, :, t] @ (a[:, t, None] > values[None, :]).astype(np.float64) / a.shape[0]
+                    for a, w in zip(arrays, weights, strict=True)
+                ]
+            )
+            * others[:, None, :]
+        )
+        equal = (
+            np.stack(
+                [
+                    w[:, :, t] @ (a[:, t, None] == values[None, :]).astype(np.float64) / a.shape[0]
+                    for a, w in zip(arrays, weights, strict=True)
+                ]
+            )
+            * others[:, None, :]
+        )
+        # Nodes per value: the integrand's degree in u is the number of other methods sharing the value.
+        shared = _shared_counts(values, owner, k)
+        nodes_of = shared // 2 + 1  # (values,): exact for a polynomial of degree `shared`
+        per_value = np.zeros((reps, values.size, k))  # P(rank = r) of each value
+        for nodes in np.unique(nodes_of):
+            sel = nodes_of == nodes
+            u, wu = np.polynomial.legendre.leggauss(int(nodes))
+            u, wu = (u + 1.0) / 2.0, wu / 2.0  # on [0, 1]
+            q = greater[:, :, sel, None] + equal[:, :, sel, None] * (1.0 - u)  # (K, reps, values, nodes)
+            dist = _poisson_binomial(q)  # (K + 1, reps, values, nodes)
+            per_value[:, sel, :] = np.moveaxis(dist[:k] @ wu, 0, -1)  # (reps, values, K)
+        for i in range(k):
+            sel = owner == i
+            out[:, i, :] += np.einsum("rv,rvk->rk", vweight[:, sel], per_value[:, sel, :])
+    return out / tasks
+
+
+def rank_distribution(
+    scores: Sequence[ArrayLike],
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+    chunk: int = 200,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The probability of each method's rank, averaged over tasks, with CIs.
+
+    Rank 0 is the best. ``[i, r]`` is the probability that, drawing one run
+    of every method on a task, method ``i`` has exactly ``r`` methods scoring
+    above it, ties broken uniformly at random; averaged over tasks. This is
+    the rank comparison of the rliable paper (its Colab's
+    ``get_rank_matrix``, which rliable 1.2's package does not ship): there it
+    is a Monte Carlo estimate from 100,000 draws; here it is computed exactly
+    (the limit of those draws), and bootstrapped like
+    :func:`probability_of_improvement_matrix` (each method's runs resampled
+    independently, per task).
+
+    Args:
+        scores: ``K`` arrays, each ``(runs_k,)`` or ``(runs_k, tasks)``, NaN-free.
+        reps, confidence: As :func:`bootstrap_ci`.
+        rng: Draws method 0's indices, then method 1's, and so on.
+        chunk: Replicates computed at once (memory: about ``chunk · K · runs ·
+            K²/2 · 8`` bytes).
+
+    Returns:
+        ``(probability, low, high)``, each ``(K, K ranks)``; every row of
+        ``probability`` and every column sums to 1 (up to rounding).
+    """
+    _check_confidence(confidence, reps)
+    arrays = [_scores_2d(s, f"scores[{k}]") for k, s in enumerate(scores)]
+    if len({a.shape[1] for a in arrays}) > 1:
+        raise ValueError("every score array must have the same tasks")
+    k = len(arrays)
+    if k == 0 or any(a.size == 0 for a in arrays):
+        nan = np.full((k, k), np.nan)
+        return nan, nan.copy(), nan.copy()
+    point = _rank_point(arrays, [np.ones((1, *a.shape)) for a in arrays])[0]
+    counts = [_resample_counts(rng, reps, a.shape[0], a.shape[1]) for a in arrays]  # (reps, runs_k, tasks)
+    boot = np.concatenate(
+        [_rank_point(arrays, [c[s : s + chunk] for c in counts]) for s in range(0, reps, chunk)]
+    )  # (reps, K, K)
+    low, high = _percentile_interval(boot, confidence, axis=0)
+    return point, np.asarray(low), np.asarray(high)

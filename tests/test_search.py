@@ -11,14 +11,17 @@ import cartq_jax as cq
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import halving
 from cartq_jax.sweep.config import load_config
+from tests import _oracles as oracle
 from tests._cli import kill_once_written, sweep
 from tests._cli import rows as _rows
 
-# 6 configurations of coarse bins (they learn in tens of episodes) x 3 tuning seeds.
+# 6 configurations of coarse bins (they learn in tens of episodes) x 8 tuning seeds: enough for the
+# IQM (the mean of the middle 4) to differ from the mean and the median.
+SEEDS = 8
 GRID = """
 [run]
 seed = 11
-seeds = 3
+seeds = 8
 max_episodes = 90
 window = 10
 threshold = 70.0
@@ -93,21 +96,75 @@ def test_a_search_writes_every_file(searched):
     assert "What won" in (searched / "report.md").read_text()
 
 
-def test_halving_decides_what_the_full_curves_say(searched, full_grid):
-    # Paused agents resume exactly where they stopped, so the search's rung
-    # scores are those of the same agents trained straight through, and
-    # replaying the scheduler on the full grid's curves makes the same choices.
-    grid = cq.open_results(full_grid)
-    returns = grid.dataset["episode_return"].values.reshape(18, -1)
-    lengths = grid.dataset["episode_length"].values.reshape(18, -1)
-    source = halving.replay(halving.HalvingSource(6, 3, 90, 10, 3, seed=11), returns, lengths, 10, 16)
+def _curves(full_grid: Path) -> oracle.Curves:
+    """The full grid's curves: the same agents as the search's, trained straight through."""
+    data = cq.open_results(full_grid).dataset
+    returns = data["episode_return"].values.reshape(6 * SEEDS, -1).astype(float)
+    lengths = data["episode_length"].values.reshape(6 * SEEDS, -1).astype(np.int64)
+    return oracle.Curves(returns, lengths, SEEDS, window=10)
+
+
+def _assert_search_csv(rows: list[dict], expected: dict[int, oracle.Outcome], curves: oracle.Curves) -> None:
+    """Every configuration's status, rung reached, agent-steps and score at every rung, as the rules say."""
+    for c, want in expected.items():
+        row = rows[c]
+        assert (row["status"], int(row["rung_reached"])) == (want.status, want.rung_reached), c
+        assert int(row["agent_steps"]) == curves.config_steps(c, want.rung_reached), c
+        for e in (10, 30, 90):
+            if e in want.scores:
+                np.testing.assert_allclose(float(row[f"score_at_{e}"]), want.scores[e], rtol=1e-6, err_msg=str(c))
+            else:
+                assert row[f"score_at_{e}"] == "", (c, e)
+
+
+def _heldout_iqm(folder: Path) -> float:
+    from scipy import stats as scipy_stats
+
+    final = cq.open_results(folder).dataset["final_mean"].values.reshape(-1).astype(float)
+    return float(scipy_stats.trim_mean(final, 0.25))
+
+
+def test_halving_follows_the_rules_on_real_training(searched, full_grid):
+    # Paused agents resume exactly where they stopped, so the full grid's curves are the search's
+    # up to every rung; the oracle (tests/_oracles.py) applies successive halving's rules to them.
+    curves = _curves(full_grid)
+    expected = oracle.successive_halving(curves, range(6), [10, 30, 90], 0, 3, "iqm")
     rows = _rows(searched / "search.csv")
-    for c, row in enumerate(rows):
-        assert row["status"] == source.configs[c].status
-        for episodes, score in source.configs[c].scores.items():
-            np.testing.assert_allclose(float(row[f"score_at_{episodes}"]), score, rtol=1e-5)
-    # The search costs less than the grid.
-    assert sum(int(r["agent_steps"]) for r in rows) < int(grid.metadata["agent_steps"])
+    _assert_search_csv(rows, expected, curves)
+    import json
+
+    meta = json.loads((searched / "metadata.json").read_text())
+    assert meta["winner"] == oracle.winner(expected, 90)
+    total = sum(int(r["agent_steps"]) for r in rows)
+    assert meta["agent_steps_search"] == total < int(cq.open_results(full_grid).metadata["agent_steps"])
+    # anytime.csv: who led after each completed rung, and the agent-steps spent by then.
+    leads = oracle.halving_leads(curves, expected, [10, 30, 90])
+    anytime = _rows(searched / "anytime.csv")
+    assert [(int(a["config"]), int(a["agent_steps"])) for a in anytime] == oracle.anytime_rows(leads, total)
+    assert float(anytime[-1]["iqm"]) == pytest.approx(_heldout_iqm(searched / "heldout"), rel=1e-9)
+    # With 8 seeds the IQM is its own statistic: a search ranking by another would write other scores.
+    for metric in ("median", "mean"):
+        other = oracle.successive_halving(curves, range(6), [10, 30, 90], 0, 3, metric)
+        assert any(other[c].scores[10] != pytest.approx(expected[c].scores[10], rel=1e-6) for c in range(6))
+
+
+@pytest.mark.parametrize("metric", ["iqm", "median", "mean"])
+@pytest.mark.parametrize("brackets", [1, 2])
+def test_every_metric_and_bracket_ranks_the_real_curves_by_the_rules(full_grid, metric, brackets):
+    """The scheduler replayed on the real curves (``halving.replay``: the same decisions as in training,
+    by the test above) against the oracle, for each metric and with Hyperband's brackets."""
+    curves = _curves(full_grid)
+    source = halving.replay(
+        halving.HalvingSource(6, SEEDS, 90, 10, 3, brackets=brackets, metric=metric, seed=11),
+        curves.returns, curves.lengths, curves.window, 16,
+    )  # fmt: skip
+    members = {b: [c for c in range(6) if source.configs[c].bracket == b] for b in range(brackets)}
+    assert [len(m) for m in members.values()] == ([6] if brackets == 1 else [4, 2])  # weights 9 : 5, see below
+    expected = {}
+    for b, configs in members.items():  # bracket b starts at rung b
+        expected.update(oracle.successive_halving(curves, configs, [10, 30, 90], b, 3, metric))
+    oracle.assert_matches(source.configs, expected)
+    assert source.winner() == oracle.winner(expected, 90)
 
 
 def test_held_out_seeds_never_overlap_tuning_seeds_and_best_toml_reruns_them(searched, tmp_path):
@@ -148,14 +205,27 @@ def test_a_search_resumed_after_kill_9_gives_identical_files(searched, tmp_path)
     assert load_config(out / "best.toml") == load_config(reference / "best.toml")
 
 
-def test_asha_and_brackets_run_and_promote_by_their_rules(tmp_path):
+def test_asha_with_brackets_promotes_by_the_recorded_order_of_arrival(full_grid, tmp_path):
     out = tmp_path / "asha"
     result = sweep("--config", _grid(tmp_path, extra="asynchronous = true\nbrackets = 2"), "--out", out)
     assert result.returncode == 0, result.stderr
     rows = _rows(out / "search.csv")
-    assert {r["bracket"] for r in rows} == {"0", "1"}
-    # Bracket 1 starts at the second rung.
-    assert all(r["score_at_10"] == "" for r in rows if r["bracket"] == "1")
+    curves = _curves(full_grid)
+    # Hyperband's weights for rungs 10, 30, 90 (s_max = 2, η = 3) are ceil(3/3·9) = 9 and ceil(3/2·3) = 5:
+    # 6 configurations, 3.86 : 2.14, give brackets of 4 and 2; bracket 1 starts at rung 30.
+    members = {b: [c for c, r in enumerate(rows) if r["bracket"] == str(b)] for b in (0, 1)}
+    assert [len(members[0]), len(members[1])] == [4, 2]
+    expected = {}
+    for b, configs in members.items():
+        arrivals = {}
+        for e in (10, 30):
+            arrived = [c for c in configs if rows[c][f"arrival_at_{e}"] != ""]
+            arrivals[e] = sorted(arrived, key=lambda c, e=e: int(rows[c][f"arrival_at_{e}"]))
+        expected.update(oracle.asha(curves, configs, [10, 30, 90], b, 3, "iqm", arrivals))
+    _assert_search_csv(rows, expected, curves)
+    import json
+
+    assert json.loads((out / "metadata.json").read_text())["winner"] == oracle.winner(expected, 90)
     assert (out / "heldout" / "summary.csv").exists()
 
 

@@ -60,17 +60,32 @@ def rungs(min_episodes: int, reduction_factor: int, max_episodes: int) -> list[i
 def bracket_sizes(num_configs: int, brackets: int, ladder: int, reduction_factor: int) -> list[int]:
     """Configurations per bracket, in Hyperband's proportions (at least one each).
 
+    Bracket ``b`` (``s = s_max - b`` halvings, ``s_max = ladder - 1``) has the
+    weight ``n_b = ceil((s_max + 1) / (s + 1) · η^s)`` of Li et al. (2018),
+    Algorithm 1. ``num_configs`` is apportioned to the weights by largest
+    remainders (ties to the lower bracket), so a grid of exactly Hyperband's
+    ``Σ n_b`` configurations gets the paper's ``n_b``. A bracket whose share
+    rounds to 0 gets 1, and the rest is apportioned again among the others.
+
     ``ladder``: rungs of bracket 0 (the most aggressive)."""
     s_max = ladder - 1
-    weights = np.array(
-        [math.ceil((s_max + 1) / (s_max - b + 1) * reduction_factor ** (s_max - b)) for b in range(brackets)], float
-    )
-    extra = num_configs - brackets
-    share = weights / weights.sum() * extra
-    sizes = np.floor(share).astype(int)
-    for b in np.argsort(-(share - sizes), kind="stable")[: extra - sizes.sum()]:
-        sizes[b] += 1
-    return (sizes + 1).tolist()
+    weights = [math.ceil((s_max + 1) / (s_max - b + 1) * reduction_factor ** (s_max - b)) for b in range(brackets)]
+    sizes = [1] * brackets  # fixed at 1 unless apportioned below
+    free, left = list(range(brackets)), num_configs
+    while free:
+        total = sum(weights[b] for b in free)
+        share = {b: divmod(weights[b] * left, total) for b in free}  # exact: (floor, remainder)
+        extra = left - sum(q for q, _ in share.values())
+        for b in sorted(free, key=lambda b: -share[b][1])[:extra]:  # stable: ties to the lower bracket
+            share[b] = (share[b][0] + 1, 0)
+        empty = [b for b in free if share[b][0] == 0]
+        if not empty:
+            for b in free:
+                sizes[b] = share[b][0]
+            break
+        free = [b for b in free if b not in empty]
+        left -= len(empty)
+    return sizes
 
 
 def check(num_configs: int, min_episodes: int, reduction_factor: int, max_episodes: int, brackets: int) -> None:
@@ -318,9 +333,11 @@ class HalvingSource(SeedGroups):
         return self.rank(finished, self.ladder[-1])[0]
 
     def rows(self) -> list[dict[str, Any]]:
-        """``search.csv``'s columns of every configuration (besides its hyperparameters)."""
+        """``search.csv``'s columns of every configuration (besides its hyperparameters); with ASHA also
+        ``arrival_at_<episodes>``, its place (0, 1, ...) in its bracket's order of arrival at each rung below
+        ``R``, empty where it did not arrive."""
         steps = self.steps_per_config(len(self.configs))
-        return [
+        rows = [
             {
                 "bracket": state.bracket,
                 "status": state.status,
@@ -330,6 +347,14 @@ class HalvingSource(SeedGroups):
             }
             for c, state in enumerate(self.configs)
         ]
+        if self.asynchronous:  # ASHA's decisions depend on the order of arrival: record it
+            for row in rows:
+                row.update({f"arrival_at_{e}": "" for e in self.ladder[:-1]})
+            for b, recorded in enumerate(self.recorded):
+                for k, order in recorded.items():
+                    for position, c in enumerate(order):
+                        rows[c][f"arrival_at_{self.ladder[b + k]}"] = position
+        return rows
 
     # --------------------------------------------------------- Source protocol
 

@@ -65,7 +65,10 @@ class AgentResults:
         eval_mean, eval_std: Greedy return under the official CartPole-v1 rules
             over ``eval_episodes`` episodes (NaN if none); (agents,).
         q_tables: Final policy tables (:func:`cartq_jax.trainer.policy_table`),
-            (agents, tilings * num_states, 2), or None if not kept.
+            (agents, tilings * num_states, 2), or None if not kept; with
+            ``q_table_agents``, only those agents' tables, in that order.
+        q_table_agents: The agents (row indices of the other fields) whose
+            tables ``q_tables`` holds; None: every agent (or no tables).
     """
 
     returns: np.ndarray
@@ -78,9 +81,12 @@ class AgentResults:
     eval_mean: np.ndarray
     eval_std: np.ndarray
     q_tables: np.ndarray | None = None
+    q_table_agents: np.ndarray | None = None
 
     @classmethod
     def concatenate(cls, parts: Sequence[AgentResults]) -> AgentResults:
+        if any(p.q_table_agents is not None for p in parts):
+            raise ValueError("cannot concatenate results that hold only some agents' tables")
         fields = {}
         for f in dataclasses.fields(cls):
             values = [getattr(p, f.name) for p in parts]
@@ -88,8 +94,15 @@ class AgentResults:
         return cls(**fields)
 
     def take(self, rows: np.ndarray) -> AgentResults:
-        """The results of agents ``rows``."""
-        return AgentResults(**{k: None if v is None else v[rows] for k, v in dataclasses.asdict(self).items()})
+        """The results of agents ``rows`` (the tables of those of them that have one)."""
+        rows = np.asarray(rows)
+        fields = {k: None if v is None else v[rows] for k, v in dataclasses.asdict(self).items()}
+        if self.q_table_agents is not None:
+            where = {int(a): i for i, a in enumerate(self.q_table_agents)}
+            kept = [(j, where[int(a)]) for j, a in enumerate(np.arange(len(self.returns))[rows]) if int(a) in where]
+            fields["q_table_agents"] = np.asarray([j for j, _ in kept], np.int64)
+            fields["q_tables"] = self.q_tables[[i for _, i in kept]]
+        return AgentResults(**fields)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}

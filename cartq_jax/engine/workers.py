@@ -241,6 +241,7 @@ def train_agents(
     slots: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
     while_evaluating: Callable[[AgentResults], None] | None = None,
+    tables_of: Callable[[AgentResults], Sequence[int]] | None = None,
 ) -> tuple[AgentResults | None, Timings, Shapes]:
     """Train, evaluate and collect every agent, streamed through fixed slots.
 
@@ -259,6 +260,11 @@ def train_agents(
         while_evaluating: Called on process 0 with the results before
             evaluation (``eval_mean`` and ``eval_std`` NaN) while the
             workers evaluate.
+        tables_of: Without ``settings.keep_q_tables``: called with the
+            results (no tables) and returns the agents whose final tables to
+            return (``results.q_tables`` holds only theirs, ``q_table_agents``
+            names them). Every finished agent's table is held until
+            evaluation anyway; this spares a copy of all of them.
 
     Returns:
         ``(results, timings, shapes)``; ``results`` is None on processes other
@@ -297,6 +303,12 @@ def train_agents(
     if not distributed.is_coordinator():
         return None, timings, shapes
     results = results_of(outcome, evaluations, everyone, settings.keep_q_tables)
+    if tables_of is not None and not settings.keep_q_tables:
+        chosen = np.asarray(tables_of(results), np.int64).reshape(-1)
+        results.q_table_agents = chosen
+        like = next(iter(outcome.finished.values())).policy
+        tables = [outcome.finished[int(a)].policy for a in chosen]
+        results.q_tables = np.stack(tables) if tables else np.zeros((0, *like.shape), like.dtype)
     timings.agent_steps = int(results.steps.sum())
     return results, timings, shapes
 

@@ -415,7 +415,8 @@ class RunConfig:
     """Wall-clock seconds between checkpoints, written at the end of the first chunk past them (>= 0; 0: after
     every chunk). A killed run resumes from its last checkpoint."""
     save_q_tables: _Flag = False
-    """Save every agent's final Q-table with the results."""
+    """Save every agent's final Q-table with the results (without it, only the best configuration's, by final
+    IQM, for all its seeds)."""
 
     @model_validator(mode="before")
     @classmethod

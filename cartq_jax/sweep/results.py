@@ -171,18 +171,33 @@ def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, at
     return path
 
 
-def write_q_tables(path: Path, configs, results: AgentResults, seeds: int) -> Path:
-    """``q_tables.npz``: per configuration ``c``, ``q_<c>`` of shape (seeds,
-    tilings_c * prod(bins_c), 2) (tiling ``t``'s rows ``t * prod(bins_c)``
-    on; double Q's ``Q_A + Q_B``), ``bins_<c>`` and ``bounds_<c>`` (NaN for
-    explicit edges); loads with ``allow_pickle=False``."""
+def config_tables(tables: np.ndarray, config: dict[str, Any], max_tilings: int) -> np.ndarray:
+    """An engine's policy tables (..., max_tilings * num_states, 2), cut to
+    configuration ``config``'s own rows (..., tilings * prod(bins), 2):
+    tiling ``t``'s ``prod(bins)`` rows start at row ``t * num_states``."""
+    num_states = tables.shape[-2] // max_tilings  # rows per tiling
+    rows = int(np.prod(config["bins"]))
+    blocks = [tables[..., t * num_states : t * num_states + rows, :] for t in range(config["tilings"])]
+    return np.concatenate(blocks, axis=-2)
+
+
+def write_q_tables(
+    path: Path, configs, results: AgentResults, seeds: int, only: Sequence[int] | None = None
+) -> Path:
+    """``q_tables.npz``: per configuration ``c`` (of ``only``; default all),
+    ``q_<c>`` of shape (seeds, tilings_c * prod(bins_c), 2) (tiling ``t``'s
+    rows ``t * prod(bins_c)`` on; double Q's ``Q_A + Q_B``), ``bins_<c>`` and
+    ``bounds_<c>`` (NaN for explicit edges); loads with ``allow_pickle=False``.
+    ``results.q_tables`` holds every agent's table or (``q_table_agents``)
+    at least those of ``only``'s configurations."""
     arrays = {}
-    tables = _by_config(results.q_tables, len(configs), seeds)
-    num_states = tables.shape[2] // max(config["tilings"] for config in configs)  # rows per tiling
-    for c, config in enumerate(configs):
-        rows = int(np.prod(config["bins"]))
-        blocks = [tables[c, :, t * num_states : t * num_states + rows] for t in range(config["tilings"])]
-        arrays[f"q_{c}"] = np.concatenate(blocks, axis=1)
+    agents = np.arange(len(results.returns)) if results.q_table_agents is None else results.q_table_agents
+    row_of = {int(a): i for i, a in enumerate(agents)}
+    max_tilings = max(config["tilings"] for config in configs)
+    for c in range(len(configs)) if only is None else only:
+        config = configs[c]
+        tables = results.q_tables[[row_of[c * seeds + s] for s in range(seeds)]]
+        arrays[f"q_{c}"] = config_tables(tables, config, max_tilings)
         arrays[f"bins_{c}"] = np.asarray(config["bins"], dtype=np.int32)
         bounds = np.full((4, 2), np.nan) if config["bounds"] is None else config["bounds"]
         arrays[f"bounds_{c}"] = np.asarray(bounds, dtype=np.float64)
@@ -266,11 +281,68 @@ def git_commit(root: Path) -> str | None:
         return None
 
 
+CPU_FLAGS = ("fma", "f16c", "avx", "avx2", "avx512f", "avx512dq", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile")
+"""The CPU features recorded in the machine fingerprint: those that decide
+which instructions XLA:CPU emits (fused multiply-adds, vector widths)."""
+
+NEUTRAL_XLA_FLAGS = ("xla_force_host_platform_device_count",)
+"""``XLA_FLAGS`` entries that cannot change a result (they only split the
+CPU into devices), left out of the fingerprint's ``xla_flags``."""
+
+
+def _cpuinfo(path: Path = Path("/proc/cpuinfo")) -> tuple[str | None, list[str] | None]:
+    """The CPU model and which of :data:`CPU_FLAGS` it has (None, None where
+    ``/proc/cpuinfo`` cannot be read, e.g. off Linux)."""
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return (platform.processor() or None), None
+    model, flags = None, None
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key in ("model name", "Model", "cpu model") and model is None:
+            model = value.strip()
+        elif key in ("flags", "Features") and flags is None:
+            flags = set(value.split())
+    return model or platform.processor() or None, None if flags is None else [f for f in CPU_FLAGS if f in flags]
+
+
+def machine_fingerprint() -> dict[str, Any]:
+    """What decides whether another machine reproduces a run bit for bit:
+    the CPU model and its FMA / AVX-512 flags (:data:`CPU_FLAGS`; None where
+    unknown), the architecture, jaxlib's version and git build, and the
+    ``XLA_FLAGS`` in force (less :data:`NEUTRAL_XLA_FLAGS`) and
+    ``jax_enable_x64``. Recorded as ``metadata.json``'s ``machine``."""
+    import os
+
+    import jax
+
+    model, flags = _cpuinfo()
+    try:
+        import jaxlib.version as jaxlib_version
+
+        build = getattr(jaxlib_version, "_git_hash", None)
+    except ImportError:  # pragma: no cover - jaxlib always comes with jax
+        build = None
+    xla_flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.lstrip("-").startswith(NEUTRAL_XLA_FLAGS)]
+    return {
+        "cpu_model": model,
+        "cpu_flags": flags,
+        "architecture": platform.machine() or None,
+        "jaxlib": package_versions().get("jaxlib"),
+        "jaxlib_build": build,
+        "xla_flags": " ".join(xla_flags),
+        "jax_enable_x64": bool(jax.config.jax_enable_x64),
+    }
+
+
 def metadata(run: RunConfig, timings: Timings, devices: list, num_configs: int, extra: dict) -> dict:
     import jax
 
     return {
         "packages": package_versions(),
+        "machine": machine_fingerprint(),
         "git_commit": git_commit(Path(__file__).resolve().parents[2]),
         "devices": [str(d) for d in devices],
         "device_count": len(devices),
@@ -390,7 +462,11 @@ class Results:
             with np.load(path, allow_pickle=False) as data:
                 for name in (f"q_{config}", f"bins_{config}", f"bounds_{config}"):
                     if name not in data.files:
-                        raise ResultsError(f"{path}: no array {name} (configuration {config})")
+                        saved = sorted(int(n[2:]) for n in data.files if n.startswith("q_"))
+                        raise ResultsError(
+                            f"{path}: no array {name} (configuration {config}); it holds configuration(s) "
+                            f"{', '.join(map(str, saved)) or 'none'} (run the sweep with --run.save-q-tables for all)"
+                        )
                 return QTables(q=data[f"q_{config}"], bins=data[f"bins_{config}"], bounds=data[f"bounds_{config}"])
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
             if isinstance(exc, ResultsError):
@@ -406,6 +482,37 @@ def _numbers(table, column: str) -> np.ndarray:
     if column not in table:
         return np.full(len(table), np.nan)
     return pd.to_numeric(table[column], errors="coerce").to_numpy(dtype=np.float64)
+
+
+def finished_kind(path: str | Path) -> str:
+    """What kind of finished results folder ``path`` is: ``"grid"`` (a
+    sweep's), ``"search"`` (one with ``best.toml`` and ``heldout/``: a search,
+    or a grid retrained on held-out seeds) or ``"pbt"``; reads only
+    ``metadata.json``.
+
+    Raises:
+        ResultsError: a path that is not a results folder, or one still running
+            (or stopped before it finished).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ResultsError(f"{path}: no such folder")
+    if not path.is_dir() or not (path / "config.toml").is_file():
+        raise ResultsError(f"{path}: not a results folder (no config.toml)")
+    if (path / CHECKPOINT_DIR).exists():
+        raise ResultsError(
+            f"{path}: still running, or stopped before it finished ({CHECKPOINT_DIR}/ is there); "
+            "let it finish or resume it with --resume"
+        )
+    if not (path / "metadata.json").is_file():
+        raise ResultsError(f"{path}: not finished (no metadata.json): still running, or stopped before it finished")
+    try:
+        meta = json.loads((path / "metadata.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ResultsError(f"{path / 'metadata.json'}: cannot read ({str(exc).splitlines()[0]})") from None
+    if (meta.get("search") or {}).get("method") == "pbt":
+        return "pbt"
+    return "search" if (path / "best.toml").is_file() else "grid"
 
 
 def open_results(path: str | Path) -> Results:

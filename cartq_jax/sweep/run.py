@@ -19,6 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cartq_jax import _files
 from cartq_jax._errors import InputError
 from cartq_jax.engine import distributed
@@ -248,6 +250,14 @@ def train_prepared(
 
         return search.run_search(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)
     started = time.perf_counter()
+    per_config: list[dict[str, float]] = []
+
+    def best_tables(trained) -> list[int]:
+        """The best configuration's agents (all its seeds), whose tables are saved by default."""
+        per_config[:] = results_lib.config_stats(prepared.configs, trained, run.seeds, seed=run.seed)
+        best = best_config(per_config)
+        return [] if best is None else list(range(best * run.seeds, (best + 1) * run.seeds))
+
     results, timings, shapes = train_agents(
         prepared.agents,
         agents_lib.key_data(run.seed, len(prepared.configs), run.seeds, run.first_seed),
@@ -262,10 +272,11 @@ def train_prepared(
         while_evaluating=lambda trained: results_lib.write_plots(
             out, prepared.configs, prepared.config.varied, trained, run
         ),
+        tables_of=best_tables,
     )
     if results is None:
         return None
-    _write_results(prepared, results, timings, shapes, workers, time.perf_counter() - started)
+    _write_results(prepared, results, timings, shapes, workers, time.perf_counter() - started, per_config or None)
     results = results_lib.open_results(out)
     if config_lib.heldout_count(prepared.config.search):
         from cartq_jax.sweep import search
@@ -275,11 +286,32 @@ def train_prepared(
     return results_lib.open_results(out)
 
 
-def _write_results(prepared: Prepared, results, timings: Timings, shapes: Shapes, workers: int, wall_s: float):
+def best_config(per_config: list[dict[str, float]]) -> int | None:
+    """The configuration with the largest finite ``final_iqm`` (the first on
+    ties; :meth:`Results.best_config` of the folder); None if none has one."""
+    values = np.asarray([row["final_iqm"] for row in per_config], dtype=np.float64)
+    if not np.isfinite(values).any():
+        return None
+    return int(np.argmax(np.where(np.isfinite(values), values, -np.inf)))
+
+
+def _write_results(
+    prepared: Prepared,
+    results,
+    timings: Timings,
+    shapes: Shapes,
+    workers: int,
+    wall_s: float,
+    per_config: list[dict[str, float]] | None = None,
+):
     import jax
 
     config, configs, out, run = prepared.config, prepared.configs, prepared.out, prepared.config.run
-    per_config = results_lib.config_stats(configs, results, run.seeds, seed=run.seed)
+    if per_config is None:
+        per_config = results_lib.config_stats(configs, results, run.seeds, seed=run.seed)
+    saved = list(range(len(configs)))
+    if not run.save_q_tables:  # the best configuration's, all its seeds
+        saved = [] if results.q_table_agents is None or not len(results.q_table_agents) else [best_config(per_config)]
     results_lib.write_summary(out / "summary.csv", configs, results, run.seeds)
     results_lib.write_stats(out / "stats.csv", configs, per_config)
     meta = results_lib.metadata(
@@ -295,13 +327,14 @@ def _write_results(prepared: Prepared, results, timings: Timings, shapes: Shapes
             "devices_per_worker": jax.device_count() if workers == 1 else 1,
             # timings_s.compile is short when this cache held the programs.
             "compile_cache": os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir,
+            "q_tables": "all" if run.save_q_tables else saved,
         },
     )
     results_lib.write_dataset(
         out / "results.nc", configs, results, run, {"master_seed": run.seed, "source": config.source}
     )
-    if run.save_q_tables:
-        results_lib.write_q_tables(out / "q_tables.npz", configs, results, run.seeds)
+    if saved:
+        results_lib.write_q_tables(out / "q_tables.npz", configs, results, run.seeds, saved)
     _files.write_json(out / "metadata.json", meta)
 
 

@@ -16,15 +16,15 @@ median) over its seeds of the rolling mean return at that moment.
 * Asynchronous (``asynchronous = true``; ASHA, Li et al. 2020, with the rule
   of Ray Tune's ``AsyncHyperBandScheduler``): a configuration that reaches a
   rung goes on at once unless its score is below the ``(1 - 1/η)`` quantile
-  of the scores already recorded at that rung (the first always goes on). No
+  of the scores recorded at that rung before it (the first always goes on). No
   configuration waits for a rung to fill, but the decisions depend on the order
   in which configurations arrive, which the rounds fix for a given layout
   (slots per device, workers, chunk size) and no more.
 * Brackets (``brackets > 1``; Hyperband, Li et al. 2017): bracket ``b``
   starts at rung ``b``. The grid's configurations are dealt to brackets in
   Hyperband's proportions ``n_b ∝ ceil((s+1)/(s_b+1) · η^s_b)`` (``s_b`` the
-  halvings in bracket ``b``, ``s`` the most), in an order shuffled from the
-  master seed.
+  halvings in bracket ``b``, ``s`` the most; :func:`bracket_sizes`), in an
+  order shuffled from the master seed.
 
 Paused agents keep their whole state and continue exactly where they stopped,
 so a configuration's curve up to any rung equals the same configuration

@@ -1,9 +1,19 @@
-"""``python -m experiments.halving_study`` end to end, on a small grid."""
+"""``python -m experiments.halving_study`` end to end, on a small grid: its
+halving run and its replays on seed groups held against the rules
+(``tests/_oracles.py``) on the grid's own curves."""
 
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+import cartq_jax as cq
+from tests import _oracles as oracle
+from tests._cli import rows
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -45,6 +55,42 @@ def test_the_study_compares_halving_with_the_grid_and_measures_the_caveat(tmp_pa
     caveat = json.loads((out / "caveat.json").read_text())
     assert caveat["seeds"] == 32 and len(caveat["groups"]) == 2
     assert "groups" in report and "dropped it in" in report
+    ladder = oracle.rungs(10, 3, 60)
+    # The halving run decides what the rules say of the grid run's curves (the same 16 tuning seeds).
+    grid_curves = _curves(out / "grid", 16)
+    expected = oracle.successive_halving(grid_curves, range(4), ladder, 0, 3, "iqm")
+    searched = rows(out / "halving" / "search.csv")
+    assert [(r["status"], int(r["rung_reached"])) for r in searched] == [
+        (expected[c].status, expected[c].rung_reached) for c in range(4)
+    ]
+    assert halving_meta["winner"] == oracle.winner(expected, 60)
+    # Each group's replay picks what the rules pick on that group's 16 seeds, and is scored on the others.
+    data = cq.open_results(out / "caveat").dataset
+    final = data["final_mean"].values.astype(float)  # (config, seed)
+    iqm = lambda x: float(scipy_stats.trim_mean(x, 0.25))  # noqa: E731
+    assert caveat["best"] == int(np.argmax([iqm(f) for f in final]))
+    for group in caveat["groups"]:
+        inside = np.arange(16 * group["group"], 16 * group["group"] + 16)
+        outside = np.setdiff1d(np.arange(32), inside)
+        curves = _curves(out / "caveat", 16, inside)
+        picks = oracle.successive_halving(curves, range(4), ladder, 0, 3, "iqm")
+        pick = oracle.winner(picks, 60)
+        assert group["halving_pick"] == pick
+        assert group["halving_agent_steps"] == sum(curves.config_steps(c, picks[c].rung_reached) for c in range(4))
+        assert group["grid_agent_steps"] == sum(curves.config_steps(c, 60) for c in range(4))
+        assert group["grid_pick"] == int(np.argmax([iqm(f[inside]) for f in final]))
+        assert group["halving_pick_iqm_outside"] == pytest.approx(iqm(final[pick, outside]), rel=1e-12)
+
+
+def _curves(folder: Path, seeds: int, inside: np.ndarray | None = None) -> oracle.Curves:
+    data = cq.open_results(folder).dataset
+    returns, lengths = data["episode_return"].values, data["episode_length"].values  # (config, seed, episode)
+    if inside is not None:
+        returns, lengths = returns[:, inside], lengths[:, inside]
+    episodes = returns.shape[-1]
+    return oracle.Curves(
+        returns.reshape(-1, episodes).astype(float), lengths.reshape(-1, episodes).astype(np.int64), seeds, 10
+    )
 
 
 def test_bad_caveat_seeds_get_one_line_and_exit_2(tmp_path):

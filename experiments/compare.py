@@ -14,8 +14,8 @@ The command takes the sweep's flags (``--config``, ``--out``, ``--seeds``,
 ``--resume``, ``--overwrite``, ``--run.*``, ...) and writes the sweep's files
 plus ``report.md`` (the winner on each representation with its IQM and 95%
 stratified bootstrap CI, the algorithm × representation table, and the
-sample-efficiency ranking of the algorithms, saying which of them the CIs
-cannot tell apart), ``plots/algorithm_curves.png`` (each algorithm's best
+sample-efficiency ranking of the algorithms by their probability of improvement
+over the others, saying which pairs its CIs cannot tell apart), ``plots/algorithm_curves.png`` (each algorithm's best
 configuration, mean learning curve with a 95% CI band) and
 ``plots/algorithm_heatmap.png`` (the table as a heatmap). ``--resume --out
 DIR`` of a finished run trains nothing and rewrites only those three files.
@@ -157,6 +157,8 @@ class Comparison:
     cells: np.ndarray  # (algorithms, representations) best configuration of each cell
     auc: np.ndarray  # (configs, seeds) normalised area under each agent's learning curve
     efficiency: list[Interval]  # (algorithms,) IQM of the AUC of each algorithm's best cells, with its CI
+    improvement: np.ndarray  # (3, algorithms, algorithms) P(a > b) on the AUC, CI low, CI high
+    final_scores: np.ndarray  # (configs, seeds) final_mean of every agent
 
     def note(self, config: int) -> str:
         """The tuned hyperparameters of ``config``, e.g. ``α=0.1 λ=0``; "" if none vary."""
@@ -170,17 +172,46 @@ class Comparison:
         return sorted(range(len(values)), key=lambda a: (-values[a] if np.isfinite(values[a]) else np.inf, a))
 
     @property
-    def ranking(self) -> list[int]:
-        """The algorithms by sample efficiency, best first (ties: grid order)."""
-        values = [i.value for i in self.efficiency]
-        return sorted(range(len(values)), key=lambda a: (-values[a] if np.isfinite(values[a]) else np.inf, a))
+    def average_improvement(self) -> np.ndarray:
+        """(algorithms,) each algorithm's mean probability of improvement over the others (0.5 alone)."""
+        p, k = self.improvement[0], len(self.algorithms)
+        if k < 2:
+            return np.full(k, 0.5)
+        return (p.sum(axis=1) - np.diag(p)) / (k - 1)
 
     @property
-    def overlap(self) -> np.ndarray:
-        """(algorithms, algorithms): whether their sample-efficiency CIs overlap."""
+    def ranking(self) -> list[int]:
+        """The algorithms by sample efficiency, best first: by their mean probability of improvement
+        over the others, then by IQM, then grid order."""
+        score, values = self.average_improvement, [i.value for i in self.efficiency]
+        return sorted(
+            range(len(values)),
+            key=lambda a: (-score[a], -values[a] if np.isfinite(values[a]) else np.inf, a),
+        )
+
+    @property
+    def indistinguishable(self) -> np.ndarray:
+        """(algorithms, algorithms): whether the CI of P(a > b) on sample efficiency contains 0.5."""
+        _, low, high = self.improvement
+        return (low <= 0.5) & (high >= 0.5)
+
+    def tied_with_winner(self, r: int) -> list[int]:
+        """The algorithms that representation ``r``'s winner cannot be told from: the CI of P(winner > a)
+        on the final means of the two cells' seeds contains 0.5 (in :meth:`column_order`)."""
         from cartq_jax import stats
 
-        return stats.intervals_overlap([i.low for i in self.efficiency], [i.high for i in self.efficiency])
+        order = self.column_order(r)
+        winner = int(self.cells[order[0], r])
+        rng = np.random.default_rng(np.random.SeedSequence([self.results.config.run.seed, 11, r]))
+        tied = []
+        for a in order[1:]:
+            other = int(self.cells[a, r])
+            _, low, high = stats.probability_of_improvement(
+                self.final_scores[winner], self.final_scores[other], reps=REPS, confidence=CONFIDENCE, rng=rng
+            )
+            if low <= 0.5 <= high:
+                tied.append(a)
+        return tied
 
     def best_of_algorithm(self, a: int) -> int:
         """Algorithm ``a``'s best configuration over all representations (highest final IQM; ties: first)."""
@@ -238,6 +269,12 @@ def compare(results) -> Comparison:
         for a in range(len(algorithms))
     ]
     tuned = [p for p in results.varied if p not in (*REPRESENTATION_KEYS, "algorithm")]
+    improvement = stats.probability_of_improvement_matrix(
+        [auc[cells[a]].T for a in range(len(algorithms))],  # (seeds, representations) each
+        reps=REPS,
+        confidence=CONFIDENCE,
+        rng=np.random.default_rng(np.random.SeedSequence([seed, 10])),
+    )
     return Comparison(
         results=results,
         expanded=expanded,
@@ -251,6 +288,8 @@ def compare(results) -> Comparison:
         cells=cells,
         auc=auc,
         efficiency=[Interval(*s) for s in scores],
+        improvement=np.stack(improvement),
+        final_scores=results.dataset.final_mean.values.astype(np.float64),
     )
 
 
@@ -379,7 +418,8 @@ def _winners(n: Comparison) -> list[str]:
         f"By the IQM over seeds of the final {run.window}-episode mean return of each algorithm's best configuration",
         f"on that representation. 'reached': the seeds whose {run.window}-episode mean reached {run.threshold:g}; "
         "'not distinguishable':",
-        "the other algorithms whose 95% CI overlaps the winner's.",
+        "the other algorithms for which the 95% CI of P(winner > algorithm), the probability that a seed of",
+        "the winner scores higher than a seed of the other (Mann–Whitney), contains 0.5.",
         "",
         "| representation | winner | final IQM | reached | runner-up | not distinguishable from the winner |",
         "|---|---|---|---|---|---|",
@@ -397,7 +437,7 @@ def _winners(n: Comparison) -> list[str]:
         ]
         if len(order) > 1:
             second = int(n.cells[order[1], r])
-            tied = [a for a in order[1:] if n.final[winner].overlaps(n.final[int(n.cells[a, r])])]
+            tied = n.tied_with_winner(r)
             row += [
                 f"{_code(n.algorithms[order[1]])}: {n.final[second].text()}",
                 ", ".join(_code(n.algorithms[a]) for a in tied) if tied else "none: a clear winner",
@@ -449,15 +489,18 @@ def _curves(n: Comparison) -> list[str]:
     return [*lines, "", "![Learning curves per algorithm](plots/algorithm_curves.png)", ""]
 
 
-def _pairs(n: Comparison, overlapping: bool) -> str:
+def _pairs(n: Comparison, indistinguishable: bool) -> str:
     ranked = n.ranking
-    word = " and " if overlapping else " above "
-    pairs = [
-        f"{_code(n.algorithms[a])}{word}{_code(n.algorithms[b])}"
-        for i, a in enumerate(ranked)
-        for b in ranked[i + 1 :]
-        if bool(n.overlap[a, b]) == overlapping
-    ]
+    p, low, high = n.improvement
+    pairs = []
+    for i, a in enumerate(ranked):
+        for b in ranked[i + 1 :]:
+            if bool(n.indistinguishable[a, b]) != indistinguishable:
+                continue
+            x, y = (a, b) if indistinguishable or p[a, b] > 0.5 else (b, a)
+            word = " and " if indistinguishable else " above "
+            ci = f"P = {p[x, y]:.2f} [{low[x, y]:.2f}, {high[x, y]:.2f}]"
+            pairs.append(f"{_code(n.algorithms[x])}{word}{_code(n.algorithms[y])} ({ci})")
     return "; ".join(pairs) if pairs else "none"
 
 
@@ -474,14 +517,24 @@ def _efficiency(n: Comparison) -> list[str]:
         f"{run.seeds} × {reps} scores, with a 95% CI",
         "from a bootstrap that resamples the seeds within each representation (stratified).",
         "",
-        "| rank | algorithm | IQM of the mean return per episode | " + " | ".join(n.representations) + " |",
-        "|---|---|---|" + "---|" * reps,
+        "Ranked by the probability of improvement (Agarwal et al. 2021): P(a > b), the probability that",
+        "a seed of algorithm a has a higher score than a seed of b on the same representation (ties count",
+        "half, averaged over representations), with a 95% CI from the same stratified bootstrap; the",
+        "rank is by each algorithm's mean P(a > b) over the others.",
+        "",
+        "| rank | algorithm | IQM of the mean return per episode | mean P(a > others) | "
+        + " | ".join(n.representations)
+        + " |",
+        "|---|---|---|---|" + "---|" * reps,
     ]
     from cartq_jax import stats
 
     for rank, a in enumerate(n.ranking, 1):
         per = [f"{float(stats.iqm(n.auc[int(n.cells[a, r])])):.1f}" for r in range(reps)]
-        lines.append(f"| {rank} | {_code(n.algorithms[a])} | {n.efficiency[a].text()} | " + " | ".join(per) + " |")
+        mean_p = f"{n.average_improvement[a]:.2f}"
+        lines.append(
+            f"| {rank} | {_code(n.algorithms[a])} | {n.efficiency[a].text()} | {mean_p} | " + " | ".join(per) + " |"
+        )
     lines += [
         "",
         "(the last columns: IQM over the seeds on each representation alone)",
@@ -491,8 +544,8 @@ def _efficiency(n: Comparison) -> list[str]:
         return [*lines, "Only one algorithm: nothing to rank.", ""]
     return [
         *lines,
-        f"- Not distinguishable (their 95% CIs overlap): {_pairs(n, True)}.",
-        f"- Distinguishable (their 95% CIs are disjoint): {_pairs(n, False)}.",
+        f"- Not distinguishable (the 95% CI of P(a > b) contains 0.5): {_pairs(n, True)}.",
+        f"- Distinguishable (the 95% CI of P(a > b) excludes 0.5): {_pairs(n, False)}.",
         "",
     ]
 
@@ -504,8 +557,8 @@ def _reading(n: Comparison) -> list[str]:
         "",
         "- Each cell's configuration is chosen on the same seeds it is then scored on, so its IQM is",
         "  optimistic, the more so the more configurations the cell has to choose from.",
-        "- Overlapping 95% CIs do not show that two methods are equal, only that these seeds cannot order",
-        "  them; disjoint CIs are a strong difference.",
+        "- A CI of P(a > b) that contains 0.5 does not show that two methods are equal, only that these",
+        "  seeds cannot order them.",
         f"- The final return is the training return (ε-greedy or softmax exploration still on), over the last "
         f"{run.window}",
         "  episodes; `summary.csv`'s `eval_mean` has the greedy return of the final tables under the official",

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.stats
 import xarray as xr
 from PIL import Image
 
@@ -127,15 +128,20 @@ def _auc(out: Path) -> np.ndarray:
 # ----------------------------------------------------------------------- tests
 
 
+def _final_means(out: Path) -> np.ndarray:
+    return xr.load_dataset(out / "results.nc").final_mean.values.astype(np.float64)  # (configs, seeds)
+
+
 def test_report_winners_and_table_follow_from_the_results(run):
     report = (run / "report.md").read_text()
     per = _per_config(run)
+    final = _final_means(run)
     assert np.allclose(per["iqm"], per["stats_iqm"], rtol=1e-6)  # stats.csv's IQM is summary.csv's
     cells = _cells(per)
 
     winners = _table(report, "## Winner per representation")
     assert [row[0] for row in winners[1:]] == REPRESENTATIONS
-    for row in winners[1:]:
+    for r, row in enumerate(winners[1:]):
         scores = {a: per.loc[cells[a, row[0]]] for a in ALGORITHMS}
         order = sorted(ALGORITHMS, key=lambda a: (-scores[a]["iqm"], ALGORITHMS.index(a)))
         best = scores[order[0]]
@@ -143,7 +149,16 @@ def test_report_winners_and_table_follow_from_the_results(run):
         assert row[2] == _ci(best["iqm"], best["low"], best["high"])
         runner = scores[order[1]]
         assert row[4] == f"`{order[1]}`: " + _ci(runner["iqm"], runner["low"], runner["high"])
-        tied = [a for a in order[1:] if scores[a]["low"] <= best["high"] and best["low"] <= scores[a]["high"]]
+        # Not distinguishable: the CI of P(winner > a) over the two cells' seeds contains 0.5.
+        rng = np.random.default_rng(np.random.SeedSequence([SEED, 11, r]))
+        tied = []
+        for a in order[1:]:
+            x, y = final[cells[order[0], row[0]]], final[cells[a, row[0]]]
+            p, low, high = stats.probability_of_improvement(x, y, reps=2000, rng=rng)
+            u = scipy.stats.mannwhitneyu(x, y, alternative="greater").statistic
+            assert p == pytest.approx(u / SEEDS**2)  # Mann-Whitney
+            if low <= 0.5 <= high:
+                tied.append(a)
         assert row[5] == (", ".join(f"`{a}`" for a in tied) if tied else "none: a clear winner")
 
     table = _table(report, "## Final return: algorithm × representation")
@@ -167,37 +182,57 @@ def test_ranking_and_its_distinguishable_pairs_follow_from_results_nc(run):
     per = _per_config(run)
     cells = _cells(per)
     auc = _auc(run)
-    ranked = {}
+    ranked, scores = {}, {}
     for a in ALGORITHMS:
-        scores = auc[[cells[a, r] for r in REPRESENTATIONS]].T  # (seeds, representations)
-        low, high = stats.bootstrap_ci(scores, stats.iqm, reps=2000, rng=np.random.default_rng(SEED))
-        ranked[a] = (float(stats.iqm(scores)), low, high, [float(stats.iqm(auc[cells[a, r]])) for r in REPRESENTATIONS])
-    order = sorted(ALGORITHMS, key=lambda a: (-ranked[a][0], ALGORITHMS.index(a)))
+        scores[a] = auc[[cells[a, r] for r in REPRESENTATIONS]].T  # (seeds, representations)
+        low, high = stats.bootstrap_ci(scores[a], stats.iqm, reps=2000, rng=np.random.default_rng(SEED))
+        ranked[a] = (
+            float(stats.iqm(scores[a])),
+            low,
+            high,
+            [float(stats.iqm(auc[cells[a, r]])) for r in REPRESENTATIONS],
+        )
+    # P(a > b) on the AUC, per representation, averaged: Mann-Whitney; its CI from the stratified bootstrap.
+    p, low, high = stats.probability_of_improvement_matrix(
+        [scores[a] for a in ALGORITHMS], reps=2000, rng=np.random.default_rng(np.random.SeedSequence([SEED, 10]))
+    )
+    for i, a in enumerate(ALGORITHMS):
+        for j, b in enumerate(ALGORITHMS):
+            if i != j:
+                u = [
+                    scipy.stats.mannwhitneyu(x, y, alternative="greater").statistic
+                    for x, y in zip(scores[a].T, scores[b].T, strict=True)
+                ]
+                assert p[i, j] == pytest.approx(np.mean(u) / SEEDS**2)
+    mean_p = {a: (p[i].sum() - 0.5) / (len(ALGORITHMS) - 1) for i, a in enumerate(ALGORITHMS)}
+    order = sorted(ALGORITHMS, key=lambda a: (-mean_p[a], -ranked[a][0], ALGORITHMS.index(a)))
 
     rows = _table(report, "## Sample efficiency")
-    assert rows[0][:3] == ["rank", "algorithm", "IQM of the mean return per episode"]
+    assert rows[0][:4] == ["rank", "algorithm", "IQM of the mean return per episode", "mean P(a > others)"]
     assert [row[1] for row in rows[1:]] == [f"`{a}`" for a in order]
     for rank, (row, a) in enumerate(zip(rows[1:], order, strict=True), 1):
-        point, low, high, per_representation = ranked[a]
-        assert row[0] == str(rank) and row[2] == _ci(point, low, high)
-        assert row[3:] == [f"{v:.1f}" for v in per_representation]
+        point, lo, hi, per_representation = ranked[a]
+        assert row[0] == str(rank) and row[2] == _ci(point, lo, hi) and row[3] == f"{mean_p[a]:.2f}"
+        assert row[4:] == [f"{v:.1f}" for v in per_representation]
 
     def pairs(label: str) -> set[frozenset[str]]:
-        line = re.search(rf"^- {label} \(their 95% CIs [a-z ]+\): (.*)\.$", report, re.M).group(1)
+        line = re.search(rf"^- {label} \(the 95% CI of P\(a > b\) [a-z ]+0\.5\): (.*)\.$", report, re.M).group(1)
         if line == "none":
             return set()
         return {frozenset(re.findall(r"`([a-z_]+)`", pair)) for pair in line.split("; ")}
 
-    overlapping, disjoint = pairs("Not distinguishable"), pairs("Distinguishable")
+    tied, apart = pairs("Not distinguishable"), pairs("Distinguishable")
     every = {frozenset((a, b)) for i, a in enumerate(ALGORITHMS) for b in ALGORITHMS[i + 1 :]}
-    assert overlapping | disjoint == every and not overlapping & disjoint
+    assert tied | apart == every and not tied & apart
+    index = {a: i for i, a in enumerate(ALGORITHMS)}
     for pair in every:
         a, b = sorted(pair)
-        overlap = ranked[a][1] <= ranked[b][2] and ranked[b][1] <= ranked[a][2]
-        assert (pair in overlapping) == overlap, (a, b, ranked[a], ranked[b])
-    # Disjoint pairs read "higher-ranked above lower-ranked".
-    for higher, lower in re.findall(r"`([a-z_]+)` above `([a-z_]+)`", report):
-        assert ranked[higher][0] > ranked[lower][0]
+        contains = low[index[a], index[b]] <= 0.5 <= high[index[a], index[b]]
+        assert (pair in tied) == contains, (a, b)
+    # Distinguishable pairs read "better above worse", with P(better > worse) and its CI.
+    for better, worse, shown in re.findall(r"`([a-z_]+)` above `([a-z_]+)` \((P = [^)]*)\)", report):
+        i, j = index[better], index[worse]
+        assert p[i, j] > 0.5 and shown == f"P = {p[i, j]:.2f} [{low[i, j]:.2f}, {high[i, j]:.2f}]"
 
 
 def test_plots_are_valid_pngs(run):
@@ -247,25 +282,39 @@ def test_existing_results_are_not_overwritten(run):
     assert {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
 
 
+def _made_up(p: list[list[float]], half: float) -> np.ndarray:
+    """(3, k, k): P(a > b) and a CI of +-half around it (mirrored below the diagonal)."""
+    p = np.asarray(p)
+    return np.stack([p, p - half, p + half])
+
+
 def test_the_ranking_statements_follow_the_intervals(run):
-    # The same report with made-up sample-efficiency CIs, so that both statements have pairs.
+    # The same report with a made-up P(a > b), so that both statements have pairs.
     import cartq_jax as cq
     from experiments import compare as compare_lib
 
     n = compare_lib.compare(cq.open_results(run))
-    interval = compare_lib.Interval
-    made_up = [interval(10.0, 9.0, 11.0), interval(3.0, 2.0, 4.0), interval(8.0, 7.5, 9.5)]  # in ALGORITHMS order
-    text = compare_lib.report(dataclasses.replace(n, efficiency=made_up))
-    assert "- Not distinguishable (their 95% CIs overlap): `q_learning` and `expected_sarsa`.\n" in text
+    # In ALGORITHMS order: q_learning beats both; sarsa and expected_sarsa cannot be told apart.
+    made_up = _made_up([[0.5, 0.9, 0.8], [0.1, 0.5, 0.45], [0.2, 0.55, 0.5]], 0.08)
+    text = compare_lib.report(dataclasses.replace(n, improvement=made_up))
     assert (
-        "- Distinguishable (their 95% CIs are disjoint): `q_learning` above `sarsa`; `expected_sarsa` above `sarsa`.\n"
-        in text
+        "- Not distinguishable (the 95% CI of P(a > b) contains 0.5): `expected_sarsa` and `sarsa` "
+        "(P = 0.55 [0.47, 0.63]).\n" in text
+    )
+    assert (
+        "- Distinguishable (the 95% CI of P(a > b) excludes 0.5): `q_learning` above `expected_sarsa` "
+        "(P = 0.80 [0.72, 0.88]); `q_learning` above `sarsa` (P = 0.90 [0.82, 0.98]).\n" in text
     )
     rows = _table(text, "## Sample efficiency")
-    assert [row[1] for row in rows[1:]] == ["`q_learning`", "`expected_sarsa`", "`sarsa`"]
-    apart = [interval(1.0, 0.5, 1.5), interval(3.0, 2.5, 3.5), interval(5.0, 4.5, 5.5)]
-    text = compare_lib.report(dataclasses.replace(n, efficiency=apart))
-    assert "- Not distinguishable (their 95% CIs overlap): none.\n" in text
+    assert [row[1] for row in rows[1:]] == ["`q_learning`", "`expected_sarsa`", "`sarsa`"]  # mean P: .85, .35, .28
+    apart = _made_up([[0.5, 0.1, 0.2], [0.9, 0.5, 0.3], [0.8, 0.7, 0.5]], 0.05)
+    text = compare_lib.report(dataclasses.replace(n, improvement=apart))
+    assert "- Not distinguishable (the 95% CI of P(a > b) contains 0.5): none.\n" in text
+    assert [row[1] for row in _table(text, "## Sample efficiency")[1:]] == [
+        "`expected_sarsa`",
+        "`sarsa`",
+        "`q_learning`",
+    ]
 
 
 # ------------------------------------------------- what compare added to the library

@@ -16,6 +16,7 @@ from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import pbt, search
 from tests._cli import kill_once_written, sweep
 from tests._cli import rows as _rows
+from tests._pruner_replay import assert_pruned_as_optuna_replays, documented_pruner
 
 SPACE = """
 [run]
@@ -89,8 +90,10 @@ def test_an_optuna_search_keeps_its_study_in_study_db(tpe):
     assert len(study.trials) == len(rows) == 8  # one Optuna trial per configuration
     states = {"complete": "COMPLETE", "pruned": "PRUNED"}
     assert [t.state.name for t in study.trials] == [states[r["status"]] for r in rows]
-    pruned = [t for t in study.trials if t.state.name == "PRUNED"]
-    assert pruned, "the pruner pruned nothing"
+    # Every decision is the one Optuna's SuccessiveHalvingPruner(min_resource=10,
+    # reduction_factor=3), replayed on the recorded reports in their order, makes.
+    replay = assert_pruned_as_optuna_replays(tpe / "study.db", documented_pruner("halving", 10, 3, 60), [10, 30])
+    assert any(replay.decisions.values()) and not all(replay.decisions.values())
     for trial, row in zip(study.trials, rows, strict=True):
         # Intermediate values are the rung scores the search recorded.
         for step, value in trial.intermediate_values.items():
@@ -112,9 +115,14 @@ def test_samplers_are_seeded_and_differ(tmp_path):
         drawn = []
         for _ in range(2):
             source = search.make_source(config)
-            drawn.append([w.agent for w in source.take(12)] and [t.sample for t in source.trials])
+            work = [(w.agent, w.limit) for w in source.take(12)]
+            # 12 free slots ask all 4 trials at once, each seed of each to max_episodes (no pruner).
+            assert work == [(a, 60) for a in range(12)], sampler
+            drawn.append([t.sample for t in source.trials])
         assert drawn[0] == drawn[1], sampler  # the same seed draws the same trials
+        assert len({str(sample) for sample in drawn[0]}) == 4, sampler  # four different trials
         params[sampler] = drawn[0]
+    # Until a trial completes, CMA-ES draws with a RandomSampler of the same seed: QMC differs.
     assert params["random"] != params["cmaes"] or params["random"] != params["qmc"]
 
 
@@ -131,8 +139,9 @@ def test_an_optuna_search_resumed_after_kill_9_reopens_the_same_study(tpe, tmp_p
     result = sweep("--resume", "--out", out, "--workers", 1)  # the same layout: the same order of reports
     assert result.returncode == 0, result.stderr
     assert (out / "search.csv").read_bytes() == (reference / "search.csv").read_bytes()
-    assert [(t.params, t.value, t.state) for t in _study(out).trials] == [
-        (t.params, t.value, t.state) for t in _study(reference).trials
+    # The same trials, decisions, and reports in the same order.
+    assert [(t.params, t.value, t.state, t.user_attrs) for t in _study(out).trials] == [
+        (t.params, t.value, t.state, t.user_attrs) for t in _study(reference).trials
     ]
 
 
@@ -161,7 +170,8 @@ def test_pbt_writes_its_lineage_and_exploits_by_the_rules(population):
                     row["discretizer"] == by[(g - 1, int(row["parent"]))]["discretizer"]
                 )  # the table's shape comes along
             else:
-                assert (int(row["parent"]) == m and m not in bottom) or int(row["parent"]) == m
+                # One group: every bottom member exploits, so the others are the rest.
+                assert int(row["parent"]) == m and m not in bottom
                 assert {k: row[k] for k in ("alpha", "gamma", "discretizer")} == {
                     k: by[(g - 1, m)][k] for k in ("alpha", "gamma", "discretizer")
                 }
@@ -174,19 +184,32 @@ def test_pbt_writes_its_lineage_and_exploits_by_the_rules(population):
 
 
 def test_pbt_schedule_follows_the_winners_lineage(population):
-    rows = _rows(population / "lineage.csv")
-    by = {(int(r["generation"]), int(r["member"])): r for r in rows}
-    schedule = _rows(population / "schedule.csv")
-    member = int(xr.open_dataset(population / "results.nc").attrs["winner"])
+    """``schedule.csv`` is the winner's line of descent as ``results.nc``
+    records it: the member with the best score at the end (its scores the IQM
+    over seeds of the mean of the last 10 returns of each generation in
+    ``returns``), then each generation's parent, with the values each trained
+    with. ``tests/test_search_oracles_optuna_pbt.py`` checks those values
+    against what the engine trained."""
+    import scipy.stats
+
+    data = xr.open_dataset(population / "results.nc")
+    returns = data["returns"].values  # (member, seed, episode)
+    for g, end in enumerate((20, 40, 60)):
+        own = scipy.stats.trim_mean(returns[:, :, end - 10 : end].mean(axis=2), 0.25, axis=1)
+        np.testing.assert_allclose(data["score"][g].values, own, rtol=1e-6)
+    final = data["score"][-1].values
+    member = int(np.argmax(final))  # the first of any tie
+    assert int(data.attrs["winner"]) == member
     expected = []
     for g in (2, 1, 0):
-        expected.append(by[(g, member)])
-        member = int(by[(g, member)]["parent"])
-    for got, want in zip(schedule, expected[::-1], strict=True):
-        assert got["first_episode"] == want["first_episode"]
-        assert {k: got[k] for k in ("alpha", "gamma", "discretizer")} == {
-            k: want[k] for k in ("alpha", "gamma", "discretizer")
-        }
+        expected.append((g, member))
+        member = int(data["parent"][g, member])
+    schedule = _rows(population / "schedule.csv")
+    for got, (g, m) in zip(schedule, expected[::-1], strict=True):
+        assert int(got["first_episode"]) == int(data["first_episode"][g]) == 20 * g
+        for k in ("alpha", "gamma"):
+            assert float(got[k]) == pytest.approx(float(data[f"value_{k}"][g, m]), rel=1e-6)
+        assert got["discretizer"] == str(data["value_discretizer"][g, m].values)
 
 
 def test_a_constant_schedule_replays_as_plain_training(tmp_path):

@@ -61,6 +61,11 @@ STUDY_NAME = "cartq_jax"
 
 STUDY_FILE = "study.db"
 
+REPORT_ORDER = "report_order"
+"""User attribute of every trial in ``study.db``: for each of its reports, in
+step order, its place (from 0) among all the reports the study received, so
+that the pruner's decisions can be replayed in the order they were made."""
+
 
 def _optuna():
     import optuna
@@ -273,6 +278,7 @@ class OptunaSource(halving.SeedGroups):
         # writing study.db, for the overhead the search costs (this session).
         self.overhead_s = {"optuna_ask_tell": 0.0, "optuna_study_db": 0.0}
         self._changes, self._written, self._writer = 0, None, None
+        self._reports = 0  # reports the study has received, all trials
 
     # ------------------------------------------------------------- trials
 
@@ -300,6 +306,9 @@ class OptunaSource(halving.SeedGroups):
         finished = state.rung == len(self.ladder) - 1 or all(self.last[a].complete for a in self.agents(t))
         if not finished:
             trial.report(score, step=episodes)
+            # The pruners decide on the values reported before: record the order, to replay them.
+            trial.set_user_attr(REPORT_ORDER, [*trial.user_attrs.get(REPORT_ORDER, []), self._reports])
+            self._reports += 1
             if trial.should_prune():
                 state.status = "pruned"
                 self.study.tell(trial, state=optuna.trial.TrialState.PRUNED)
@@ -448,6 +457,7 @@ class OptunaSource(halving.SeedGroups):
         }
         self.restore_groups(saved, lambda t: self.build(self.trials[t].sample))
         self.history = saved["history"]
+        self._reports = sum(len(t.intermediate_values) for t in frozen)
 
 
 def _match_sample(space: dict[str, Any], sample: dict[str, Any]) -> dict[str, Any]:

@@ -3,8 +3,9 @@ episode of a Q-table and writes it as an animated GIF.
 
 The table comes from one of three sources:
 
-* ``--results DIR``: a sweep results folder saved with ``--run.save-q-tables``
-  (its ``q_tables.npz``). By default the best configuration (highest
+* ``--results DIR``: a sweep results folder (its ``q_tables.npz``: the best
+  configuration's tables, or every configuration's with ``--run.save-q-tables``).
+  By default the best configuration (highest
   ``final_iqm`` in ``stats.csv``) and its best seed (highest ``eval_mean`` in
   ``summary.csv``, else highest ``final_mean``); ``--config C`` and
   ``--agent-seed S`` pick another.
@@ -42,7 +43,7 @@ class Args:
     """Render one greedy CartPole episode of a Q-table (the bot) as an animated GIF."""
 
     results: Path | None = None
-    """Sweep results folder with q_tables.npz (a sweep run with --run.save-q-tables)."""
+    """Sweep results folder with q_tables.npz (the best configuration's; every one's with --run.save-q-tables)."""
     config: int | None = None
     """Configuration index in --results; default: the best by final_iqm in stats.csv."""
     agent_seed: int | None = None

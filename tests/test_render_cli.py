@@ -277,7 +277,7 @@ def test_random_policy_visibly_falls(tmp_path):
 # ------------------------------------------------------------------ bad input
 
 
-def _drop_q_tables(folder: Path) -> None:  # what a sweep without --run.save-q-tables leaves
+def _drop_q_tables(folder: Path) -> None:  # what a sweep before the best configuration's tables were saved left
     (folder / "q_tables.npz").unlink()
 
 

@@ -5,7 +5,7 @@ Optuna search, or population-based training) and writes ``DIR/analysis/``:
 ``aggregates.csv`` (median, IQM, mean and optimality gap of each
 configuration's final mean over seeds, with 95% stratified bootstrap CIs),
 ``probability_of_improvement.csv`` and ``.png`` (every pair of up to 16
-configurations, else of the 16 best by IQM), ``ranks.csv``,
+configurations, else of the 16 best by IQM), ``ranks.csv`` (the 8 best),
 ``performance_profile.png``, ``importance.csv`` and ``.png`` (PED-ANOVA
 hyperparameter importance), ``table.tex`` (booktabs) and ``report.md``.
 docs/results.md explains every number. Bad input (not a results folder, a
@@ -37,7 +37,7 @@ class Args:
     reps: int = 2000
     """Bootstrap resamples of every confidence interval."""
     top: int = 16
-    """Configurations compared pairwise and ranked: all of them up to this many, else the best by IQM."""
+    """Configurations compared pairwise: all of them up to this many, else the best by IQM."""
 
 
 @_cli.entry_point

@@ -44,6 +44,8 @@ TOP = 16
 """At most this many configurations (the best by final IQM) are compared pairwise and ranked."""
 PROFILES = 8
 """At most this many configurations are drawn in the performance profile."""
+RANKED = 8
+"""At most this many configurations (the best by IQM) are ranked against each other."""
 TAUS = 101
 """Thresholds of the performance profile, from 0 to the optimality target."""
 
@@ -109,7 +111,8 @@ class Analysis:
         aggregates: One row per configuration (``aggregates.csv``), best IQM first.
         improvement: One row per ordered pair of the compared configurations
             (``probability_of_improvement.csv``).
-        ranks: One row per configuration and rank (``ranks.csv``).
+        ranks: One row per configuration and rank (``ranks.csv``), for the
+            :data:`RANKED` best.
         importance: One row per varied hyperparameter (``importance.csv``).
         files: The files written.
     """
@@ -462,7 +465,7 @@ def analyze(path: str | Path, *, overwrite: bool = False, reps: int = REPS, top:
         path: A grid, search or PBT results folder.
         overwrite: Replace an existing ``analysis/``.
         reps: Bootstrap resamples of every CI (>= 1).
-        top: Configurations compared pairwise and ranked (the best by IQM).
+        top: Configurations compared pairwise (the best by IQM); the best :data:`RANKED` of them are ranked.
 
     Raises:
         ResultsError: bad input (see :func:`check_folder` and :func:`load`).
@@ -478,7 +481,7 @@ def analyze(path: str | Path, *, overwrite: bool = False, reps: int = REPS, top:
     aggregates.insert(0, "position", [position_of[c] for c in aggregates["config"]])
     positions = top_configs(aggregates, top)
     improvement, matrix = improvement_table(subject, positions, reps)
-    ranks = rank_table(subject, positions, reps)
+    ranks = rank_table(subject, positions[:RANKED], reps)
     importance = importance_table(subject.trials)
 
     out = path / ANALYSIS_DIR
@@ -684,7 +687,8 @@ def report(analysis: Analysis, positions: list[int], matrix) -> str:
         lines += [
             "## Ranks (`ranks.csv`)",
             "",
-            "Drawing one seed of each configuration, the probability of each rank (1 = best, ties broken at random).",
+            f"Drawing one seed of each of the {min(RANKED, len(positions))} best configurations, the probability "
+            "of each rank (1 = best, ties broken at random).",
             f"[{int(first['config'])}] is most often first: P(rank 1) = {first['probability']:.2f} "
             f"[{first['ci_low']:.2f}, {first['ci_high']:.2f}].",
             "",

@@ -23,7 +23,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import shutil
+import tempfile
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -195,6 +197,8 @@ def _grid_trials(config, expanded: list[dict[str, Any]], values, score: str) -> 
         if axis == "discretizer":
             raw = [tuple(json.dumps(c[k]) for k in keys) for c in expanded]
             names = {v: plots.describe_representation(c, with_bounds=True) for v, c in zip(raw, expanded, strict=True)}
+            if len(set(names.values())) < len(names):  # two entries that read alike stay two categories
+                names = {v: f"{name} #{i}" for i, (v, name) in enumerate(names.items())}
             column: list[Any] = [names[v] for v in raw]
         else:
             column = [c[axis] for c in expanded]
@@ -484,21 +488,34 @@ def analyze(path: str | Path, *, overwrite: bool = False, reps: int = REPS, top:
     ranks = rank_table(subject, positions[:RANKED], reps)
     importance = importance_table(subject.trials)
 
+    # Written into a fresh folder beside it, then moved into place: a reader sees the old
+    # analysis/ or the whole new one, never a mix.
     out = path / ANALYSIS_DIR
-    if out.exists():
-        shutil.rmtree(out)
-    shown = aggregates.drop(columns="position")
-    files = [
-        _files.write_text(out / "aggregates.csv", _csv(shown)),
-        _files.write_text(out / "probability_of_improvement.csv", _csv(improvement)),
-        _files.write_text(out / "ranks.csv", _csv(ranks)),
-        _files.write_text(out / "importance.csv", _csv(importance)),
-        _files.write_text(out / "table.tex", latex_table(subject, shown)),
-    ]
-    files += _figures(out, subject, positions, matrix, importance, reps)
-    analysis = Analysis(subject, shown, improvement, ranks, importance, files)
-    files.append(_files.write_text(out / "report.md", report(analysis, positions, matrix)))
-    return analysis
+    try:
+        staging = Path(tempfile.mkdtemp(prefix=f".{ANALYSIS_DIR}.", dir=path))
+    except OSError as exc:
+        raise ResultsError(f"{path}: cannot write {ANALYSIS_DIR}/ there ({exc.strerror})") from None
+    try:
+        shown = aggregates.drop(columns="position")
+        written = [
+            _files.write_text(staging / "aggregates.csv", _csv(shown)),
+            _files.write_text(staging / "probability_of_improvement.csv", _csv(improvement)),
+            _files.write_text(staging / "ranks.csv", _csv(ranks)),
+            _files.write_text(staging / "importance.csv", _csv(importance)),
+            _files.write_text(staging / "table.tex", latex_table(subject, shown)),
+        ]
+        written += _figures(staging, subject, positions, matrix, importance, reps)
+        analysis = Analysis(subject, shown, improvement, ranks, importance, [])
+        written.append(_files.write_text(staging / "report.md", report(analysis, positions, matrix)))
+        os.chmod(staging, 0o755)
+        if out.is_dir() and not out.is_symlink():
+            shutil.rmtree(out)
+        elif out.exists() or out.is_symlink():
+            out.unlink()
+        staging.rename(out)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return dataclasses.replace(analysis, files=[out / f.name for f in written])
 
 
 def _csv(table) -> str:

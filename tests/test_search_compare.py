@@ -7,7 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import xarray as xr
+from scipy import stats as scipy_stats
 
 from experiments import search_compare
 
@@ -114,6 +117,21 @@ def test_every_method_runs_at_a_matched_budget_and_complete_runs_are_reused(tmp_
         assert (early[-1] if early else math.nan) == pytest.approx(float(r["iqm_at_target_share"]), nan_ok=True)
         if r["method"] != "grid":
             assert (r["meets_target"] == "true") == bool(early and early[-1] >= float(r["grid_iqm_ci_low"]))
+    # What each method reports is right, not only consistent: the grid's winner is its best configuration by
+    # final IQM (rliable's 25% trimmed mean, ties to the lower index), and every held-out IQM is that of the
+    # seeds the winner was retrained on (results.nc keeps float32; compare.csv rounds).
+    iqm = lambda x: float(scipy_stats.trim_mean(x, 0.25))  # noqa: E731
+    for r in rows:
+        folder = out / r["method"] / f"repeat-{r['repeat']}"
+        if r["method"] == "pbt":
+            held = [float(h["final_mean"]) for h in _rows(folder / "heldout.csv")]
+        else:
+            held = xr.open_dataset(folder / "heldout" / "results.nc")["final_mean"].values.reshape(-1)
+        assert float(r["heldout_iqm"]) == pytest.approx(iqm(np.asarray(held, float)), rel=1e-6)
+        if r["method"] == "grid":
+            final = xr.open_dataset(folder / "results.nc")["final_mean"].values.astype(float)  # (config, seed)
+            scores = [iqm(f) for f in final]
+            assert int(r["winner"]) == scores.index(max(scores))
     report = (out / "report.md").read_text()
     assert "plots/anytime.png" in report and "## Verdict" in report
     assert all(f"**{m}**" in report for m in methods[1:])

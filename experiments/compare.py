@@ -132,11 +132,6 @@ class Interval:
             return "n/a"
         return f"{self.value:.{digits}f} (95% CI {self.low:.{digits}f}–{self.high:.{digits}f})"
 
-    def overlaps(self, other: Interval) -> bool:
-        from cartq_jax import stats
-
-        return bool(stats.intervals_overlap([self.low, other.low], [self.high, other.high])[0, 1])
-
 
 @dataclasses.dataclass(frozen=True)
 class Comparison:

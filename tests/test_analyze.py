@@ -135,7 +135,7 @@ def test_importance_table_and_report(grid):
     pairs = CONFIGS * (CONFIGS - 1) // 2
     table = pd.read_csv(grid / "analysis" / "probability_of_improvement.csv")
     apart = sum(not (r.ci_low <= 0.5 <= r.ci_high) for r in table.itertuples() if r.config_x < r.config_y)
-    assert f"Of all {pairs} pairs, {apart} are distinguishable and {pairs - apart} are not." in report
+    assert f"Of all {pairs} pairs: {apart} distinguishable, {pairs - apart} not." in report
 
 
 def test_table_tex_is_booktabs_with_one_row_per_configuration(grid):

@@ -89,6 +89,7 @@ class Subject:
         source: Where ``scores`` come from, in words.
         trials: What the importance is computed from; None: nothing to compute it from.
         note: Why there is no importance, when ``trials`` is None.
+        extra: More sentences for ``report.md`` (e.g. PBT's held-out replay).
     """
 
     path: Path
@@ -102,6 +103,7 @@ class Subject:
     source: str
     trials: Trials | None
     note: str = ""
+    extra: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -346,6 +348,23 @@ def _load_pbt(path: Path) -> Subject:
         source=f"each member's mean training return over its last {window} episodes (`results.nc`'s `returns`)",
         trials=trials if distributions else None,
         note="" if distributions else "the members' final hyperparameters do not differ",
+        extra=_heldout_sentence(ds, winner, config.run.seed),
+    )
+
+
+def _heldout_sentence(ds, winner: int, seed: int) -> str:
+    """PBT's held-out replay of the winner's schedule, in one sentence ("" without one)."""
+    if "heldout_final_mean" not in ds:
+        return ""
+    finals = ds["heldout_final_mean"].values.astype(np.float64).reshape(-1)  # (heldout seeds,)
+    finals = finals[np.isfinite(finals)]
+    if finals.size == 0:
+        return ""
+    point, low, high = stats.iqm_with_ci(finals, reps=REPS, confidence=CONFIDENCE, seed=seed)
+    return (
+        f"The winner's (member {winner}) schedule, replayed from scratch on {finals.size} held-out seeds, "
+        f"scores an IQM of {_ci(point, low, high)} (`results.nc`'s `heldout_final_mean`); the members' own "
+        "scores below are on the tuning seeds the search selected on, so they are optimistic."
     )
 
 
@@ -644,11 +663,13 @@ def report(analysis: Analysis, positions: list[int], matrix) -> str:
     s, agg = analysis.subject, analysis.aggregates
     k, seeds = len(s.configs), s.scores.shape[1]
     best = agg.iloc[0]
+    unit = "member" if s.kind == "pbt" else "configuration"
     kind = {"grid": "grid sweep", "search": "search", "pbt": "population-based training run"}[s.kind]
     lines = [
         f"# Analysis of {s.path.name}",
         "",
-        f"A {kind}: {k} configuration{'s' * (k != 1)} × {seeds} seeds. Each seed's score is {s.source}.",
+        f"A {kind}: {k} {unit}{'s' * (k != 1)} × {seeds} seeds. Each seed's score is {s.source}."
+        + (f" {s.extra}" if s.extra else ""),
         f"Every interval is a {CONFIDENCE:.0%} stratified percentile-bootstrap CI ({REPS} resamples of the seeds,",
         "Agarwal et al. 2021, as the rliable library computes them); docs/results.md explains each number.",
         "",
@@ -697,7 +718,7 @@ def report(analysis: Analysis, positions: list[int], matrix) -> str:
         apart = sum(
             not (low[a, b] <= 0.5 <= high[a, b]) for a in range(len(positions)) for b in range(a + 1, len(positions))
         )
-        lines += [f"Of all {pairs} pairs, {apart} are distinguishable and {pairs - apart} are not.", ""]
+        lines += [f"Of all {pairs} pairs: {apart} distinguishable, {pairs - apart} not.", ""]
     ranks = analysis.ranks
     if len(positions) >= 2:
         first = ranks[ranks["rank"] == 1].sort_values("probability", ascending=False, kind="stable").iloc[0]

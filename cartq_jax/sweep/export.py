@@ -190,10 +190,9 @@ def export_tensorboard(
         root.close()
         for c in range(count):
             writer = tensorboardX.SummaryWriter(str(tmp / run_name(c, count)), max_queue=10000, flush_secs=3600)
-            for tag, curve in (("curve/iqm", iqm[c]), ("curve/iqm_ci_low", low[c]), ("curve/iqm_ci_high", high[c])):
-                scalars += _scalars(writer, tag, curve)
-            for s in range(smoothed.shape[1]):
-                scalars += _scalars(writer, f"rolling_mean/seed_{s}", smoothed[c, s])
+            curves = {"curve/iqm": iqm[c], "curve/iqm_ci_low": low[c], "curve/iqm_ci_high": high[c]}
+            curves.update({f"rolling_mean/seed_{s}": smoothed[c, s] for s in range(smoothed.shape[1])})
+            scalars += _scalars(writer, curves)
             row = results.configs.loc[c]
             for name in METRICS:
                 value = float(row[name]) if name in row and str(row[name]) not in ("", "nan") else np.nan
@@ -207,12 +206,19 @@ def export_tensorboard(
     return Exported(out, count, scalars, time.perf_counter() - started)
 
 
-def _scalars(writer, tag: str, values: np.ndarray) -> int:
-    """``values[e]`` at step ``e + 1`` for every finite one; how many."""
-    finite = np.flatnonzero(np.isfinite(values))
-    for e in finite:
-        writer.add_scalar(tag, float(values[e]), int(e) + 1)
-    return len(finite)
+def _scalars(writer, curves: dict[str, np.ndarray]) -> int:
+    """Each curve's finite values, ``curve[e]`` at step ``e + 1``: one event per
+    step holding every tag's value there (``add_scalar`` writes one event per
+    value, an order of magnitude slower); how many values."""
+    from tensorboardX.proto.summary_pb2 import Summary
+
+    tags = list(curves)
+    table = np.stack([np.asarray(curves[t], np.float64) for t in tags])  # (tags, episodes)
+    finite = np.isfinite(table)
+    for e in np.flatnonzero(finite.any(axis=0)):
+        values = [Summary.Value(tag=tags[k], simple_value=float(table[k, e])) for k in np.flatnonzero(finite[:, e])]
+        writer.file_writer.add_summary(Summary(value=values), int(e) + 1)
+    return int(finite.sum())
 
 
 def require_wandb():

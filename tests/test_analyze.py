@@ -167,10 +167,10 @@ def test_bad_input_gets_one_line_and_exit_2(grid, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     before = {p.name: p.read_bytes() for p in (grid / "analysis").iterdir()}
-    with pytest.raises(ResultsError, match="not a results folder"):
-        analysis.check_folder(empty)
+    for folder in (empty, tmp_path / "missing"):  # the same one-line path as below, without a JAX start-up each
+        with pytest.raises(ResultsError, match="not a results folder"):
+            analysis.check_folder(folder)
     cases = [
-        (tmp_path / "missing", "not a results folder"),
         (running, "still running"),
         (grid, "analysis already exists (pass --overwrite"),
     ]
@@ -236,3 +236,36 @@ def test_search_folders(tmp_path, name, text):
         assert result.subject.kind == "pbt" and len(result.aggregates) == 5 and len(pairs) == 20
         assert set(importance["hyperparameter"]) <= {"alpha", "gamma", "discretizer"}
     assert not math.isnan(result.aggregates.iloc[0]["iqm"])
+
+
+def test_optuna_study_gives_the_importance_trials(tmp_path):
+    """An Optuna search's importance reads ``study.db``: every trial's sampled parameters, scored at the
+    rung all of them reached (here a real SQLite study written as the search writes it)."""
+    import optuna
+
+    from cartq_jax.sweep import parse_config
+
+    config = parse_config(SPACE.replace('method = "pbt"', 'method = "optuna"\nsampler = "tpe"'), source="space")
+    db = tmp_path / "study.db"
+    study = optuna.create_study(study_name="cartq_jax", storage=f"sqlite:///{db}", direction="maximize")
+    alpha = optuna.distributions.FloatDistribution(0.05, 0.5, log=True)
+    bins = optuna.distributions.CategoricalDistribution(["1·1·6·12", "1·1·3·6"])
+    rng = np.random.default_rng(0)
+    expected = []
+    for t in range(6):
+        trial = study.ask({"alpha": alpha, "gamma": optuna.distributions.FloatDistribution(0.9, 1.0), "bins": bins})
+        first = float(rng.uniform(10, 50))
+        trial.report(first, 20)
+        expected.append((trial.params, first))
+        if t % 2:
+            study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+        else:
+            trial.report(first + 5, 40)
+            study.tell(trial, first + 5)
+    trials = analysis._study_trials(db, 20, "score at 20", config)
+    assert [(p, v) for p, v in zip(trials.params, trials.values, strict=True)] == expected
+    assert set(trials.distributions) == {"alpha", "gamma", "bins"}
+    assert "alpha" not in trials.fixed and "gamma" not in trials.fixed and "bootstrap_terminal" in trials.fixed
+    table = analysis.importance_table(trials)
+    assert sorted(table["hyperparameter"]) == ["alpha", "bins", "gamma"]
+    assert table["importance"].sum() == pytest.approx(1.0)

@@ -29,13 +29,16 @@ import tempfile
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cartq_jax import _files, stats
 from cartq_jax.sweep import results as results_lib
 from cartq_jax.sweep.results import ResultsError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 ANALYSIS_DIR = "analysis"
 """The sub-folder :func:`analyze` writes."""
@@ -292,7 +295,10 @@ def _study_trials(db: Path, step: int, score: str, config) -> Trials | None:
     for trial in study.get_trials(deepcopy=False):
         distributions.update(trial.distributions)
     varied = {k: d for k, d in distributions.items() if not d.single()}
-    fixed = [a for a, v in config.grid.items() if len(v) <= 1 and a not in varied]
+    searched = {k.split(".")[0] for k in varied} | set(config.space)
+    if searched & {"bins", "discretizer"}:
+        searched |= {"bins", "discretizer"}
+    fixed = [a for a, v in config.grid.items() if len(v) <= 1 and a not in searched]
     params = [{k: v for k, v in p.items() if k in varied} for p in params]
     return Trials(params, varied, values, score, fixed)
 
@@ -371,7 +377,7 @@ def _heldout_sentence(ds, winner: int, seed: int) -> str:
 # ---------------------------------------------------------------- statistics
 
 
-def aggregate_table(subject: Subject, reps: int = REPS):
+def aggregate_table(subject: Subject, reps: int = REPS) -> pd.DataFrame:
     """One row per configuration: median, IQM, mean and optimality gap over
     seeds of the final mean, each with its CI; best IQM first (ties: first
     configuration). The median, IQM and mean use :func:`cartq_jax.stats.summarize`
@@ -396,14 +402,17 @@ def aggregate_table(subject: Subject, reps: int = REPS):
     return table.sort_values("iqm", ascending=False, kind="stable").reset_index(drop=True)
 
 
-def top_configs(aggregates, top: int = TOP) -> list[int]:
+def top_configs(aggregates: pd.DataFrame, top: int = TOP) -> list[int]:
     """Row indices into the subject (positions, not identifiers) of the best
     ``top`` configurations by IQM."""
     return [int(i) for i in aggregates["position"].to_numpy()[:top]]
 
 
-def improvement_table(subject: Subject, positions: list[int], reps: int = REPS):
-    """Every ordered pair of ``positions``: ``P(X > Y)`` with its CI."""
+def improvement_table(
+    subject: Subject, positions: list[int], reps: int = REPS
+) -> tuple[pd.DataFrame, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Every ordered pair of ``positions``: ``P(X > Y)`` with its CI; also the
+    ``(K, K)`` matrices (probability, low, high) in ``positions`` order."""
     import pandas as pd
 
     rng = np.random.default_rng(np.random.SeedSequence([subject.seed, 2]))
@@ -425,7 +434,7 @@ def improvement_table(subject: Subject, positions: list[int], reps: int = REPS):
     return pd.DataFrame(rows, columns=["config_x", "config_y", "probability", "ci_low", "ci_high"]), (p, low, high)
 
 
-def rank_table(subject: Subject, positions: list[int], reps: int = REPS):
+def rank_table(subject: Subject, positions: list[int], reps: int = REPS) -> pd.DataFrame:
     """The probability of each rank (1 = best) of each of ``positions``."""
     import pandas as pd
 
@@ -447,7 +456,7 @@ def rank_table(subject: Subject, positions: list[int], reps: int = REPS):
     return pd.DataFrame(rows, columns=["config", "rank", "probability", "ci_low", "ci_high"])
 
 
-def importance_table(trials: Trials | None):
+def importance_table(trials: Trials | None) -> pd.DataFrame:
     """PED-ANOVA importance (Optuna's ``PedAnovaImportanceEvaluator``,
     normalised to sum to 1) of each varied hyperparameter, most important
     first; empty when there is nothing to compute it from.
@@ -552,7 +561,7 @@ def _latex_escape(text: str) -> str:
     return text
 
 
-def latex_table(subject: Subject, aggregates) -> str:
+def latex_table(subject: Subject, aggregates: pd.DataFrame) -> str:
     """``table.tex``: a booktabs table of the aggregates (needs ``\\usepackage{booktabs}``)."""
     seeds = subject.scores.shape[1]
     lines = [
@@ -658,7 +667,7 @@ def _ci(value: float, low: float, high: float) -> str:
     return f"{value:.1f} [{low:.1f}, {high:.1f}]"
 
 
-def report(analysis: Analysis, positions: list[int], matrix) -> str:
+def report(analysis: Analysis, positions: list[int], matrix: tuple[np.ndarray, ...]) -> str:
     """``report.md``: what the analysis says, in sentences."""
     s, agg = analysis.subject, analysis.aggregates
     k, seeds = len(s.configs), s.scores.shape[1]

@@ -61,7 +61,6 @@ seeds = 3
 max_episodes = 60
 window = 10
 chunk_steps = 40
-checkpoint_seconds = 0
 
 [search]
 method = "optuna"
@@ -374,9 +373,9 @@ def _pauses_and_resumes(log: Log, agent: int):
 OWN = ("key", "step", "episode", "records", "recent_sum", "episode_return")
 """What an agent keeps of its own when it copies (docs/samplers.md: its key,
 counters and records)."""
-FROM_PARENT = ("q_table", "env_state.", "state_row", "next_action", "buffer.")
+FROM_PARENT = ("q_table", "env_state.", "state_row", "next_action", "buffer.", "epsilon", "alpha", "temperature")
 """What it takes from its parent: the Q-tables, the start state of its next
-episode, the action drawn for it, recent transitions."""
+episode, the action drawn for it, recent transitions and that episode's rates."""
 
 
 def _fields(state: dict[str, np.ndarray], prefixes) -> dict[str, np.ndarray]:
@@ -385,8 +384,8 @@ def _fields(state: dict[str, np.ndarray], prefixes) -> dict[str, np.ndarray]:
 
 def test_pbt_exploited_agents_continue_from_their_parents_tables(pbt_run):
     """The state each agent is handed when the next generation starts: an
-    exploiting member's seed ``s`` has the Q-table (and start state and
-    recent transitions) seed ``s`` of its parent had when the generation
+    exploiting member's seed ``s`` has the Q-table (and start state, recent
+    transitions and rates) seed ``s`` of its parent had when the generation
     ended, and its own key, counters and records; any other member its own
     state, unchanged."""
     lineage, log = pbt_run.lineage, pbt_run.log

@@ -181,9 +181,7 @@ def config_tables(tables: np.ndarray, config: dict[str, Any], max_tilings: int) 
     return np.concatenate(blocks, axis=-2)
 
 
-def write_q_tables(
-    path: Path, configs, results: AgentResults, seeds: int, only: Sequence[int] | None = None
-) -> Path:
+def write_q_tables(path: Path, configs, results: AgentResults, seeds: int, only: Sequence[int] | None = None) -> Path:
     """``q_tables.npz``: per configuration ``c`` (of ``only``; default all),
     ``q_<c>`` of shape (seeds, tilings_c * prod(bins_c), 2) (tiling ``t``'s
     rows ``t * prod(bins_c)`` on; double Q's ``Q_A + Q_B``), ``bins_<c>`` and

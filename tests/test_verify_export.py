@@ -311,3 +311,21 @@ def test_export_bad_input_gets_one_line_and_exit_2(folders, exported, tmp_path, 
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0]
     assert not (tmp_path / "new").exists()
+
+
+def test_bits_and_fingerprints_are_compared_as_documented():
+    from cartq_jax.sweep.verify import differs, machine_differences
+
+    quiet_nan = np.float32(np.nan)
+    other_nan = np.frombuffer(np.uint32(0x7FC00001).tobytes(), np.float32)[0]  # another NaN payload
+    recorded = np.array([1.0, 0.0, quiet_nan, 2.0], np.float32)
+    retrained = np.array([1.0, -0.0, other_nan, np.nextafter(np.float32(2), np.float32(3))], np.float32)
+    assert differs(recorded, retrained).tolist() == [False, True, False, True]  # -0.0 is another bit pattern
+    here = {"cpu_model": "A", "cpu_flags": ["fma", "avx2"], "jaxlib": "0.10.2"}
+    there = {"cpu_model": "A", "cpu_flags": ["fma", "avx2", "avx512f"], "jaxlib": "0.10.1"}
+    assert machine_differences(there, here) == [
+        "cpu_flags (no avx512f here)",
+        "jaxlib (folder: '0.10.1', here: '0.10.2')",
+    ]
+    assert machine_differences(here, here) == []
+    assert "no machine fingerprint" in machine_differences(None, here)[0]

@@ -17,8 +17,10 @@
   network, no login. W&B's own bookkeeping costs about a second per run,
   so ``seeds_per_config`` can keep the first seeds of each configuration only.
 
-Both write into a temporary folder beside ``out`` and rename it onto ``out``
-at the end: ``out`` holds a complete export or none.
+TensorBoard's files go into a temporary folder beside ``out``, renamed onto
+``out`` at the end; W&B's straight into ``out`` (W&B records the folder a run
+was written in), which is removed again if the export fails. Either way
+``out`` holds a complete export or none.
 """
 
 from __future__ import annotations
@@ -131,11 +133,27 @@ def _staged(out: Path) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         yield tmp
+        os.chmod(tmp, 0o755)
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _fresh(out: Path) -> Iterator[Path]:
+    """``out`` emptied and created, removed again if the block fails: for
+    writers that record their folder's path (W&B), which a rename would break."""
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    try:
+        yield out
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
 
 
 def learning_curves(results: Results, reps: int = 1000, seed: int = 0) -> tuple[np.ndarray, ...]:
@@ -287,7 +305,7 @@ def export_wandb(
     settings = wandb.Settings(
         mode="offline", silent=True, console="off", save_code=False, disable_git=True, x_disable_stats=True
     )
-    with _staged(out) as tmp, _offline_environment(tmp):
+    with _fresh(out) as tmp, _offline_environment(tmp):
         for c in range(count):
             group = run_name(c, count)
             for s in range(seeds):

@@ -33,7 +33,7 @@ def _close_ci(ours, low, high, width):
 
 def test_probability_of_improvement_equals_rliable():
     x, y = _scores(0, 10, 3), _scores(1, 7, 3, shift=0.4)
-    np.random.seed(3)
+    np.random.seed(3)  # noqa: NPY002 (rliable draws from the legacy global generator)
     with recorded_choices() as calls:
         point, ci = library.get_interval_estimates(
             {"xy": [x, y]}, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps=REPS
@@ -71,7 +71,7 @@ def test_probability_of_improvement_matrix_is_every_pair():
 def test_performance_profile_equals_rliable():
     x = _scores(7, 12, 3)
     taus = np.linspace(-2.5, 2.5, 41)
-    np.random.seed(4)
+    np.random.seed(4)  # noqa: NPY002 (rliable draws from the legacy global generator)
     with recorded_choices() as calls:
         profiles, cis = library.create_performance_profile({"x": x}, taus, reps=REPS)
     assert len(calls) == REPS
@@ -84,7 +84,7 @@ def test_performance_profile_equals_rliable():
 
 def test_optimality_gap_equals_rliable():
     x = _scores(8, 9, 4)
-    np.random.seed(5)
+    np.random.seed(5)  # noqa: NPY002 (rliable draws from the legacy global generator)
     with recorded_choices() as calls:
         point, ci = library.get_interval_estimates(
             {"x": x}, lambda s: np.array([metrics.aggregate_optimality_gap(s, 0.5)]), reps=REPS
@@ -138,7 +138,7 @@ def test_rank_distribution_bootstrap_equals_rliables():
         return stats.rank_distribution(list(a), reps=1, rng=np.random.default_rng(0))[0].ravel()
 
     reps = 150
-    np.random.seed(6)
+    np.random.seed(6)  # noqa: NPY002 (rliable draws from the legacy global generator)
     with recorded_choices() as calls:
         estimate, ci = library.get_interval_estimates({"ranks": arrays}, point, reps=reps)
     draws = [np.stack(calls[m::3]) for m in range(3)]

@@ -8,6 +8,7 @@ offline W&B runs, read back and checked against ``results.nc``. Also: every
 sweep saves its best configuration's Q-tables, and ``render --results`` plays
 them."""
 
+import csv
 import glob
 import json
 import shutil
@@ -143,6 +144,32 @@ def test_a_folder_from_another_master_seed_is_caught(folders, tmp_path):
     named = [line for line in done.stdout.splitlines() if "first differs at episode" in line]
     assert len(named) >= 4, done.stdout  # the 4 drawn agents of the grid (heldout/ has its own best.toml)
     assert "4 of 6 agents" in done.stdout and "fingerprint equals the folder's" in done.stdout
+
+
+def test_a_halving_search_verifies_its_rung_scores_and_its_heldout_folder(tmp_path):
+    out = _sweep(tmp_path, "halving", "--search.method", "halving", "--search.min-episodes", 10,
+                 "--search.heldout-seeds", 2)  # fmt: skip
+    done = verify(out, "--agents", 100, "--workers", 1)
+    assert done.returncode == 0, done.stderr
+    line = done.stdout.strip()
+    # the held-out seeds of the winner, and every tuning agent retrained through its rungs (10, 30, 80)
+    assert "2 of 2 agents of" in line and "6 of 6 agents of search.csv (from config.toml)" in line, line
+    assert "bit-identical" in line and "not recorded" not in line
+    # One score changed by one bit is caught and named.
+    tampered = tmp_path / "tampered"
+    shutil.copytree(out, tampered)
+    with open(tampered / "search.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    recorded = float(rows[1]["score_at_10"])  # configuration 1
+    rows[1]["score_at_10"] = repr(float(np.nextafter(recorded, np.inf)))
+    with open(tampered / "search.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    done = verify(tampered, "--agents", 100, "--workers", 1)
+    assert done.returncode == 1, done.stderr
+    assert "config 1 (" in done.stdout and "score_at_10 first differs" in done.stdout, done.stdout
+    assert f"retrained {recorded!r}" in done.stdout
 
 
 def test_a_folder_still_running_gets_one_line_and_exit_2(folders, tmp_path):

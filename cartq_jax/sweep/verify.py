@@ -14,10 +14,12 @@ vector widths), and a last-bit difference can grow into another trajectory:
 
 Folders: a grid's (``results.nc`` with dims config x seed x episode); a
 search's, whose ``heldout/`` is retrained from ``best.toml``; and a grid with
-held-out seeds, both. A halving or Optuna search records its searched agents
-only as scores (``search.csv``), paused at rungs, so only ``heldout/`` can be
-retrained; a PBT folder cannot be (its members copy each other's state, and
-its held-out replay keeps only final means).
+held-out seeds, both. A halving (Hyperband, ASHA) search records its searched
+agents as scores at rungs (``search.csv``): their configurations' tuning seeds
+are retrained through the same pauses at the same rungs, and every recorded
+``score_at_*`` and ``agent_steps`` is compared bit for bit. An Optuna search's
+trials are only verified through ``heldout/``; a PBT folder cannot be (its
+members copy each other's state, and its held-out replay keeps only final means).
 """
 
 from __future__ import annotations
@@ -63,7 +65,8 @@ class Difference:
 
     Attributes:
         config: Configuration index in the folder.
-        seed: Seed index (``summary.csv``'s ``seed``; key seed ``first_seed + seed``).
+        seed: Seed index (``summary.csv``'s ``seed``; key seed ``first_seed + seed``);
+            None for a configuration's score over its seeds (``score_at_*``, ``agent_steps``).
         label: The configuration's varied hyperparameters, e.g. ``α=0.1 γ=0.99``.
         field: The first differing array: ``episode_return``, ``episode_length``,
             an :data:`AGENT_FIELDS` name or ``q_table``.
@@ -75,7 +78,7 @@ class Difference:
     """
 
     config: int
-    seed: int
+    seed: int | None
     label: str
     field: str
     index: int | None
@@ -90,8 +93,9 @@ class Difference:
         else:
             where = f" at {'state row' if self.field == 'q_table' else 'episode'} {self.index}"
         also = f" (also {', '.join(self.others)})" if self.others else ""
+        agent = f"config {self.config}" + ("" if self.seed is None else f" seed {self.seed}")
         return (
-            f"config {self.config} seed {self.seed} ({self.label}): {self.field} first differs{where}: "
+            f"{agent} ({self.label}): {self.field} first differs{where}: "
             f"recorded {_show(self.recorded)}, retrained {_show(self.retrained)}{also}"
         )
 
@@ -246,18 +250,18 @@ def verify(
         )
     started = time.perf_counter()
     plans, notes = [], []
+    rung_checks = []
     if kind == "search":
         method = (meta.get("search") or {}).get("method", "grid")
-        if method != "grid":
-            what = "halving: paused at rungs" if method == "halving" else method
-            notes.append(
-                f"its searched agents ({what}) are not recorded in a results.nc, so only heldout/ was retrained"
-            )
+        if method == "optuna":
+            notes.append("its Optuna trials are not recorded in a results.nc, so only heldout/ was retrained")
         if (path / "results.nc").is_file() and method == "grid":
             plans.append(_plan(path, path / "config.toml", agents, seed))
         heldout = path / "heldout"
         results_lib.finished_kind(heldout)
         plans.append(_plan(heldout, path / "best.toml", agents, seed))
+        if method == "halving":
+            rung_checks.append(_rung_plan(path, agents, seed))
     else:
         plans.append(_plan(path, path / "config.toml", agents, seed))
     if workers is None:  # a worker per DEFAULT_SLOTS_PER_DEVICE agents: starting one costs seconds
@@ -268,6 +272,7 @@ def verify(
         workers = max(1, min(default_workers(), wanted))
     retrained = _retrain(plans, workers)
     checks = [_compare(plan, results, tilings) for plan, (results, tilings) in zip(plans, retrained, strict=True)]
+    checks += [_verify_rungs(plan, workers) for plan in rung_checks]
     return Verification(
         checks=checks,
         machine=machine_differences(meta.get("machine")),
@@ -426,3 +431,131 @@ def _compare_agent(
         return None
     name, index, recorded, now = found[0]
     return Difference(c, s, "", name, index, recorded, now, tuple(f[0] for f in found[1:]))
+
+
+# ------------------------------------------------------- a halving search's rungs
+
+
+@dataclasses.dataclass(frozen=True)
+class _RungPlan:
+    """Configurations of a halving search to retrain through their rungs."""
+
+    folder: Path
+    config: Any  # SweepConfig
+    rows: list[dict[str, str]]  # search.csv
+    hparams: list[Any]  # per tuning agent
+    chosen: np.ndarray  # configuration indices, ascending
+    keys: tuple[np.ndarray, np.ndarray]  # every tuning agent's key data
+
+
+def _rung_plan(folder: Path, count: int, seed: int) -> _RungPlan:
+    """``ceil(count / seeds)`` configurations of the halving search in
+    ``folder``, drawn with ``seed``: all their tuning seeds are retrained."""
+    import csv
+
+    config = config_lib.load_config(folder / "config.toml")
+    with open(folder / "search.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    configs, hparams = agents_lib.build_agents(config, _MEMORY_BUDGET)
+    if len(rows) != len(configs):
+        raise ResultsError(f"{folder / 'search.csv'}: {len(rows)} rows, but config.toml makes {len(configs)}")
+    run = config.run
+    chosen = choose_agents(len(configs), -(-count // run.seeds), seed)
+    return _RungPlan(
+        folder, config, rows, hparams, chosen, agents_lib.key_data(run.seed, len(configs), run.seeds, run.first_seed)
+    )
+
+
+def _rungs_of(row: dict[str, str]) -> list[int]:
+    """The rungs (episodes) a configuration's row has a score at, ascending."""
+    return sorted(int(k.removeprefix("score_at_")) for k, v in row.items() if k.startswith("score_at_") and v != "")
+
+
+class _RungSource:
+    """Each agent trained to each of its rungs in turn, paused there as the
+    search paused it; the rolling mean and agent-steps at every rung."""
+
+    def __init__(self, rungs: dict[int, list[int]]):
+        from cartq_jax.engine.stream import Work
+
+        self.rungs, self.at = rungs, {a: 0 for a in rungs}
+        self.queue = [Work(a, r[0]) for a, r in rungs.items() if r]
+        self.running: set[int] = set()
+        self.means: dict[int, dict[int, float]] = {a: {} for a in rungs}
+        self.steps: dict[int, int] = {a: 0 for a in rungs}
+
+    def take(self, n: int):
+        work, self.queue = self.queue[:n], self.queue[n:]
+        self.running.update(w.agent for w in work)
+        return work
+
+    def stopped(self, stops) -> None:
+        from cartq_jax.engine.stream import Work
+
+        for stop in stops:
+            a, rungs = stop.agent, self.rungs[stop.agent]
+            self.running.discard(a)
+            self.steps[a] = stop.step
+            for episodes in rungs[self.at[a] :] if stop.complete else rungs[self.at[a] : self.at[a] + 1]:
+                self.means[a][episodes] = stop.rolling_mean  # an agent that finished early counts as there
+            self.at[a] = len(rungs) if stop.complete else self.at[a] + 1
+            if self.at[a] < len(rungs):
+                self.queue.append(Work(a, rungs[self.at[a]]))
+
+    def done(self) -> bool:
+        return not self.queue and not self.running
+
+    def pending(self) -> bool:
+        return not self.done()
+
+    def resumable(self, agent: int) -> bool:
+        return self.at[agent] < len(self.rungs[agent])
+
+    def copies(self) -> list[tuple[int, int]]:
+        return []
+
+    def to_json(self) -> dict[str, Any]:
+        return {}
+
+    def restore(self, saved: Any) -> None:  # verification never resumes
+        raise NotImplementedError
+
+
+def _verify_rungs(plan: _RungPlan, workers: int) -> Check:
+    """Retrain ``plan``'s configurations through their rungs; compare every
+    ``score_at_*`` and ``agent_steps`` of ``search.csv`` bit for bit."""
+    from cartq_jax.engine.workers import make_pool, stream_agents
+    from cartq_jax.hparams import Shapes, stack
+    from cartq_jax.sweep import halving
+
+    run, seeds = plan.config.run, plan.config.run.seeds
+    metric = plan.config.search.metric
+    agents = [c * seeds + s for c in plan.chosen for s in range(seeds)]
+    source = _RungSource({i: _rungs_of(plan.rows[a // seeds]) for i, a in enumerate(agents)})
+    table = stack([plan.hparams[a] for a in agents])
+    shapes = Shapes.for_batch(stack(plan.hparams), window=run.window)  # the search's own program
+    settings = Settings(chunk_steps=run.chunk_steps, checkpoint_seconds=1e9, eval_episodes=0, keep_q_tables=False)
+    pool = make_pool(shapes, len(agents), settings, _MEMORY_BUDGET, workers, None)
+    keys = tuple(k[np.asarray(agents)] for k in plan.keys)
+    stream_agents(source, table, keys, shapes, pool, None, resume=False, evaluate=False)
+    differences = []
+    for j, c in enumerate(plan.chosen):
+        row, mine = plan.rows[c], range(j * seeds, (j + 1) * seeds)
+        found = []
+        for episodes in _rungs_of(row):
+            retrained = float(halving.METRICS[metric](np.asarray([source.means[i][episodes] for i in mine], float)))
+            recorded = float(row[f"score_at_{episodes}"])
+            if differs(np.float64(recorded), np.float64(retrained)):
+                found.append((f"score_at_{episodes}", recorded, retrained))
+        steps = sum(source.steps[i] for i in mine)
+        if int(row["agent_steps"]) != steps:
+            found.append(("agent_steps", int(row["agent_steps"]), steps))
+        if found:
+            name, recorded, retrained = found[0]
+            label = row.get("label", "")
+            differences.append(
+                Difference(int(c), None, label, name, None, recorded, retrained, tuple(f[0] for f in found[1:]))
+            )
+    return Check(
+        plan.folder / "search.csv", plan.folder / "config.toml", len(agents), len(plan.hparams), 0, differences
+    )

@@ -54,15 +54,7 @@ METRICS = (
 )
 """``stats.csv`` columns exported per configuration (``final/<name>``; HParams metrics)."""
 
-AGENT_SUMMARY = (
-    "episodes",
-    "steps",
-    "episodes_to_threshold",
-    "steps_to_threshold",
-    "final_mean",
-    "eval_mean",
-    "eval_std",
-)
+AGENT_SUMMARY = results_lib.AGENT_VARIABLES
 """``results.nc`` per-agent variables in each W&B run's summary (-1 thresholds as None)."""
 
 INSTALL = 'pip install -e ".[track]"'

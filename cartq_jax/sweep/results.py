@@ -73,6 +73,18 @@ def _fmt(value: Any) -> Any:
     return value
 
 
+AGENT_VARIABLES = (
+    "episodes",
+    "steps",
+    "episodes_to_threshold",
+    "steps_to_threshold",
+    "final_mean",
+    "eval_mean",
+    "eval_std",
+)
+"""``results.nc``'s per-agent variables (dims config x seed), each an ``AgentResults`` field of the same name."""
+
+
 def _by_config(values: np.ndarray, num_configs: int, seeds: int) -> np.ndarray:
     return values.reshape(num_configs, seeds, *values.shape[1:])
 
@@ -138,16 +150,7 @@ def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, at
         "episode_length": (("config", "seed", "episode"), _by_config(results.lengths, n, seeds)),
     }
     agent_vars = {
-        name: (("config", "seed"), _by_config(np.asarray(getattr(results, name)), n, seeds))
-        for name in (
-            "episodes",
-            "steps",
-            "episodes_to_threshold",
-            "steps_to_threshold",
-            "final_mean",
-            "eval_mean",
-            "eval_std",
-        )
+        name: (("config", "seed"), _by_config(np.asarray(getattr(results, name)), n, seeds)) for name in AGENT_VARIABLES
     }
     coords = {
         "config": np.arange(n),

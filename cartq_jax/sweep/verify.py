@@ -42,15 +42,7 @@ from cartq_jax.sweep.results import CHECKPOINT_DIR, ResultsError
 EPISODE_FIELDS = (("episode_return", "returns"), ("episode_length", "lengths"))
 """``results.nc`` per-episode variables and the :class:`AgentResults` fields they hold."""
 
-AGENT_FIELDS = (
-    "episodes",
-    "steps",
-    "episodes_to_threshold",
-    "steps_to_threshold",
-    "final_mean",
-    "eval_mean",
-    "eval_std",
-)
+AGENT_FIELDS = results_lib.AGENT_VARIABLES
 """``results.nc`` per-agent variables, each an :class:`AgentResults` field of the same name."""
 
 DEFAULT_AGENTS = 16

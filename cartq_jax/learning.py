@@ -62,6 +62,10 @@ Values = tuple[jax.Array, ...]
 """Action values of one state, one scalar per action."""
 
 
+def _same(value):
+    return value
+
+
 def row_values(q_table: jax.Array, row: jax.Array) -> Values:
     """The action values of table row ``row``, one scalar per action."""
     return tuple(q_table[row, a] for a in range(q_table.shape[-1]))
@@ -313,6 +317,7 @@ def learn(
     offset: jax.Array,
     n_step: bool,
     traces: bool,
+    store=_same,
 ) -> tuple[jax.Array, Buffer]:
     """Apply one step's updates to ``q_table`` and move the buffer on.
 
@@ -334,6 +339,9 @@ def learn(
             Q's second table when the coin picked it.
         n_step, traces: Static: whether any agent of the batch uses n-step
             returns or traces.
+        store: Returns its argument unchanged; the values that the many
+            row updates read (rows, actions, returns, trace weights) pass
+            through it (see :func:`cartq_jax.trainer.act_and_learn`).
 
     Returns:
         The table and the buffer after the step (the buffer is cleared of
@@ -348,30 +356,37 @@ def learn(
     if not (n_step or traces):
         return td_update(q_table, masked(t.rows, True), t.action, t.target, step_size, learner.tilings), buffer
 
-    uses_traces = learner.lambda_ > 0
+    # Static: a batch without traces compiles none of their work.
+    uses_traces = (learner.lambda_ > 0) if traces else jnp.bool_(False)
     history = buffer.actions.shape[0]
-    # Traces decay by γλ before the new pair enters (cut to 0 after an
-    # exploratory action under Watkins's rule), and the pair's older copy is
-    # replaced.
-    on_policy = (learner.algorithm == SARSA) | (learner.algorithm == EXPECTED_SARSA)
-    decay = learner.gamma * learner.lambda_ * (on_policy | t.greedy).astype(buffer.values.dtype)
-    same = jnp.all(buffer.rows == t.rows[None, :], axis=1) & (buffer.actions == t.action)
-    weights = jnp.where(same, 0.0, buffer.values * decay)
     rows = jnp.concatenate([t.rows[None, :], buffer.rows[:-1]])
     actions = jnp.concatenate([t.action[None], buffer.actions[:-1]])
-    values = jnp.concatenate(
-        [jnp.where(uses_traces, 1.0, t.reward)[None], jnp.where(uses_traces, weights, buffer.values)[:-1]]
-    )
     count = jnp.minimum(buffer.count + 1, learner.n_step)
+    if traces:
+        # Traces decay by γλ before the new pair enters (cut to 0 after an
+        # exploratory action under Watkins's rule), and the pair's older copy
+        # is replaced.
+        on_policy = (learner.algorithm == SARSA) | (learner.algorithm == EXPECTED_SARSA)
+        decay = learner.gamma * learner.lambda_ * (on_policy | t.greedy).astype(buffer.values.dtype)
+        same = jnp.all(buffer.rows == t.rows[None, :], axis=1) & (buffer.actions == t.action)
+        weights = jnp.where(same, 0.0, buffer.values * decay)
+        values = jnp.concatenate(
+            [jnp.where(uses_traces, 1.0, t.reward)[None], jnp.where(uses_traces, weights, buffer.values)[:-1]]
+        )
+    else:
+        values = jnp.concatenate([t.reward[None], buffer.values[:-1]])
+    rows, actions, values = store((rows, actions, values))
 
     if n_step:
         # Pending transitions, oldest first (k = history - 1 .. 1), each update
         # reading the table the previous one left (a loop written out: a
         # ``fori_loop`` would copy the whole table on every iteration).
         returns = n_step_returns([values[k] for k in range(history)], t.target, learner.gamma)
-        for k in range(history - 1, 0, -1):
-            due = (k < count) & ((k == learner.n_step - 1) | t.done) & jnp.logical_not(uses_traces)
-            q_table = td_update(q_table, masked(rows[k], due), actions[k], returns[k], step_size, learner.tilings)
+        ks = range(history - 1, 0, -1)
+        due = [(k < count) & ((k == learner.n_step - 1) | t.done) & jnp.logical_not(uses_traces) for k in ks]
+        written, returns = store(([masked(rows[k], d) for k, d in zip(ks, due, strict=True)], returns))
+        for k, k_rows in zip(ks, written, strict=True):
+            q_table = td_update(q_table, k_rows, actions[k], returns[k], step_size, learner.tilings)
     newest_due = (learner.n_step == 1) | t.done
     target = t.target
     if traces:
@@ -381,10 +396,13 @@ def learn(
         target = target + error * 0.0
     q_table = td_update(q_table, masked(t.rows, newest_due), t.action, target, step_size, learner.tilings)
     if traces:
-        for k in range(1, history):  # the older traced pairs, newest first
-            traced = uses_traces & (values[k] > 0)
-            change = rounded(rounded(step_size * error) * values[k])
-            q_table = move(q_table, masked(rows[k], traced), actions[k], change, 1.0, learner.tilings)
+        ks = range(1, history)  # the older traced pairs, newest first
+        step_error = rounded(step_size * error)
+        changes = [rounded(step_error * values[k]) for k in ks]
+        written = [masked(rows[k], uses_traces & (values[k] > 0)) for k in ks]
+        changes, written = store((changes, written))
+        for k, k_rows, change in zip(ks, written, changes, strict=True):
+            q_table = move(q_table, k_rows, actions[k], change, 1.0, learner.tilings)
     cleared = jnp.where(t.done, 0, count)
     values = jnp.where(t.done & uses_traces, 0.0, values)
     return q_table, Buffer(rows=rows, actions=actions, values=values, count=cleared)

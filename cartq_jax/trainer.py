@@ -245,14 +245,23 @@ def _policy_values(q_table, rows, hparams: HParams, shapes: Shapes) -> learning.
 
 
 def act_and_learn(
-    state: TrainState, hparams: HParams, shapes: Shapes, draws: Draws, rows_of, active: jax.Array
+    state: TrainState,
+    hparams: HParams,
+    shapes: Shapes,
+    draws: Draws,
+    rows_of,
+    active: jax.Array,
+    store=learning._same,
 ) -> Moved:
     """Act, move the cart and learn: one step short of the episode's end.
 
     Shared by :func:`step` and the engine, which differ only in how they lay
     out the discretizer (``rows_of``: the four observation scalars to the
-    (tilings,) rows) and in when they do the episode-end work. Tables of an
-    inactive agent are left unchanged.
+    (tilings,) rows), in when they do the episode-end work, and in ``store``:
+    a function that returns its argument unchanged, through which the action
+    passes (many parts of the step read it). The engine's keeps the value in
+    one buffer, so that XLA does not recompute it inside each of its readers.
+    Tables of an inactive agent are left unchanged.
     """
     use = shapes.uses
     policy = _policy_values(state.q_table, state.state_row, hparams, shapes)
@@ -262,6 +271,7 @@ def act_and_learn(
     )
     if use("sarsa"):
         action = jnp.where(state.next_action >= 0, state.next_action, action)
+    action = store(action)
     _, next_env, reward, terminated, truncated = env.step_env(state.env_state, action, hparams.env)
     next_rows = rows_of(env.state_values(next_env))
     cut = terminated & jnp.logical_not(hparams.bootstrap_terminal)
@@ -301,7 +311,7 @@ def act_and_learn(
         phi_next = learning.potential(next_env.x, next_env.theta, hparams.shaping_x, hparams.shaping_theta)
         shaped = (hparams.shaping_x != 0) | (hparams.shaping_theta != 0)
         seen = jnp.where(shaped, learning.shaped_reward(reward, phi, phi_next, hparams.gamma, cut), reward)
-    target = learning.one_step_target(seen, value, hparams.gamma, cut)
+    target = store(learning.one_step_target(seen, value, hparams.gamma, cut))
 
     done = terminated | truncated
     step_size = state.alpha
@@ -332,6 +342,7 @@ def act_and_learn(
         offset,
         n_step=use("n_step"),
         traces=use("traces"),
+        store=store,
     )
     next_action = state.next_action
     if use("sarsa"):

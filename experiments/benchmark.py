@@ -35,7 +35,8 @@ Contenders (:data:`CONTENDERS`):
 The method rows (:data:`METHOD_CONTENDERS`, ``cartq_jax:<name>`` for each
 name of :data:`METHODS`: ``sarsa``, ``expected_sarsa``, ``double_q``,
 ``n_step16``, ``traces16`` (λ = 0.75, trace length 16 at γ = 0.99),
-``tiles8``, ``boxes162``, ``coarse``) run exactly as the ``cartq_jax`` row
+``tiles8``, ``boxes162``, ``coarse``, ``traces16_tiles8``: Sarsa(λ) on 8
+tilings) run exactly as the ``cartq_jax`` row
 (:func:`run_per_core`, the sweep's batches), with that method's
 ``cartq_jax.make_hparams`` keywords in place of the paper's Q-learning agent
 and the workload otherwise the paper's. Their ``ratio_to_cartq_jax`` is
@@ -119,6 +120,7 @@ METHODS: dict[str, dict[str, Any]] = {
     "tiles8": {"tilings": 8},
     "boxes162": {"edges": BOXES_162_EDGES},
     "coarse": {"bins": (1, 1, 6, 12), "bounds": _COARSE_BOUNDS},
+    "traces16_tiles8": {"algorithm": "sarsa", "lambda_": 0.75, "tilings": 8},  # Sarsa(λ) on tile coding
 }
 """The method rows: ``cartq_jax:<name>`` runs exactly as the ``cartq_jax`` row
 (:func:`run_per_core`) with ``cartq_jax.make_hparams(**METHODS[name])`` in
@@ -126,12 +128,13 @@ place of the paper's Q-learning agent (the workload is otherwise the
 paper's), so its ``ratio_to_cartq_jax`` is its rate over Q-learning's at the
 same ``N`` in the same run."""
 METHOD_TARGETS = {
-    "sarsa": 0.8,
-    "expected_sarsa": 0.8,
-    "double_q": 0.8,
-    "n_step16": 0.4,
-    "traces16": 0.4,
-    "tiles8": 0.3,
+    "sarsa": 0.85,
+    "expected_sarsa": 0.85,
+    "double_q": 0.85,
+    "n_step16": 0.6,
+    "traces16": 0.5,
+    "tiles8": 0.4,
+    "traces16_tiles8": 0.15,
 }
 """The rate each method should keep, as a fraction of Q-learning's (printed beside its ratio, never asserted)."""
 METHOD_PREFIX = "cartq_jax:"
@@ -232,8 +235,9 @@ class Args:
     contenders: Annotated[tuple[str, ...] | None, tyro.conf.arg(metavar="NAME [NAME ...]")] = None
     """Contenders to run, any of: cartq_jax cartq_jax-1device gymnax paper-loop gymnasium-vector numba
     numba-parallel, and the method rows cartq_jax:sarsa cartq_jax:expected_sarsa cartq_jax:double_q
-    cartq_jax:n_step16 cartq_jax:traces16 cartq_jax:tiles8 cartq_jax:boxes162 cartq_jax:coarse (cartq_jax
-    with that agent, compared with cartq_jax's Q-learning); default: all of them."""
+    cartq_jax:n_step16 cartq_jax:traces16 cartq_jax:tiles8 cartq_jax:boxes162 cartq_jax:coarse
+    cartq_jax:traces16_tiles8 (cartq_jax with that agent, compared with cartq_jax's Q-learning); default:
+    all of them."""
     method_agents: Annotated[tuple[int, ...], tyro.conf.arg(metavar="N [N ...]")] = DEFAULT_METHOD_AGENTS
     """Agent counts of the method rows (cartq_jax:*), those of --agents among them; default: 256 1024 (so
     none with --quick)."""

@@ -98,14 +98,39 @@ ONE_STEP: dict[str, tuple[int, dict[str, Any]]] = {
     "softmax_expected_sarsa": (6, dict(algorithm="expected_sarsa", exploration="softmax", temperature=TEMPERATURE)),
     "shaping": (7, dict(shaping_x=0.5, shaping_theta=20.0)),
 }
+# In the one-step agents' batch too: more tiling counts (the batch's 16 tilings: the others' past their
+# own), and n-step returns in a batch without traces (their work compiled out).
+ONE_STEP_MORE: dict[str, tuple[int, dict[str, Any]]] = {
+    "tilings_2": (12, dict(tilings=2)),
+    "tilings_3": (13, dict(tilings=3)),
+    "tilings_8": (14, dict(tilings=8)),
+    "tilings_16": (15, dict(tilings=16)),
+    "n_step_plain": (19, dict(n_step=3)),
+    "n_step_16": (20, dict(algorithm="sarsa", n_step=16, env=cq.EnvParams(max_steps_in_episode=40))),
+}
 MULTI_STEP: dict[str, tuple[int, dict[str, Any]]] = {
     "n_step": (8, dict(n_step=3)),
     "n_step_sarsa": (9, dict(algorithm="sarsa", n_step=3)),
     "lambda_q": (10, dict(lambda_=0.7)),
     "lambda_sarsa": (11, dict(algorithm="sarsa", lambda_=0.7)),
 }
-BATCHES = {"one_step": ONE_STEP, "multi_step": MULTI_STEP}
-AGENTS = {**ONE_STEP, **MULTI_STEP}
+# The trace length K is the batch's (the longest its agents need), so K = 1 and K = 64 get batches of their own.
+TRACE_K1: dict[str, tuple[int, dict[str, Any]]] = {
+    "lambda_k1": (16, dict(lambda_=0.01)),
+    "lambda_zero": (18, dict()),  # one-step Q-learning inside a traced batch
+}
+LONG = dict(lambda_=0.939, env=cq.EnvParams(max_steps_in_episode=200, tau=0.005))  # slow physics: long episodes
+TRACE_K64: dict[str, tuple[int, dict[str, Any]]] = {
+    "lambda_k64": (17, dict(LONG, algorithm="sarsa")),
+    "lambda_k64_tilings": (21, dict(LONG, tilings=8)),
+}
+BATCHES = {
+    "one_step": {**ONE_STEP, **ONE_STEP_MORE},
+    "multi_step": MULTI_STEP,
+    "trace_k1": TRACE_K1,
+    "trace_k64": TRACE_K64,
+}
+AGENTS = {**ONE_STEP, **ONE_STEP_MORE, **MULTI_STEP, **TRACE_K1, **TRACE_K64}
 
 
 def settings(name: str) -> dict[str, Any]:
@@ -752,6 +777,9 @@ def test_the_runs_cover_what_they_claim(recorded, replay):
     """The recorded runs exercise terminations, truncations, exploration, both coins, n-step flushes and trace cuts."""
     seen = {n: replay(n).seen for n in AGENTS}
     for name, s in seen.items():
+        ends = s["terminated"] + s["truncated"]
+        assert ends == settings(name)["max_episodes"] and s["explored"] >= 10, (name, s)
+    for name, s in ((n, seen[n]) for n in (*ONE_STEP, *MULTI_STEP)):
         assert s["truncated"] >= 3 and s["explored"] >= 10, (name, s)  # truncations bootstrap: every rule sees them
         if name not in ("tilings", "softmax_sarsa", "softmax_expected_sarsa"):  # these learn to last 15 steps
             assert s["terminated"] >= 5, (name, s)
@@ -765,6 +793,12 @@ def test_the_runs_cover_what_they_claim(recorded, replay):
     for name in ("lambda_q", "lambda_sarsa"):  # pairs revisited within their trace, traces past K dropped
         assert seen[name]["replaced"] > 10 and seen[name]["dropped"] > 0, seen[name]
     assert int(recorded["lambda_q"]["shapes_history"]) == 13  # K: (0.99 · 0.7)^13 <= 1%
+    assert int(recorded["lambda_k1"]["shapes_history"]) == 1 and seen["lambda_k1"]["trace_updates"] == 0
+    assert int(recorded["lambda_k64"]["shapes_history"]) == 64
+    for name in ("lambda_k64", "lambda_k64_tilings"):  # episodes past 64 steps: the trace full, its oldest dropped
+        assert seen[name]["dropped"] > 0 and seen[name]["trace_updates"] > 1000, seen[name]
+    assert int(recorded["tilings_16"]["shapes_tilings"]) == 16
+    assert int(recorded["n_step_16"]["shapes_history"]) == 16 and seen["n_step_16"]["flush_end"] > 0
 
 
 def test_softmax_exp_probe(recorded):

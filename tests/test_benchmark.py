@@ -114,7 +114,7 @@ def test_method_row_against_q_learning(tmp_path):
     assert method["batches"] == ref["batches"] == 1
     assert (ref["batch_agents"], method["batch_agents"]) == (MIN_AGENTS_PER_DEVICE, MIN_AGENTS_PER_DEVICE_METHODS)
     # The processes trained and compiled the method's agent, Q-learning's for the reference.
-    assert (method["method"], method["method_hparams"], method["target_ratio"]) == ("traces16", {"lambda_": 0.75}, 0.4)
+    assert (method["method"], method["method_hparams"], method["target_ratio"]) == ("traces16", {"lambda_": 0.75}, 0.5)
     assert method["agent"]["lambda"] == 0.75 and method["agent"]["algorithm"] == "q_learning"
     assert method["shapes"]["features"] == ["traces"] and method["shapes"]["history"] == 16
     assert ref["method"] is None and ref["agent"]["lambda"] == 0.0
@@ -506,6 +506,7 @@ EXPECTED_METHODS = {
     "tiles8": (("q_learning", 1, 0.0, 8, [11] * 4, False), ([], 1, 0, 11**4)),
     "boxes162": (("q_learning", 1, 0.0, 1, [3, 3, 6, 3], True), ([], 1, 0, 162)),
     "coarse": (("q_learning", 1, 0.0, 1, [1, 1, 6, 12], False), ([], 1, 0, 72)),
+    "traces16_tiles8": (("sarsa", 1, 0.75, 8, [11] * 4, False), (["sarsa", "traces"], 1, 16, 11**4)),
 }
 
 
@@ -529,9 +530,9 @@ def test_methods_and_targets():
     assert set(benchmark.METHODS) == set(EXPECTED_METHODS)
     assert tuple(f"cartq_jax:{m}" for m in EXPECTED_METHODS) == benchmark.METHOD_CONTENDERS
     assert set(benchmark.METHOD_TARGETS) <= set(benchmark.METHODS)
-    assert benchmark.METHOD_TARGETS["sarsa"] == benchmark.METHOD_TARGETS["double_q"] == 0.8
-    assert benchmark.METHOD_TARGETS["n_step16"] == benchmark.METHOD_TARGETS["traces16"] == 0.4
-    assert benchmark.METHOD_TARGETS["tiles8"] == 0.3
+    assert benchmark.METHOD_TARGETS["sarsa"] == benchmark.METHOD_TARGETS["double_q"] == 0.85
+    assert (benchmark.METHOD_TARGETS["n_step16"], benchmark.METHOD_TARGETS["traces16"]) == (0.6, 0.5)
+    assert (benchmark.METHOD_TARGETS["tiles8"], benchmark.METHOD_TARGETS["traces16_tiles8"]) == (0.4, 0.15)
     assert [benchmark.method_of(c) for c in ("cartq_jax:tiles8", "cartq_jax", "numba")] == ["tiles8", None, None]
     with pytest.raises(benchmark.InputError, match="unknown method nope"):
         benchmark.method_hparams("nope", 100)

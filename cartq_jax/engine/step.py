@@ -14,11 +14,15 @@ Every value here equals the reference trainer's, bit for bit
   the record write, the rolling window, the schedules) in a ``lax.cond`` on a
   ``psum`` over that axis, so it runs only on steps where some agent of the
   batch ends an episode. Both branches give every agent the same values.
-* **Stored, not refused.** Two XLA:CPU fusion habits are steered: the start
-  words pass through a conditional (a stored buffer) so they are hashed once
-  rather than in each of their consumers, and the record write is made to
-  depend visibly on the read of the return leaving the window, or XLA copies
-  the whole record array every step to keep that read safe.
+* **Stored, not recomputed.** Three XLA:CPU fusion habits are steered: the
+  start words pass through a conditional (a stored buffer) so they are hashed
+  once rather than in each of their consumers; the values that the updates
+  of several rows read (the action, the tilings' rows, the one-step target,
+  the buffer's rows, returns and trace weights) go through one too
+  (:meth:`_Loop.store`), or XLA recomputes them, hash and policy included,
+  once per row written; and the record write is made to depend visibly on
+  the read of the return leaving the window, or XLA copies the whole record
+  array every step to keep that read safe.
 
 ``docs/performance.md`` explains each choice and what it measured.
 """
@@ -99,10 +103,28 @@ class _Loop(NamedTuple):
     temperature: ScalarSchedule
     key_words: tuple[jax.Array, jax.Array]
     shapes: Shapes
+    always: jax.Array | None  # a bool that holds but that XLA cannot fold; None: no agent axis
 
     def rows(self, obs: tuple[jax.Array, ...]) -> jax.Array:
-        """The (tilings,) table rows of the observation scalars ``obs``."""
-        return tiling_rows([disc.row(obs) for disc in self.discs], self.hparams.tilings, self.shapes)
+        """The (tilings,) table rows of the observation scalars ``obs``, stored (:meth:`store`)."""
+        return self.store(tiling_rows([disc.row(obs) for disc in self.discs], self.hparams.tilings, self.shapes))
+
+    def store(self, value):
+        """``value``, computed once into a stored buffer for all of its readers.
+
+        XLA fuses a cheap value into each of its consumers and recomputes it
+        there. For a value that a gather or scatter over several rows reads
+        (the tilings' rows, say), that is once per row, unvectorized: with
+        tile coding the action, with the Threefry hash and the policy that
+        choose it, was recomputed inside each gather and scatter of the
+        tilings' rows. A conditional's result is a stored buffer, so the
+        value goes through one whose predicate (:attr:`always`) holds at run
+        time; its other branch (zeros) is never taken, and XLA removes a
+        conditional whose branches are the same. Without an agent axis,
+        ``value`` itself."""
+        if self.always is None:
+            return value
+        return jax.lax.cond(self.always, lambda: value, lambda: jax.tree.map(jnp.zeros_like, value))
 
 
 def _uniforms(words) -> list[jax.Array]:
@@ -131,7 +153,7 @@ def _draws(loop: _Loop, step: jax.Array) -> Draws:
 def _step(state: TrainState, loop: _Loop, axis_name: str | None) -> TrainState:
     hparams = loop.hparams
     active = is_active(state, hparams)
-    moved = act_and_learn(state, hparams, loop.shapes, _draws(loop, state.step), loop.rows, active)
+    moved = act_and_learn(state, hparams, loop.shapes, _draws(loop, state.step), loop.rows, active, loop.store)
 
     def keep(new, old):
         return jnp.where(active, new, old)
@@ -210,6 +232,12 @@ def _end_episodes(stepped: TrainState, state: TrainState, done: jax.Array, start
     )
 
 
+def _always(hparams: HParams, axis_name: str) -> jax.Array:
+    """True, from data: no agent of the axis has a negative episode budget
+    (:func:`~cartq_jax.hparams.validate` refuses one), which XLA cannot know."""
+    return jax.lax.psum((hparams.max_episodes < 0).astype(jnp.int32), axis_name) == 0
+
+
 def run(
     state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int, axis_name: str | None = None
 ) -> TrainState:
@@ -228,6 +256,7 @@ def run(
         temperature=ScalarSchedule.of(hparams.temperature),
         key_words=(words[0], words[1]),
         shapes=shapes,
+        always=None if axis_name is None else _always(hparams, axis_name),
     )
 
     def body(carry: TrainState, _) -> tuple[TrainState, None]:

@@ -124,7 +124,7 @@ def test_method_row_against_q_learning(tmp_path):
     block = lines[lines.index(benchmark.METHODS_TITLE) + 1 :]
     assert block[0].split()[:2] == ["method", "N"] and "× vs Q-learning" in block[0] and "target" in block[0]
     (line,) = [ln for ln in block if ln.startswith("cartq_jax:traces16 ")]
-    assert f"{method['ratio_to_cartq_jax']:.3f}" in line and ">= 0.40" in line
+    assert f"{method['ratio_to_cartq_jax']:.3f}" in line and ">= 0.50" in line
     assert sum(ln.startswith("cartq_jax ") for ln in lines) == 1  # the reference row once, in the main table
 
 
@@ -551,8 +551,8 @@ def test_method_ratios_are_to_cartq_jax_at_the_same_n():
     table = benchmark.format_table(rows)
     assert "(no cartq_jax row at N = 4096" in table
     targets = [benchmark.format_target(r) for r in rows[2:]]
-    assert targets == [">= 0.80 (below)", ">= 0.80 (below)", "-"]
-    assert benchmark.format_target({**rows[2], "ratio_to_cartq_jax": 0.9}) == ">= 0.80 (met)"
+    assert targets == [">= 0.85 (below)", ">= 0.85 (below)", "-"]
+    assert benchmark.format_target({**rows[2], "ratio_to_cartq_jax": 0.9}) == ">= 0.85 (met)"
 
 
 def test_combine_per_core():
@@ -578,7 +578,7 @@ def test_combine_per_core():
     assert [p["agents"] for p in combined["processes"]] == [3, 2]
     method = benchmark.combine_per_core(5, [row(3, 2.0, 100.0), row(2, 3.0, 50.0)], "cartq_jax:double_q")
     assert (method["contender"], method["agents"], method["agent_steps_per_s"]) == ("cartq_jax:double_q", 5, 5.0)
-    assert (method["method_hparams"], method["target_ratio"]) == ({"algorithm": "double_q"}, 0.8)
+    assert (method["method_hparams"], method["target_ratio"]) == ({"algorithm": "double_q"}, 0.85)
     assert "make_hparams(algorithm='double_q')" in method["where"]
 
 
@@ -598,5 +598,5 @@ def test_format_table_and_json_safe():
     assert both[:4] == table
     assert both[4:6] == ["", benchmark.METHODS_TITLE]
     assert both[6].split()[:2] == ["method", "N"] and "× vs Q-learning" in both[6]
-    assert both[8].startswith("cartq_jax:tiles8") and "0.500  >= 0.30 (met)" in both[8]
+    assert both[8].startswith("cartq_jax:tiles8") and "0.500  >= 0.40 (met)" in both[8]
     assert benchmark.json_safe({"a": [math.nan, 1.0, math.inf], "b": "x"}) == {"a": [None, 1.0, None], "b": "x"}

@@ -244,6 +244,92 @@ def _policy_values(q_table, rows, hparams: HParams, shapes: Shapes) -> learning.
     return tuple(jnp.where(double, a + b, a) for a, b in zip(values, other, strict=True))
 
 
+class _Bootstrap(NamedTuple):
+    value: jax.Array  # V(s') of the agent's algorithm
+    offset: jax.Array  # first row of the table this step updates: Q_B is the table's second half
+    sarsa_action: jax.Array | None  # SARSA's next action, None when no agent uses SARSA
+
+
+def _bootstrap(state: TrainState, hparams: HParams, shapes: Shapes, draws: Draws, next_rows) -> _Bootstrap:
+    """The bootstrap value V(s') of each agent's algorithm, from the table it updates."""
+    use, softmax = shapes.uses, shapes.uses("softmax")
+    values_a = learning.action_values(state.q_table, next_rows, hparams.tilings)
+    learn_a, values, other, policy_next = jnp.bool_(True), values_a, None, values_a
+    offset = jnp.int32(0)
+    if use("double_q"):
+        half = shapes.tilings * shapes.num_states
+        values_b = learning.action_values(state.q_table, next_rows + half, hparams.tilings)
+        double = hparams.algorithm == learning.DOUBLE_Q
+        learn_a = jnp.logical_not(double) | (draws.coin_u < 0.5)
+        offset = jnp.where(learn_a, 0, half).astype(jnp.int32)
+        values = tuple(jnp.where(learn_a, a, b) for a, b in zip(values_a, values_b, strict=True))
+        other = tuple(jnp.where(learn_a, b, a) for a, b in zip(values_a, values_b, strict=True))
+        policy_next = tuple(jnp.where(double, a + b, a) for a, b in zip(values_a, values_b, strict=True))
+    sarsa_action = None
+    if use("sarsa"):  # drawn now, from the next step's uniforms, and taken then
+        sarsa_action = learning.select_action(
+            draws.next_explore_u,
+            draws.next_action_u,
+            policy_next,
+            state.epsilon,
+            state.temperature,
+            hparams.exploration,
+            softmax,
+        )
+    probs = None
+    if use("expected_sarsa"):
+        probs = learning.policy_probs(policy_next, state.epsilon, state.temperature, hparams.exploration, softmax)
+    value = learning.bootstrap_value(hparams.algorithm, values, other, sarsa_action, probs)
+    return _Bootstrap(value, offset, sarsa_action)
+
+
+def _seen_reward(env_state, next_env, reward, cut, hparams: HParams, shapes: Shapes) -> jax.Array:
+    """The reward the target sees: shaped where the agent shapes (see :mod:`cartq_jax.learning`)."""
+    if not shapes.uses("shaping"):
+        return reward
+    phi = learning.potential(env_state.x, env_state.theta, hparams.shaping_x, hparams.shaping_theta)
+    phi_next = learning.potential(next_env.x, next_env.theta, hparams.shaping_x, hparams.shaping_theta)
+    shaped = (hparams.shaping_x != 0) | (hparams.shaping_theta != 0)
+    return jnp.where(shaped, learning.shaped_reward(reward, phi, phi_next, hparams.gamma, cut), reward)
+
+
+def _learn(state: TrainState, hparams: HParams, shapes: Shapes, step, active, offset, store):
+    """:func:`cartq_jax.learning.learn` of this step, ``step`` = (action, seen reward, target,
+    policy values, done), with the agent's step size (α, or α / tilings) and learner."""
+    action, seen, target, policy, done = step
+    step_size = state.alpha
+    if shapes.tilings > 1:
+        step_size = state.alpha / hparams.tilings.astype(state.alpha.dtype)
+    transition = learning.Transition(
+        rows=state.state_row,
+        action=action,
+        reward=seen,
+        target=target,
+        greedy=action == agent.greedy_action(policy),
+        done=done,
+    )
+    learner = learning.Learner(
+        algorithm=hparams.algorithm,
+        n_step=hparams.n_step,
+        lambda_=hparams.lambda_,
+        gamma=hparams.gamma,
+        tilings=hparams.tilings,
+    )
+    use = shapes.uses
+    return learning.learn(
+        state.q_table,
+        state.buffer,
+        transition,
+        learner,
+        step_size,
+        active,
+        offset,
+        n_step=use("n_step"),
+        traces=use("traces"),
+        store=store,
+    )
+
+
 def act_and_learn(
     state: TrainState,
     hparams: HParams,
@@ -276,74 +362,13 @@ def act_and_learn(
     next_rows = rows_of(env.state_values(next_env))
     cut = terminated & jnp.logical_not(hparams.bootstrap_terminal)
 
-    # The bootstrap value V(s') of each agent's algorithm, from the table it updates.
-    values_a = learning.action_values(state.q_table, next_rows, hparams.tilings)
-    learn_a, values, other, policy_next = jnp.bool_(True), values_a, None, values_a
-    offset = jnp.int32(0)  # of the table this step updates: Q_B is the table's second half
-    if use("double_q"):
-        half = shapes.tilings * shapes.num_states
-        values_b = learning.action_values(state.q_table, next_rows + half, hparams.tilings)
-        double = hparams.algorithm == learning.DOUBLE_Q
-        learn_a = jnp.logical_not(double) | (draws.coin_u < 0.5)
-        offset = jnp.where(learn_a, 0, half).astype(jnp.int32)
-        values = tuple(jnp.where(learn_a, a, b) for a, b in zip(values_a, values_b, strict=True))
-        other = tuple(jnp.where(learn_a, b, a) for a, b in zip(values_a, values_b, strict=True))
-        policy_next = tuple(jnp.where(double, a + b, a) for a, b in zip(values_a, values_b, strict=True))
-    sarsa_action = None
-    if use("sarsa"):  # drawn now, from the next step's uniforms, and taken then
-        sarsa_action = learning.select_action(
-            draws.next_explore_u,
-            draws.next_action_u,
-            policy_next,
-            state.epsilon,
-            state.temperature,
-            hparams.exploration,
-            softmax,
-        )
-    probs = None
-    if use("expected_sarsa"):
-        probs = learning.policy_probs(policy_next, state.epsilon, state.temperature, hparams.exploration, softmax)
-    value = learning.bootstrap_value(hparams.algorithm, values, other, sarsa_action, probs)
+    value, offset, sarsa_action = _bootstrap(state, hparams, shapes, draws, next_rows)
 
-    seen = reward
-    if use("shaping"):
-        phi = learning.potential(state.env_state.x, state.env_state.theta, hparams.shaping_x, hparams.shaping_theta)
-        phi_next = learning.potential(next_env.x, next_env.theta, hparams.shaping_x, hparams.shaping_theta)
-        shaped = (hparams.shaping_x != 0) | (hparams.shaping_theta != 0)
-        seen = jnp.where(shaped, learning.shaped_reward(reward, phi, phi_next, hparams.gamma, cut), reward)
+    seen = _seen_reward(state.env_state, next_env, reward, cut, hparams, shapes)
     target = store(learning.one_step_target(seen, value, hparams.gamma, cut))
 
     done = terminated | truncated
-    step_size = state.alpha
-    if shapes.tilings > 1:
-        step_size = state.alpha / hparams.tilings.astype(state.alpha.dtype)
-    transition = learning.Transition(
-        rows=state.state_row,
-        action=action,
-        reward=seen,
-        target=target,
-        greedy=action == agent.greedy_action(policy),
-        done=done,
-    )
-    learner = learning.Learner(
-        algorithm=hparams.algorithm,
-        n_step=hparams.n_step,
-        lambda_=hparams.lambda_,
-        gamma=hparams.gamma,
-        tilings=hparams.tilings,
-    )
-    q_table, buffer = learning.learn(
-        state.q_table,
-        state.buffer,
-        transition,
-        learner,
-        step_size,
-        active,
-        offset,
-        n_step=use("n_step"),
-        traces=use("traces"),
-        store=store,
-    )
+    q_table, buffer = _learn(state, hparams, shapes, (action, seen, target, policy, done), active, offset, store)
     next_action = state.next_action
     if use("sarsa"):
         next_action = jnp.where(

@@ -183,7 +183,7 @@ class Recorder:
     also notes what passes through it: nothing is changed or replaced."""
 
     def __init__(self, inner, log: Log):
-        self.inner, self.size, self.log = inner, inner.size, log
+        self.inner, self.size, self.slot_class, self.log = inner, inner.size, inner.slot_class, log
         self.occupant: dict[int, int] = {}
 
     def send(self, placed, snapshot, seconds) -> None:

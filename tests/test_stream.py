@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import cartq_jax as cq
-from cartq_jax.engine import stream, workers
-from cartq_jax.engine.batches import Settings, state_layout
+from cartq_jax.engine import classes, stream, workers
+from cartq_jax.engine.batches import Settings
 from cartq_jax.sweep import agents as agents_lib
 
 COARSE = dict(
@@ -118,7 +118,8 @@ def test_a_checkpoint_resumes_slot_for_slot(reference, tmp_path):
     stacked = cq.stack(agents)
     shapes = cq.Shapes.for_batch(stacked, window=10)
     settings = dataclasses.replace(SETTINGS, checkpoint_seconds=0.0)
-    trainer = stream.SlotTrainer(shapes, 150, stacked, keys[0], keys[1], 8, 2)
+    layout = classes.Layout.single(shapes, 24)
+    trainer = stream.Programs(layout, 150, stacked, keys[0], keys[1], (8,), 2)
 
     class Killed(Exception):
         pass
@@ -131,14 +132,13 @@ def test_a_checkpoint_resumes_slot_for_slot(reference, tmp_path):
             raise Killed
 
     source = PausingSource(np.asarray(stacked.max_episodes), [9])
-    paths = workers.batches.field_paths(workers.batches.state_shapes(shapes))
-    kwargs = dict(hparams=stacked, paths=paths, layout=state_layout(shapes), checkpoint_dir=tmp_path,
+    kwargs = dict(hparams=stacked, classes=stream.Classes.of_layout(layout), checkpoint_dir=tmp_path,
                   checkpoint_seconds=settings.checkpoint_seconds)  # fmt: skip
     with pytest.raises(Killed):
         stream.drive(source, [stream.LocalExecutor(trainer)], resume=False, report=report, **kwargs)
     assert (tmp_path / stream.CHECKPOINT_FILE).exists()
     fresh = PausingSource(np.asarray(stacked.max_episodes), [9])
-    again = stream.SlotTrainer(shapes, 150, stacked, keys[0], keys[1], 8, 2)
+    again = stream.Programs(layout, 150, stacked, keys[0], keys[1], (8,), 2)
     outcome = stream.drive(fresh, [stream.LocalExecutor(again)], resume=True, **kwargs)
     results = workers.results_of(outcome, {a: (np.nan, np.nan) for a in range(24)}, np.arange(24), True)
     np.testing.assert_array_equal(results.returns, np.asarray(state.returns))

@@ -30,6 +30,7 @@ the first round past every ``checkpoint_seconds``; :func:`drive` with
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -43,13 +44,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from cartq_jax import _files, trainer
+from cartq_jax import _files, learning, trainer
+from cartq_jax.engine import classes as classes_lib
 from cartq_jax.engine import distributed, step
 from cartq_jax.engine.batches import (
     CheckpointError,
     field_paths,
     is_key,
     state_from_arrays,
+    state_layout,
     state_shapes,
     state_to_arrays,
 )
@@ -232,6 +235,12 @@ def _summaries(state: trainer.TrainState, hparams: HParams, budget: jax.Array, s
     return trainer.rolling_mean(state, shapes), trainer.policy_table(state, hparams, shapes), done
 
 
+@functools.cache
+def _compiler() -> concurrent.futures.ThreadPoolExecutor:
+    """Compiles chunk programs in the background, one at a time (:meth:`SlotTrainer.compile_in_background`)."""
+    return concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cartq-compile")
+
+
 class SlotTrainer:
     """An executor: ``slots_per_device`` slots on each of this process's
     devices, one compiled chunk program for all of them.
@@ -244,6 +253,8 @@ class SlotTrainer:
         slots_per_device: Slots per device, at least
             :func:`cartq_jax.engine.step.min_agents_per_device` of ``shapes``.
         eval_episodes: Greedy episodes per agent in :meth:`evaluate`, >= 1.
+        union: The run's union shapes (default ``shapes``): reported policy
+            tables come in its layout (:func:`cartq_jax.engine.classes.to_union`).
     """
 
     def __init__(
@@ -255,8 +266,10 @@ class SlotTrainer:
         eval_keys: np.ndarray,
         slots_per_device: int,
         eval_episodes: int,
+        union: Shapes | None = None,
     ):
         self.shapes, self.hparams, self.train_keys, self.eval_keys = shapes, hparams, train_keys, eval_keys
+        self.union = shapes if union is None else union
         self.devices = jax.devices()
         self.size = slots_per_device * len(self.devices)
         mesh = Mesh(np.asarray(self.devices), ("agents",))
@@ -284,6 +297,7 @@ class SlotTrainer:
             )
         )
         self._compiled = None
+        self._compiling: concurrent.futures.Future | None = None
         self.like = state_shapes(shapes)
         self.paths = field_paths(self.like)
         # Empty slots hold agent 0 with no budget: frozen, never reported.
@@ -293,6 +307,20 @@ class SlotTrainer:
         self.agent = np.full(self.size, -1, np.int64)
         self.state = None
         self.train_s = self.compile_s = 0.0
+
+    def compile_in_background(self) -> None:
+        """Compile the chunk program in a background thread (one at a time,
+        in call order); :meth:`run` waits for it. Not in a multi-process
+        run, whose processes must launch the same programs in the same order."""
+        if self._compiled is not None or self._compiling is not None or distributed.multi_process():
+            return
+
+        def build():
+            hp = self._put(self.hp_host)
+            state = self._init(self._put(self.key_host), hp)
+            return step.compile_chunk(self._chunk, state, hp, self.size // len(self.devices))
+
+        self._compiling = _compiler().submit(build)
 
     # ------------------------------------------------------------ host <-> device
 
@@ -352,9 +380,12 @@ class SlotTrainer:
         busy = self.busy()
         if len(busy):
             t0 = time.perf_counter()
-            if self._compiled is None:
-                per_device = self.size // len(self.devices)
-                self._compiled = step.compile_chunk(self._chunk, self.state, self.hp_dev, per_device)
+            if self._compiled is None:  # waiting on a background compile counts as compiling
+                if self._compiling is not None:
+                    self._compiled = self._compiling.result()
+                else:
+                    per_device = self.size // len(self.devices)
+                    self._compiled = step.compile_chunk(self._chunk, self.state, self.hp_dev, per_device)
                 self.compile_s += time.perf_counter() - t0
                 t0 = time.perf_counter()
             deadline = t0 + seconds
@@ -378,9 +409,8 @@ class SlotTrainer:
             means, policies, done = distributed.to_host(self._summaries(self.state, self.hp_dev, budget))
             for slot in stopping:
                 state = {p: host[p][slot].copy() for p in self.paths}
-                stopped.append(
-                    Stopped(int(slot), state, float(means[slot]), np.array(policies[slot]), bool(done[slot]))
-                )
+                policy = self._union_policy(int(self.agent[slot]), np.array(policies[slot]))
+                stopped.append(Stopped(int(slot), state, float(means[slot]), policy, bool(done[slot])))
         shots = None
         if snapshot:
             still = np.setdiff1d(busy, stopping)
@@ -402,6 +432,15 @@ class SlotTrainer:
         progress = np.stack([self.agent[still], episodes[still], steps[still]], axis=1)
         return Round(stopped, progress, shots, self.train_s, self.compile_s)
 
+    def _union_policy(self, agent: int, policy: np.ndarray) -> np.ndarray:
+        """``agent``'s policy table in the union layout."""
+        if self.union == self.shapes:
+            return policy
+        pad = np.asarray(self.hparams.q_init[agent], policy.dtype)
+        if self.shapes.uses("double_q") and int(self.hparams.algorithm[agent]) == learning.DOUBLE_Q:
+            pad = pad + pad  # the sum of both tables' untouched rows
+        return classes_lib.to_union(policy, self.shapes, self.union, pad)
+
     def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Greedy returns of ``agents`` with tables ``policies`` under the
         official CartPole-v1 rules, with their evaluation keys: mean and std
@@ -416,10 +455,85 @@ class SlotTrainer:
         return returns.mean(axis=1), returns.std(axis=1)
 
 
+class Programs:
+    """An executor's programs: one :class:`SlotTrainer` per shape class behind
+    one row of slots (class ``c`` holds slots ``offsets[c]`` to
+    ``offsets[c + 1] - 1``), and an evaluator of the union layout.
+
+    A round trains one round of every class with a busy slot, in class
+    order, each for an equal share of the round's seconds; a class whose
+    slots are empty costs nothing, so its time goes to the others. Each
+    class's chunk program is compiled in a background thread as soon as the
+    executor starts, so later classes compile while the first ones train.
+
+    Args:
+        layout: The run's classes.
+        chunk_steps, hparams, train_keys, eval_keys, eval_episodes: As for
+            :class:`SlotTrainer`.
+        slots_per_device: Each class's slots per device.
+    """
+
+    def __init__(
+        self,
+        layout: classes_lib.Layout,
+        chunk_steps: int,
+        hparams: HParams,
+        train_keys: np.ndarray,
+        eval_keys: np.ndarray,
+        slots_per_device: Sequence[int],
+        eval_episodes: int,
+    ):
+        args = (chunk_steps, hparams, train_keys, eval_keys)
+        self.trainers = [
+            SlotTrainer(s, *args, n, eval_episodes, union=layout.union)
+            for s, n in zip(layout.classes, slots_per_device, strict=True)
+        ]
+        sizes = [t.size for t in self.trainers]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self.size = int(self.offsets[-1])
+        self.slot_class = np.repeat(np.arange(len(sizes)), sizes)
+        self.evaluator = self.trainers[0]
+        if self.evaluator.shapes != layout.union:
+            minimum = step.min_agents_per_device(layout.union)
+            self.evaluator = SlotTrainer(layout.union, *args, minimum, eval_episodes)
+        if len(self.trainers) > 1:
+            for t in self.trainers:
+                t.compile_in_background()
+
+    def load(self, placed: Sequence[tuple[int, Work, State | None]]) -> None:
+        mine: list[list] = [[] for _ in self.trainers]
+        for slot, work, state in placed:
+            c = int(self.slot_class[slot])
+            mine[c].append((slot - int(self.offsets[c]), work, state))
+        for t, loads in zip(self.trainers, mine, strict=True):
+            t.load(loads)
+
+    def run(self, snapshot: bool, seconds: float = 0.0) -> Round:
+        busy = [t for t in self.trainers if len(t.busy())]
+        share = seconds / max(len(busy), 1)
+        stopped, progress, shots = [], [], [] if snapshot else None
+        for t, offset in zip(self.trainers, self.offsets, strict=False):
+            if not len(t.busy()):
+                continue
+            r = t.run(snapshot, share)
+            stopped += [dataclasses.replace(s, slot=s.slot + int(offset)) for s in r.stopped]
+            progress.append(r.progress)
+            if snapshot:
+                shots += [(slot + int(offset), *rest) for slot, *rest in r.snapshot]
+        train_s = sum(t.train_s for t in self.trainers)
+        compile_s = sum(t.compile_s for t in self.trainers)
+        progress = np.concatenate(progress) if progress else np.zeros((0, 3), np.int64)
+        return Round(stopped, progress, shots, train_s, compile_s)
+
+    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.evaluator.evaluate(agents, policies)
+
+
 class Executor(Protocol):
-    """A :class:`SlotTrainer` here, or a proxy of one in a worker process."""
+    """A :class:`Programs` here, or a proxy of one in a worker process."""
 
     size: int
+    slot_class: np.ndarray  # (size,): the shape class of each slot
 
     def send(self, placed: Sequence[tuple[int, Work, State | None]], snapshot: bool, seconds: float) -> None: ...
 
@@ -431,11 +545,11 @@ class Executor(Protocol):
 
 
 class LocalExecutor:
-    """A :class:`SlotTrainer` in this process behind the :class:`Executor`
+    """A :class:`Programs` in this process behind the :class:`Executor`
     calls; evaluations run when received, in the order sent."""
 
-    def __init__(self, trainer_: SlotTrainer):
-        self.trainer, self.size = trainer_, trainer_.size
+    def __init__(self, trainer_: Programs):
+        self.trainer, self.size, self.slot_class = trainer_, trainer_.size, trainer_.slot_class
         self._round: Round | None = None
         self._evaluations: list[tuple[np.ndarray, np.ndarray]] = []
 
@@ -475,8 +589,38 @@ ROUND_SECONDS = 0.5
 """Seconds a round lasts while no new work can come (otherwise one chunk)."""
 
 CHECKPOINT_FILE = "stream.npz"
-CHECKPOINT_FORMAT = 4
-"""Version of the checkpoint file; 4: one streaming checkpoint per run."""
+CHECKPOINT_FORMAT = 5
+"""Version of the checkpoint file; 5: agents' states grouped by shape class."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Classes:
+    """What the driver knows of a run's shape classes (:mod:`.classes`).
+
+    Attributes:
+        of: Each agent's class, shape (agents,).
+        paths: Each class's state field paths (checkpoint keys).
+        layouts: Each class's state, a ``"path shape dtype"`` line per leaf:
+            a checkpoint of other classes is refused.
+    """
+
+    of: np.ndarray  # (agents,) int64
+    paths: tuple[tuple[str, ...], ...]
+    layouts: tuple[tuple[str, ...], ...]
+
+    @classmethod
+    def of_layout(cls, layout: classes_lib.Layout) -> Classes:
+        paths = tuple(tuple(field_paths(state_shapes(s))) for s in layout.classes)
+        return cls(np.asarray(layout.of, np.int64), paths, tuple(tuple(state_layout(s)) for s in layout.classes))
+
+
+@dataclasses.dataclass
+class Outcome:
+    """What a streamed run leaves: complete agents' results, and timings."""
+
+    finished: dict[int, Finished]
+    train_s: float
+    compile_s: float
 
 
 def _stack_states(states: Sequence[State], paths: Sequence[str], prefix: str) -> dict[str, np.ndarray]:
@@ -490,120 +634,114 @@ def _unstack(arrays: dict[str, np.ndarray], prefix: str, n: int) -> list[State]:
     return [{p: v[i] for p, v in mine.items()} for i in range(n)]
 
 
-@dataclasses.dataclass
-class Outcome:
-    """What a streamed run leaves: complete agents' results, and timings."""
+class _Ledger:
+    """Every agent's episodes (complete ones in full) and steps as last
+    reported, for :class:`Progress`."""
 
-    finished: dict[int, Finished]
-    train_s: float
-    compile_s: float
+    def __init__(self, max_episodes: np.ndarray, stops: Sequence[Stop]):
+        self.max_episodes = max_episodes
+        self.episodes = np.zeros(len(max_episodes), np.int64)
+        self.steps = np.zeros(len(max_episodes), np.int64)
+        for s in stops:
+            self.stopped(s)
+        self.steps_start = int(self.steps.sum())
 
+    def stopped(self, stop: Stop) -> None:
+        self.episodes[stop.agent] = self.max_episodes[stop.agent] if stop.complete else stop.episode
+        self.steps[stop.agent] = stop.step
 
-def drive(
-    source: Source,
-    executors: Sequence[Executor],
-    *,
-    hparams: HParams,
-    paths: Sequence[str],
-    layout: Sequence[str],
-    checkpoint_dir: Path | None,
-    checkpoint_seconds: float,
-    resume: bool,
-    report: Callable[[Progress], None] | None = None,
-) -> Outcome:
-    """Train what ``source`` hands out on ``executors`` until it is done.
+    def ran(self, progress: np.ndarray) -> None:
+        for agent, episode, steps in progress:
+            self.episodes[agent], self.steps[agent] = episode, steps
 
-    Args:
-        source: The work (the grid, a search).
-        executors: Where it trains, in lockstep rounds.
-        hparams: Every agent's hyperparameters, stacked, NumPy leaves; rows
-            are updated in place from work items that carry new ones (and
-            from the checkpoint on resume).
-        paths: The state's field paths (checkpoint keys).
-        layout: One agent's state as ``"path shape dtype"`` lines: a
-            checkpoint of another layout is refused.
-        checkpoint_dir: Folder of the checkpoint (None: none).
-        checkpoint_seconds: Wall-clock seconds between checkpoints.
-        resume: Continue from the checkpoint in ``checkpoint_dir``, if any.
-        report: Called after every round.
-
-    Returns:
-        Every complete agent's results, and timings.
-    """
-    max_episodes = np.asarray(hparams.max_episodes)
-    finished: dict[int, Finished] = {}
-    paused: dict[int, State] = {}
-    stops: list[Stop] = []
-    occupant = [np.full(e.size, -1, np.int64) for e in executors]
-    saved: list[tuple[int, int, Work, State]] = []
-    path = None if checkpoint_dir is None else Path(checkpoint_dir) / CHECKPOINT_FILE
-    if resume and path is not None and distributed.agree(distributed.is_coordinator() and _older(path.parent)):
-        raise CheckpointError(
-            f"{path.parent}: these checkpoints hold a training state of another layout (written by another "
-            "version of cartq_jax) and cannot be resumed; run again with --overwrite"
+    def progress(self, active: int, rounds: Sequence[Round]) -> Progress:
+        return Progress(
+            episodes=int(self.episodes.sum()),
+            active=active,
+            steps=int(self.steps.sum()) - self.steps_start,
+            train_s=max(r.train_s for r in rounds),
+            compile_s=max(r.compile_s for r in rounds),
         )
-    if resume and path is not None and distributed.agree(distributed.is_coordinator() and path.exists()):
-        saved = _restore(path, source, finished, paused, stops, paths, layout, hparams)
-    # Every agent's episodes (complete ones in full) and steps, for progress.
-    episodes_known = np.zeros(len(max_episodes), np.int64)
-    steps_known = np.zeros(len(max_episodes), np.int64)
-    for s in stops:
-        episodes_known[s.agent] = max_episodes[s.agent] if s.complete else s.episode
-        steps_known[s.agent] = s.step
-    steps_start = int(steps_known.sum())
-    saved_at = time.monotonic()
-    last: list[Round | None] = [None] * len(executors)
 
-    def place() -> list[list[tuple[int, Work, State | None]]]:
+
+class _Run:
+    """A streamed run's state on the driver: complete and paused agents,
+    every stop so far, each slot's occupant and the work waiting for a slot
+    of its class; placement, collection and checkpoints."""
+
+    def __init__(self, source: Source, executors: Sequence[Executor], hparams: HParams, classes: Classes):
+        self.source, self.executors, self.hparams, self.classes = source, executors, hparams, classes
+        self.finished: dict[int, Finished] = {}
+        self.paused: dict[int, State] = {}
+        self.stops: list[Stop] = []
+        self.occupant = [np.full(e.size, -1, np.int64) for e in executors]
+        self.home: list[tuple[int, int, Work, State]] = []  # checkpointed slots, back where they were
+        self.waiting: list[tuple[Work, State | None]] = []  # work whose class had no free slot
+
+    def busy(self) -> int:
+        return sum(int((o >= 0).sum()) for o in self.occupant)
+
+    def pending(self) -> bool:
+        return bool(self.waiting) or self.source.pending()
+
+    def over(self) -> bool:
+        return not self.busy() and not self.waiting and self.source.done()
+
+    # ------------------------------------------------------------------ placing
+
+    def place(self) -> list[list[tuple[int, Work, State | None]]]:
         """Each executor's loads: checkpointed slots back where they were,
-        then new work dealt over the free slots in turn (slot 0 of every
-        executor, then slot 1, ...), so small runs spread over all executors."""
-        placed: list[list[tuple[int, Work, State | None]]] = [[] for _ in executors]
-
-        def put(e: int, slot: int, work: Work, state: State | None) -> None:
-            # The agent's row of the run's table goes with its work, so any
-            # executor (a fresh one after a resume too) trains it as it is now.
-            if work.hparams is not None:
-                _set_row(hparams, work.agent, work.hparams)
-            work = dataclasses.replace(work, hparams=take(hparams, work.agent))
-            placed[e].append((int(slot), work, state))
-            occupant[e][slot] = work.agent
-
-        while home:
-            put(*home.pop())
-        free = sorted((slot, e) for e in range(len(executors)) for slot in np.flatnonzero(occupant[e] < 0))
-        while free and carried:
-            slot, e = free.pop(0)
-            put(e, slot, *carried.pop(0))
-        for (slot, e), work in zip(free, source.take(len(free)), strict=False):
-            put(e, slot, work, paused.pop(work.agent, None))
+        then waiting work, then new work, each dealt over its class's free
+        slots in turn (slot 0 of every executor, then slot 1, ...), so small
+        runs spread over all executors."""
+        placed: list[list[tuple[int, Work, State | None]]] = [[] for _ in self.executors]
+        for e, slot, work, state in self.home:
+            self._put(placed, e, slot, work, state)
+        self.home = []
+        free: dict[int, list[tuple[int, int]]] = {}
+        empty = sorted((int(s), e) for e, o in enumerate(self.occupant) for s in np.flatnonzero(o < 0))
+        for slot, e in empty:
+            free.setdefault(int(self.executors[e].slot_class[slot]), []).append((e, slot))
+        waiting, self.waiting = self.waiting, []
+        for work, state in waiting:
+            self._route(placed, free, work, state)
+        for work in self.source.take(sum(len(v) for v in free.values())):
+            if work.hparams is not None:  # the run's table holds it from now on (and in checkpoints)
+                _set_row(self.hparams, work.agent, work.hparams)
+            self._route(placed, free, dataclasses.replace(work, hparams=None), None)
         return placed
 
-    # Checkpointed agents go back to their own slots where this layout has
-    # them; the others take the first free slots.
-    fits = [ex < len(executors) and slot < executors[ex].size for ex, slot, _, _ in saved]
-    home = [item for item, fit in zip(saved, fits, strict=True) if fit]
-    carried = [(w, s) for (_, _, w, s), fit in zip(saved, fits, strict=True) if not fit]
-    while True:
-        due = checkpoint_dir is not None and distributed.agree(time.monotonic() - saved_at >= checkpoint_seconds)
-        # While no stop can bring new work, rounds last about ROUND_SECONDS
-        # instead of one chunk: nothing waits on a round trip to the driver.
-        seconds = 0.0 if source.pending() else min(ROUND_SECONDS, checkpoint_seconds)
-        for executor, placed in zip(executors, place(), strict=True):
-            executor.send(placed, due, seconds)
-        rounds = [executor.receive() for executor in executors]
-        round_stops: list[Stop] = []
+    def _route(self, placed, free, work: Work, state: State | None) -> None:
+        slots = free.get(int(self.classes.of[work.agent]))
+        if not slots:
+            self.waiting.append((work, state))
+            return
+        e, slot = slots.pop(0)
+        self._put(placed, e, slot, work, self.paused.pop(work.agent, None) if state is None else state)
+
+    def _put(self, placed, e: int, slot: int, work: Work, state: State | None) -> None:
+        # The agent's row of the run's table goes with its work, so any
+        # executor (a fresh one after a resume too) trains it as it is now.
+        if work.hparams is not None:
+            _set_row(self.hparams, work.agent, work.hparams)
+        placed[e].append((int(slot), dataclasses.replace(work, hparams=take(self.hparams, work.agent)), state))
+        self.occupant[e][slot] = work.agent
+
+    # --------------------------------------------------------------- collecting
+
+    def collect(self, rounds: Sequence[Round], ledger: _Ledger) -> list[Stop]:
+        """Free the slots of the agents that stopped; keep their results or states."""
+        stops: list[Stop] = []
         for e, r in enumerate(rounds):
-            last[e] = r
             for out in r.stopped:
-                agent = int(occupant[e][out.slot])
-                occupant[e][out.slot] = -1
+                agent = int(self.occupant[e][out.slot])
+                self.occupant[e][out.slot] = -1
                 state = out.state
                 stop = Stop(agent, int(state["episode"]), int(state["step"]), out.final_mean, out.complete)
-                round_stops.append(stop)
-                steps_known[agent] = stop.step
+                stops.append(stop)
+                ledger.stopped(stop)
                 if stop.complete:
-                    finished[agent] = Finished(
+                    self.finished[agent] = Finished(
                         records=state["records"],
                         episode=stop.episode,
                         step=stop.step,
@@ -612,44 +750,194 @@ def drive(
                         final_mean=out.final_mean,
                         policy=out.policy,
                     )
-                    episodes_known[agent] = max_episodes[agent]
                 else:
-                    paused[agent] = state
-                    episodes_known[agent] = stop.episode
-            for agent, episode, steps in r.progress:
-                episodes_known[agent], steps_known[agent] = episode, steps
-        stops.extend(round_stops)
-        if round_stops:
-            source.stopped(round_stops)
-            pairs = source.copies()
-            copied = {src: _learner(paused[src]) for _, src in pairs}
-            for dst, src in pairs:
-                paused[dst] = {**paused[dst], **{p: v.copy() for p, v in copied[src].items()}}
-            for agent in [a for a in paused if not source.resumable(a)]:
-                del paused[agent]
-        busy = sum(int((o >= 0).sum()) for o in occupant)
-        if report is not None:
-            report(
-                Progress(
-                    episodes=int(episodes_known.sum()),
-                    active=busy,
-                    steps=int(steps_known.sum()) - steps_start,
-                    train_s=max(r.train_s for r in rounds),
-                    compile_s=max(r.compile_s for r in rounds),
-                )
+                    self.paused[agent] = state
+            ledger.ran(r.progress)
+        self.stops.extend(stops)
+        return stops
+
+    def decide(self, stops: Sequence[Stop]) -> None:
+        """Tell the source; take its copies; drop the states it will not resume."""
+        self.source.stopped(stops)
+        pairs = self.source.copies()
+        copied = {src: _learner(self.paused[src]) for _, src in pairs}
+        for dst, src in pairs:
+            self.paused[dst] = {**self.paused[dst], **{p: v.copy() for p, v in copied[src].items()}}
+        for agent in [a for a in self.paused if not self.source.resumable(a)]:
+            del self.paused[agent]
+
+    # -------------------------------------------------------------- checkpoints
+
+    def save(self, path: Path, rounds: Sequence[Round]) -> None:
+        """The whole run in one atomic file: slots' contents from ``rounds``' snapshots."""
+        held = [(e, *shot) for e, r in enumerate(rounds) for shot in (r.snapshot or [])]
+        held += [(-1, -1, w.agent, w.limit, s) for w, s in self.waiting if s is not None]
+        arrays = _hparams_arrays(self.hparams)
+        done = sorted(self.finished)
+        if done:
+            arrays["finished/agent"] = np.asarray(done, np.int64)
+            for f in dataclasses.fields(Finished):
+                arrays[f"finished/{f.name}"] = np.stack([np.asarray(getattr(self.finished[a], f.name)) for a in done])
+        for c, paths in enumerate(self.classes.paths):
+            mine = sorted(a for a in self.paused if self.classes.of[a] == c)
+            arrays[f"paused{c}:agent"] = np.asarray(mine, np.int64)
+            arrays.update(_stack_states([self.paused[a] for a in mine], paths, f"paused{c}"))
+            shots = [h for h in held if self.classes.of[h[2]] == c]
+            arrays[f"slots{c}:where"] = np.asarray([h[:4] for h in shots], np.int64).reshape(-1, 4)
+            arrays.update(_stack_states([h[4] for h in shots], paths, f"slots{c}"))
+        arrays["queued"] = np.asarray([(w.agent, w.limit) for w, s in self.waiting if s is None], np.int64)
+        arrays["queued"] = arrays["queued"].reshape(-1, 2)
+        arrays["stops"] = np.asarray(
+            [(s.agent, s.episode, s.step, s.rolling_mean, s.complete) for s in self.stops], np.float64
+        ).reshape(-1, 5)
+        arrays["meta"] = np.frombuffer(json.dumps(self._meta()).encode(), np.uint8)
+        _files.write_npz(path, arrays)
+
+    def _meta(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "classes": [list(layout) for layout in self.classes.layouts],
+            "class_of": self.classes.of.tolist(),
+            "agents": len(self.classes.of),
+            "source": self.source.to_json(),
+        }
+
+    def restore(self, path: Path) -> None:
+        """Continue from :meth:`save`'s file."""
+        arrays, meta = _read_checkpoint(path)
+        if meta.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(
+                f"{path}: this checkpoint holds a training state of another layout (written by another version of "
+                "cartq_jax) and cannot be resumed; run again with --overwrite"
             )
-        if due and path is not None:
-            snapshot = [(e, *shot) for e, r in enumerate(rounds) for shot in (r.snapshot or [])]
-            if distributed.is_coordinator():
-                _save(path, source, finished, paused, stops, snapshot, paths, layout, hparams)
+        if meta.get("agents") != len(self.classes.of):
+            saved, mine = meta.get("agents"), len(self.classes.of)
+            raise CheckpointError(f"{path}: the checkpoint's {saved} agents do not cover this run's {mine}")
+        mine = self._meta()
+        if meta.get("classes") != mine["classes"] or meta.get("class_of") != mine["class_of"]:
+            raise CheckpointError(
+                f"{path}: this checkpoint was written for another layout of shape classes "
+                f"({len(meta.get('classes', []))} classes, this run has {len(mine['classes'])}) and cannot be "
+                "resumed; run again with --overwrite"
+            )
+        self.source.restore(meta["source"])
+        for name, leaf in _hparams_arrays(self.hparams).items():
+            if name in arrays:
+                np.copyto(leaf, arrays[name])
+        if "finished/agent" in arrays:
+            names = [f.name for f in dataclasses.fields(Finished)]
+            for i, a in enumerate(arrays["finished/agent"]):
+                values = {n: arrays[f"finished/{n}"][i] for n in names}
+                scalar = {n: values[n].item() for n in names if values[n].ndim == 0}
+                self.finished[int(a)] = Finished(**{**values, **scalar})
+        held = []
+        for c in range(len(self.classes.paths)):
+            agents = arrays[f"paused{c}:agent"]
+            for a, state in zip(agents, _unstack(arrays, f"paused{c}", len(agents)), strict=True):
+                self.paused[int(a)] = state
+            where = arrays[f"slots{c}:where"].reshape(-1, 4)
+            held += [(*map(int, w), s) for w, s in zip(where, _unstack(arrays, f"slots{c}", len(where)), strict=True)]
+        for agent, episode, steps, mean, complete in arrays["stops"]:
+            self.stops.append(Stop(int(agent), int(episode), int(steps), float(mean), bool(complete)))
+        # Checkpointed agents go back to their own slots where this layout has
+        # them; the others wait for the first free slots of their class.
+        for e, slot, agent, limit, state in sorted(held, key=lambda h: (h[0] < 0, h[0], h[1])):
+            fits = 0 <= e < len(self.executors) and slot < self.executors[e].size
+            fits = fits and self.executors[e].slot_class[slot] == self.classes.of[agent]
+            if fits:
+                self.home.append((e, slot, Work(agent, limit), state))
+            else:
+                self.waiting.append((Work(agent, limit), state))
+        self.waiting += [(Work(int(a), int(limit)), None) for a, limit in arrays["queued"].reshape(-1, 2)]
+
+
+def _read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    """A checkpoint's arrays and metadata, on every process of a multi-process run."""
+    if distributed.is_coordinator():
+        arrays = _files.read_npz(path)
+        text = bytes(arrays.pop("meta")).decode()
+    else:
+        arrays, text = {}, None
+    meta = json.loads(distributed.broadcast_text(text))
+    if distributed.multi_process():  # every process needs the arrays: their layout first, then the data
+        header = distributed.broadcast_text(
+            json.dumps({k: [list(v.shape), v.dtype.str] for k, v in arrays.items()})
+            if distributed.is_coordinator()
+            else None
+        )
+        like = {k: np.zeros(shape, np.dtype(dtype)) for k, (shape, dtype) in json.loads(header).items()}
+        arrays = distributed.broadcast(arrays if distributed.is_coordinator() else like)
+    return arrays, meta
+
+
+def drive(
+    source: Source,
+    executors: Sequence[Executor],
+    *,
+    hparams: HParams,
+    classes: Classes,
+    checkpoint_dir: Path | None,
+    checkpoint_seconds: float,
+    resume: bool,
+    report: Callable[[Progress], None] | None = None,
+) -> Outcome:
+    """Train what ``source`` hands out on ``executors`` until it is done.
+
+    Each round places work in free slots of its agent's class, trains one
+    round on every executor, collects the agents that stopped and lets the
+    source decide on them.
+
+    Args:
+        source: The work (the grid, a search).
+        executors: Where it trains, in lockstep rounds.
+        hparams: Every agent's hyperparameters, stacked, NumPy leaves; rows
+            are updated in place from work items that carry new ones (and
+            from the checkpoint on resume).
+        classes: Each agent's shape class, and each class's state layout.
+        checkpoint_dir: Folder of the checkpoint (None: none).
+        checkpoint_seconds: Wall-clock seconds between checkpoints.
+        resume: Continue from the checkpoint in ``checkpoint_dir``, if any.
+        report: Called after every round.
+
+    Returns:
+        Every complete agent's results, and timings.
+    """
+    run = _Run(source, executors, hparams, classes)
+    path = None if checkpoint_dir is None else Path(checkpoint_dir) / CHECKPOINT_FILE
+    if resume and path is not None and distributed.agree(distributed.is_coordinator() and _older(path.parent)):
+        raise CheckpointError(
+            f"{path.parent}: these checkpoints hold a training state of another layout (written by another "
+            "version of cartq_jax) and cannot be resumed; run again with --overwrite"
+        )
+    if resume and path is not None and distributed.agree(distributed.is_coordinator() and path.exists()):
+        run.restore(path)
+    ledger = _Ledger(np.asarray(hparams.max_episodes), run.stops)
+    saved_at = time.monotonic()
+    rounds: list[Round] = []
+    while True:
+        due = path is not None and distributed.agree(time.monotonic() - saved_at >= checkpoint_seconds)
+        # While no stop can bring new work, rounds last about ROUND_SECONDS
+        # instead of one chunk: nothing waits on a round trip to the driver.
+        seconds = 0.0 if run.pending() else min(ROUND_SECONDS, checkpoint_seconds)
+        for executor, placed in zip(executors, run.place(), strict=True):
+            executor.send(placed, due, seconds)
+        rounds = [executor.receive() for executor in executors]
+        stops = run.collect(rounds, ledger)
+        if stops:
+            run.decide(stops)
+        if report is not None:
+            report(ledger.progress(run.busy(), rounds))
+        if due and distributed.is_coordinator():
+            run.save(path, rounds)
+        if due:
             saved_at = time.monotonic()
-        if not busy and source.done() and not carried:
+        if run.over():
             if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
-                _save(path, source, finished, paused, stops, [], paths, layout, hparams)
+                run.save(path, [])
             break
-    train_s = max((r.train_s for r in last if r is not None), default=0.0)
-    compile_s = max((r.compile_s for r in last if r is not None), default=0.0)
-    return Outcome(finished, train_s, compile_s)
+    return Outcome(
+        run.finished, max((r.train_s for r in rounds), default=0.0), max((r.compile_s for r in rounds), default=0.0)
+    )
 
 
 COPIED_FIELDS = ("q_table", "env_state", "state_row", "next_action", "buffer", "epsilon", "alpha", "temperature")
@@ -676,71 +964,3 @@ def _hparams_arrays(hparams: HParams) -> dict[str, np.ndarray]:
         "hparams/" + jax.tree_util.keystr(p, simple=True, separator="."): np.asarray(v)
         for p, v in jax.tree.leaves_with_path(hparams)
     }
-
-
-def _save(path, source, finished, paused, stops, snapshot, paths, layout, hparams: HParams) -> None:
-    num_agents = len(np.asarray(hparams.max_episodes))
-    arrays: dict[str, np.ndarray] = _hparams_arrays(hparams)
-    done = sorted(finished)
-    if done:
-        arrays["finished/agent"] = np.asarray(done, np.int64)
-        for f in dataclasses.fields(Finished):
-            arrays[f"finished/{f.name}"] = np.stack([np.asarray(getattr(finished[a], f.name)) for a in done])
-    held = sorted(paused)
-    arrays["paused/agent"] = np.asarray(held, np.int64)
-    arrays.update(_stack_states([paused[a] for a in held], paths, "paused"))
-    arrays["slots/where"] = np.asarray([(e, slot, agent, limit) for e, slot, agent, limit, _ in snapshot], np.int64)
-    arrays.update(_stack_states([s for *_, s in snapshot], paths, "slots"))
-    arrays["stops"] = np.asarray(
-        [(s.agent, s.episode, s.step, s.rolling_mean, s.complete) for s in stops], np.float64
-    ).reshape(-1, 5)
-    meta = {"format": CHECKPOINT_FORMAT, "layout": list(layout), "agents": num_agents, "source": source.to_json()}
-    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    _files.write_npz(path, arrays)
-
-
-def _restore(path, source, finished, paused, stops, paths, layout, hparams: HParams) -> list:
-    num_agents = len(np.asarray(hparams.max_episodes))
-    if distributed.is_coordinator():
-        arrays = _files.read_npz(path)
-        text = bytes(arrays.pop("meta")).decode()
-    else:
-        arrays, text = {}, None
-    text = distributed.broadcast_text(text)
-    meta = json.loads(text)
-    if meta.get("format") != CHECKPOINT_FORMAT or meta.get("layout") != list(layout):
-        raise CheckpointError(
-            f"{path}: this checkpoint holds a training state of another layout (written by another version of "
-            "cartq_jax) and cannot be resumed; run again with --overwrite"
-        )
-    if meta.get("agents") != num_agents:
-        saved = meta.get("agents")
-        raise CheckpointError(f"{path}: the checkpoint's {saved} agents do not cover this run's {num_agents}")
-    if distributed.multi_process():  # every process needs the arrays: their layout first, then the data
-        header = distributed.broadcast_text(
-            json.dumps({k: [list(v.shape), v.dtype.str] for k, v in arrays.items()})
-            if distributed.is_coordinator()
-            else None
-        )
-        like = {k: np.zeros(shape, np.dtype(dtype)) for k, (shape, dtype) in json.loads(header).items()}
-        arrays = distributed.broadcast(arrays if distributed.is_coordinator() else like)
-    source.restore(meta["source"])
-    for name, leaf in _hparams_arrays(hparams).items():
-        if name in arrays:
-            np.copyto(leaf, arrays[name])
-    if "finished/agent" in arrays:
-        names = [f.name for f in dataclasses.fields(Finished)]
-        for i, a in enumerate(arrays["finished/agent"]):
-            values = {n: arrays[f"finished/{n}"][i] for n in names}
-            scalar = {n: values[n].item() for n in names if values[n].ndim == 0}
-            finished[int(a)] = Finished(**{**values, **scalar})
-    for a, state in zip(arrays["paused/agent"], _unstack(arrays, "paused", len(arrays["paused/agent"])), strict=True):
-        paused[int(a)] = state
-    for agent, episode, steps, mean, complete in arrays["stops"]:
-        stops.append(Stop(int(agent), int(episode), int(steps), float(mean), bool(complete)))
-    where = arrays["slots/where"].reshape(-1, 4)
-    states = _unstack(arrays, "slots", len(where))
-    return [
-        (int(e), int(slot), Work(int(agent), int(limit)), s)
-        for (e, slot, agent, limit), s in zip(where, states, strict=True)
-    ]

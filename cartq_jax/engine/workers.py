@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cartq_jax.engine import batches, distributed, step, stream
+from cartq_jax.engine import classes, distributed, step, stream
 from cartq_jax.engine.batches import AgentResults, Settings, Timings
 from cartq_jax.hparams import HParams, Shapes, stack
 
@@ -72,13 +72,21 @@ class Pool:
 
     Attributes:
         workers: Worker processes (1: this process, over all its devices).
-        slots_per_device: Slots on each device of each executor.
+        slots_per_device: Slots on each device of each executor, per shape
+            class (one int: the same for every class).
         settings: Chunking, checkpoints, evaluation.
     """
 
     workers: int
-    slots_per_device: int
+    slots_per_device: int | tuple[int, ...]
     settings: Settings
+
+    def slots_of(self, num_classes: int) -> tuple[int, ...]:
+        """Each class's slots per device (an int: the same for every class)."""
+        if isinstance(self.slots_per_device, int):
+            return (self.slots_per_device,) * num_classes
+        assert len(self.slots_per_device) == num_classes, (self.slots_per_device, num_classes)
+        return tuple(self.slots_per_device)
 
 
 class GridSource:
@@ -122,7 +130,7 @@ def stream_agents(
     source: stream.Source,
     hparams: HParams,
     keys: tuple[np.ndarray, np.ndarray],
-    shapes: Shapes,
+    shapes: Shapes | classes.Layout,
     pool: Pool,
     checkpoint_dir: Path | None,
     *,
@@ -137,7 +145,8 @@ def stream_agents(
         source: The work.
         hparams: Every agent's hyperparameters, stacked (NumPy leaves).
         keys: Training and evaluation key data, each (agents, 2) uint32.
-        shapes: Static sizes of every agent.
+        shapes: The shape classes of the agents (:func:`cartq_jax.engine.classes.plan`),
+            or one ``Shapes`` that holds every agent (one program).
         pool: Worker processes, slots and settings.
         checkpoint_dir: Folder of the run's checkpoint (written by process 0).
         resume: Continue from the checkpoint there.
@@ -152,16 +161,15 @@ def stream_agents(
         episodes) and the seconds evaluating took.
     """
     settings = pool.settings
-    args = (shapes, settings.chunk_steps, hparams, keys[0], keys[1], pool.slots_per_device, settings.eval_episodes)
-    like = batches.state_shapes(shapes)
-    paths = batches.field_paths(like)
+    layout = shapes if isinstance(shapes, classes.Layout) else classes.Layout.single(shapes, len(keys[0]))
+    slots = pool.slots_of(len(layout.classes))
+    args = (layout, settings.chunk_steps, hparams, keys[0], keys[1], slots, settings.eval_episodes)
     with _executors(pool.workers, args) as executors:
         outcome = stream.drive(
             source,
             executors,
             hparams=hparams,
-            paths=paths,
-            layout=batches.state_layout(shapes),
+            classes=stream.Classes.of_layout(layout),
             checkpoint_dir=checkpoint_dir,
             checkpoint_seconds=settings.checkpoint_seconds,
             resume=resume,
@@ -274,11 +282,12 @@ def train_agents(
     import jax
 
     stacked = stack(hparams)
-    shapes = Shapes.for_batch(stacked, window=window)
-    pool = make_pool(shapes, len(hparams), settings, memory_budget_bytes, workers, slots)
+    layout = classes.plan(stacked, window=window)
+    shapes = layout.union
+    pool = make_pool(layout, len(hparams), settings, memory_budget_bytes, workers, slots)
     total = int(np.asarray(stacked.max_episodes).sum())
     executors = max(workers, 1)
-    slots = pool.slots_per_device * (jax.device_count() if executors == 1 else 1)
+    slots = sum(pool.slots_of(len(layout.classes))) * (jax.device_count() if executors == 1 else 1)
     timings = Timings(batch_size=slots, batches=executors, resumed=resume)
     report = None if on_progress is None else _overall(on_progress, total)
     everyone = np.arange(len(hparams))
@@ -292,7 +301,7 @@ def train_agents(
         GridSource(stacked.max_episodes),
         stacked,
         keys,
-        shapes,
+        layout,
         pool,
         checkpoint_dir,
         resume=resume,
@@ -314,14 +323,26 @@ def train_agents(
 
 
 def make_pool(
-    shapes: Shapes, num_agents: int, settings: Settings, memory_budget_bytes: int, workers: int, slots: int | None
+    shapes: Shapes | classes.Layout,
+    num_agents: int,
+    settings: Settings,
+    memory_budget_bytes: int,
+    workers: int,
+    slots: int | None,
 ) -> Pool:
-    """The pool a run of ``num_agents`` agents trains in."""
+    """The pool a run of ``num_agents`` agents trains in: each shape class's
+    slots sized from its own agents and bytes per agent (one ``Shapes``: one class)."""
     import jax
 
     devices = 1 if workers > 1 else jax.device_count()
-    per_device = slots_per_device(shapes, -(-num_agents // devices), max(workers, 1), memory_budget_bytes, slots)
-    return Pool(workers=workers, slots_per_device=per_device, settings=settings)
+
+    def per_device(s: Shapes, n: int) -> int:
+        return slots_per_device(s, -(-n // devices), max(workers, 1), memory_budget_bytes, slots)
+
+    if isinstance(shapes, Shapes):
+        return Pool(workers=workers, slots_per_device=per_device(shapes, num_agents), settings=settings)
+    sizes = tuple(per_device(s, len(shapes.agents(c))) for c, s in enumerate(shapes.classes))
+    return Pool(workers=workers, slots_per_device=sizes, settings=settings)
 
 
 def _overall(on_progress: Callable[[Overall], None], total: int) -> Callable[[stream.Progress], None]:
@@ -339,7 +360,7 @@ def _overall(on_progress: Callable[[Overall], None], total: int) -> Callable[[st
 def _executors(workers: int, args: tuple):
     """The executors of a run: this process, or ``workers`` pinned processes."""
     if workers <= 1:
-        yield [stream.LocalExecutor(stream.SlotTrainer(*args))]
+        yield [stream.LocalExecutor(stream.Programs(*args))]
         return
     import multiprocessing
 
@@ -356,7 +377,7 @@ def _executors(workers: int, args: tuple):
             # The process gets only small arguments: spawn blocks the parent
             # while the child unpickles them; the rest follows over its inbox.
             process = context.Process(target=_worker_main, args=(w, core, inbox, outbox), daemon=True)
-            remotes.append(RemoteExecutor(w, process, inbox, outbox, args[5]))
+            remotes.append(RemoteExecutor(w, process, inbox, outbox, args[5]))  # one device per worker
         with _main_module_hidden():
             for r in remotes:
                 r.process.start()
@@ -377,10 +398,12 @@ def _executors(workers: int, args: tuple):
 
 
 class RemoteExecutor:
-    """A :class:`~cartq_jax.engine.stream.SlotTrainer` in a worker process."""
+    """A :class:`~cartq_jax.engine.stream.Programs` in a worker process."""
 
-    def __init__(self, worker: int, process, inbox, outbox, slots: int):
-        self.worker, self.process, self.inbox, self.outbox, self.size = worker, process, inbox, outbox, slots
+    def __init__(self, worker: int, process, inbox, outbox, slots: Sequence[int]):
+        self.worker, self.process, self.inbox, self.outbox = worker, process, inbox, outbox
+        self.size = int(sum(slots))
+        self.slot_class = np.repeat(np.arange(len(slots)), slots)
 
     def send(self, placed, snapshot, seconds) -> None:
         self.inbox.put(("round", (list(placed), snapshot, seconds)))
@@ -433,7 +456,7 @@ def _main_module_hidden():
 
 def _worker_main(worker, core, inbox, outbox) -> None:
     """Entry point of a worker process: pinned to one core, one CPU device,
-    one :class:`~cartq_jax.engine.stream.SlotTrainer` driven by the parent."""
+    one :class:`~cartq_jax.engine.stream.Programs` driven by the parent."""
     import ctypes
     import signal
 
@@ -446,7 +469,7 @@ def _worker_main(worker, core, inbox, outbox) -> None:
         import cartq_jax.engine  # noqa: F401  (sets XLA:CPU's flags before JAX starts)
 
         kind, args = inbox.get()
-        slot_trainer = stream.SlotTrainer(*args)
+        slot_trainer = stream.Programs(*args)
         while True:
             kind, payload = inbox.get()
             if kind == "stop":

@@ -23,8 +23,8 @@ import numpy as np
 
 from cartq_jax import _files
 from cartq_jax._errors import InputError
-from cartq_jax.engine import distributed
-from cartq_jax.engine.batches import Settings, Timings, plan_batch_size
+from cartq_jax.engine import classes, distributed
+from cartq_jax.engine.batches import Settings, Timings
 from cartq_jax.engine.workers import Overall, train_agents
 from cartq_jax.hparams import HParams, Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
@@ -97,6 +97,12 @@ def _resolve_output(
                 f"{out}: --resume with a changed [search] ({changes}); "
                 "resume with the saved settings or pass --overwrite"
             )
+        if search is not None and not config.space and config_lib.expand(config) != config_lib.expand(saved_config):
+            given, had = config.num_configs, saved_config.num_configs
+            raise InputError(
+                f"{out}: --resume with a changed grid ({given} configurations, the saved run has {had}; their shape "
+                "classes and checkpoints differ); resume with the saved settings or pass --overwrite"
+            )
         return out, saved_config
     out = out or default_out(name)
     if out.exists() and not out.is_dir():
@@ -107,11 +113,10 @@ def _resolve_output(
 
 
 def _check_budget(config: SweepConfig, agents: list[HParams], budget_bytes: int) -> None:
-    import jax
-
-    shapes = Shapes.for_batch(stack(agents[:: config.run.seeds]), window=config.run.window)
+    """Each shape class of the grid's configurations fits the budget."""
+    layout = classes.plan(stack(agents[:: config.run.seeds]), window=config.run.window)
     try:
-        plan_batch_size(len(agents), shapes.bytes_per_agent(), budget_bytes, jax.device_count())
+        classes.check_budget(layout, budget_bytes)
     except ValueError as exc:
         raise InputError(str(exc)) from None
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from cartq_jax import _files, stats
 from cartq_jax._errors import InputError
-from cartq_jax.engine import distributed
+from cartq_jax.engine import classes, distributed
 from cartq_jax.engine.batches import Settings
 from cartq_jax.engine.workers import Overall, make_pool, stream_agents, train_agents
 from cartq_jax.hparams import Shapes, stack
@@ -222,11 +222,12 @@ def run_search(
     if method == "halving":
         source = make_source(config)
         table = stack(prepared.agents)
-        shapes = Shapes.for_batch(table, window=run.window)
+        shapes = classes.plan(table, window=run.window)  # every configuration in its own shape class
         count = len(prepared.configs)
     else:
         source = make_source(config, out)
         probes = agents_lib.validate_space(config, prepared.budget_bytes)
+        # One program holds every sample of the space: trials are made up as the search goes.
         shapes = Shapes.for_batch(stack([*prepared.agents[:1], *probes]), window=run.window)
         count = config.search.trials
         # Rows are filled in as the source makes up its configurations.

@@ -516,8 +516,9 @@ class _RungSource:
 def _verify_rungs(plan: _RungPlan, workers: int) -> Check:
     """Retrain ``plan``'s configurations through their rungs; compare every
     ``score_at_*`` and ``agent_steps`` of ``search.csv`` bit for bit."""
+    from cartq_jax.engine import classes
     from cartq_jax.engine.workers import make_pool, stream_agents
-    from cartq_jax.hparams import Shapes, stack
+    from cartq_jax.hparams import stack
     from cartq_jax.sweep import halving
 
     run, seeds = plan.config.run, plan.config.run.seeds
@@ -525,7 +526,7 @@ def _verify_rungs(plan: _RungPlan, workers: int) -> Check:
     agents = [c * seeds + s for c in plan.chosen for s in range(seeds)]
     source = _RungSource({i: _rungs_of(plan.rows[a // seeds]) for i, a in enumerate(agents)})
     table = stack([plan.hparams[a] for a in agents])
-    shapes = Shapes.for_batch(stack(plan.hparams), window=run.window)  # the search's own program
+    shapes = classes.plan(table, window=run.window)  # each configuration in its class, as in the search
     settings = Settings(chunk_steps=run.chunk_steps, checkpoint_seconds=1e9, eval_episodes=0, keep_q_tables=False)
     pool = make_pool(shapes, len(agents), settings, _MEMORY_BUDGET, workers, None)
     keys = tuple(k[np.asarray(agents)] for k in plan.keys)

@@ -49,6 +49,12 @@ printed in a block of their own, beside each one's target ratio
 processes compiled, ``agent`` and ``shapes`` (:func:`agent_info`; the
 ``cartq_jax`` rows carry those two as well).
 
+The mixed row (``--mixed SEEDS``, off by default) trains Q-learning and every
+method row's agent, ``SEEDS`` agents each, as one sweep (one program per shape
+class, :mod:`cartq_jax.engine.classes`) and as one sweep per configuration,
+and prints the ratio of the training times (:mod:`experiments.mixed`); the
+JSON holds it under ``mixed``.
+
 Each contender (and, by default, each ``N``) runs in its own Python
 subprocess (:func:`child_env` sets it up): the device count has to be set
 through ``XLA_FLAGS`` before JAX starts, numba's compile time is then real,
@@ -99,6 +105,7 @@ import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -264,6 +271,10 @@ class Args:
     """Smoke run: N in 1 16, T = 200, 1 repeat, one subprocess per contender."""
     json: Annotated[Path | None, tyro.conf.arg(metavar="FILE")] = None
     """Also write the results and the machine's description as JSON (atomically)."""
+    mixed: Annotated[int, tyro.conf.arg(metavar="SEEDS")] = 0
+    """The mixed row: the method rows and Q-learning trained as one sweep against the same configurations
+    swept one at a time (``python -m experiments.mixed --grid methods``), SEEDS agents each, 200 episodes;
+    0 (the default): not run."""
 
 
 def parse_args(argv: Sequence[str]) -> Args:
@@ -331,6 +342,8 @@ def check(args: Args) -> None:
     for flag, value in (("--seconds", args.seconds), ("--child-timeout", args.child_timeout)):
         if not (math.isfinite(value) and value > 0):
             raise InputError(f"{flag} must be > 0, got {value:g}")
+    if args.mixed < 0:
+        raise InputError(f"--mixed must be >= 0, got {args.mixed}")
 
 
 # --------------------------------------------------------------------------
@@ -1508,6 +1521,24 @@ def print_results(results: Sequence[dict], total_s: float) -> None:
     print(f"total {total_s:.1f} s", flush=True)
 
 
+MIXED_EPISODES = 200
+"""Episodes per agent of the mixed row."""
+
+
+def mixed_row(seeds: int) -> dict | None:
+    """The mixed row (:mod:`experiments.mixed` in a subprocess): its measurements, printed; None if it failed."""
+    with tempfile.TemporaryDirectory(prefix="cartq-benchmark-mixed-") as scratch:
+        path = Path(scratch) / "mixed.json"
+        command = [sys.executable, "-m", "experiments.mixed", "--grid", "methods", "--seeds", str(seeds)]
+        command += ["--episodes", str(MIXED_EPISODES), "--json", str(path)]
+        done = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True)
+        print(done.stdout, end="", flush=True)
+        if done.returncode != 0 or not path.exists():
+            print(f"mixed row failed (exit {done.returncode}): {done.stderr.strip().splitlines()[-1:]}", flush=True)
+            return None
+        return json.loads(path.read_text())
+
+
 @_cli.entry_point
 def main(argv: list[str]) -> int:
     from cartq_jax import _files
@@ -1537,8 +1568,10 @@ def main(argv: list[str]) -> int:
     )
     machine["settings"] = settings(args, total_s)
     print_results(results, total_s)
+    mixed = mixed_row(args.mixed) if args.mixed > 0 else None
     if args.json is not None:
-        _files.write_json(args.json, json_safe({"results": results, "machine": machine}))
+        extra = {} if mixed is None else {"mixed": mixed}
+        _files.write_json(args.json, json_safe({"results": results, "machine": machine, **extra}))
         print(f"wrote {args.json}")
     return 1 if any(r["status"].startswith("failed") for r in results) else 0
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import xarray as xr
 
 import cartq_jax as cq
 from cartq_jax.engine import classes
@@ -147,6 +148,9 @@ def test_resume_after_kill_9_during_a_mixed_sweep_gives_identical_files(tmp_path
     assert result.returncode == 0, result.stderr
     for name in ("summary.csv", "stats.csv", "q_tables.npz", "config.toml"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+    assert '"resumed": true' in (out / "metadata.json").read_text()
 
 
 def test_a_resume_with_a_changed_grid_is_refused_in_one_line(tmp_path):

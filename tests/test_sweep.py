@@ -194,7 +194,7 @@ def test_checkpoints_of_another_state_layout_are_refused_on_resume(finished, tmp
     assert sorted(p.name for p in out.rglob("*")) == ["checkpoint", "config.toml", "plan.json"]  # nothing touched
 
 
-@pytest.mark.parametrize("resume_processes", [1, 2])
+@pytest.mark.parametrize("resume_processes", [2])  # one process: tests/test_classes.py, on a mixed sweep
 def test_resume_after_kill_9_gives_identical_results(tmp_path, resume_processes):
     grid = _grid(tmp_path, chunk=100)
     reference = tmp_path / "reference"
@@ -462,8 +462,7 @@ def test_resume_of_a_finished_run_changes_nothing(finished):
 
 
 def test_a_checkpoint_of_other_agents_is_refused(finished, tmp_path):
-    from cartq_jax.engine import stream
-    from cartq_jax.engine.batches import state_layout
+    from cartq_jax.engine import classes, stream
     from cartq_jax.engine.workers import GridSource
 
     out = tmp_path / "partial"
@@ -472,7 +471,8 @@ def test_a_checkpoint_of_other_agents_is_refused(finished, tmp_path):
     shapes = cq.Shapes(num_states=324, max_edges=11, max_episodes=120, window=10)
     path = out / "checkpoint" / stream.CHECKPOINT_FILE
     ten = cq.hparams.stack([cq.make_hparams(max_episodes=120)] * 10)  # 10 of 12 agents
-    stream._save(path, GridSource(np.full(10, 120)), {}, {}, [], [], [], state_layout(shapes), ten)
+    layout = stream.Classes.of_layout(classes.Layout.single(shapes, 10))
+    stream._Run(GridSource(np.full(10, 120)), [], ten, layout).save(path, [])
     result = sweep("--resume", "--out", out)
     assert result.returncode == 2, result.stderr
     assert "do not cover this run's 12" in result.stderr and "Traceback" not in result.stderr

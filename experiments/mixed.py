@@ -114,7 +114,9 @@ def measure(args: Args) -> dict[str, Any]:
     kws = list(configs.values())
     import cartq_jax as cq
 
-    layout = classes.plan(cq.stack([cq.make_hparams(max_episodes=args.episodes, **kw) for kw in kws]))
+    layout = classes.plan(
+        cq.stack([cq.make_hparams(max_episodes=args.episodes, **kw) for kw in kws for _ in range(args.seeds)])
+    )
     mixed_runs, parts_runs, identical = [], [], True
     for _ in range(args.repeats):
         mixed, t_mixed = _train(kws, args.seeds, args.episodes, args.workers)

@@ -4,6 +4,7 @@ Everything here computes exactly what :mod:`cartq_jax.trainer` computes (tested
 bit for bit) and holds every device-specific choice: the per-agent scalar
 layout and the on-demand episode-end branch of the step (:mod:`.step`),
 XLA:CPU compiler settings applied by the engine itself (:mod:`.xla_cpu`),
+shape classes of agents, each with a program of its own (:mod:`.classes`),
 streaming agents through fixed slots with checkpoints (:mod:`.stream`), the
 shared settings and results (:mod:`.batches`), one pinned worker
 process per core (:mod:`.workers`), and multi-process runs (:mod:`.distributed`).

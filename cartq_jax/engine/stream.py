@@ -2,13 +2,14 @@
 
 A run is a loop of *rounds*. In each round the driver (:func:`drive`) asks
 its :class:`Source` (the grid, or a search scheduler) for work to fill the
-free slots of every executor, each executor trains one compiled chunk of
-``chunk_steps`` steps, and the driver hands every agent that stopped back to
+free slots of every executor (each agent in a slot of its shape class,
+:mod:`cartq_jax.engine.classes`), each executor trains one compiled chunk of
+``chunk_steps`` steps per class, and the driver hands every agent that stopped back to
 the source: an agent stops when its budget is spent, when it reached the
 threshold under ``stop_on_threshold``, or at the episode ``limit`` its work
 item gave it (a rung of a search). A stopped agent's slot is refilled in the
-next round, so slots never wait on a batch's slowest agent, and the one chunk
-program per executor is compiled once.
+next round, so slots never wait on a batch's slowest agent, and each
+class's chunk program is compiled once per executor (:class:`Programs`).
 
 An agent stopped at a rung is *paused*: its whole state is kept and, if the
 source resumes it, it continues exactly where it stopped. An agent's results
@@ -462,9 +463,9 @@ class Programs:
 
     A round trains one round of every class with a busy slot, in class
     order, each for an equal share of the round's seconds; a class whose
-    slots are empty costs nothing, so its time goes to the others. Each
-    class's chunk program is compiled in a background thread as soon as the
-    executor starts, so later classes compile while the first ones train.
+    slots are empty costs nothing, so its time goes to the others. After
+    :meth:`start_compiling`, each class's chunk program compiles in a
+    background thread, so later classes compile while the first ones train.
 
     Args:
         layout: The run's classes.
@@ -496,9 +497,21 @@ class Programs:
         if self.evaluator.shapes != layout.union:
             minimum = step.min_agents_per_device(layout.union)
             self.evaluator = SlotTrainer(layout.union, *args, minimum, eval_episodes)
-        if len(self.trainers) > 1:
-            for t in self.trainers:
-                t.compile_in_background()
+
+    def start_compiling(self, worker: int = 0, workers: int = 1) -> None:
+        """With more than one class, compile every class's program in the
+        background. Worker ``w`` of ``workers`` takes each block of
+        ``workers`` classes rotated by ``w``: on a cold compilation cache the
+        workers compile different programs at once, and each then finds the
+        others' in the cache."""
+        if len(self.trainers) < 2:
+            return
+        order = []
+        for start in range(0, len(self.trainers), workers):
+            block = list(range(start, min(start + workers, len(self.trainers))))
+            order += block[worker % len(block) :] + block[: worker % len(block)]
+        for c in order:
+            self.trainers[c].compile_in_background()
 
     def load(self, placed: Sequence[tuple[int, Work, State | None]]) -> None:
         mine: list[list] = [[] for _ in self.trainers]

@@ -5,7 +5,8 @@ its budget, :class:`GridSource`) and :func:`stream_agents` for any
 :class:`~cartq_jax.engine.stream.Source` (a search). With one worker, the
 slots live in this process, sharded over all its JAX devices (over every
 process's devices in a ``jax.distributed`` run). With more, each worker
-process holds its own slots, pinned to its own CPU core with one CPU device,
+process holds its own slots (one program per shape class,
+:mod:`cartq_jax.engine.classes`), pinned to its own CPU core with one CPU device,
 and this process drives them in lockstep rounds over queues: XLA:CPU hands a
 hot loop's many small kernels between the cores of a shared thread pool, and
 one pinned process per core avoids that. Results are identical either way.
@@ -360,7 +361,9 @@ def _overall(on_progress: Callable[[Overall], None], total: int) -> Callable[[st
 def _executors(workers: int, args: tuple):
     """The executors of a run: this process, or ``workers`` pinned processes."""
     if workers <= 1:
-        yield [stream.LocalExecutor(stream.Programs(*args))]
+        programs = stream.Programs(*args)
+        programs.start_compiling()
+        yield [stream.LocalExecutor(programs)]
         return
     import multiprocessing
 
@@ -376,7 +379,7 @@ def _executors(workers: int, args: tuple):
             inbox, outbox = context.Queue(), context.Queue()
             # The process gets only small arguments: spawn blocks the parent
             # while the child unpickles them; the rest follows over its inbox.
-            process = context.Process(target=_worker_main, args=(w, core, inbox, outbox), daemon=True)
+            process = context.Process(target=_worker_main, args=(w, workers, core, inbox, outbox), daemon=True)
             remotes.append(RemoteExecutor(w, process, inbox, outbox, args[5]))  # one device per worker
         with _main_module_hidden():
             for r in remotes:
@@ -454,7 +457,7 @@ def _main_module_hidden():
         main.__dict__.update(saved)
 
 
-def _worker_main(worker, core, inbox, outbox) -> None:
+def _worker_main(worker, workers, core, inbox, outbox) -> None:
     """Entry point of a worker process: pinned to one core, one CPU device,
     one :class:`~cartq_jax.engine.stream.Programs` driven by the parent."""
     import ctypes
@@ -470,6 +473,7 @@ def _worker_main(worker, core, inbox, outbox) -> None:
 
         kind, args = inbox.get()
         slot_trainer = stream.Programs(*args)
+        slot_trainer.start_compiling(worker, workers)
         while True:
             kind, payload = inbox.get()
             if kind == "stop":

@@ -142,8 +142,9 @@ def plan(hparams: HParams, window: int = 100, merge: bool = True) -> Layout:
     Agents are grouped by their own shapes (table rows rounded up to a
     power of 2); then, while some pair of classes may merge
     (:func:`_may_merge`) at a predicted extra cost of at most
-    :data:`MERGE_TOLERANCE`, the cheapest such pair is merged. The classes
-    are numbered in the order of their first agent.
+    :data:`MERGE_TOLERANCE`, the cheapest such pair is merged (``merge``
+    False: the groups as they are). The classes are numbered in the order
+    of their first agent.
     """
     union = Shapes.for_batch(hparams, window=window)
     # Agents that agree on everything their shapes depend on share their own shapes.

@@ -125,6 +125,14 @@ class Timings:
         return self.agent_steps / self.train_s if self.train_s > 0 else float("nan")
 
 
+def over_budget(bytes_per_agent: int, budget_bytes: int) -> str:
+    """The line that says one agent does not fit the memory budget."""
+    return (
+        f"one agent needs {bytes_per_agent / 2**20:.3g} MiB, more than the memory budget of "
+        f"{budget_bytes / 2**20:.3g} MiB (raise --memory-budget-mb or use fewer bins / episodes)"
+    )
+
+
 def plan_batch_size(num_agents: int, bytes_per_agent: int, budget_bytes: int, devices: int) -> int:
     """Largest batch (a multiple of ``devices``, at most all agents, rounded
     up to a multiple of ``devices``) whose training state fits the budget.
@@ -134,10 +142,7 @@ def plan_batch_size(num_agents: int, bytes_per_agent: int, budget_bytes: int, de
     """
     fit = budget_bytes // max(bytes_per_agent, 1)
     if fit < 1:
-        raise BudgetError(
-            f"one agent needs {bytes_per_agent / 2**20:.3g} MiB, more than the memory budget of "
-            f"{budget_bytes / 2**20:.3g} MiB (raise --memory-budget-mb or use fewer bins / episodes)"
-        )
+        raise BudgetError(over_budget(bytes_per_agent, budget_bytes))
     padded_all = -(-num_agents // devices) * devices
     return int(min(padded_all, max(devices, fit // devices * devices)))
 

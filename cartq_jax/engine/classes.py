@@ -222,13 +222,10 @@ def check_budget(layout: Layout, budget_bytes: int) -> None:
         BudgetError: one line naming the first class that does not fit, its
             bytes per agent and the budget.
     """
-    from cartq_jax.engine.batches import BudgetError
+    from cartq_jax.engine.batches import BudgetError, over_budget
 
     for c, shapes in enumerate(layout.classes):
         need = shapes.bytes_per_agent()
         if need > budget_bytes:
             what = f"shape class {c} ({name(shapes)}): " if len(layout.classes) > 1 else ""
-            raise BudgetError(
-                f"{what}one agent needs {need / 2**20:.3g} MiB, more than the memory budget of "
-                f"{budget_bytes / 2**20:.3g} MiB (raise --memory-budget-mb or use fewer bins / episodes)"
-            )
+            raise BudgetError(what + over_budget(need, budget_bytes))

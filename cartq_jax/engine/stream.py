@@ -47,7 +47,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cartq_jax import _files, learning, trainer
 from cartq_jax.engine import classes as classes_lib
-from cartq_jax.engine import distributed, step
+from cartq_jax.engine import distributed, greedy, step, xla_cpu
 from cartq_jax.engine.batches import (
     CheckpointError,
     field_paths,
@@ -58,7 +58,6 @@ from cartq_jax.engine.batches import (
     state_to_arrays,
 )
 from cartq_jax.env import EnvParams
-from cartq_jax.evaluation import evaluate_batch
 from cartq_jax.hparams import HParams, Shapes, take
 
 State = dict[str, np.ndarray]
@@ -291,12 +290,13 @@ class SlotTrainer:
         self._evaluate = jax.jit(
             sharded(
                 functools.partial(
-                    evaluate_batch, shapes=shapes, num_episodes=max(eval_episodes, 1), env_params=EnvParams()
+                    _evaluate_device, shapes=shapes, num_episodes=max(eval_episodes, 1), lanes=greedy.lanes()
                 ),
-                3,
+                4,
                 2,
             )
         )
+        self._evaluator = None  # compiled at the first evaluation
         self._compiled = None
         self._compiling: concurrent.futures.Future | None = None
         self.like = state_shapes(shapes)
@@ -443,17 +443,33 @@ class SlotTrainer:
         return classes_lib.to_union(policy, self.shapes, self.union, pad)
 
     def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Greedy returns of ``agents`` with tables ``policies`` under the
-        official CartPole-v1 rules, with their evaluation keys: mean and std
-        per agent."""
-        n = len(agents)
-        size = -(-n // len(self.devices)) * len(self.devices)
-        rows = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
-        keys = jax.random.wrap_key_data(self._put(self.eval_keys[agents[rows]]))
-        returns = distributed.to_host(
-            self._evaluate(keys, self._put(policies[rows]), self._put(take(self.hparams, agents[rows])))[0]
-        )[:n]
+        """Greedy returns of ``agents`` (at most :data:`~cartq_jax.engine.greedy.GROUP`)
+        with tables ``policies`` under the official CartPole-v1 rules, with
+        their evaluation keys: mean and std per agent. Every call runs one
+        program of ``GROUP`` agents; the rows past ``agents`` are not played."""
+        n, devices = len(agents), len(self.devices)
+        if not 0 < n <= greedy.GROUP:
+            raise ValueError(f"evaluate: 1 to {greedy.GROUP} agents at a time, got {n}")
+        per = -(-greedy.GROUP // devices)
+        rows = np.minimum(np.arange(per * devices), n - 1)
+        count = np.clip(n - per * np.arange(devices), 0, per).astype(np.int32)  # (devices,): real rows on each
+        args = (
+            jax.random.wrap_key_data(self._put(self.eval_keys[agents[rows]])),
+            self._put(policies[rows]),
+            self._put(take(self.hparams, agents[rows])),
+            self._put(count),
+        )
+        if self._evaluator is None:
+            options = xla_cpu.chunk_compiler_options(greedy.lanes(), jax.default_backend())
+            self._evaluator = self._evaluate.lower(*args).compile(compiler_options=options)
+        returns = distributed.to_host(self._evaluator(*args)[0])[:n]
         return returns.mean(axis=1), returns.std(axis=1)
+
+
+def _evaluate_device(keys, q_tables, hparams, count, *, shapes: Shapes, num_episodes: int, lanes: int):
+    """One device's share of :meth:`SlotTrainer.evaluate`: ``count`` (shape (1,))
+    of its agents played by :func:`~cartq_jax.engine.greedy.evaluate_lanes`."""
+    return greedy.evaluate_lanes(keys, q_tables, hparams, shapes, num_episodes, EnvParams(), lanes, count)
 
 
 class Programs:

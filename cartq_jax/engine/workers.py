@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cartq_jax.engine import classes, distributed, step, stream
+from cartq_jax.engine import classes, distributed, greedy, step, stream
 from cartq_jax.engine.batches import AgentResults, Settings, Timings
 from cartq_jax.hparams import HParams, Shapes, stack
 
@@ -188,21 +188,16 @@ def stream_agents(
     return outcome, evaluations, eval_s
 
 
-EVAL_GROUP = 64
-"""Agents per evaluation program: a group's episodes run in lockstep, and
-smaller groups keep their tables in cache (``docs/performance.md``)."""
-
-
 def _evaluate(executors, agents: np.ndarray, finished: dict, meanwhile: Callable[[], None] | None) -> dict:
-    """Greedy evaluation of ``agents`` in groups of at most :data:`EVAL_GROUP`,
+    """Greedy evaluation of ``agents`` in groups of at most :data:`greedy.GROUP`,
     dealt over the executors, every group one program of the same size; all
     groups are queued first, so ``meanwhile`` (e.g. drawing the plots) runs
     in this process while the workers evaluate."""
-    groups = -(-len(agents) // EVAL_GROUP)
+    groups = -(-len(agents) // greedy.GROUP)
     groups = -(-groups // len(executors)) * len(executors)
-    # A group plays until its longest episode ends: grouping agents by their
-    # final training mean (how long their episodes last) ends short groups early.
-    # An agent's evaluation does not depend on its group (evaluate_batch).
+    # Groups of agents of like final training means (how long their episodes
+    # last), dealt in turn, give every executor a like share of the steps.
+    # An agent's evaluation does not depend on its group (engine.greedy).
     agents = agents[np.argsort([finished[a].final_mean for a in agents], kind="stable")]
     sent = []
     for i, part in enumerate(np.array_split(agents, groups)):

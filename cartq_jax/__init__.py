@@ -11,8 +11,8 @@ Three layers:
 - **Engine** (``cartq_jax.engine``): :func:`train_batch`, :func:`init_batch`,
   :func:`run_batch`, the same results bit for bit, at sweep speed.
 - **Sweeps** (``cartq_jax.sweep``): :func:`run_sweep` trains a grid and writes a
-  results folder, :func:`open_results` reads one back; :func:`load_config`
-  reads a grid file.
+  results folder, :func:`open_results` reads one back, :func:`analyze`
+  writes its analysis for a paper; :func:`load_config` reads a grid file.
 
 Evaluation: :func:`evaluate_batch`, :func:`rollout`. Bad input raises
 :class:`InputError` (a ``ValueError``) with a one-line message.
@@ -28,7 +28,7 @@ from cartq_jax.engine import init_batch, run_batch, train_batch
 from cartq_jax.env import EnvParams, EnvState, reset, step
 from cartq_jax.evaluation import evaluate_batch, rollout
 from cartq_jax.hparams import HParams, Shapes, make_hparams, stack, validate
-from cartq_jax.sweep import load_config, open_results, run_sweep
+from cartq_jax.sweep import analyze, load_config, open_results, run_sweep
 from cartq_jax.trainer import TrainState, train
 
 __version__ = "0.1.0"
@@ -42,6 +42,7 @@ __all__ = [
     "InputError",
     "Shapes",
     "TrainState",
+    "analyze",
     "engine",
     "evaluate_batch",
     "init_batch",

@@ -1,6 +1,6 @@
 """End to end: ``python -m experiments.analyze`` as a subprocess on a tiny grid
 sweep, every file of its ``analysis/`` against what ``results.nc`` and
-``stats.csv`` say, recomputed here; ``Results.analyze()`` and the library on a
+``stats.csv`` say, recomputed here; ``cartq_jax.analyze`` and the library on a
 halving search and a PBT folder; and bad input (one line, exit 2)."""
 
 import math
@@ -154,7 +154,7 @@ def test_table_tex_is_booktabs_with_one_row_per_configuration(grid):
 
 def test_results_analyze_from_python_gives_the_same_files(grid):
     before = {name: (grid / "analysis" / name).read_bytes() for name in FILES if not name.endswith(".png")}
-    done = cq.open_results(grid).analyze(overwrite=True)
+    done = cq.analyze(cq.open_results(grid), overwrite=True)
     assert isinstance(done, analysis.Analysis) and len(done.aggregates) == CONFIGS
     after = {name: (grid / "analysis" / name).read_bytes() for name in before}
     assert after == before  # deterministic: the same seed, the same numbers

@@ -53,7 +53,7 @@ def _check_sweep_analysis(nb, out: Path) -> None:
     (cell,) = _tagged(nb, "cross-check")
     text = "".join(o.get("text", "") for o in cell.outputs if o.output_type == "stream")
     assert "cross-check OK" in text, text
-    report = (out / "analysis" / "report.md").read_text()  # section 8: results.analyze()
+    report = (out / "analysis" / "report.md").read_text()  # section 8: cq.analyze(results)
     assert report.startswith("# Analysis of ") and "P(X > Y)" in report
 
 

@@ -13,7 +13,7 @@ from cartq_jax.engine import stream, workers
 from cartq_jax.hparams import Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
-from cartq_jax.sweep import pbt, search
+from cartq_jax.sweep import folder, pbt, search
 from tests._cli import kill_once_written, sweep
 from tests._cli import rows as _rows
 from tests._pruner_replay import assert_pruned_as_optuna_replays, documented_pruner
@@ -226,7 +226,7 @@ def test_a_constant_schedule_replays_as_plain_training(tmp_path):
     results, _, _ = workers.train_agents(
         hps,
         agents_lib.key_data(held.run.seed, 1, held.run.seeds, held.run.first_seed),
-        search._settings(held.run),
+        folder.settings(held.run),
         tmp_path / "plain",
         window=held.run.window,
         memory_budget_bytes=1 << 28,
@@ -292,7 +292,7 @@ def test_a_copy_gives_the_agent_the_others_tables():
     table = stack(hps)
     shapes = Shapes.for_batch(table)
     keys = agents_lib.key_data(3, 1, 2)
-    pool = workers.make_pool(shapes, 2, search._settings(config_lib.RunConfig(eval_episodes=0)), 1 << 28, 1, 8)
+    pool = workers.make_pool(shapes, 2, folder.settings(config_lib.RunConfig(eval_episodes=0)), 1 << 28, 1, 8)
     outcome, _, _ = workers.stream_agents(
         CopyingSource(table.max_episodes, ending), table, keys, shapes, pool, None, resume=False, evaluate=False
     )

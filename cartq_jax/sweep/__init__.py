@@ -6,6 +6,8 @@ engine, written to a results folder and read back.
 - :func:`open_results` reopens any results folder: the xarray Dataset, the
   per-agent and per-configuration tables (pandas), the resolved config and
   the Q-tables.
+- :func:`analyze` writes a folder's analysis for a paper
+  (:mod:`cartq_jax.sweep.analysis`).
 - :func:`load_config` / :func:`parse_config` read grid files
   (:mod:`cartq_jax.sweep.config`).
 
@@ -14,6 +16,7 @@ Heavy dependencies (xarray, pandas, matplotlib) load on first use.
 
 from __future__ import annotations
 
+from cartq_jax.sweep.analysis import analyze
 from cartq_jax.sweep.config import ConfigError, RunConfig, SweepConfig, expand, load_config, parse_config
 from cartq_jax.sweep.results import Results, open_results
 from cartq_jax.sweep.run import run_sweep
@@ -23,6 +26,7 @@ __all__ = [
     "Results",
     "RunConfig",
     "SweepConfig",
+    "analyze",
     "expand",
     "load_config",
     "open_results",

@@ -490,11 +490,15 @@ def importance_table(trials: Trials | None) -> pd.DataFrame:
 # ------------------------------------------------------------------- writing
 
 
-def analyze(path: str | Path, *, overwrite: bool = False, reps: int = REPS, top: int = TOP) -> Analysis:
-    """Analyse the finished results folder ``path`` and write ``path/analysis/``.
+def analyze(
+    path: str | Path | results_lib.Results, *, overwrite: bool = False, reps: int = REPS, top: int = TOP
+) -> Analysis:
+    """Analyse the finished results folder ``path`` and write ``path/analysis/``
+    (``python -m experiments.analyze``; ``cartq_jax.analyze``).
 
     Args:
-        path: A grid, search or PBT results folder.
+        path: A grid, search or PBT results folder, or a grid's
+            :class:`~cartq_jax.sweep.results.Results`.
         overwrite: Replace an existing ``analysis/``.
         reps: Bootstrap resamples of every CI (>= 1).
         top: Configurations compared pairwise (the best by IQM); the best :data:`RANKED` of them are ranked.
@@ -502,6 +506,8 @@ def analyze(path: str | Path, *, overwrite: bool = False, reps: int = REPS, top:
     Raises:
         ResultsError: bad input (see :func:`check_folder` and :func:`load`).
     """
+    if isinstance(path, results_lib.Results):
+        path = path.path
     if int(reps) != reps or reps < 1:
         raise ResultsError(f"reps must be a positive integer, got {reps}")
     if int(top) != top or top < 1:

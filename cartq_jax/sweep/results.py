@@ -450,14 +450,6 @@ class Results:
         """Episodes to threshold per agent, NaN if never; (configs, seeds)."""
         return episodes_or_nan(self.dataset["episodes_to_threshold"].values)
 
-    def analyze(self, *, overwrite: bool = False, reps: int = 2000, top: int = 16) -> Any:
-        """Write ``analysis/`` (``python -m experiments.analyze``): aggregates, probability of
-        improvement, ranks, performance profiles, importance, ``table.tex`` and ``report.md``;
-        returns :class:`cartq_jax.sweep.analysis.Analysis`."""
-        from cartq_jax.sweep import analysis
-
-        return analysis.analyze(self.path, overwrite=overwrite, reps=reps, top=top)
-
     def q_tables(self, config: int) -> QTables:
         """Configuration ``config``'s final tables (a sweep run with ``save_q_tables``).
 

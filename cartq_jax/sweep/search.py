@@ -24,7 +24,7 @@ sum ``agent_steps``).
 from __future__ import annotations
 
 import dataclasses
-import json
+import io
 import shutil
 import time
 from collections.abc import Callable
@@ -34,13 +34,13 @@ from typing import Any
 import numpy as np
 
 from cartq_jax import _files, stats
-from cartq_jax._errors import InputError
 from cartq_jax.engine import classes, distributed
-from cartq_jax.engine.batches import Settings
 from cartq_jax.engine.workers import Overall, make_pool, stream_agents, train_agents
 from cartq_jax.hparams import Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
+from cartq_jax.sweep import folder as folder_lib
+from cartq_jax.sweep import grid as grid_lib
 from cartq_jax.sweep import halving
 from cartq_jax.sweep import results as results_lib
 from cartq_jax.sweep.config import SearchConfig, SweepConfig
@@ -73,15 +73,6 @@ def heldout_config(config: SweepConfig, values: dict[str, Any]) -> SweepConfig:
     return dataclasses.replace(single(config, values), run=heldout_run(config), search=SearchConfig())
 
 
-def _settings(run) -> Settings:
-    return Settings(
-        chunk_steps=run.chunk_steps,
-        checkpoint_seconds=run.checkpoint_seconds,
-        eval_episodes=run.eval_episodes,
-        keep_q_tables=run.save_q_tables,
-    )
-
-
 def make_source(config: SweepConfig, out: Path | None = None):
     """The search's scheduler for ``config``: a
     :class:`~cartq_jax.sweep.halving.HalvingSource`,
@@ -109,17 +100,6 @@ def make_source(config: SweepConfig, out: Path | None = None):
     if s.method == "optuna":
         return samplers.OptunaSource(config, build, None if out is None else out / samplers.STUDY_FILE)
     return pbt.PBTSource(config, build)
-
-
-def check(config: SweepConfig) -> None:
-    """Raise :class:`~cartq_jax._errors.InputError` for a search that cannot
-    run on this grid (before anything is written)."""
-    s = config.search
-    if s.method == "halving":
-        try:
-            halving.check(config.num_configs, s.min_episodes, s.reduction_factor, config.run.max_episodes, s.brackets)
-        except InputError as exc:
-            raise InputError(f"{config.source}: {exc}") from None
 
 
 def search_table(source: Any, configs: list[dict[str, Any]], labels: list[str]) -> list[dict]:
@@ -154,9 +134,12 @@ def _rounded(value: Any) -> Any:
     return value
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
+def _write_csv(path: Path, rows: list[dict]) -> str:
+    """Write ``rows`` (dicts with the same keys) as a CSV file; returns its text."""
     header = list(rows[0])
-    _files.write_text(path, results_lib._csv_text(header, [[r[h] for h in header] for r in rows]))
+    text = results_lib._csv_text(header, [[r[h] for h in header] for r in rows])
+    _files.write_text(path, text)
+    return text
 
 
 def heldout_scores(final_means: np.ndarray, seed: int) -> dict[str, Any]:
@@ -166,14 +149,6 @@ def heldout_scores(final_means: np.ndarray, seed: int) -> dict[str, Any]:
         low, high = stats.bootstrap_ci(final_means, fn, rng=np.random.default_rng(seed))
         out[name], out[f"{name}_ci"] = float(fn(final_means)), [low, high]
     return out
-
-
-def _run_folder(config: SweepConfig, out: Path, *, workers, on_progress, log):
-    """Run (or resume, or read back) a plain sweep in ``out``."""
-    from cartq_jax.sweep import run as run_lib
-
-    resume = (out / "config.toml").exists()
-    return run_lib.run_sweep(config, out, resume=resume, workers=workers, on_progress=on_progress, log=log)
 
 
 def retrain_incumbents(
@@ -192,7 +167,7 @@ def retrain_incumbents(
     results, timings, _ = train_agents(
         agents,
         keys,
-        dataclasses.replace(_settings(run), eval_episodes=0),
+        folder_lib.settings(run, evaluate=False),
         checkpoint_dir,
         window=run.window,
         memory_budget_bytes=budget_bytes,
@@ -203,6 +178,37 @@ def retrain_incumbents(
     for i, c in enumerate(incumbents):
         scores[c] = heldout_scores(results.final_mean[i * run.seeds : (i + 1) * run.seeds].astype(float), run.seed)
     return scores, timings.agent_steps
+
+
+def _stream_search(prepared, source, *, workers: int, slots, on_progress):
+    """Train ``prepared``'s search under ``source``; the stream's outcome."""
+    config, run = prepared.config, prepared.config.run
+    if config.search.method == "halving":
+        table = stack(prepared.agents)
+        shapes = classes.plan(table, window=run.window)  # every configuration in its own shape class
+        count = len(prepared.configs)
+    else:
+        probes = agents_lib.validate_space(config, prepared.budget_bytes)
+        # One program holds every sample of the space: trials are made up as the search goes.
+        shapes = Shapes.for_batch(stack([*prepared.agents[:1], *probes]), window=run.window)
+        count = config.search.trials
+        # Rows are filled in as the source makes up its configurations.
+        table = stack([prepared.agents[0]] * (count * run.seeds))
+    settings = folder_lib.settings(run, evaluate=False)
+    pool = make_pool(shapes, count * run.seeds, settings, prepared.budget_bytes, workers, slots)
+    keys = agents_lib.key_data(run.seed, count, run.seeds, run.first_seed)
+    report = None
+    if on_progress is not None:
+        total = count * run.seeds * run.max_episodes
+
+        def report(p):
+            on_progress(Overall(p.episodes, total, p.active, p.steps / max(p.train_s, 1e-9)))
+
+    checkpoint = prepared.out / results_lib.CHECKPOINT_DIR
+    outcome, _, _ = stream_agents(
+        source, table, keys, shapes, pool, checkpoint, resume=prepared.resume, on_progress=report, evaluate=False
+    )
+    return outcome
 
 
 def run_search(
@@ -217,42 +223,9 @@ def run_search(
     winner and the incumbents on held-out seeds and write every file (module
     docstring); returns the held-out folder read back (None off process 0)."""
     started = time.perf_counter()
-    config, out, run = prepared.config, prepared.out, prepared.config.run
-    method = config.search.method
-    if method == "halving":
-        source = make_source(config)
-        table = stack(prepared.agents)
-        shapes = classes.plan(table, window=run.window)  # every configuration in its own shape class
-        count = len(prepared.configs)
-    else:
-        source = make_source(config, out)
-        probes = agents_lib.validate_space(config, prepared.budget_bytes)
-        # One program holds every sample of the space: trials are made up as the search goes.
-        shapes = Shapes.for_batch(stack([*prepared.agents[:1], *probes]), window=run.window)
-        count = config.search.trials
-        # Rows are filled in as the source makes up its configurations.
-        table = stack([prepared.agents[0]] * (count * run.seeds))
-    settings = dataclasses.replace(_settings(run), eval_episodes=0)
-    pool = make_pool(shapes, count * run.seeds, settings, prepared.budget_bytes, workers, slots)
-    keys = agents_lib.key_data(run.seed, count, run.seeds, run.first_seed)
-    report = None
-    if on_progress is not None:
-        total = count * run.seeds * run.max_episodes
-
-        def report(p):
-            on_progress(Overall(p.episodes, total, p.active, p.steps / max(p.train_s, 1e-9)))
-
-    outcome, _, _ = stream_agents(
-        source,
-        table,
-        keys,
-        shapes,
-        pool,
-        out / results_lib.CHECKPOINT_DIR,
-        resume=prepared.resume,
-        on_progress=report,
-        evaluate=False,
-    )
+    config, method = prepared.config, prepared.config.search.method
+    source = make_source(config, None if method == "halving" else prepared.out)
+    outcome = _stream_search(prepared, source, workers=workers, slots=slots, on_progress=on_progress)
     if method == "optuna" and distributed.is_coordinator():
         source.write_study()  # in the background, while the held-out retraining runs
     search_s = time.perf_counter() - started
@@ -263,24 +236,23 @@ def run_search(
     if method == "pbt":
         timings.update(source.overhead_s)
         return _finish_pbt(prepared, source, outcome, agent_steps, timings, workers=workers, log=log, started=started)
+    configs = prepared.configs
     if method == "optuna":
         configs = [config_lib.space_values(config, sample) for sample in source.samples()]
-    else:
-        configs = prepared.configs
-    return _finish(
-        prepared,
+    labels = _labels(config, configs)
+    searched = Searched(
         configs=configs,
-        source=source,
+        labels=labels,
         winner=source.winner(),
         history=source.history,
-        rows=lambda labels: search_table(source, configs, labels),
-        agent_steps_search=agent_steps,
+        rungs=source.ladder,
+        agent_steps=agent_steps,
         timings=timings,
-        workers=workers,
-        log=log,
         started=started,
+        table=search_table(source, configs, labels),
         settle=None if method != "optuna" else lambda: (source.write_study(wait=True), source.overhead_s)[1],
     )
+    return _finish(prepared, searched, workers=workers, log=log)
 
 
 def replay_schedule(config: SweepConfig, schedule, checkpoint_dir: Path, *, workers: int, budget_bytes: int):
@@ -294,7 +266,7 @@ def replay_schedule(config: SweepConfig, schedule, checkpoint_dir: Path, *, work
     ]
     table = stack([segments[0][1]] * run.seeds)
     shapes = Shapes.for_batch(stack([hp for _, hp in segments]), window=run.window)
-    settings = dataclasses.replace(_settings(run), eval_episodes=0)
+    settings = folder_lib.settings(run, evaluate=False)
     pool = make_pool(shapes, run.seeds, settings, budget_bytes, workers, None)
     keys = agents_lib.key_data(run.seed, 1, run.seeds, run.first_seed)
     outcome, _, _ = stream_agents(
@@ -311,17 +283,95 @@ def replay_schedule(config: SweepConfig, schedule, checkpoint_dir: Path, *, work
     return outcome, finals
 
 
-def _search_metadata(config, agent_steps_search, agent_steps_heldout, winner, scores, timings, wall_s) -> dict:
-    """What every search adds to ``metadata.json``."""
+ANYTIME_COLUMNS = ("agent_steps", "iqm", "ci_low", "ci_high")
+"""The numbers of each ``anytime.csv`` row (besides the configuration and its label)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Searched:
+    """What a search (or a grid with held-out seeds) found, for its ending.
+
+    Attributes:
+        configs, labels: Every configuration it tried and its short label.
+        winner: The winning configuration (an index into ``configs``).
+        history: The incumbents as each took the lead: ``config``, ``episodes``,
+            ``score`` and the ``agent_steps`` spent by then.
+        rungs: The episode budgets it scored at.
+        agent_steps: Agent-steps the search spent.
+        timings: Seconds of its parts so far.
+        started: ``time.perf_counter()`` when the run started.
+        table: ``search.csv``'s rows; None for a grid, which has its own files.
+        settle: Called before ``metadata.json`` is written (e.g. to wait for
+            ``study.db``); returns more timings.
+        metadata: The grid's ``metadata.json``, to which the search's keys are
+            added; None: a search, whose metadata starts here.
+    """
+
+    configs: list[dict[str, Any]]
+    labels: list[str]
+    winner: int
+    history: list[dict[str, Any]]
+    rungs: list[int]
+    agent_steps: int
+    timings: dict[str, float]
+    started: float
+    table: list[dict[str, Any]] | None = None
+    settle: Callable[[], dict[str, float]] | None = None
+    metadata: dict[str, Any] | None = None
+
+
+def _anytime_row(config: int, label: str, agent_steps: int, scores: dict[str, Any]) -> dict[str, Any]:
+    low, high = scores["iqm_ci"]
     return {
-        "search": dataclasses.asdict(config.search),
-        "agent_steps_search": agent_steps_search,
-        "agent_steps_heldout": agent_steps_heldout,
-        "winner": winner,
-        "heldout": scores,
-        "search_timings_s": {k: round(v, 3) for k, v in timings.items()},
-        "search_wall_s": round(wall_s, 3),
+        "config": config,
+        "label": label,
+        "agent_steps": agent_steps,
+        "iqm": scores["iqm"],
+        "ci_low": low,
+        "ci_high": high,
     }
+
+
+def _write_anytime(out: Path, method: str, anytime: list[dict[str, Any]]) -> None:
+    """``anytime.csv`` and ``plots/anytime.png``."""
+    from cartq_jax.sweep import search_report
+
+    _write_csv(out / "anytime.csv", anytime)
+    curve = {"label": method, **{k: [a[k] for a in anytime] for k in ANYTIME_COLUMNS}}
+    search_report.plot_anytime(out / "plots" / "anytime.png", [curve])
+
+
+def _write_metadata(prepared, base: dict | None, configs: int, steps: tuple[int, int], ending: dict, workers: int):
+    """``metadata.json``: ``base`` (a grid's) or a search's own, with the
+    search's keys (``steps``: agent-steps of the search and of the held-out
+    retraining; ``ending``: winner, scores, timings, wall seconds)."""
+    import jax
+
+    from cartq_jax.engine.batches import Timings
+
+    config, timings, wall_s = prepared.config, ending["timings"], ending["wall_s"]
+    meta = dict(base or {})
+    if not meta:
+        done = Timings(
+            compile_s=timings.get("search_compile", 0.0),
+            train_s=timings.get("search_train", 0.0),
+            agent_steps=sum(steps),
+            resumed=prepared.resume,
+        )
+        meta = results_lib.metadata(config.run, done, jax.devices(), configs, {})
+        meta.update(wall_s=round(wall_s, 3), workers=workers)
+    meta.update(
+        {
+            "search": dataclasses.asdict(config.search),
+            "agent_steps_search": steps[0],
+            "agent_steps_heldout": steps[1],
+            "winner": ending["winner"],
+            "heldout": ending["scores"],
+            "search_timings_s": {k: round(v, 3) for k, v in timings.items()},
+            "search_wall_s": round(wall_s, 3),
+        }
+    )
+    _files.write_json(prepared.out / "metadata.json", meta)
 
 
 def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers, log, started):
@@ -329,56 +379,60 @@ def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers
     ``lineage.csv``, ``schedule.csv``, ``search.csv``, ``results.nc``,
     ``heldout.csv``, ``anytime.csv``, ``plots/anytime.png``, ``report.md``,
     ``metadata.json``."""
-    import jax
-    import xarray as xr
-
-    from cartq_jax.engine.batches import Timings
-    from cartq_jax.sweep import pbt as pbt_lib
-    from cartq_jax.sweep import search_report
-
     config, out, run = prepared.config, prepared.out, prepared.config.run
     winner = source.winner()
     schedule = source.schedule(winner)
-    columns = [name for name, _ in source.encoding.columns]
     if log:
         log(f"winner: member {winner}; replaying its schedule on {heldout_run(config).seeds} held-out seeds")
     t0 = time.perf_counter()
-    held, finals = replay_schedule(
-        config,
-        schedule,
-        out / results_lib.CHECKPOINT_DIR / "heldout",
-        workers=workers,
-        budget_bytes=prepared.budget_bytes,
-    )
-    heldout_s = time.perf_counter() - t0
+    checkpoint = out / results_lib.CHECKPOINT_DIR / "heldout"
+    held, finals = replay_schedule(config, schedule, checkpoint, workers=workers, budget_bytes=prepared.budget_bytes)
+    timings = {**timings, "heldout": time.perf_counter() - t0}
     scores = heldout_scores(finals, run.seed)
     heldout_steps = int(sum(f.step for f in held.finished.values()))
+    _write_pbt_tables(out, config, source, schedule, held, finals)
+    _write_pbt_dataset(out / "results.nc", config, source, outcome, finals)
+    _write_anytime(out, "pbt", [_anytime_row(winner, f"member {winner}", agent_steps, scores)])
+    wall_s = time.perf_counter() - started
+    report = _pbt_report(config, source, winner, schedule, scores, agent_steps, heldout_steps)
+    _files.write_text(out / "report.md", report)
+    ending = {"winner": winner, "scores": scores, "timings": timings, "wall_s": wall_s}
+    _write_metadata(prepared, None, source.members, (agent_steps, heldout_steps), ending, workers)
+    shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
+    return None
+
+
+def _write_pbt_tables(out: Path, config: SweepConfig, source, schedule, held, finals: np.ndarray) -> None:
+    """``lineage.csv``, ``schedule.csv``, ``search.csv`` (one row per member) and ``heldout.csv``."""
+    encoding = source.encoding
     _write_csv(out / "lineage.csv", [{k: results_lib._fmt(v) for k, v in r.items()} for r in source.lineage])
-    _write_csv(
-        out / "schedule.csv",
-        [{"first_episode": e, **source.encoding.text(sample)} for e, sample in schedule],
-    )
+    _write_csv(out / "schedule.csv", [{"first_episode": e, **encoding.text(sample)} for e, sample in schedule])
     final_scores = source.scores[-1]
-    _write_csv(
-        out / "search.csv",
-        [
-            {
-                "member": m,
-                "score": final_scores[m],
-                "agent_steps": int(sum(source.last[a].step for a in source.agents(m))),
-                **source.encoding.text(source.encoding.sample(source.values[m])),
-            }
-            for m in range(source.members)
-        ],
-    )
-    _write_csv(
-        out / "heldout.csv",
-        [
-            {"seed": heldout_run(config).first_seed + i, "final_mean": float(f), "episodes": held.finished[i].episode}
-            for i, f in enumerate(finals)
-        ],
-    )
-    generations = len(source.scores)
+    members = [
+        {
+            "member": m,
+            "score": final_scores[m],
+            "agent_steps": int(sum(source.last[a].step for a in source.agents(m))),
+            **encoding.text(encoding.sample(source.values[m])),
+        }
+        for m in range(source.members)
+    ]
+    _write_csv(out / "search.csv", members)
+    first = heldout_run(config).first_seed
+    rows = [
+        {"seed": first + i, "final_mean": float(f), "episodes": held.finished[i].episode} for i, f in enumerate(finals)
+    ]
+    _write_csv(out / "heldout.csv", rows)
+
+
+def _write_pbt_dataset(path: Path, config: SweepConfig, source, outcome, finals: np.ndarray) -> None:
+    """``results.nc``: the lineage and scores per generation and member, every
+    member's training records, and the held-out final means."""
+    import xarray as xr
+
+    from cartq_jax.sweep import pbt as pbt_lib
+
+    generations, seeds = len(source.scores), config.run.seeds
     lineage = {(r["generation"], r["member"]): r for r in source.lineage}
     grid = (generations, source.members)
 
@@ -393,55 +447,24 @@ def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers
             return field(name, object).astype(str)
         return trace[..., d]
 
-    records = np.stack([outcome.finished[a].records for a in range(source.members * run.seeds)])
-    records = records.reshape(source.members, run.seeds, *records.shape[1:])
+    records = np.stack([outcome.finished[a].records for a in range(source.members * seeds)])
+    records = records.reshape(source.members, seeds, *records.shape[1:])
+    per_member = ("generation", "member")
     dataset = xr.Dataset(
         {
-            "parent": (("generation", "member"), field("parent", np.int32)),
-            "exploited": (("generation", "member"), field("exploited", bool)),
+            "parent": (per_member, field("parent", np.int32)),
+            "exploited": (per_member, field("exploited", bool)),
             "first_episode": (("generation",), field("first_episode", np.int64)[:, 0]),
-            "score": (("generation", "member"), np.asarray(source.scores, float).reshape(grid)),
-            **{f"value_{k}": (("generation", "member"), column(d, k)) for d, k in enumerate(columns)},
+            "score": (per_member, np.asarray(source.scores, float).reshape(grid)),
+            **{f"value_{k}": (per_member, column(d, k)) for d, (k, _) in enumerate(source.encoding.columns)},
             "returns": (("member", "seed", "episode"), records[..., 0]),
             "lengths": (("member", "seed", "episode"), records[..., 1].astype(np.int32)),
             "heldout_final_mean": (("heldout_seed",), finals),
         },
-        attrs={"winner": winner, "method": "pbt", "metric": config.search.metric},
+        attrs={"winner": source.winner(), "method": "pbt", "metric": config.search.metric},
     )
-    with _files.atomic_path(out / "results.nc") as tmp:
+    with _files.atomic_path(path) as tmp:
         dataset.to_netcdf(tmp, engine="h5netcdf")
-    anytime = [
-        {
-            "config": winner,
-            "label": f"member {winner}",
-            "agent_steps": agent_steps,
-            "iqm": scores["iqm"],
-            "ci_low": scores["iqm_ci"][0],
-            "ci_high": scores["iqm_ci"][1],
-        }
-    ]
-    _write_csv(out / "anytime.csv", anytime)
-    search_report.plot_anytime(
-        out / "plots" / "anytime.png",
-        [{"label": "pbt", **{k: [a[k] for a in anytime] for k in ("agent_steps", "iqm", "ci_low", "ci_high")}}],
-    )
-    wall_s = time.perf_counter() - started
-    timings = {**timings, "heldout": heldout_s}
-    _files.write_text(
-        out / "report.md", _pbt_report(config, source, winner, schedule, scores, agent_steps, heldout_steps)
-    )
-    done = Timings(
-        compile_s=timings.get("search_compile", 0.0),
-        train_s=timings.get("search_train", 0.0),
-        agent_steps=agent_steps + heldout_steps,
-        resumed=prepared.resume,
-    )
-    meta = results_lib.metadata(run, done, jax.devices(), source.members, {})
-    meta.update(wall_s=round(wall_s, 3), workers=workers)
-    meta.update(_search_metadata(config, agent_steps, heldout_steps, winner, scores, timings, wall_s))
-    _files.write_json(out / "metadata.json", meta)
-    shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
-    return None
 
 
 def _pbt_report(config, source, winner, schedule, scores, agent_steps, heldout_steps) -> str:
@@ -479,146 +502,109 @@ def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=Non
     best = results.best_config()
     steps = int(results.metadata["agent_steps"])
     score = float(results.configs.loc[best, "final_iqm"])
-    history = [{"config": best, "episodes": prepared.config.run.max_episodes, "score": score, "agent_steps": steps}]
-    return _finish(
-        prepared,
+    run = prepared.config.run
+    searched = Searched(
         configs=prepared.configs,
-        source=None,
+        labels=_labels(prepared.config, prepared.configs),
         winner=best,
-        history=history,
-        rows=None,
-        agent_steps_search=steps,
+        history=[{"config": best, "episodes": run.max_episodes, "score": score, "agent_steps": steps}],
+        rungs=[run.max_episodes],
+        agent_steps=steps,
         timings={"search": float(results.metadata["wall_s"])},
-        workers=workers,
-        log=log,
         started=time.perf_counter() - float(results.metadata["wall_s"]),
+        metadata=results.metadata,
     )
+    return _finish(prepared, searched, workers=workers, log=log)
 
 
-def _finish(
-    prepared,
-    *,
-    configs: list[dict[str, Any]],
-    source: Any,
-    winner: int,
-    history: list[dict[str, Any]],
-    rows: Callable[[list[str]], list[dict]] | None,
-    agent_steps_search: int,
-    timings: dict[str, float],
-    workers: int,
-    log: Callable[[str], None] | None,
-    started: float,
-    settle: Callable[[], dict[str, float]] | None = None,
-) -> results_lib.Results:
-    """Retrain the winner and the incumbents on held-out seeds and write the
-    search's files (``rows``: the ``search.csv`` rows from the labels; None
-    for a grid, which has its own files; ``settle``: called before the
-    metadata is written, e.g. to wait for ``study.db``, and returns more
-    timings)."""
-    from cartq_jax.sweep import search_report
-
-    config, out, run = prepared.config, prepared.out, prepared.config.run
-    labels = _labels(config, configs)
-    if rows is not None:
-        _write_csv(out / "search.csv", rows(labels))
-    best = heldout_config(config, configs[winner])
+def _retrain_winner(prepared, searched: Searched, *, workers: int, log) -> tuple[results_lib.Results, dict, float]:
+    """``best.toml`` and ``heldout/``: the winner retrained on held-out seeds;
+    the folder, its scores and the seconds it took."""
+    config, out, winner = prepared.config, prepared.out, searched.winner
+    best = heldout_config(config, searched.configs[winner])
     header = f"# The winner of {config.source}, on held-out seeds\n"
     _files.write_text(out / "best.toml", header + config_lib.to_toml(best))
     if log:
-        log(f"winner: [{winner}] {labels[winner]}; retraining on {best.run.seeds} held-out seeds -> {out / 'heldout'}")
+        label = searched.labels[winner]
+        log(f"winner: [{winner}] {label}; retraining on {best.run.seeds} held-out seeds -> {out / 'heldout'}")
     t0 = time.perf_counter()
-    heldout = _run_folder(best, out / "heldout", workers=workers, on_progress=None, log=None)
-    heldout_s = time.perf_counter() - t0
+    heldout = grid_lib.run_folder(best, out / "heldout", workers=workers)
     final = heldout.dataset["final_mean"].values.reshape(-1).astype(float)
-    scores = heldout_scores(final, run.seed)
+    scores = heldout_scores(final, config.run.seed)
     scores["success_rate"] = float(heldout.configs.loc[0, "success_rate"])
-    incumbents = list(dict.fromkeys(h["config"] for h in history if h["config"] != winner))
+    return heldout, scores, time.perf_counter() - t0
+
+
+def _anytime(searched: Searched, scores: dict[int, dict]) -> list[dict[str, Any]]:
+    """``anytime.csv``'s rows: each incumbent's held-out score at the
+    agent-steps the search had spent when it took the lead."""
+    history = searched.history
+    rows = [
+        _anytime_row(h["config"], searched.labels[h["config"]], h["agent_steps"], scores[h["config"]]) for h in history
+    ]
+    if rows:
+        rows[-1]["agent_steps"] = max(rows[-1]["agent_steps"], searched.agent_steps)
+    # Several leads taken in one round share its agent-steps: the last one stands.
+    return [a for a, b in zip(rows, [*rows[1:], None], strict=True) if b is None or b["agent_steps"] > a["agent_steps"]]
+
+
+def _finish(prepared, searched: Searched, *, workers: int, log: Callable[[str], None] | None) -> results_lib.Results:
+    """Retrain the winner and the incumbents on held-out seeds and write the
+    search's files (``search.csv`` and ``report.md`` only for a search)."""
+    from cartq_jax.sweep import search_report
+
+    config, out, winner = prepared.config, prepared.out, searched.winner
+    search_text = None
+    if searched.table is not None:
+        search_text = _write_csv(out / "search.csv", searched.table)
+    heldout, scores, heldout_s = _retrain_winner(prepared, searched, workers=workers, log=log)
     t0 = time.perf_counter()
+    incumbents = list(dict.fromkeys(h["config"] for h in searched.history if h["config"] != winner))
+    checkpoint = out / results_lib.CHECKPOINT_DIR / "incumbents"
+    budget = prepared.budget_bytes
     others, other_steps = retrain_incumbents(
-        config,
-        configs,
-        incumbents,
-        out / results_lib.CHECKPOINT_DIR / "incumbents",
-        workers=workers,
-        budget_bytes=prepared.budget_bytes,
+        config, searched.configs, incumbents, checkpoint, workers=workers, budget_bytes=budget
     )
     others[winner] = scores
-    anytime = [
-        {
-            "config": h["config"],
-            "label": labels[h["config"]],
-            "agent_steps": h["agent_steps"],
-            "iqm": others[h["config"]]["iqm"],
-            "ci_low": others[h["config"]]["iqm_ci"][0],
-            "ci_high": others[h["config"]]["iqm_ci"][1],
-        }
-        for h in history
-    ]
-    if anytime:
-        anytime[-1]["agent_steps"] = max(anytime[-1]["agent_steps"], agent_steps_search)
-    # Several leads taken in one round share its agent-steps: the last one stands.
-    anytime = [
-        a
-        for a, b in zip(anytime, [*anytime[1:], None], strict=True)
-        if b is None or b["agent_steps"] > a["agent_steps"]
-    ]
-    incumbents_s = time.perf_counter() - t0
-    _write_csv(out / "anytime.csv", anytime)
-    agent_steps_heldout = int(heldout.metadata["agent_steps"]) + other_steps
-    search_report.plot_anytime(
-        out / "plots" / "anytime.png",
-        [
-            {
-                "label": config.search.method,
-                **{k: [a[k] for a in anytime] for k in ("agent_steps", "iqm", "ci_low", "ci_high")},
-            }
-        ],
-    )
-    timings = {**timings, "heldout": heldout_s, "incumbents": incumbents_s}
-    if settle is not None:
-        timings.update(settle())
-    wall_s = time.perf_counter() - started
-    table = None
-    if rows is not None:
-        import pandas as pd
+    anytime = _anytime(searched, others)
+    timings = {**searched.timings, "heldout": heldout_s, "incumbents": time.perf_counter() - t0}
+    _write_anytime(out, config.search.method, anytime)
+    steps = (searched.agent_steps, int(heldout.metadata["agent_steps"]) + other_steps)
+    if searched.settle is not None:
+        timings.update(searched.settle())
+    wall_s = time.perf_counter() - searched.started
+    if search_text is not None:
+        info = _report_info(prepared, searched, search_text, scores, steps, timings, wall_s, anytime)
+        search_report.write_report(out / "report.md", info)
+    ending = {"winner": winner, "scores": scores, "timings": timings, "wall_s": wall_s}
+    _write_metadata(prepared, searched.metadata, len(searched.configs), steps, ending, workers)
+    shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
+    return heldout
 
-        table = pd.read_csv(out / "search.csv")
-    info = {
+
+def _report_info(prepared, searched: Searched, search_text: str, scores, steps, timings, wall_s, anytime) -> dict:
+    """What ``report.md`` says (:func:`cartq_jax.sweep.search_report.write_report`)."""
+    import pandas as pd
+
+    config, run = prepared.config, prepared.config.run
+    best = heldout_run(config)
+    winner = searched.winner
+    score = searched.history[-1]["score"] if searched.history else np.nan
+    return {
         "method": config.search.method,
         "settings": dataclasses.asdict(config.search),
-        "rungs": source.ladder if source is not None else [run.max_episodes],
-        "configs": len(configs),
+        "rungs": searched.rungs,
+        "configs": len(searched.configs),
         "seeds": run.seeds,
-        "heldout_seeds": best.run.seeds,
-        "first_heldout_seed": best.run.first_seed,
-        "search": table,
-        "winner": {"config": winner, "label": labels[winner], "score": history[-1]["score"] if history else np.nan},
+        "heldout_seeds": best.seeds,
+        "first_heldout_seed": best.first_seed,
+        "search": pd.read_csv(io.StringIO(search_text)),  # as a reader of search.csv sees it
+        "winner": {"config": winner, "label": searched.labels[winner], "score": score},
         "heldout": scores,
-        "agent_steps_search": agent_steps_search,
-        "agent_steps_heldout": agent_steps_heldout,
+        "agent_steps_search": steps[0],
+        "agent_steps_heldout": steps[1],
         "grid_agent_steps": None,
         "wall_s": wall_s,
         "timings_s": timings,
         "anytime": anytime,
     }
-    if table is not None:
-        search_report.write_report(out / "report.md", info)
-    meta_path = out / "metadata.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    if not meta:  # a search: no grid run wrote it
-        import jax
-
-        from cartq_jax.engine.batches import Timings
-
-        done = Timings(
-            compile_s=timings.get("search_compile", 0.0),
-            train_s=timings.get("search_train", 0.0),
-            agent_steps=agent_steps_search + agent_steps_heldout,
-            resumed=prepared.resume,
-        )
-        meta = results_lib.metadata(run, done, jax.devices(), len(configs), {})
-        meta.update(wall_s=round(wall_s, 3), workers=workers)
-    meta.update(_search_metadata(config, agent_steps_search, agent_steps_heldout, winner, scores, timings, wall_s))
-    _files.write_json(meta_path, meta)
-    shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
-    return heldout

@@ -443,6 +443,21 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
     _check_schedule("alpha", hparams.alpha, lo_open=True)
     _check_schedule("epsilon", hparams.epsilon, lo_open=False)
     _check("gamma", hparams.gamma, lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+    bins = _check_bins_and_bounds(hparams)
+    _check("max_episodes", hparams.max_episodes, lambda v: v >= 1, ">= 1")
+    _check("total_steps", hparams.total_steps, lambda v: v >= 1, ">= 1")
+    _check_env(hparams.env)
+    _check_table_size(bins, max_table_bytes)
+    _check("q_init", hparams.q_init, np.isfinite, "finite")
+    _check_methods(hparams)
+    _check_tilings(hparams)
+    for name in ("shaping_x", "shaping_theta"):
+        _check(name, getattr(hparams, name), lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+    _check("threshold", hparams.threshold, lambda v: ~np.isnan(v), "a number")
+
+
+def _check_bins_and_bounds(hparams: HParams) -> np.ndarray:
+    """``bins`` and ``bounds`` have their shapes and ranges; returns the bins."""
     bins = np.asarray(hparams.bins)
     if bins.shape[-1:] != (4,):
         raise HParamsError("bins", None, f"bins must have 4 entries (one per observation), got shape {bins.shape}")
@@ -460,19 +475,26 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
             agent if bounds.ndim == 3 else None,
             f"bounds must be finite with low < high, got {pairs[agent, dim].tolist()} in dimension {dim}{where}",
         )
-    _check("max_episodes", hparams.max_episodes, lambda v: v >= 1, ">= 1")
-    _check("total_steps", hparams.total_steps, lambda v: v >= 1, ">= 1")
+    return bins
+
+
+def _check_env(env: EnvParams) -> None:
+    """The rules: a step cap in range, finite and positive physics."""
     _check(
         "env.max_steps_in_episode",
-        hparams.env.max_steps_in_episode,
+        env.max_steps_in_episode,
         lambda v: (v >= 1) & (v <= MAX_EPISODE_STEPS),
         f"in 1..{MAX_EPISODE_STEPS}",
     )
     for name in ("gravity", "masscart", "masspole", "length", "force_mag", "tau"):
-        _check(f"env.{name}", getattr(hparams.env, name), np.isfinite, "finite")
+        _check(f"env.{name}", getattr(env, name), np.isfinite, "finite")
     for name in ("masscart", "length", "tau"):
-        _check(f"env.{name}", getattr(hparams.env, name), lambda v: v > 0, "> 0")
-    _check("env.masspole", hparams.env.masspole, lambda v: v >= 0, ">= 0")
+        _check(f"env.{name}", getattr(env, name), lambda v: v > 0, "> 0")
+    _check("env.masspole", env.masspole, lambda v: v >= 0, ">= 0")
+
+
+def _check_table_size(bins: np.ndarray, max_table_bytes: int) -> None:
+    """Every agent's Q-table fits ``max_table_bytes``."""
     table_bytes = np.prod(bins.reshape(-1, 4).astype(np.int64), axis=1) * NUM_ACTIONS * 4
     limit = f"<= {max_table_bytes / 2**20:.3g} MiB"
     if np.any(table_bytes > max_table_bytes):
@@ -483,7 +505,10 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
             f"bins give a Q-table of {table_bytes[agent] / 2**20:.1f} MiB, must be {limit} "
             f"(bins {bins.reshape(-1, 4)[agent].tolist()}, agent {agent})",
         )
-    _check("q_init", hparams.q_init, np.isfinite, "finite")
+
+
+def _check_methods(hparams: HParams) -> None:
+    """The algorithm, multi-step and exploration fields, and their combinations."""
     _check("algorithm", hparams.algorithm, lambda v: (v >= 0) & (v < len(ALGORITHMS)), f"0..{len(ALGORITHMS) - 1}")
     _check("n_step", hparams.n_step, lambda v: (v >= 1) & (v <= MAX_N_STEP), f"in 1..{MAX_N_STEP}")
     _check("lambda_", hparams.lambda_, lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
@@ -511,6 +536,10 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
         f"0..{len(EXPLORATIONS) - 1}",
     )
     _check_schedule("temperature", hparams.temperature, lo_open=True, upper=None)
+
+
+def _check_tilings(hparams: HParams) -> None:
+    """Tile coding's count, on linspace bins only; explicit edges."""
     _check("tilings", hparams.tilings, lambda v: (v >= 1) & (v <= MAX_TILINGS), f"in 1..{MAX_TILINGS}")
     tiled_edges = (np.asarray(hparams.tilings) > 1) & np.asarray(hparams.explicit_edges)
     if np.any(tiled_edges):
@@ -519,6 +548,3 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
             "tilings", agent, f"tilings > 1 needs linspace bins, not explicit edges (tile coding offsets bins){where}"
         )
     _check_edges(hparams)
-    for name in ("shaping_x", "shaping_theta"):
-        _check(name, getattr(hparams, name), lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
-    _check("threshold", hparams.threshold, lambda v: ~np.isnan(v), "a number")

@@ -675,6 +675,16 @@ def _ci(value: float, low: float, high: float) -> str:
 
 def report(analysis: Analysis, positions: list[int], matrix: tuple[np.ndarray, ...]) -> str:
     """``report.md``: what the analysis says, in sentences."""
+    lines = _report_aggregates(analysis)
+    lines += _report_improvement(analysis.subject, positions, matrix)
+    lines += _report_ranks(analysis, positions)
+    lines += _report_profile(analysis.subject, positions)
+    lines += _report_importance(analysis)
+    return "\n".join(lines)
+
+
+def _report_aggregates(analysis: Analysis) -> list[str]:
+    """The report's title, what was analysed, and the best configurations' aggregates."""
     s, agg = analysis.subject, analysis.aggregates
     k, seeds = len(s.configs), s.scores.shape[1]
     best = agg.iloc[0]
@@ -704,8 +714,14 @@ def report(analysis: Analysis, positions: list[int], matrix: tuple[np.ndarray, .
             f"{_ci(second['iqm'], second['iqm_ci_low'], second['iqm_ci_high'])}."
         )
     lines.append("")
+    return lines
+
+
+def _report_improvement(s: Subject, positions: list[int], matrix: tuple[np.ndarray, ...]) -> list[str]:
+    """The probability-of-improvement section: the best against the others, and all pairs."""
+    k = len(s.configs)
     p, low, high = matrix
-    lines += ["## Probability of improvement (`probability_of_improvement.csv`, `.png`)", ""]
+    lines = ["## Probability of improvement (`probability_of_improvement.csv`, `.png`)", ""]
     if len(positions) < 2:
         lines += ["Only one configuration: there is nothing to compare.", ""]
     else:
@@ -734,6 +750,12 @@ def report(analysis: Analysis, positions: list[int], matrix: tuple[np.ndarray, .
             not (low[a, b] <= 0.5 <= high[a, b]) for a in range(len(positions)) for b in range(a + 1, len(positions))
         )
         lines += [f"Of all {pairs} pairs: {apart} distinguishable, {pairs - apart} not.", ""]
+    return lines
+
+
+def _report_ranks(analysis: Analysis, positions: list[int]) -> list[str]:
+    """The ranks section (none with fewer than two configurations)."""
+    lines: list[str] = []
     ranks = analysis.ranks
     if len(positions) >= 2:
         first = ranks[ranks["rank"] == 1].sort_values("probability", ascending=False, kind="stable").iloc[0]
@@ -746,7 +768,12 @@ def report(analysis: Analysis, positions: list[int], matrix: tuple[np.ndarray, .
             f"[{first['ci_low']:.2f}, {first['ci_high']:.2f}].",
             "",
         ]
-    lines += ["## Performance profile (`performance_profile.png`)", ""]
+    return lines
+
+
+def _report_profile(s: Subject, positions: list[int]) -> list[str]:
+    """The performance-profile section."""
+    lines = ["## Performance profile (`performance_profile.png`)", ""]
     lines.append(
         f"For every τ from 0 to {s.target:g}: the fraction of seeds whose score exceeds τ, for "
         + (
@@ -757,7 +784,13 @@ def report(analysis: Analysis, positions: list[int], matrix: tuple[np.ndarray, .
         + ", with pointwise CI bands. A curve that lies above another "
         "everywhere is better at every level of performance, not only on average."
     )
-    lines += ["", "## Hyperparameter importance (`importance.csv`, `importance.png`)", ""]
+    return lines
+
+
+def _report_importance(analysis: Analysis) -> list[str]:
+    """The hyperparameter-importance section."""
+    s = analysis.subject
+    lines = ["", "## Hyperparameter importance (`importance.csv`, `importance.png`)", ""]
     imp = analysis.importance
     if len(imp):
         top = imp.iloc[0]
@@ -772,4 +805,4 @@ def report(analysis: Analysis, positions: list[int], matrix: tuple[np.ndarray, .
     if s.trials is not None and s.trials.fixed:
         lines.append(f"Not varied (one value each), so without importance: {', '.join(s.trials.fixed)}.")
     lines.append("")
-    return "\n".join(lines)
+    return lines

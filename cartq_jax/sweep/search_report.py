@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from cartq_jax._files import write_text
@@ -73,6 +74,60 @@ def _ci_text(value: float, low: float, high: float) -> str:
     return f"{_score(value)} [{_score(low)}, {_score(high)}]"
 
 
+def _draw_anytime_curve(ax: Axes, c: Mapping[str, Any], color: str, x_end: float) -> None:
+    """One method's incumbent curve: a step line with its CI band, held to ``x_end``."""
+    x = c["agent_steps"]
+    n = len(x)
+    # The incumbent is held until the next point, and after the last one to the right edge.
+    extend = x_end > x[-1]
+    step_x = np.append(x, x_end) if extend else x
+    y, low, high = (np.append(c[k], c[k][-1]) if extend else c[k] for k in ("iqm", "ci_low", "ci_high"))
+    ax.fill_between(step_x, low, high, step="post", color=color, alpha=0.18, linewidth=0)
+    ax.plot(
+        step_x,
+        y,
+        drawstyle="steps-post",
+        marker="o",
+        markevery=list(range(n)),
+        markersize=5,
+        color=color,
+        lw=1.8,
+        label=f"{c['label']}: last {_ci_text(c['iqm'][-1], c['ci_low'][-1], c['ci_high'][-1])}",
+    )
+    if not extend:  # the band has no width at a point on the right edge: show its CI as an error bar
+        ax.errorbar(
+            x[-1:],
+            c["iqm"][-1:],
+            yerr=[c["iqm"][-1:] - c["ci_low"][-1:], c["ci_high"][-1:] - c["iqm"][-1:]],
+            fmt="none",
+            ecolor=color,
+            elinewidth=1.2,
+            capsize=4,
+        )
+
+
+def _draw_anytime_reference(ax: Axes, reference: Mapping[str, Any]) -> None:
+    """A reference run: its held-out IQM and CI as a band, its cost as a vertical line."""
+    label = str(reference["label"])
+    iqm, low, high = (float(reference[k]) for k in ("iqm", "ci_low", "ci_high"))
+    steps = float(reference["agent_steps"])
+    ax.axhspan(low, high, color="0.5", alpha=0.12, linewidth=0)
+    ax.axhline(iqm, ls="--", color="0.25", lw=1.4, label=f"{label}: held-out IQM {_ci_text(iqm, low, high)}")
+    ax.axvline(steps, ls=":", color="0.25", lw=1.4, label=f"{label}: {_steps(steps)} agent-steps")
+    ax.annotate(
+        label,
+        (steps, 0.0),
+        xycoords=("data", "axes fraction"),
+        xytext=(-3, 4),  # at the bottom, clear of the dashed line of a good reference at the top
+        textcoords="offset points",
+        rotation=90,
+        ha="right",
+        va="bottom",
+        fontsize=8,
+        color="0.25",
+    )
+
+
 def _anytime_figure(
     curves: Sequence[Mapping[str, Any]],
     reference: Mapping[str, Any] | None = None,
@@ -92,54 +147,9 @@ def _anytime_figure(
     fig = _new_figure(10, 6)
     ax = fig.add_subplot()
     for i, c in enumerate(checked):
-        color = _HIGHLIGHT_COLORS[i % len(_HIGHLIGHT_COLORS)]
-        x = c["agent_steps"]
-        n = len(x)
-        # The incumbent is held until the next point, and after the last one to the right edge.
-        extend = x_end > x[-1]
-        step_x = np.append(x, x_end) if extend else x
-        y, low, high = (np.append(c[k], c[k][-1]) if extend else c[k] for k in ("iqm", "ci_low", "ci_high"))
-        ax.fill_between(step_x, low, high, step="post", color=color, alpha=0.18, linewidth=0)
-        ax.plot(
-            step_x,
-            y,
-            drawstyle="steps-post",
-            marker="o",
-            markevery=list(range(n)),
-            markersize=5,
-            color=color,
-            lw=1.8,
-            label=f"{c['label']}: last {_ci_text(c['iqm'][-1], c['ci_low'][-1], c['ci_high'][-1])}",
-        )
-        if not extend:  # the band has no width at a point on the right edge: show its CI as an error bar
-            ax.errorbar(
-                x[-1:],
-                c["iqm"][-1:],
-                yerr=[c["iqm"][-1:] - c["ci_low"][-1:], c["ci_high"][-1:] - c["iqm"][-1:]],
-                fmt="none",
-                ecolor=color,
-                elinewidth=1.2,
-                capsize=4,
-            )
+        _draw_anytime_curve(ax, c, _HIGHLIGHT_COLORS[i % len(_HIGHLIGHT_COLORS)], x_end)
     if reference is not None:
-        label = str(reference["label"])
-        iqm, low, high = (float(reference[k]) for k in ("iqm", "ci_low", "ci_high"))
-        steps = float(reference["agent_steps"])
-        ax.axhspan(low, high, color="0.5", alpha=0.12, linewidth=0)
-        ax.axhline(iqm, ls="--", color="0.25", lw=1.4, label=f"{label}: held-out IQM {_ci_text(iqm, low, high)}")
-        ax.axvline(steps, ls=":", color="0.25", lw=1.4, label=f"{label}: {_steps(steps)} agent-steps")
-        ax.annotate(
-            label,
-            (steps, 0.0),
-            xycoords=("data", "axes fraction"),
-            xytext=(-3, 4),  # at the bottom, clear of the dashed line of a good reference at the top
-            textcoords="offset points",
-            rotation=90,
-            ha="right",
-            va="bottom",
-            fontsize=8,
-            color="0.25",
-        )
+        _draw_anytime_reference(ax, reference)
     if x_min > 0 and x_end / x_min > LOG_SPAN:
         ax.set_xscale("log")
     else:

@@ -14,9 +14,10 @@ Every return and length here equals the reference's, bit for bit
   (lanes,) arrays (:class:`~cartq_jax.engine.step.ScalarDiscretizer`), so
   the discretizer vectorizes across lanes instead of looping over a short
   per-lane axis of edges.
-* **Episode-end work on demand.** Recording an episode, taking the next
-  pair and drawing its start state run in a ``lax.cond``, only on steps where
-  some lane's episode ends.
+* **Episode-end work on demand.** Recording an episode and taking the next
+  pair (its start state, drawn for every pair before the loop, and its
+  agent's edges) run in a ``lax.cond``, only on steps where some lane's
+  episode ends.
 
 An episode's result depends only on its key, its agent's table and
 hyperparameters, so the lane count and the pairs beside it never change it.

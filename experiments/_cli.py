@@ -30,6 +30,17 @@ def entry_point(main: Callable[[list[str]], int]) -> Callable[[list[str] | None]
     return wrapped
 
 
+def report_measurements(measured: dict, text: str, json_path: Path | None) -> int:
+    """Print a study's report, write its measurements as JSON if asked (atomically);
+    exit code 0 if every agent's results were identical, else 1."""
+    print(text)
+    if json_path is not None:
+        from cartq_jax import _files
+
+        _files.write_json(json_path, measured)
+    return 0 if measured["identical"] else 1
+
+
 def set_device_count(devices: int | None) -> None:
     """Set ``XLA_FLAGS`` before JAX starts: ``devices`` CPU devices (default 1)."""
     count = 1 if devices is None else devices

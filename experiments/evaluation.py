@@ -150,12 +150,7 @@ def main(argv: list[str]) -> int:
     if hasattr(os, "sched_setaffinity"):  # one core, as a sweep's worker has
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     m = measure(args)
-    print(report(m))
-    if args.json is not None:
-        from cartq_jax import _files
-
-        _files.write_json(args.json, m)
-    return 0 if m["identical"] else 1
+    return _cli.report_measurements(m, report(m), args.json)
 
 
 if __name__ == "__main__":

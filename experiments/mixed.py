@@ -164,12 +164,7 @@ def main(argv: list[str]) -> int:
         if getattr(args, name) < 1:
             raise InputError(f"--{name} must be >= 1, got {getattr(args, name)}")
     m = measure(args)
-    print(report(m))
-    if args.json is not None:
-        from cartq_jax import _files
-
-        _files.write_json(args.json, m)
-    return 0 if m["identical"] else 1
+    return _cli.report_measurements(m, report(m), args.json)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,15 @@ def sweep(*args) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
+def assert_one_error_line(module: str, args, expected: str) -> None:
+    """``python -m MODULE ARGS`` exits 2 with the one line ``expected`` names, and no traceback."""
+    result = subprocess.run(
+        [sys.executable, "-m", module, *map(str, args)], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert expected in result.stderr and "Traceback" not in result.stderr
+
+
 def rows(path: Path) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))

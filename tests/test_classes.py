@@ -3,8 +3,6 @@ results do not depend on the class it trained in or on the other agents."""
 
 import csv
 import dataclasses
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +16,7 @@ from cartq_jax.hparams import trace_length
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import run as run_lib
-from tests._cli import ROOT, kill_once_written, sweep
+from tests._cli import assert_one_error_line, kill_once_written, sweep
 
 COARSE = dict(bins=(1, 1, 6, 12), bounds=((-4.8, 4.8), (-0.5, 0.5), (-0.418879, 0.418879), (-0.872665, 0.872665)))
 PRESETS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
@@ -179,8 +177,4 @@ def test_layouts_number_classes_by_their_first_agent():
     [(("--seeds", "0"), "--seeds must be >= 1, got 0"), (("--grid", "lambda"), "--grid must be issue or methods")],
 )
 def test_the_mixed_study_refuses_bad_input_in_one_line(args, expected):
-    result = subprocess.run(
-        [sys.executable, "-m", "experiments.mixed", *args], cwd=ROOT, capture_output=True, text=True, timeout=120
-    )
-    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
-    assert expected in result.stderr and "Traceback" not in result.stderr
+    assert_one_error_line("experiments.mixed", args, expected)

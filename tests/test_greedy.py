@@ -5,8 +5,6 @@ its lane count, compiled as the streaming engine compiles it."""
 from __future__ import annotations
 
 import functools
-import subprocess
-import sys
 
 import jax
 import numpy as np
@@ -17,7 +15,7 @@ from cartq_jax import env, trainer
 from cartq_jax.engine import greedy, xla_cpu
 from cartq_jax.evaluation import evaluate_batch
 from cartq_jax.hparams import take
-from tests._cli import ROOT
+from tests._cli import assert_one_error_line
 
 EPISODES = 12
 COARSE = {"bins": (1, 1, 6, 12), "bounds": ((-4.8, 4.8), (-0.5, 0.5), (-0.418879, 0.418879), (-0.872665, 0.872665))}
@@ -112,8 +110,4 @@ def test_count_plays_only_the_first_agents():
     [(("--agents", "0"), "--agents must be 1 to 64, got 0"), (("--lanes", "1"), "--lanes must be >= 2, got 1")],
 )
 def test_the_evaluation_study_refuses_bad_input_in_one_line(args, expected):
-    result = subprocess.run(
-        [sys.executable, "-m", "experiments.evaluation", *args], cwd=ROOT, capture_output=True, text=True, timeout=120
-    )
-    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
-    assert expected in result.stderr and "Traceback" not in result.stderr
+    assert_one_error_line("experiments.evaluation", args, expected)

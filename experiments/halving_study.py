@@ -127,7 +127,7 @@ def caveat_study(caveat_dir: Path, min_episodes: int, reduction_factor: int) -> 
         outside = np.setdiff1d(np.arange(seeds), inside)
         curves = returns[:, inside].reshape(n_configs * GROUP, -1)
         steps = lengths[:, inside].reshape(n_configs * GROUP, -1)
-        source = halving.HalvingSource(n_configs, GROUP, run.max_episodes, min_episodes, reduction_factor)
+        source = halving.HalvingScheduler(n_configs, GROUP, run.max_episodes, min_episodes, reduction_factor)
         halving.replay(source, curves, steps, run.window, 2 * GROUP)
         pick = source.winner()
         grid_pick = int(np.argmax(stats.iqm(final[:, inside], axis=1)))

@@ -9,7 +9,8 @@ import optuna
 import pytest
 import xarray as xr
 
-from cartq_jax.engine import stream, workers
+from cartq_jax.engine import workers
+from cartq_jax.engine.scheduler import Scheduler, Work
 from cartq_jax.hparams import Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
@@ -114,7 +115,7 @@ def test_samplers_are_seeded_and_differ(tmp_path):
         config = config_lib.load_config(_config(tmp_path, "optuna", extra, name=f"{sampler}.toml"))
         drawn = []
         for _ in range(2):
-            source = search.make_source(config)
+            source = search.make_scheduler(config)
             work = [(w.agent, w.limit) for w in source.take(12)]
             # 12 free slots ask all 4 trials at once, each seed of each to max_episodes (no pruner).
             assert work == [(a, 60) for a in range(12)], sampler
@@ -249,39 +250,24 @@ def test_pbt_resumed_after_kill_9_gives_identical_files(population, tmp_path):
 # ------------------------------------------------------------ the driver's copies
 
 
-class CopyingSource(workers.GridSource):
+class CopyingScheduler(Scheduler):
     """Agents 0 and 1 pause at episode 5; agent 1 takes agent 0's learner,
     and both end there (their budget cut to 5 episodes)."""
 
-    def __init__(self, max_episodes, ending):
-        super().__init__(max_episodes)
-        self.paused, self.pairs, self.ending = set(), [], ending
+    reactive = True
 
-    def take(self, n):
-        if self.next == 0:
-            self.next = 2
-            self.running.update((0, 1))
-            return [stream.Work(0, 5), stream.Work(1, 5)][:n]
+    def __init__(self, ending):
+        super().__init__()
+        self.ending, self.paused = ending, set()
+        self.resume([Work(0, 5), Work(1, 5)])
+
+    def on_result(self, stop):
+        if stop.complete:
+            return
+        self.paused.add(stop.agent)
         if self.paused == {0, 1}:
-            self.paused = {"resumed"}
-            self.running.update((0, 1))
-            return [stream.Work(a, 5, hp) for a, hp in enumerate(self.ending)]  # done: they stop at once
-        return []
-
-    def stopped(self, stops):
-        super().stopped(stops)
-        if self.paused != {"resumed"}:
-            self.paused.update(s.agent for s in stops if not s.complete)
-        self.pairs = [(1, 0)] if self.paused == {0, 1} else []
-
-    def copies(self):
-        return self.pairs
-
-    def done(self):
-        return self.paused == {"resumed"} and not self.running
-
-    def resumable(self, agent):
-        return True
+            self.copy(1, 0)
+            self.resume(Work(a, 5, hp) for a, hp in enumerate(self.ending))  # done: they stop at once
 
 
 def test_a_copy_gives_the_agent_the_others_tables():
@@ -294,7 +280,7 @@ def test_a_copy_gives_the_agent_the_others_tables():
     keys = agents_lib.key_data(3, 1, 2)
     pool = workers.make_pool(shapes, 2, folder.settings(config_lib.RunConfig(eval_episodes=0)), 1 << 28, 1, 8)
     outcome, _, _ = workers.stream_agents(
-        CopyingSource(table.max_episodes, ending), table, keys, shapes, pool, None, resume=False, evaluate=False
+        CopyingScheduler(ending), table, keys, shapes, pool, None, resume=False, evaluate=False
     )
     first, second = outcome.finished[0], outcome.finished[1]
     np.testing.assert_array_equal(second.policy, first.policy)  # agent 0's table, in agent 1

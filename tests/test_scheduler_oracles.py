@@ -17,11 +17,11 @@ def _constant_curves(quality: np.ndarray, seeds: int, episodes: int, window: int
     return oracle.Curves(returns.astype(float), np.ones_like(returns, dtype=np.int64), seeds, window)
 
 
-def _replay(source: halving.HalvingSource, curves: oracle.Curves, slots: int) -> halving.HalvingSource:
+def _replay(source: halving.HalvingScheduler, curves: oracle.Curves, slots: int) -> halving.HalvingScheduler:
     return halving.replay(source, curves.returns, curves.lengths, curves.window, slots)
 
 
-def _by_bracket(source: halving.HalvingSource) -> dict[int, list[int]]:
+def _by_bracket(source: halving.HalvingScheduler) -> dict[int, list[int]]:
     brackets: dict[int, list[int]] = {}
     for c, state in enumerate(source.configs):
         brackets.setdefault(state.bracket, []).append(c)
@@ -36,7 +36,7 @@ def test_hyperband_brackets_are_the_paper_table_for_r_81_and_eta_3(seed):
     sizes = [oracle.HYPERBAND_R81_ETA3[s][0][0] for s in (4, 3, 2, 1, 0)]
     quality = np.random.default_rng(seed).permutation(143 * 2).reshape(143, 2) / 8.0  # distinct, exact in float32
     curves = _constant_curves(quality, 2, 81)
-    source = _replay(halving.HalvingSource(143, 2, 81, 1, 3, brackets=5, metric="mean", seed=seed), curves, 16)
+    source = _replay(halving.HalvingScheduler(143, 2, 81, 1, 3, brackets=5, metric="mean", seed=seed), curves, 16)
     members = _by_bracket(source)
     assert [len(members[b]) for b in range(5)] == sizes == [81, 34, 15, 8, 5]
     expected: dict[int, oracle.Outcome] = {}
@@ -81,7 +81,7 @@ def test_asha_compares_each_arrival_with_those_recorded_before_it(slots, seed):
     rng = np.random.default_rng(seed)
     quality = rng.integers(-12, 12, size=(40, 2)) / 4  # exact in float32; ties between configurations happen
     curves = _constant_curves(quality, 2, 90)
-    source = _replay(halving.HalvingSource(40, 2, 90, 10, 3, asynchronous=True, metric="median"), curves, slots)
+    source = _replay(halving.HalvingScheduler(40, 2, 90, 10, 3, asynchronous=True, metric="median"), curves, slots)
     rows = source.rows()
     ladder = oracle.rungs(10, 3, 90)
     arrivals = {e: [c for c in range(40) if rows[c][f"arrival_at_{e}"] != ""] for e in ladder[:-1]}
@@ -109,7 +109,7 @@ def test_the_incumbent_is_the_best_at_the_deepest_rung():
     returns[:, 10:] = (9 - np.arange(9))[:, None]
     lengths = np.ones_like(returns, dtype=np.int64)
     curves = oracle.Curves(returns, lengths, 1, 1)
-    source = _replay(halving.HalvingSource(9, 1, 90, 10, 3, metric="mean"), curves, 4)
+    source = _replay(halving.HalvingScheduler(9, 1, 90, 10, 3, metric="mean"), curves, 4)
     expected = oracle.successive_halving(curves, range(9), [10, 30, 90], 0, 3, "mean")
     oracle.assert_matches(source.configs, expected)
     leads = oracle.halving_leads(curves, expected, [10, 30, 90])

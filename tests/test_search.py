@@ -155,7 +155,7 @@ def test_every_metric_and_bracket_ranks_the_real_curves_by_the_rules(full_grid, 
     by the test above) against the oracle, for each metric and with Hyperband's brackets."""
     curves = _curves(full_grid)
     source = halving.replay(
-        halving.HalvingSource(6, SEEDS, 90, 10, 3, brackets=brackets, metric=metric, seed=11),
+        halving.HalvingScheduler(6, SEEDS, 90, 10, 3, brackets=brackets, metric=metric, seed=11),
         curves.returns, curves.lengths, curves.window, 16,
     )  # fmt: skip
     members = {b: [c for c in range(6) if source.configs[c].bracket == b] for b in range(brackets)}
@@ -233,7 +233,7 @@ def test_successive_halving_keeps_the_top_third_with_ties_by_index():
     # 9 configurations, 2 seeds, scores known: rung 10 keeps 3, rung 30 keeps 1.
     quality = np.array([3.0, 1.0, 5.0, 5.0, 0.0, 2.0, 4.0, 5.0, 1.0])
     returns = np.repeat(quality, 2)[:, None] * np.ones((18, 90))
-    source = halving.replay(halving.HalvingSource(9, 2, 90, 10, 3), returns, np.ones((18, 90)), 10, 4)
+    source = halving.replay(halving.HalvingScheduler(9, 2, 90, 10, 3), returns, np.ones((18, 90)), 10, 4)
     assert [c.status for c in source.configs].count("finished") == 1
     assert [sorted(c.scores) for c in source.configs][2] == [10, 30, 90]  # 2, 3, 7 tie at 5: 2 wins
     assert {c for c, s in enumerate(source.configs) if 30 in s.scores} == {2, 3, 7}
@@ -245,7 +245,9 @@ def test_asha_stops_below_the_cutoff_of_what_was_recorded():
     # One seed each, one slot: configurations reach rung 10 in index order.
     quality = np.array([1.0, 2.0, 0.5, 3.0])
     returns = quality[:, None] * np.ones((4, 90))
-    source = halving.replay(halving.HalvingSource(4, 1, 90, 10, 3, asynchronous=True), returns, np.ones((4, 90)), 10, 1)
+    source = halving.replay(
+        halving.HalvingScheduler(4, 1, 90, 10, 3, asynchronous=True), returns, np.ones((4, 90)), 10, 1
+    )
     # 0 is first (no cutoff): goes on; 1 beats the 67th percentile of [1]: on;
     # 2 is below that of [1, 2]: stops; 3 beats that of [1, 2, 0.5]: on.
     assert [c.status for c in source.configs][2] == "stopped"

@@ -11,6 +11,7 @@ import pytest
 import cartq_jax as cq
 from cartq_jax.engine import classes, stream, workers
 from cartq_jax.engine.batches import Settings
+from cartq_jax.engine.scheduler import Scheduler, Work
 from cartq_jax.sweep import agents as agents_lib
 
 COARSE = dict(
@@ -58,51 +59,36 @@ def test_any_slot_count_gives_the_batch_results(reference, slots):
     assert (results.episodes[18:] < 60).any()  # some stopped at the threshold
 
 
-class PausingSource(workers.GridSource):
+class PausingScheduler(Scheduler):
     """Every agent paused at each of ``limits`` (episodes), then run to its end,
-    the paused ones resumed in reverse order (so they change slots)."""
+    the paused ones resumed newest first (so they change slots)."""
+
+    STATE = ("stage",)
+    reactive = True
 
     def __init__(self, max_episodes, limits):
         super().__init__(max_episodes)
-        self.limits, self.waiting = limits, []
+        self.max_episodes, self.limits = np.asarray(max_episodes), limits
         self.stage = {a: 0 for a in range(len(max_episodes))}
+        self.queue = [Work(w.agent, self._limit(w.agent)) for w in self.queue]
         self.pauses = 0
-
-    def take(self, n):
-        work = []
-        while self.waiting and len(work) < n:
-            a = self.waiting.pop()
-            work.append(stream.Work(a, self._limit(a)))
-        fresh = super().take(n - len(work))
-        return work + [stream.Work(w.agent, self._limit(w.agent)) for w in fresh]
 
     def _limit(self, a):
         stage = self.stage[a]
         return self.limits[stage] if stage < len(self.limits) else int(self.max_episodes[a])
 
-    def stopped(self, stops):
-        for s in stops:
-            if not s.complete:
-                self.pauses += 1
-                self.stage[s.agent] += 1
-                self.waiting.append(s.agent)
-        self.running.difference_update(s.agent for s in stops if s.complete)
-
-    def done(self):
-        return super().done() and not self.waiting
-
-    def pending(self):  # a stop brings the agent back
-        return not self.done()
-
-    def resumable(self, agent):
-        return True
+    def on_result(self, stop):
+        if not stop.complete:
+            self.pauses += 1
+            self.stage[stop.agent] += 1
+            self.resume([Work(stop.agent, self._limit(stop.agent))], first=True)
 
 
 def test_paused_and_resumed_agents_equal_agents_trained_straight_through(reference):
     agents, keys, state = reference
     stacked = cq.stack(agents)
     shapes = cq.Shapes.for_batch(stacked, window=10)
-    source = PausingSource(np.asarray(stacked.max_episodes), [5, 17, 33])
+    source = PausingScheduler(np.asarray(stacked.max_episodes), [5, 17, 33])
     pool = workers.Pool(workers=1, slots_per_device=8, settings=SETTINGS)
     outcome, _, _ = workers.stream_agents(source, stacked, keys, shapes, pool, None, resume=False, evaluate=False)
     assert source.pauses > 50
@@ -131,13 +117,13 @@ def test_a_checkpoint_resumes_slot_for_slot(reference, tmp_path):
         if len(rounds) == 7:
             raise Killed
 
-    source = PausingSource(np.asarray(stacked.max_episodes), [9])
+    source = PausingScheduler(np.asarray(stacked.max_episodes), [9])
     kwargs = dict(hparams=stacked, classes=stream.Classes.of_layout(layout), checkpoint_dir=tmp_path,
                   checkpoint_seconds=settings.checkpoint_seconds)  # fmt: skip
     with pytest.raises(Killed):
         stream.drive(source, [stream.LocalExecutor(trainer)], resume=False, report=report, **kwargs)
     assert (tmp_path / stream.CHECKPOINT_FILE).exists()
-    fresh = PausingSource(np.asarray(stacked.max_episodes), [9])
+    fresh = PausingScheduler(np.asarray(stacked.max_episodes), [9])
     again = stream.Programs(layout, 150, stacked, keys[0], keys[1], (8,), 2)
     outcome = stream.drive(fresh, [stream.LocalExecutor(again)], resume=True, **kwargs)
     results = workers.results_of(outcome, {a: (np.nan, np.nan) for a in range(24)}, np.arange(24), True)

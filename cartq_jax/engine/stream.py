@@ -1,18 +1,18 @@
 """Streaming training: a fixed number of slots per device, refilled as agents stop.
 
 A run is a loop of *rounds*. In each round the driver (:func:`drive`) asks
-its :class:`Source` (the grid, or a search scheduler) for work to fill the
+its :class:`~cartq_jax.engine.scheduler.Scheduler` (the grid, or a search) for work to fill the
 free slots of every executor (each agent in a slot of its shape class,
 :mod:`cartq_jax.engine.classes`), each executor trains one compiled chunk of
 ``chunk_steps`` steps per class, and the driver hands every agent that stopped back to
-the source: an agent stops when its budget is spent, when it reached the
+the scheduler: an agent stops when its budget is spent, when it reached the
 threshold under ``stop_on_threshold``, or at the episode ``limit`` its work
 item gave it (a rung of a search). A stopped agent's slot is refilled in the
 next round, so slots never wait on a batch's slowest agent, and each
 class's chunk program is compiled once per executor (:class:`Programs`).
 
 An agent stopped at a rung is *paused*: its whole state is kept and, if the
-source resumes it, it continues exactly where it stopped. An agent's results
+scheduler resumes it, it continues exactly where it stopped. An agent's results
 depend only on its key and hyperparameters, so the slot it trains in, the
 slot count, the executors and the chunk size never change them
 (``tests/test_stream.py``); a frozen slot computes nothing that is kept.
@@ -20,10 +20,10 @@ slot count, the executors and the chunk size never change them
 Executors are a :class:`SlotTrainer` in this process (sharded over its JAX
 devices, or over every process's in a ``jax.distributed`` run) or one per
 pinned worker process (:mod:`cartq_jax.engine.workers`); the rounds run in
-lockstep, so the order in which agents stop, and every decision a source
+lockstep, so the order in which agents stop, and every decision a scheduler
 makes on it, is the same on every run of the same layout.
 
-The driver checkpoints the whole run (the source's state, paused agents, the
+The driver checkpoints the whole run (the scheduler's state, paused agents, the
 slots' contents, finished agents' results) in one atomic file at the end of
 the first round past every ``checkpoint_seconds``; :func:`drive` with
 ``resume`` continues from it, slot for slot.
@@ -57,88 +57,12 @@ from cartq_jax.engine.batches import (
     state_shapes,
     state_to_arrays,
 )
+from cartq_jax.engine.scheduler import Scheduler, Stop, Work
 from cartq_jax.env import EnvParams
 from cartq_jax.hparams import HParams, Shapes, take
 
 State = dict[str, np.ndarray]
 """One agent's training state as host arrays keyed by field path (no agent axis)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Work:
-    """One stretch of one agent's training.
-
-    Attributes:
-        agent: The agent's index in the run.
-        limit: Train until this many episodes are done (a rung), at most the
-            agent's ``max_episodes``.
-        hparams: New hyperparameters of the agent (one agent's, NumPy
-            leaves), in force from now on; None keeps its current ones. A
-            source that makes up configurations as it goes (a sampler) or
-            changes them during training (PBT) sets them. The schedules'
-            values of the episode running when an agent paused were fixed
-            when the episode before it ended, so a change of ``alpha``,
-            ``epsilon`` or ``temperature`` shows from the next episode on.
-    """
-
-    agent: int
-    limit: int
-    hparams: HParams | None = None
-
-
-@dataclasses.dataclass(frozen=True)
-class Stop:
-    """An agent that stopped, as its source sees it.
-
-    Attributes:
-        agent: The agent's index in the run.
-        episode, step: Episodes and environment steps trained so far.
-        rolling_mean: Mean return of its last ``min(window, episode)``
-            episodes (NaN before the first).
-        complete: Its training is over (budget spent, or the threshold
-            reached under ``stop_on_threshold``); otherwise it is paused at
-            its work's limit and can be resumed.
-    """
-
-    agent: int
-    episode: int
-    step: int
-    rolling_mean: float
-    complete: bool
-
-
-class Source(Protocol):
-    """What to train next. Every method is called on every process of a
-    multi-process run with the same arguments, so sources must be
-    deterministic."""
-
-    def take(self, n: int) -> list[Work]:
-        """Up to ``n`` work items to start now (fewer, or none, is fine)."""
-
-    def stopped(self, stops: Sequence[Stop]) -> None:
-        """The agents that stopped this round, in slot order."""
-
-    def done(self) -> bool:
-        """Nothing is running and no more work will come."""
-
-    def pending(self) -> bool:
-        """Whether work may come before everything running has stopped (a stop
-        may bring it); if not, the driver lets rounds run longer."""
-
-    def resumable(self, agent: int) -> bool:
-        """Whether a paused agent may still be resumed (else its state is dropped)."""
-
-    def copies(self) -> list[tuple[int, int]]:
-        """``(dst, src)`` pairs of paused agents: ``dst`` takes a copy of
-        ``src``'s learner (:data:`COPIED_FIELDS`; PBT's exploit). Asked right
-        after :meth:`stopped`; every copy is taken from the states as they
-        were before any."""
-
-    def to_json(self) -> Any:
-        """The source's state, for a checkpoint."""
-
-    def restore(self, saved: Any) -> None:
-        """Continue from :meth:`to_json`'s value."""
 
 
 @dataclasses.dataclass
@@ -618,8 +542,8 @@ ROUND_SECONDS = 0.5
 """Seconds a round lasts while no new work can come (otherwise one chunk)."""
 
 CHECKPOINT_FILE = "stream.npz"
-CHECKPOINT_FORMAT = 5
-"""Version of the checkpoint file; 5: agents' states grouped by shape class."""
+CHECKPOINT_FORMAT = 6
+"""Version of the checkpoint file; 6: the scheduler's state pickled (:meth:`.Scheduler.checkpoint`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -698,8 +622,8 @@ class _Run:
     every stop so far, each slot's occupant and the work waiting for a slot
     of its class; placement, collection and checkpoints."""
 
-    def __init__(self, source: Source, executors: Sequence[Executor], hparams: HParams, classes: Classes):
-        self.source, self.executors, self.hparams, self.classes = source, executors, hparams, classes
+    def __init__(self, scheduler: Scheduler, executors: Sequence[Executor], hparams: HParams, classes: Classes):
+        self.scheduler, self.executors, self.hparams, self.classes = scheduler, executors, hparams, classes
         self.finished: dict[int, Finished] = {}
         self.paused: dict[int, State] = {}
         self.stops: list[Stop] = []
@@ -711,10 +635,10 @@ class _Run:
         return sum(int((o >= 0).sum()) for o in self.occupant)
 
     def pending(self) -> bool:
-        return bool(self.waiting) or self.source.pending()
+        return bool(self.waiting) or self.scheduler.pending()
 
     def over(self) -> bool:
-        return not self.busy() and not self.waiting and self.source.done()
+        return not self.busy() and not self.waiting and self.scheduler.done()
 
     # ------------------------------------------------------------------ placing
 
@@ -734,7 +658,7 @@ class _Run:
         waiting, self.waiting = self.waiting, []
         for work, state in waiting:
             self._route(placed, free, work, state)
-        for work in self.source.take(sum(len(v) for v in free.values())):
+        for work in self.scheduler.take(sum(len(v) for v in free.values())):
             if work.hparams is not None:  # the run's table holds it from now on (and in checkpoints)
                 _set_row(self.hparams, work.agent, work.hparams)
             self._route(placed, free, dataclasses.replace(work, hparams=None), None)
@@ -786,14 +710,13 @@ class _Run:
         return stops
 
     def decide(self, stops: Sequence[Stop]) -> None:
-        """Tell the source; take its copies; drop the states it will not resume."""
-        self.source.stopped(stops)
-        pairs = self.source.copies()
-        copied = {src: _learner(self.paused[src]) for _, src in pairs}
-        for dst, src in pairs:
+        """Tell the scheduler; take its copies; drop the states it will not resume."""
+        decided = self.scheduler.stopped(stops)
+        copied = {src: _learner(self.paused[src]) for _, src in decided.copies}
+        for dst, src in decided.copies:
             self.paused[dst] = {**self.paused[dst], **{p: v.copy() for p, v in copied[src].items()}}
-        for agent in [a for a in self.paused if not self.source.resumable(a)]:
-            del self.paused[agent]
+        for agent in decided.stopped:
+            self.paused.pop(agent, None)
 
     # -------------------------------------------------------------- checkpoints
 
@@ -819,6 +742,7 @@ class _Run:
         arrays["stops"] = np.asarray(
             [(s.agent, s.episode, s.step, s.rolling_mean, s.complete) for s in self.stops], np.float64
         ).reshape(-1, 5)
+        arrays["scheduler"] = np.frombuffer(self.scheduler.checkpoint(), np.uint8)
         arrays["meta"] = np.frombuffer(json.dumps(self._meta()).encode(), np.uint8)
         _files.write_npz(path, arrays)
 
@@ -828,7 +752,6 @@ class _Run:
             "classes": [list(layout) for layout in self.classes.layouts],
             "class_of": self.classes.of.tolist(),
             "agents": len(self.classes.of),
-            "source": self.source.to_json(),
         }
 
     def restore(self, path: Path) -> None:
@@ -849,7 +772,7 @@ class _Run:
                 f"({len(meta.get('classes', []))} classes, this run has {len(mine['classes'])}) and cannot be "
                 "resumed; run again with --overwrite"
             )
-        self.source.restore(meta["source"])
+        self.scheduler.restore(arrays["scheduler"].tobytes())
         for name, leaf in _hparams_arrays(self.hparams).items():
             if name in arrays:
                 np.copyto(leaf, arrays[name])
@@ -900,7 +823,7 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def drive(
-    source: Source,
+    scheduler: Scheduler,
     executors: Sequence[Executor],
     *,
     hparams: HParams,
@@ -910,14 +833,14 @@ def drive(
     resume: bool,
     report: Callable[[Progress], None] | None = None,
 ) -> Outcome:
-    """Train what ``source`` hands out on ``executors`` until it is done.
+    """Train what ``scheduler`` hands out on ``executors`` until it is done.
 
     Each round places work in free slots of its agent's class, trains one
     round on every executor, collects the agents that stopped and lets the
-    source decide on them.
+    scheduler decide on them.
 
     Args:
-        source: The work (the grid, a search).
+        scheduler: The work (the grid, a search).
         executors: Where it trains, in lockstep rounds.
         hparams: Every agent's hyperparameters, stacked, NumPy leaves; rows
             are updated in place from work items that carry new ones (and
@@ -931,7 +854,7 @@ def drive(
     Returns:
         Every complete agent's results, and timings.
     """
-    run = _Run(source, executors, hparams, classes)
+    run = _Run(scheduler, executors, hparams, classes)
     path = None if checkpoint_dir is None else Path(checkpoint_dir) / CHECKPOINT_FILE
     if resume and path is not None and distributed.agree(distributed.is_coordinator() and _older(path.parent)):
         raise CheckpointError(
@@ -970,7 +893,7 @@ def drive(
 
 
 COPIED_FIELDS = ("q_table", "env_state", "state_row", "next_action", "buffer", "epsilon", "alpha", "temperature")
-"""What an agent takes from another in :meth:`Source.copies` (PBT's exploit:
+"""What an agent takes from another in :meth:`.Scheduler.copy` (PBT's exploit:
 loading the better member's checkpoint): its tables, where it stands (the
 start state of its next episode, the action drawn for it, recent
 transitions) and the rates of that episode. The agent keeps its own key, step

@@ -1,8 +1,8 @@
 """Train a list of agents in this process or in one pinned process per CPU core.
 
 :func:`train_agents` is the engine's entry point for sweeps (every agent to
-its budget, :class:`GridSource`) and :func:`stream_agents` for any
-:class:`~cartq_jax.engine.stream.Source` (a search). With one worker, the
+its budget, the FIFO :class:`~cartq_jax.engine.scheduler.Scheduler`) and
+:func:`stream_agents` for any scheduler (a search). With one worker, the
 slots live in this process, sharded over all its JAX devices (over every
 process's devices in a ``jax.distributed`` run). With more, each worker
 process holds its own slots (one program per shape class,
@@ -29,6 +29,7 @@ import numpy as np
 
 from cartq_jax.engine import classes, distributed, greedy, step, stream
 from cartq_jax.engine.batches import AgentResults, Settings, Timings
+from cartq_jax.engine.scheduler import Scheduler
 from cartq_jax.hparams import HParams, Shapes, stack
 
 
@@ -90,45 +91,8 @@ class Pool:
         return tuple(self.slots_per_device)
 
 
-class GridSource:
-    """Every agent once, to its full budget, in index order (a sweep)."""
-
-    def __init__(self, max_episodes: np.ndarray):
-        self.max_episodes = np.asarray(max_episodes)
-        self.next = 0
-        self.running: set[int] = set()
-
-    def take(self, n: int) -> list[stream.Work]:
-        end = min(self.next + n, len(self.max_episodes))
-        work = [stream.Work(a, int(self.max_episodes[a])) for a in range(self.next, end)]
-        self.running.update(range(self.next, end))
-        self.next = end
-        return work
-
-    def stopped(self, stops) -> None:
-        self.running.difference_update(s.agent for s in stops)
-
-    def done(self) -> bool:
-        return self.next >= len(self.max_episodes) and not self.running
-
-    def pending(self) -> bool:
-        return self.next < len(self.max_episodes)
-
-    def resumable(self, agent: int) -> bool:
-        return False
-
-    def copies(self) -> list[tuple[int, int]]:
-        return []
-
-    def to_json(self):
-        return {"next": self.next, "running": sorted(self.running)}
-
-    def restore(self, saved) -> None:
-        self.next, self.running = saved["next"], set(saved["running"])
-
-
 def stream_agents(
-    source: stream.Source,
+    scheduler: Scheduler,
     hparams: HParams,
     keys: tuple[np.ndarray, np.ndarray],
     shapes: Shapes | classes.Layout,
@@ -140,10 +104,10 @@ def stream_agents(
     evaluate: bool = True,
     meanwhile: Callable[[stream.Outcome], None] | None = None,
 ) -> tuple[stream.Outcome, dict[int, tuple[float, float]], float]:
-    """Train what ``source`` hands out, then evaluate every complete agent.
+    """Train what ``scheduler`` hands out, then evaluate every complete agent.
 
     Args:
-        source: The work.
+        scheduler: The work.
         hparams: Every agent's hyperparameters, stacked (NumPy leaves).
         keys: Training and evaluation key data, each (agents, 2) uint32.
         shapes: The shape classes of the agents (:func:`cartq_jax.engine.classes.plan`),
@@ -167,7 +131,7 @@ def stream_agents(
     args = (layout, settings.chunk_steps, hparams, keys[0], keys[1], slots, settings.eval_episodes)
     with _executors(pool.workers, args) as executors:
         outcome = stream.drive(
-            source,
+            scheduler,
             executors,
             hparams=hparams,
             classes=stream.Classes.of_layout(layout),
@@ -294,7 +258,7 @@ def train_agents(
             while_evaluating(results_of(outcome, nan, everyone, settings.keep_q_tables))
 
     outcome, evaluations, eval_s = stream_agents(
-        GridSource(stacked.max_episodes),
+        Scheduler(stacked.max_episodes),
         stacked,
         keys,
         layout,

@@ -1,5 +1,5 @@
 """Successive halving, Hyperband brackets and ASHA over a grid's configurations,
-as a :class:`~cartq_jax.engine.stream.Source` of the streaming engine.
+as a :class:`~cartq_jax.engine.scheduler.Scheduler` of the streaming engine.
 
 Rungs are ``r, r·η, r·η², ...`` episodes below ``R`` (``max_episodes``),
 then ``R``. A configuration's seeds always move together: it reaches a rung
@@ -35,14 +35,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from cartq_jax import stats
 from cartq_jax._errors import InputError
-from cartq_jax.engine.stream import Stop, Work
+from cartq_jax.engine.scheduler import SeedGroups, Stop, Work
 
 METRICS = {"iqm": stats.iqm, "mean": np.mean, "median": np.median}
 """Statistics over a configuration's seeds that rank it at a rung."""
@@ -121,92 +121,8 @@ class ConfigState:
     arrived: list[int] = dataclasses.field(default_factory=list)
 
 
-class SeedGroups:
-    """What every search source keeps of configurations whose seeds move
-    together: agent ``c * seeds + s`` is seed ``s`` of configuration ``c``,
-    and a configuration's score is ``metric`` over its seeds' rolling means.
-
-    Attributes:
-        queue: Work waiting for a slot, in order.
-        running: Agents in a slot.
-        last: Every agent's latest stop.
-        steps: Agent-steps trained so far, all agents.
-    """
-
-    def __init__(self, seeds: int, metric: str):
-        self.seeds, self.metric = seeds, metric
-        self.queue: list[Work] = []
-        self.running: set[int] = set()
-        self.last: dict[int, Stop] = {}
-        self.steps = 0
-
-    def agents(self, c: int) -> range:
-        """Configuration ``c``'s agents, one per seed."""
-        return range(c * self.seeds, (c + 1) * self.seeds)
-
-    def score(self, c: int) -> float:
-        """``metric`` over configuration ``c``'s seeds of their latest rolling means."""
-        means = np.asarray([self.last[a].rolling_mean for a in self.agents(c)], float)
-        return float(METRICS[self.metric](means))
-
-    def steps_per_config(self, count: int) -> np.ndarray:
-        """(count,) agent-steps each configuration has trained."""
-        steps = np.zeros(count, np.int64)
-        for agent, stop in self.last.items():
-            steps[agent // self.seeds] += stop.step
-        return steps
-
-    def record(self, stops: Sequence[Stop]) -> None:
-        """Note the agents that stopped (before acting on them)."""
-        for stop in stops:
-            self.running.discard(stop.agent)
-            previous = self.last.get(stop.agent)
-            self.steps += stop.step - (previous.step if previous else 0)
-            self.last[stop.agent] = stop
-
-    def arrivals(self, stops: Sequence[Stop], states: Sequence[Any]) -> Iterator[int]:
-        """The configurations whose seeds have now all arrived where they were
-        sent (``states[c].arrived`` collects them), as each completes: the
-        caller acts on one before the next stop is counted."""
-        for stop in stops:
-            c = stop.agent // self.seeds
-            states[c].arrived.append(stop.agent)
-            if len(states[c].arrived) == self.seeds:
-                yield c
-
-    def pop(self, n: int) -> list[Work]:
-        """The first ``n`` queued work items, now running."""
-        work, self.queue = self.queue[:n], self.queue[n:]
-        self.running.update(w.agent for w in work)
-        return work
-
-    def copies(self) -> list[tuple[int, int]]:
-        return []
-
-    def groups_json(self) -> dict[str, Any]:
-        """This bookkeeping, for a checkpoint."""
-        return {
-            "queue": [[w.agent, w.limit] for w in self.queue],
-            "running": sorted(self.running),
-            "last": [[s.agent, s.episode, s.step, s.rolling_mean, s.complete] for s in self.last.values()],
-            "steps": self.steps,
-        }
-
-    def restore_groups(self, saved: dict[str, Any], hparams_of: Callable[[int], Any] | None = None) -> None:
-        """Continue from :meth:`groups_json`'s value. ``hparams_of(c)``: the
-        hyperparameters queued work carries again, for a source that makes
-        up its configurations (the driver's table only holds those of agents
-        placed before the checkpoint)."""
-        self.queue = [
-            Work(a, limit, None if hparams_of is None else hparams_of(a // self.seeds)) for a, limit in saved["queue"]
-        ]
-        self.running = set(saved["running"])
-        self.last = {int(a): Stop(int(a), int(e), int(st), float(m), bool(c)) for a, e, st, m, c in saved["last"]}
-        self.steps = saved["steps"]
-
-
-class HalvingSource(SeedGroups):
-    """Successive halving (or Hyperband, or ASHA) as a stream source.
+class HalvingScheduler(SeedGroups):
+    """Successive halving (or Hyperband, or ASHA) as a scheduler.
 
     Args:
         num_configs: Configurations of the grid; agent ``c * seeds + s`` is
@@ -221,6 +137,9 @@ class HalvingSource(SeedGroups):
         seed: Master seed (deals configurations to brackets).
     """
 
+    STATE = ("configs", "recorded", "history")
+    reactive = True  # any stop may complete a rung and promote
+
     def __init__(
         self,
         num_configs: int,
@@ -234,7 +153,7 @@ class HalvingSource(SeedGroups):
         seed: int = 0,
     ):
         check(num_configs, min_episodes, reduction_factor, max_episodes, brackets)
-        super().__init__(seeds, metric)
+        super().__init__(seeds, metric, METRICS[metric])
         self.eta, self.asynchronous = reduction_factor, asynchronous
         self.ladder = rungs(min_episodes, reduction_factor, max_episodes)
         order = np.arange(num_configs)
@@ -264,7 +183,7 @@ class HalvingSource(SeedGroups):
             if last is not None and last.complete:
                 state.arrived.append(a)  # finished early: it stays where it is
             else:
-                self.queue.append(Work(a, limit))
+                self.resume([Work(a, limit)])
         if len(state.arrived) == self.seeds:
             self._reached(c)
 
@@ -286,6 +205,7 @@ class HalvingSource(SeedGroups):
             recorded.append(c)
             if cutoff is not None and (math.isnan(score) or score < cutoff):
                 state.status = "stopped"
+                self.stop(self.agents(c))
             else:
                 state.rung += 1
                 self._start(c)
@@ -302,6 +222,7 @@ class HalvingSource(SeedGroups):
                 self._start(o)
             else:
                 self.configs[o].status = "stopped"
+                self.stop(self.agents(o))
 
     def rank(self, members: Sequence[int], episodes: int) -> list[int]:
         """``members`` best first by their score at ``episodes``; NaN last, ties by index."""
@@ -356,49 +277,22 @@ class HalvingSource(SeedGroups):
                         rows[c][f"arrival_at_{self.ladder[b + k]}"] = position
         return rows
 
-    # --------------------------------------------------------- Source protocol
+    # ------------------------------------------------------------- decisions
 
-    def take(self, n: int) -> list[Work]:
-        # Asynchronous: promotions jump the queue (deeper rungs first, as ASHA).
-        if self.asynchronous:
+    def fill(self, n: int) -> None:
+        if self.asynchronous:  # promotions jump the queue (deeper rungs first, as ASHA)
             self.queue.sort(key=lambda w: -w.limit)
-        return self.pop(n)
 
-    def stopped(self, stops: Sequence[Stop]) -> None:
-        self.record(stops)
-        for c in self.arrivals(stops, self.configs):
+    def on_result(self, stop: Stop) -> None:
+        c = self.arrived(stop, self.configs)
+        if c is not None:
             self._reached(c)
 
-    def done(self) -> bool:
-        return not self.queue and not self.running
 
-    def pending(self) -> bool:
-        return not self.done()  # any stop may complete a rung and promote
-
-    def resumable(self, agent: int) -> bool:
-        return self.configs[agent // self.seeds].status in ("running", "waiting")
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            **self.groups_json(),
-            "configs": [
-                {**dataclasses.asdict(s), "scores": [[e, v] for e, v in s.scores.items()]} for s in self.configs
-            ],
-            "recorded": [[[k, v] for k, v in r.items()] for r in self.recorded],
-            "history": self.history,
-        }
-
-    def restore(self, saved: dict[str, Any]) -> None:
-        self.configs = [
-            ConfigState(**{**s, "scores": {int(e): float(v) for e, v in s["scores"]}}) for s in saved["configs"]
-        ]
-        self.restore_groups(saved)
-        self.recorded = [{int(k): list(v) for k, v in r} for r in saved["recorded"]]
-        self.history = saved["history"]
-
-
-def replay(source: HalvingSource, returns: np.ndarray, lengths: np.ndarray, window: int, slots: int) -> HalvingSource:
-    """Run ``source`` to its end on recorded learning curves instead of training.
+def replay(
+    scheduler: HalvingScheduler, returns: np.ndarray, lengths: np.ndarray, window: int, slots: int
+) -> HalvingScheduler:
+    """Run ``scheduler`` to its end on recorded learning curves instead of training.
 
     Pausing and resuming an agent does not change its curve, so a search over
     agents whose full curves are known (``returns``, ``lengths``: (agents,
@@ -409,8 +303,8 @@ def replay(source: HalvingSource, returns: np.ndarray, lengths: np.ndarray, wind
     """
     done = np.isfinite(returns).sum(axis=1)
     running: list[Work] = []
-    while not source.done():
-        running += source.take(slots - len(running))
+    while not scheduler.done():
+        running += scheduler.take(slots - len(running))
         if not running:
             break
         stops = []
@@ -427,5 +321,5 @@ def replay(source: HalvingSource, returns: np.ndarray, lengths: np.ndarray, wind
                 )
             )
         running = []
-        source.stopped(stops)
-    return source
+        scheduler.stopped(stops)
+    return scheduler

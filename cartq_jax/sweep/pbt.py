@@ -5,10 +5,9 @@ This module holds the pure exploit/explore step, :func:`exploit_explore`: given
 the members' scores and hyperparameters it decides which members copy a
 better one (exploit) and what hyperparameters they continue with (explore).
 It is a jit-able function of a typed key and arrays, with no state, so one
-population step is reproducible from its key on any device and layout. A PBT
-source that drives the streaming engine (:mod:`cartq_jax.engine.stream`),
-calling this step at each perturbation interval and copying the Q-tables of
-the chosen parents, is meant to be added to this module.
+population step is reproducible from its key on any device and layout.
+:class:`PBTScheduler` drives the streaming engine with it: it calls this step
+at each perturbation interval and copies the Q-tables of the chosen parents.
 
 Ray's rules, kept here:
 
@@ -39,8 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from cartq_jax._struct import pytree_dataclass
-from cartq_jax.engine.stream import Work
-from cartq_jax.sweep.halving import SeedGroups
+from cartq_jax.engine.scheduler import Scheduler, SeedGroups, Stop, Work
+from cartq_jax.sweep.halving import METRICS
 
 CONTINUOUS, INTEGER, ORDINAL, FIXED = 0, 1, 2, 3
 KIND_NAMES = ("continuous", "integer", "ordinal", "fixed")
@@ -261,7 +260,7 @@ def exploit_explore(
     return Step(parent=parent, values=new_values.astype(dtype), exploited=exploited)
 
 
-# ------------------------------------------------------------------ the source
+# --------------------------------------------------------------- the scheduler
 
 _exploit_explore = jax.jit(exploit_explore, static_argnames=("quantile", "factors"))
 """One compiled program (kept by the compilation cache) instead of an
@@ -359,8 +358,8 @@ SHAPING_KEYS = ("discretizer", "bins", "tilings")
 """``[space]`` keys whose choices shape the Q-table, which PBT never changes."""
 
 
-class PBTSource(SeedGroups):
-    """Synchronous population-based training as a stream source.
+class PBTScheduler(SeedGroups):
+    """Synchronous population-based training as a scheduler.
 
     Every member is one configuration trained on the tuning seeds (agent
     ``m * seeds + s`` is seed ``s`` of member ``m``), scored by ``metric``
@@ -387,9 +386,11 @@ class PBTSource(SeedGroups):
         build: One agent's hyperparameters from a sample of ``[space]``.
     """
 
+    STATE = ("values", "generation", "lineage", "trace", "scores", "arrived", "history")
+
     def __init__(self, config, build):
         s, run = config.search, config.run
-        super().__init__(run.seeds, s.metric)
+        super().__init__(run.seeds, s.metric, METRICS[s.metric])
         self.encoding = Encoding.of(config.space)
         self.build = build
         self.members = s.trials
@@ -407,7 +408,6 @@ class PBTSource(SeedGroups):
         self.trace: list[list[list[float]]] = []  # per generation, (M, D) values trained with
         self.scores: list[list[float]] = []  # per generation, (M,)
         self.arrived: set[int] = set()
-        self.pairs: list[tuple[int, int]] = []
         self.history: list[dict[str, Any]] = []
         self.overhead_s = {"pbt_step": 0.0}  # seconds in the exploit/explore steps (this session)
         self._send(changed=range(self.members))
@@ -427,7 +427,7 @@ class PBTSource(SeedGroups):
                 if last is not None and last.complete:
                     self.arrived.add(a)  # finished early (threshold or step budget): it stays
                 else:
-                    self.queue.append(Work(a, limit, hp))
+                    self.resume([Work(a, limit, hp)])
 
     def _log(self, parent, exploited) -> None:
         """One lineage row per member for the generation starting now (its
@@ -478,12 +478,10 @@ class PBTSource(SeedGroups):
         parent, exploited = np.asarray(step.parent), np.asarray(step.exploited)
         self.values = np.asarray(step.values)
         paused = {a for a, stop in self.last.items() if not stop.complete}
-        self.pairs = [
-            (dst, src)
-            for m in np.flatnonzero(exploited)
-            for dst, src in zip(self.agents(int(m)), self.agents(int(parent[m])), strict=True)
-            if dst in paused and src in paused
-        ]
+        for m in np.flatnonzero(exploited):
+            for dst, src in zip(self.agents(int(m)), self.agents(int(parent[m])), strict=True):
+                if dst in paused and src in paused:
+                    self.copy(dst, src)
         self.generation += 1
         self.arrived = set()
         self._log(parent, exploited)
@@ -506,102 +504,37 @@ class PBTSource(SeedGroups):
             member = parents[(g, member)]  # whose table it continued at this generation's start
         return out[::-1]
 
-    # --------------------------------------------------------- Source protocol
+    # ------------------------------------------------------------- decisions
 
-    def take(self, n: int) -> list[Work]:
-        return self.pop(n)
-
-    def stopped(self, stops) -> None:
-        self.pairs = []
-        self.record(stops)
-        self.arrived.update(stop.agent for stop in stops)
+    def on_result(self, stop: Stop) -> None:
+        self.arrived.add(stop.agent)
         if len(self.arrived) == self.members * self.seeds and not self.queue and not self.running:
             self._generation_done()
 
-    def copies(self) -> list[tuple[int, int]]:
-        return self.pairs
 
-    def done(self) -> bool:
-        return self.generation >= len(self.boundaries) and not self.queue and not self.running
-
-    def pending(self) -> bool:
-        # Within a generation a stop brings work only while some waits for a slot.
-        return bool(self.queue)
-
-    def resumable(self, agent: int) -> bool:
-        return self.generation < len(self.boundaries)
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "values": np.asarray(self.values, np.float64).tolist(),
-            "generation": self.generation,
-            "lineage": self.lineage,
-            "trace": self.trace,
-            "scores": self.scores,
-            **self.groups_json(),
-            "arrived": sorted(self.arrived),
-            "history": self.history,
-        }
-
-    def restore(self, saved) -> None:
-        self.values = np.asarray(saved["values"], np.asarray(self.values).dtype)
-        self.generation, self.lineage, self.scores = saved["generation"], saved["lineage"], saved["scores"]
-        self.trace = saved["trace"]
-        self.restore_groups(saved, self.hparams_of)
-        self.arrived, self.history = set(saved["arrived"]), saved["history"]
-        self.pairs = []
-
-
-class ScheduleSource:
+class ScheduleReplay(Scheduler):
     """Agents trained from scratch on a hyperparameter schedule: each
     ``(first episode, hparams)`` segment in force from its first episode
     (PBT's schedule, replayed on held-out seeds as Ray Tune's
     ``PopulationBasedTrainingReplay`` does). Agents pause at every segment's
     end and resume with the next segment's hyperparameters."""
 
+    STATE = ("segment",)
+    reactive = True
+
     def __init__(self, schedule, agents: int, max_episodes: int):
+        super().__init__()
         self.starts = [int(e) for e, _ in schedule]
         self.hparams = [hp for _, hp in schedule]
-        self.agents, self.max_episodes = agents, max_episodes
+        self.max_episodes = max_episodes
         self.segment = np.zeros(agents, np.int64)
-        self.queue = [Work(a, self._end(0), self.hparams[0]) for a in range(agents)]
-        self.running: set[int] = set()
+        self.resume(Work(a, self._end(0), self.hparams[0]) for a in range(agents))
 
     def _end(self, k: int) -> int:
         return self.starts[k + 1] if k + 1 < len(self.starts) else self.max_episodes
 
-    def take(self, n):
-        work, self.queue = self.queue[:n], self.queue[n:]
-        self.running.update(w.agent for w in work)
-        return work
-
-    def stopped(self, stops) -> None:
-        for s in stops:
-            self.running.discard(s.agent)
-            if not s.complete and self.segment[s.agent] + 1 < len(self.starts):
-                k = self.segment[s.agent] = self.segment[s.agent] + 1
-                self.queue.append(Work(s.agent, self._end(int(k)), self.hparams[k]))
-
-    def copies(self):
-        return []
-
-    def done(self):
-        return not self.queue and not self.running
-
-    def pending(self):
-        return not self.done()
-
-    def resumable(self, agent):
-        return True
-
-    def to_json(self):
-        return {
-            "segment": self.segment.tolist(),
-            "queue": [[w.agent, w.limit] for w in self.queue],
-            "running": sorted(self.running),
-        }
-
-    def restore(self, saved):
-        self.segment = np.asarray(saved["segment"], np.int64)
-        self.queue = [Work(a, limit, self.hparams[self.segment[a]]) for a, limit in saved["queue"]]
-        self.running = set(saved["running"])
+    def on_result(self, stop: Stop) -> None:
+        a = stop.agent
+        if not stop.complete and self.segment[a] + 1 < len(self.starts):
+            k = self.segment[a] = self.segment[a] + 1
+            self.resume([Work(a, self._end(int(k)), self.hparams[k])])

@@ -1,5 +1,5 @@
 """Optuna's samplers and pruners over the compiled batch, as a
-:class:`~cartq_jax.engine.stream.Source` of the streaming engine.
+:class:`~cartq_jax.engine.scheduler.Scheduler` of the streaming engine.
 
 ``[search] method = "optuna"`` asks Optuna (ask-and-tell) for a configuration
 whenever slots free up and nothing else waits for them, so the whole
@@ -36,11 +36,9 @@ always the study of a checkpoint, with no trial half-recorded.
 
 from __future__ import annotations
 
-import base64
 import dataclasses
 import json
 import math
-import pickle
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -48,7 +46,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cartq_jax import _files
-from cartq_jax.engine.stream import Stop, Work
+from cartq_jax.engine.scheduler import SeedGroups, Stop, Work
 from cartq_jax.hparams import HParams
 from cartq_jax.sweep import halving
 from cartq_jax.sweep.config import Choices, Range, ScheduleSpace, SweepConfig
@@ -141,32 +139,6 @@ def suggest(trial: optuna.trial.Trial, space: dict[str, Any]) -> dict[str, Any]:
     return sample
 
 
-def _trial_json(frozen) -> dict[str, Any]:
-    optuna = _optuna()
-    return {
-        "state": frozen.state.name,
-        "value": frozen.value,
-        "params": frozen.params,
-        "distributions": {k: optuna.distributions.distribution_to_json(d) for k, d in frozen.distributions.items()},
-        "intermediate_values": [[int(k), v] for k, v in frozen.intermediate_values.items()],
-        "user_attrs": frozen.user_attrs,
-        "system_attrs": frozen.system_attrs,
-    }
-
-
-def _trial_from_json(saved: dict[str, Any]):
-    optuna = _optuna()
-    return optuna.trial.create_trial(
-        state=optuna.trial.TrialState[saved["state"]],
-        value=saved["value"],
-        params=saved["params"],
-        distributions={k: optuna.distributions.json_to_distribution(d) for k, d in saved["distributions"].items()},
-        intermediate_values={int(k): v for k, v in saved["intermediate_values"]},
-        user_attrs=saved["user_attrs"],
-        system_attrs=saved["system_attrs"],
-    )
-
-
 def write_study(trials: Sequence[optuna.trial.FrozenTrial], user_attrs: dict[str, Any], path: Path) -> None:
     """A study of ``trials`` as a fresh SQLite database at ``path``, atomically."""
     optuna = _optuna()
@@ -235,12 +207,8 @@ class TrialState:
     arrived: list[int] = dataclasses.field(default_factory=list)
 
 
-def _json_sample(sample: dict[str, Any]) -> dict[str, Any]:
-    return json.loads(json.dumps(sample))
-
-
-class OptunaSource(halving.SeedGroups):
-    """Optuna's ask-and-tell as a stream source.
+class OptunaScheduler(SeedGroups):
+    """Optuna's ask-and-tell as a scheduler.
 
     Args:
         config: The search (its ``[space]``, ``[search]`` and ``[run]``).
@@ -250,10 +218,13 @@ class OptunaSource(halving.SeedGroups):
     Agent ``t * seeds + s`` is seed ``s`` of trial ``t``.
     """
 
+    STATE = ("study", "trials", "_live", "history", "_reports")
+    reactive = True
+
     def __init__(self, config: SweepConfig, build: Callable[[dict[str, Any]], HParams], study_path: Path | None):
         optuna = _optuna()
         s, run = config.search, config.run
-        super().__init__(run.seeds, s.metric)
+        super().__init__(run.seeds, s.metric, halving.METRICS[s.metric])
         self.space, self.build, self.study_path = config.space, build, study_path
         self.trials_wanted = s.trials
         self.budget = s.agent_steps
@@ -291,7 +262,7 @@ class OptunaSource(halving.SeedGroups):
         self._live[trial.number] = trial
         hparams = self.build(sample)
         limit = self.ladder[0]
-        self.queue.extend(Work(a, limit, hparams) for a in self.agents(trial.number))
+        self.resume(Work(a, limit, hparams) for a in self.agents(trial.number))
         self.overhead_s["optuna_ask_tell"] += time.perf_counter() - t0
 
     def _reached(self, t: int) -> None:
@@ -313,11 +284,12 @@ class OptunaSource(halving.SeedGroups):
                 state.status = "pruned"
                 self.study.tell(trial, state=optuna.trial.TrialState.PRUNED)
                 del self._live[t]
+                self.stop(self.agents(t))
                 return
             state.rung += 1
             state.arrived = []
             # Promotions jump the queue: they are what the pruner is waiting on.
-            self.queue[:0] = [Work(a, self.ladder[state.rung]) for a in self.agents(t)]
+            self.resume([Work(a, self.ladder[state.rung]) for a in self.agents(t)], first=True)
             return
         state.status = "complete"
         value = score if math.isfinite(score) else None
@@ -389,83 +361,25 @@ class OptunaSource(halving.SeedGroups):
         """Changes to the study so far: trials asked, and reports and tells."""
         return len(self.trials), self._changes
 
-    # --------------------------------------------------------- Source protocol
+    # ------------------------------------------------------------- decisions
 
-    def take(self, n: int) -> list[Work]:
+    def fill(self, n: int) -> None:
         while len(self.queue) < n and len(self.trials) < self.trials_wanted and not self._spent():
             self._ask()
-        return self.pop(n)
 
-    def stopped(self, stops: Sequence[Stop]) -> None:
-        self.record(stops)
+    def on_result(self, stop: Stop) -> None:
         t0 = time.perf_counter()
-        for t in self.arrivals(stops, self.trials):
+        t = self.arrived(stop, self.trials)
+        if t is not None:
             self._reached(t)
         self.overhead_s["optuna_ask_tell"] += time.perf_counter() - t0
 
     def _spent(self) -> bool:
         return self.budget is not None and self.steps >= self.budget
 
-    def done(self) -> bool:
-        return not self.queue and not self.running and (len(self.trials) >= self.trials_wanted or self._spent())
+    def exhausted(self) -> bool:
+        return len(self.trials) >= self.trials_wanted or self._spent()
 
-    def pending(self) -> bool:
-        return not self.done()
-
-    def resumable(self, agent: int) -> bool:
-        return self.trials[agent // self.seeds].status == "running"
-
-    def to_json(self) -> dict[str, Any]:
+    def checkpoint(self) -> bytes:
         self.write_study()  # the database on disk follows the checkpoints
-        return {
-            "trials": [
-                {
-                    **dataclasses.asdict(s),
-                    "sample": _json_sample(s.sample),
-                    "scores": [[e, v] for e, v in s.scores.items()],
-                }
-                for s in self.trials
-            ],
-            "study": [_trial_json(t) for t in self.study.get_trials(deepcopy=False)],
-            "sampler": base64.b64encode(pickle.dumps(self.study.sampler)).decode(),
-            **self.groups_json(),
-            "history": self.history,
-        }
-
-    def restore(self, saved: dict[str, Any]) -> None:
-        optuna = _optuna()
-        sampler = pickle.loads(base64.b64decode(saved["sampler"]))
-        self.study = optuna.create_study(
-            sampler=sampler, pruner=self._pruner(), direction="maximize", study_name=STUDY_NAME
-        )
-        for key, value in saved.get("user_attrs", {}).items():
-            self.study.set_user_attr(key, value)
-        self.study.set_user_attr("metric", self.metric)
-        self.study.set_user_attr("seeds", self.seeds)
-        self.study.add_trials([_trial_from_json(t) for t in saved["study"]])
-        frozen = self.study.get_trials(deepcopy=False)
-        self.trials = []
-        for s in saved["trials"]:
-            self.trials.append(TrialState(**{**s, "scores": {int(e): float(v) for e, v in s["scores"]}}))
-        # JSON turned tuples into lists: the sample's choices are the space's own values again.
-        for state in self.trials:
-            state.sample = _match_sample(self.space, state.sample)
-        self._live = {
-            s.number: optuna.trial.Trial(self.study, frozen[s.number]._trial_id)
-            for s in self.trials
-            if s.status == "running"
-        }
-        self.restore_groups(saved, lambda t: self.build(self.trials[t].sample))
-        self.history = saved["history"]
-        self._reports = sum(len(t.intermediate_values) for t in frozen)
-
-
-def _match_sample(space: dict[str, Any], sample: dict[str, Any]) -> dict[str, Any]:
-    """``sample`` read back from JSON, with each choice replaced by the
-    space's own value it stands for."""
-    out = dict(sample)
-    for name, dim in space.items():
-        if isinstance(dim, Choices) and name in out:
-            plain = [json.loads(json.dumps(v)) for v in dim.values]
-            out[name] = dim.values[plain.index(out[name])]
-    return out
+        return super().checkpoint()

@@ -73,15 +73,15 @@ def heldout_config(config: SweepConfig, values: dict[str, Any]) -> SweepConfig:
     return dataclasses.replace(single(config, values), run=heldout_run(config), search=SearchConfig())
 
 
-def make_source(config: SweepConfig, out: Path | None = None):
+def make_scheduler(config: SweepConfig, out: Path | None = None):
     """The search's scheduler for ``config``: a
-    :class:`~cartq_jax.sweep.halving.HalvingSource`,
-    :class:`~cartq_jax.sweep.samplers.OptunaSource` (its study written to
+    :class:`~cartq_jax.sweep.halving.HalvingScheduler`,
+    :class:`~cartq_jax.sweep.samplers.OptunaScheduler` (its study written to
     ``out / study.db``, if ``out`` is given) or
-    :class:`~cartq_jax.sweep.pbt.PBTSource`."""
+    :class:`~cartq_jax.sweep.pbt.PBTScheduler`."""
     s, run = config.search, config.run
     if s.method == "halving":
-        return halving.HalvingSource(
+        return halving.HalvingScheduler(
             num_configs=config.num_configs,
             seeds=run.seeds,
             max_episodes=run.max_episodes,
@@ -98,16 +98,16 @@ def make_source(config: SweepConfig, out: Path | None = None):
         return agents_lib.hparams_for(config_lib.space_values(config, sample), run)
 
     if s.method == "optuna":
-        return samplers.OptunaSource(config, build, None if out is None else out / samplers.STUDY_FILE)
-    return pbt.PBTSource(config, build)
+        return samplers.OptunaScheduler(config, build, None if out is None else out / samplers.STUDY_FILE)
+    return pbt.PBTScheduler(config, build)
 
 
-def search_table(source: Any, configs: list[dict[str, Any]], labels: list[str]) -> list[dict]:
-    """One row per configuration: hyperparameters, then the source's own
+def search_table(scheduler: Any, configs: list[dict[str, Any]], labels: list[str]) -> list[dict]:
+    """One row per configuration: hyperparameters, then the scheduler's own
     columns (bracket, status, rung reached, agent-steps spent, the score at
     every rung)."""
     rows = []
-    for c, (values, extra) in enumerate(zip(configs, source.rows(), strict=True)):
+    for c, (values, extra) in enumerate(zip(configs, scheduler.rows(), strict=True)):
         row = {"config": c, "label": labels[c]}
         row.update({k: results_lib._fmt(v) for k, v in values.items()})
         row.update(extra)
@@ -180,8 +180,8 @@ def retrain_incumbents(
     return scores, timings.agent_steps
 
 
-def _stream_search(prepared, source, *, workers: int, slots, on_progress):
-    """Train ``prepared``'s search under ``source``; the stream's outcome."""
+def _stream_search(prepared, scheduler, *, workers: int, slots, on_progress):
+    """Train ``prepared``'s search under ``scheduler``; the stream's outcome."""
     config, run = prepared.config, prepared.config.run
     if config.search.method == "halving":
         table = stack(prepared.agents)
@@ -192,7 +192,7 @@ def _stream_search(prepared, source, *, workers: int, slots, on_progress):
         # One program holds every sample of the space: trials are made up as the search goes.
         shapes = Shapes.for_batch(stack([*prepared.agents[:1], *probes]), window=run.window)
         count = config.search.trials
-        # Rows are filled in as the source makes up its configurations.
+        # Rows are filled in as the scheduler makes up its configurations.
         table = stack([prepared.agents[0]] * (count * run.seeds))
     settings = folder_lib.settings(run, evaluate=False)
     pool = make_pool(shapes, count * run.seeds, settings, prepared.budget_bytes, workers, slots)
@@ -206,7 +206,7 @@ def _stream_search(prepared, source, *, workers: int, slots, on_progress):
 
     checkpoint = prepared.out / results_lib.CHECKPOINT_DIR
     outcome, _, _ = stream_agents(
-        source, table, keys, shapes, pool, checkpoint, resume=prepared.resume, on_progress=report, evaluate=False
+        scheduler, table, keys, shapes, pool, checkpoint, resume=prepared.resume, on_progress=report, evaluate=False
     )
     return outcome
 
@@ -224,33 +224,35 @@ def run_search(
     docstring); returns the held-out folder read back (None off process 0)."""
     started = time.perf_counter()
     config, method = prepared.config, prepared.config.search.method
-    source = make_source(config, None if method == "halving" else prepared.out)
-    outcome = _stream_search(prepared, source, workers=workers, slots=slots, on_progress=on_progress)
+    scheduler = make_scheduler(config, None if method == "halving" else prepared.out)
+    outcome = _stream_search(prepared, scheduler, workers=workers, slots=slots, on_progress=on_progress)
     if method == "optuna" and distributed.is_coordinator():
-        source.write_study()  # in the background, while the held-out retraining runs
+        scheduler.write_study()  # in the background, while the held-out retraining runs
     search_s = time.perf_counter() - started
     if not distributed.is_coordinator():
         return None
     timings = {"search_compile": outcome.compile_s, "search_train": outcome.train_s, "search": search_s}
-    agent_steps = int(sum(s.step for s in source.last.values()))
+    agent_steps = int(sum(s.step for s in scheduler.last.values()))
     if method == "pbt":
-        timings.update(source.overhead_s)
-        return _finish_pbt(prepared, source, outcome, agent_steps, timings, workers=workers, log=log, started=started)
+        timings.update(scheduler.overhead_s)
+        return _finish_pbt(
+            prepared, scheduler, outcome, agent_steps, timings, workers=workers, log=log, started=started
+        )
     configs = prepared.configs
     if method == "optuna":
-        configs = [config_lib.space_values(config, sample) for sample in source.samples()]
+        configs = [config_lib.space_values(config, sample) for sample in scheduler.samples()]
     labels = _labels(config, configs)
     searched = Searched(
         configs=configs,
         labels=labels,
-        winner=source.winner(),
-        history=source.history,
-        rungs=source.ladder,
+        winner=scheduler.winner(),
+        history=scheduler.history,
+        rungs=scheduler.ladder,
         agent_steps=agent_steps,
         timings=timings,
         started=started,
-        table=search_table(source, configs, labels),
-        settle=None if method != "optuna" else lambda: (source.write_study(wait=True), source.overhead_s)[1],
+        table=search_table(scheduler, configs, labels),
+        settle=None if method != "optuna" else lambda: (scheduler.write_study(wait=True), scheduler.overhead_s)[1],
     )
     return _finish(prepared, searched, workers=workers, log=log)
 
@@ -270,7 +272,7 @@ def replay_schedule(config: SweepConfig, schedule, checkpoint_dir: Path, *, work
     pool = make_pool(shapes, run.seeds, settings, budget_bytes, workers, None)
     keys = agents_lib.key_data(run.seed, 1, run.seeds, run.first_seed)
     outcome, _, _ = stream_agents(
-        pbt.ScheduleSource(segments, run.seeds, run.max_episodes),
+        pbt.ScheduleReplay(segments, run.seeds, run.max_episodes),
         table,
         keys,
         shapes,
@@ -374,14 +376,14 @@ def _write_metadata(prepared, base: dict | None, configs: int, steps: tuple[int,
     _files.write_json(prepared.out / "metadata.json", meta)
 
 
-def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers, log, started):
+def _finish_pbt(prepared, scheduler, outcome, agent_steps: int, timings, *, workers, log, started):
     """PBT's ending: the winner's schedule replayed on held-out seeds, and
     ``lineage.csv``, ``schedule.csv``, ``search.csv``, ``results.nc``,
     ``heldout.csv``, ``anytime.csv``, ``plots/anytime.png``, ``report.md``,
     ``metadata.json``."""
     config, out, run = prepared.config, prepared.out, prepared.config.run
-    winner = source.winner()
-    schedule = source.schedule(winner)
+    winner = scheduler.winner()
+    schedule = scheduler.schedule(winner)
     if log:
         log(f"winner: member {winner}; replaying its schedule on {heldout_run(config).seeds} held-out seeds")
     t0 = time.perf_counter()
@@ -390,32 +392,32 @@ def _finish_pbt(prepared, source, outcome, agent_steps: int, timings, *, workers
     timings = {**timings, "heldout": time.perf_counter() - t0}
     scores = heldout_scores(finals, run.seed)
     heldout_steps = int(sum(f.step for f in held.finished.values()))
-    _write_pbt_tables(out, config, source, schedule, held, finals)
-    _write_pbt_dataset(out / "results.nc", config, source, outcome, finals)
+    _write_pbt_tables(out, config, scheduler, schedule, held, finals)
+    _write_pbt_dataset(out / "results.nc", config, scheduler, outcome, finals)
     _write_anytime(out, "pbt", [_anytime_row(winner, f"member {winner}", agent_steps, scores)])
     wall_s = time.perf_counter() - started
-    report = _pbt_report(config, source, winner, schedule, scores, agent_steps, heldout_steps)
+    report = _pbt_report(config, scheduler, winner, schedule, scores, agent_steps, heldout_steps)
     _files.write_text(out / "report.md", report)
     ending = {"winner": winner, "scores": scores, "timings": timings, "wall_s": wall_s}
-    _write_metadata(prepared, None, source.members, (agent_steps, heldout_steps), ending, workers)
+    _write_metadata(prepared, None, scheduler.members, (agent_steps, heldout_steps), ending, workers)
     shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
     return None
 
 
-def _write_pbt_tables(out: Path, config: SweepConfig, source, schedule, held, finals: np.ndarray) -> None:
+def _write_pbt_tables(out: Path, config: SweepConfig, scheduler, schedule, held, finals: np.ndarray) -> None:
     """``lineage.csv``, ``schedule.csv``, ``search.csv`` (one row per member) and ``heldout.csv``."""
-    encoding = source.encoding
-    _write_csv(out / "lineage.csv", [{k: results_lib._fmt(v) for k, v in r.items()} for r in source.lineage])
+    encoding = scheduler.encoding
+    _write_csv(out / "lineage.csv", [{k: results_lib._fmt(v) for k, v in r.items()} for r in scheduler.lineage])
     _write_csv(out / "schedule.csv", [{"first_episode": e, **encoding.text(sample)} for e, sample in schedule])
-    final_scores = source.scores[-1]
+    final_scores = scheduler.scores[-1]
     members = [
         {
             "member": m,
             "score": final_scores[m],
-            "agent_steps": int(sum(source.last[a].step for a in source.agents(m))),
-            **encoding.text(encoding.sample(source.values[m])),
+            "agent_steps": int(sum(scheduler.last[a].step for a in scheduler.agents(m))),
+            **encoding.text(encoding.sample(scheduler.values[m])),
         }
-        for m in range(source.members)
+        for m in range(scheduler.members)
     ]
     _write_csv(out / "search.csv", members)
     first = heldout_run(config).first_seed
@@ -425,57 +427,59 @@ def _write_pbt_tables(out: Path, config: SweepConfig, source, schedule, held, fi
     _write_csv(out / "heldout.csv", rows)
 
 
-def _write_pbt_dataset(path: Path, config: SweepConfig, source, outcome, finals: np.ndarray) -> None:
+def _write_pbt_dataset(path: Path, config: SweepConfig, scheduler, outcome, finals: np.ndarray) -> None:
     """``results.nc``: the lineage and scores per generation and member, every
     member's training records, and the held-out final means."""
     import xarray as xr
 
     from cartq_jax.sweep import pbt as pbt_lib
 
-    generations, seeds = len(source.scores), config.run.seeds
-    lineage = {(r["generation"], r["member"]): r for r in source.lineage}
-    grid = (generations, source.members)
+    generations, seeds = len(scheduler.scores), config.run.seeds
+    lineage = {(r["generation"], r["member"]): r for r in scheduler.lineage}
+    grid = (generations, scheduler.members)
 
     def field(name, dtype):
-        return np.asarray([[lineage[(g, m)][name] for m in range(source.members)] for g in range(generations)], dtype)
+        return np.asarray(
+            [[lineage[(g, m)][name] for m in range(scheduler.members)] for g in range(generations)], dtype
+        )
 
-    trace = np.asarray(source.trace, np.float64)  # (generations, members, D)
+    trace = np.asarray(scheduler.trace, np.float64)  # (generations, members, D)
 
     def column(d: int, name: str):
         """Column ``d`` of the trace: numbers as they are, choices as their labels."""
-        if source.encoding.dims.kind[d] in (pbt_lib.ORDINAL, pbt_lib.FIXED):
+        if scheduler.encoding.dims.kind[d] in (pbt_lib.ORDINAL, pbt_lib.FIXED):
             return field(name, object).astype(str)
         return trace[..., d]
 
-    records = np.stack([outcome.finished[a].records for a in range(source.members * seeds)])
-    records = records.reshape(source.members, seeds, *records.shape[1:])
+    records = np.stack([outcome.finished[a].records for a in range(scheduler.members * seeds)])
+    records = records.reshape(scheduler.members, seeds, *records.shape[1:])
     per_member = ("generation", "member")
     dataset = xr.Dataset(
         {
             "parent": (per_member, field("parent", np.int32)),
             "exploited": (per_member, field("exploited", bool)),
             "first_episode": (("generation",), field("first_episode", np.int64)[:, 0]),
-            "score": (per_member, np.asarray(source.scores, float).reshape(grid)),
-            **{f"value_{k}": (per_member, column(d, k)) for d, (k, _) in enumerate(source.encoding.columns)},
+            "score": (per_member, np.asarray(scheduler.scores, float).reshape(grid)),
+            **{f"value_{k}": (per_member, column(d, k)) for d, (k, _) in enumerate(scheduler.encoding.columns)},
             "returns": (("member", "seed", "episode"), records[..., 0]),
             "lengths": (("member", "seed", "episode"), records[..., 1].astype(np.int32)),
             "heldout_final_mean": (("heldout_seed",), finals),
         },
-        attrs={"winner": source.winner(), "method": "pbt", "metric": config.search.metric},
+        attrs={"winner": scheduler.winner(), "method": "pbt", "metric": config.search.metric},
     )
     with _files.atomic_path(path) as tmp:
         dataset.to_netcdf(tmp, engine="h5netcdf")
 
 
-def _pbt_report(config, source, winner, schedule, scores, agent_steps, heldout_steps) -> str:
+def _pbt_report(config, scheduler, winner, schedule, scores, agent_steps, heldout_steps) -> str:
     s = config.search
     lines = [
         f"# PBT on {config.source}",
         "",
-        f"{source.members} members x {config.run.seeds} tuning seeds, exploit/explore every {s.interval} episodes "
+        f"{scheduler.members} members x {config.run.seeds} tuning seeds, exploit/explore every {s.interval} episodes "
         f"(quantile {s.quantile:g}, resample probability {s.resample_probability:g}), metric {s.metric}.",
         "",
-        f"Winner: member {winner}, with a training {s.metric} of {source.scores[-1][winner]:.1f}.",
+        f"Winner: member {winner}, with a training {s.metric} of {scheduler.scores[-1][winner]:.1f}.",
         "",
         f"Held-out ({scores['n']} seeds, its schedule replayed from scratch): IQM {scores['iqm']:.1f} "
         f"[{scores['iqm_ci'][0]:.1f}, {scores['iqm_ci'][1]:.1f}], mean {scores['mean']:.1f}, "
@@ -485,14 +489,14 @@ def _pbt_report(config, source, winner, schedule, scores, agent_steps, heldout_s
         "",
         "## The winner's schedule",
         "",
-        "| from episode | " + " | ".join(k for k, _ in source.encoding.columns) + " |",
-        "|---:|" + "---|" * len(source.encoding.columns),
+        "| from episode | " + " | ".join(k for k, _ in scheduler.encoding.columns) + " |",
+        "|---:|" + "---|" * len(scheduler.encoding.columns),
     ]
     for episode, sample in schedule:
-        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in source.encoding.text(sample).values()]
+        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in scheduler.encoding.text(sample).values()]
         lines.append(f"| {episode} | " + " | ".join(cells) + " |")
-    exploits = sum(r["exploited"] for r in source.lineage)
-    lines += ["", f"{exploits} exploit steps over {len(source.scores) - 1} generations (`lineage.csv`)."]
+    exploits = sum(r["exploited"] for r in scheduler.lineage)
+    lines += ["", f"{exploits} exploit steps over {len(scheduler.scores) - 1} generations (`lineage.csv`)."]
     return "\n".join(lines) + "\n"
 
 

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from cartq_jax.engine.batches import AgentResults, Settings
+from cartq_jax.engine.scheduler import Scheduler, Stop, Work
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import results as results_lib
@@ -463,54 +464,27 @@ def _rungs_of(row: dict[str, str]) -> list[int]:
     return sorted(int(k.removeprefix("score_at_")) for k, v in row.items() if k.startswith("score_at_") and v != "")
 
 
-class _RungSource:
+class _RungReplay(Scheduler):
     """Each agent trained to each of its rungs in turn, paused there as the
     search paused it; the rolling mean and agent-steps at every rung."""
 
+    reactive = True
+
     def __init__(self, rungs: dict[int, list[int]]):
-        from cartq_jax.engine.stream import Work
-
+        super().__init__()
         self.rungs, self.at = rungs, {a: 0 for a in rungs}
-        self.queue = [Work(a, r[0]) for a, r in rungs.items() if r]
-        self.running: set[int] = set()
+        self.resume(Work(a, r[0]) for a, r in rungs.items() if r)
         self.means: dict[int, dict[int, float]] = {a: {} for a in rungs}
-        self.steps: dict[int, int] = {a: 0 for a in rungs}
 
-    def take(self, n: int):
-        work, self.queue = self.queue[:n], self.queue[n:]
-        self.running.update(w.agent for w in work)
-        return work
-
-    def stopped(self, stops) -> None:
-        from cartq_jax.engine.stream import Work
-
-        for stop in stops:
-            a, rungs = stop.agent, self.rungs[stop.agent]
-            self.running.discard(a)
-            self.steps[a] = stop.step
-            for episodes in rungs[self.at[a] :] if stop.complete else rungs[self.at[a] : self.at[a] + 1]:
-                self.means[a][episodes] = stop.rolling_mean  # an agent that finished early counts as there
-            self.at[a] = len(rungs) if stop.complete else self.at[a] + 1
-            if self.at[a] < len(rungs):
-                self.queue.append(Work(a, rungs[self.at[a]]))
-
-    def done(self) -> bool:
-        return not self.queue and not self.running
-
-    def pending(self) -> bool:
-        return not self.done()
-
-    def resumable(self, agent: int) -> bool:
-        return self.at[agent] < len(self.rungs[agent])
-
-    def copies(self) -> list[tuple[int, int]]:
-        return []
-
-    def to_json(self) -> dict[str, Any]:
-        return {}
-
-    def restore(self, saved: Any) -> None:  # verification never resumes
-        raise NotImplementedError
+    def on_result(self, stop: Stop) -> None:
+        a, rungs = stop.agent, self.rungs[stop.agent]
+        for episodes in rungs[self.at[a] :] if stop.complete else rungs[self.at[a] : self.at[a] + 1]:
+            self.means[a][episodes] = stop.rolling_mean  # an agent that finished early counts as there
+        self.at[a] = len(rungs) if stop.complete else self.at[a] + 1
+        if self.at[a] < len(rungs):
+            self.resume([Work(a, rungs[self.at[a]])])
+        else:
+            self.stop([a])
 
 
 def _verify_rungs(plan: _RungPlan, workers: int) -> Check:
@@ -524,23 +498,23 @@ def _verify_rungs(plan: _RungPlan, workers: int) -> Check:
     run, seeds = plan.config.run, plan.config.run.seeds
     metric = plan.config.search.metric
     agents = [c * seeds + s for c in plan.chosen for s in range(seeds)]
-    source = _RungSource({i: _rungs_of(plan.rows[a // seeds]) for i, a in enumerate(agents)})
+    replay = _RungReplay({i: _rungs_of(plan.rows[a // seeds]) for i, a in enumerate(agents)})
     table = stack([plan.hparams[a] for a in agents])
     shapes = classes.plan(table, window=run.window)  # each configuration in its class, as in the search
     settings = Settings(chunk_steps=run.chunk_steps, checkpoint_seconds=1e9, eval_episodes=0, keep_q_tables=False)
     pool = make_pool(shapes, len(agents), settings, _MEMORY_BUDGET, workers, None)
     keys = tuple(k[np.asarray(agents)] for k in plan.keys)
-    stream_agents(source, table, keys, shapes, pool, None, resume=False, evaluate=False)
+    stream_agents(replay, table, keys, shapes, pool, None, resume=False, evaluate=False)
     differences = []
     for j, c in enumerate(plan.chosen):
         row, mine = plan.rows[c], range(j * seeds, (j + 1) * seeds)
         found = []
         for episodes in _rungs_of(row):
-            retrained = float(halving.METRICS[metric](np.asarray([source.means[i][episodes] for i in mine], float)))
+            retrained = float(halving.METRICS[metric](np.asarray([replay.means[i][episodes] for i in mine], float)))
             recorded = float(row[f"score_at_{episodes}"])
             if differs(np.float64(recorded), np.float64(retrained)):
                 found.append((f"score_at_{episodes}", recorded, retrained))
-        steps = sum(source.steps[i] for i in mine)
+        steps = sum(replay.last[i].step for i in mine)
         if int(row["agent_steps"]) != steps:
             found.append(("agent_steps", int(row["agent_steps"]), steps))
         if found:

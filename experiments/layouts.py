@@ -86,14 +86,18 @@ def _agent(spec: dict[str, Any], episodes: int):
 
 
 def _same(a, b) -> bool:
-    """Every leaf of two states equal, typed keys by their data."""
+    """Every leaf of two states equal (NaN equal to NaN), typed keys by their data."""
     import jax
     import numpy as np
 
     def data(x):
         return np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
 
-    return all(np.array_equal(data(x), data(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+    def equal(x, y) -> bool:  # unplayed episodes' records are NaN in both
+        x, y = data(x), data(y)
+        return np.array_equal(x, y, equal_nan=x.dtype.kind in "fc")
+
+    return all(equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
 def _reference(agents, start, shapes, by_step: bool) -> list:

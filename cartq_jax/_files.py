@@ -3,14 +3,21 @@
 A reader (or a run resumed after ``kill -9``) sees either the old file or the
 complete new one, never a half-written file. Every file cartq_jax writes goes
 through :func:`atomic_path`.
+
+Checkpoints (:func:`write_checkpoint`) also carry a SHA-256 of their content,
+checked on load, and keep the checkpoint they replace as ``<name>.prev``: a
+filesystem that does not honour rename atomicity, or a copy cut short, can
+still leave a truncated file, and a resume then falls back to the previous one.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -64,3 +71,61 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     """Read an ``.npz`` written by :func:`write_npz` (``allow_pickle=False``)."""
     with np.load(path, allow_pickle=False) as data:
         return {name: data[name] for name in data.files}
+
+
+CHECKSUM = "__sha256__"
+"""The array of a checkpoint that holds the SHA-256 of all the others."""
+
+
+class CorruptFile(Exception):
+    """A checkpoint that cannot be read, or whose content does not match its checksum."""
+
+
+def previous(path: str | Path) -> Path:
+    """Where :func:`write_checkpoint` keeps the checkpoint it replaced."""
+    path = Path(path)
+    return path.with_name(path.name + ".prev")
+
+
+def _digest(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """SHA-256 over every array's name, dtype, shape and bytes, in name order: (32,) uint8."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return np.frombuffer(h.digest(), np.uint8)
+
+
+def write_checkpoint(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
+    """Atomically write ``arrays`` with their checksum; the new file is read
+    back and verified before it replaces ``path``, whose old content is kept
+    as :func:`previous` until then."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays, **{CHECKSUM: _digest(arrays)})
+        read_checkpoint(tmp)
+        if path.exists():
+            os.replace(path, previous(path))
+    return path
+
+
+def read_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of a :func:`write_checkpoint` file, checksum verified.
+
+    Raises:
+        CorruptFile: one line: the file is truncated, unreadable, has no
+            checksum or does not match it.
+    """
+    try:
+        arrays = read_npz(path)
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CorruptFile(f"cannot be read ({reason})") from None
+    saved = arrays.pop(CHECKSUM, None)
+    if saved is None:
+        raise CorruptFile("has no checksum (truncated, or not written by cartq_jax)")
+    if not np.array_equal(saved, _digest(arrays)):
+        raise CorruptFile("does not match its checksum (corrupt)")
+    return arrays

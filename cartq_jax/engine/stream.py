@@ -35,6 +35,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import json
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -744,7 +745,7 @@ class _Run:
         ).reshape(-1, 5)
         arrays["scheduler"] = np.frombuffer(self.scheduler.checkpoint(), np.uint8)
         arrays["meta"] = np.frombuffer(json.dumps(self._meta()).encode(), np.uint8)
-        _files.write_npz(path, arrays)
+        _files.write_checkpoint(path, arrays)
 
     def _meta(self) -> dict:
         return {
@@ -803,10 +804,33 @@ class _Run:
         self.waiting += [(Work(int(a), int(limit)), None) for a, limit in arrays["queued"].reshape(-1, 2)]
 
 
+def _usable_checkpoint(path: Path) -> dict[str, np.ndarray]:
+    """The newest checkpoint whose checksum holds: ``path``, else the one it
+    replaced (with a one-line warning naming both).
+
+    Raises:
+        CheckpointError: neither is usable (one line).
+    """
+    errors = []
+    for candidate in (path, _files.previous(path)):
+        if not candidate.exists():
+            errors.append(f"{candidate} is missing")
+            continue
+        try:
+            arrays = _files.read_checkpoint(candidate)
+        except _files.CorruptFile as exc:
+            errors.append(f"{candidate} {exc}")
+            continue
+        if errors:
+            print(f"warning: {errors[0]}; resuming from the previous checkpoint {candidate}", file=sys.stderr)
+        return arrays
+    raise CheckpointError(f"no usable checkpoint: {'; '.join(errors)}; run again with --overwrite")
+
+
 def _read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     """A checkpoint's arrays and metadata, on every process of a multi-process run."""
     if distributed.is_coordinator():
-        arrays = _files.read_npz(path)
+        arrays = _usable_checkpoint(path)
         text = bytes(arrays.pop("meta")).decode()
     else:
         arrays, text = {}, None
@@ -861,7 +885,8 @@ def drive(
             f"{path.parent}: these checkpoints hold a training state of another layout (written by another "
             "version of cartq_jax) and cannot be resumed; run again with --overwrite"
         )
-    if resume and path is not None and distributed.agree(distributed.is_coordinator() and path.exists()):
+    saved = checkpoint_dir is not None and has_checkpoint(Path(checkpoint_dir))
+    if resume and path is not None and distributed.agree(distributed.is_coordinator() and saved):
         run.restore(path)
     ledger = _Ledger(np.asarray(hparams.max_episodes), run.stops)
     saved_at = time.monotonic()
@@ -905,9 +930,15 @@ def _learner(state: State) -> State:
     return {p: v.copy() for p, v in state.items() if p.split(".")[0] in COPIED_FIELDS}
 
 
+def has_checkpoint(folder: Path) -> bool:
+    """Whether ``folder`` holds a run's checkpoint (or the one it replaced)."""
+    path = folder / CHECKPOINT_FILE
+    return path.exists() or _files.previous(path).exists()
+
+
 def _older(folder: Path) -> bool:
     """Whether ``folder`` holds checkpoints of an older format (batches)."""
-    return not (folder / CHECKPOINT_FILE).exists() and any(folder.glob("*.json")) | any(folder.glob("*.npz"))
+    return not has_checkpoint(folder) and any(folder.glob("*.json")) | any(folder.glob("*.npz"))
 
 
 def _hparams_arrays(hparams: HParams) -> dict[str, np.ndarray]:

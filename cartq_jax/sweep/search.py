@@ -35,6 +35,7 @@ import numpy as np
 
 from cartq_jax import _files, stats
 from cartq_jax.engine import classes, distributed
+from cartq_jax.engine.stream import has_checkpoint
 from cartq_jax.engine.workers import Overall, make_pool, stream_agents, train_agents
 from cartq_jax.hparams import Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
@@ -171,7 +172,7 @@ def retrain_incumbents(
         checkpoint_dir,
         window=run.window,
         memory_budget_bytes=budget_bytes,
-        resume=(checkpoint_dir / "stream.npz").exists(),
+        resume=has_checkpoint(checkpoint_dir),
         workers=workers,
     )
     scores = {}
@@ -278,7 +279,7 @@ def replay_schedule(config: SweepConfig, schedule, checkpoint_dir: Path, *, work
         shapes,
         pool,
         checkpoint_dir,
-        resume=(checkpoint_dir / "stream.npz").exists(),
+        resume=has_checkpoint(checkpoint_dir),
         evaluate=False,
     )
     finals = np.asarray([outcome.finished[a].final_mean for a in range(run.seeds)], float)

@@ -1,0 +1,87 @@
+"""Faults a cluster job meets, end to end with real processes: a checkpoint
+cut short or corrupted on disk."""
+
+import shutil
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from cartq_jax import _files
+from tests._cli import kill_once_written, sweep
+
+GRID = """
+[run]
+seed = 5
+seeds = 2
+max_episodes = 150
+window = 10
+eval_episodes = 2
+chunk_steps = 100
+checkpoint_seconds = 0
+save_q_tables = true
+
+[grid]
+alpha = [{schedule = "log", minimum = 0.1, divisor = 25}, 0.5]
+gamma = [1.0]
+bins = [[1, 1, 6, 12]]
+bounds = [[[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]]
+"""
+
+
+def test_a_checkpoint_whose_bytes_changed_fails_its_checksum(tmp_path):
+    path = tmp_path / "c.npz"
+    _files.write_checkpoint(path, {"a": np.arange(1000, dtype=np.int64)})
+    assert _files.read_checkpoint(path)["a"].sum() == 499500
+    _files.write_checkpoint(path, {"a": np.arange(10)})  # the one it replaces is kept
+    assert _files.read_checkpoint(_files.previous(path))["a"].sum() == 499500
+    # One bit flipped on disk: the zip's CRC sees it. Content changed behind a
+    # well-formed zip (an array rewritten, the old checksum kept): the checksum does.
+    data = bytearray(_files.previous(path).read_bytes())
+    data[data.index(np.arange(1000, dtype=np.int64)[7:8].tobytes())] ^= 1
+    _files.previous(path).write_bytes(bytes(data))
+    with pytest.raises(_files.CorruptFile, match="cannot be read"):
+        _files.read_checkpoint(_files.previous(path))
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    np.savez(path, **{**arrays, "a": arrays["a"] + 1})
+    with pytest.raises(_files.CorruptFile, match="does not match its checksum"):
+        _files.read_checkpoint(path)
+    np.savez(path, a=arrays["a"])
+    with pytest.raises(_files.CorruptFile, match="has no checksum"):
+        _files.read_checkpoint(path)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(_files.CorruptFile, match="cannot be read"):
+        _files.read_checkpoint(path)
+
+
+def test_a_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):
+    grid = tmp_path / "grid.toml"
+    grid.write_text(GRID)
+    reference, out = tmp_path / "reference", tmp_path / "killed"
+    assert sweep("--config", grid, "--out", reference, "--workers", 1).returncode == 0
+    checkpoint = out / "checkpoint" / "stream.npz"
+    kill_once_written(_files.previous(checkpoint), "--config", grid, "--out", out, "--workers", 1)
+    hopeless = tmp_path / "hopeless"
+    shutil.copytree(out, hopeless)
+    checkpoint.write_bytes(checkpoint.read_bytes()[: checkpoint.stat().st_size // 2])  # a copy cut short
+
+    result = sweep("--resume", "--out", out, "--workers", 1)
+    assert result.returncode == 0, result.stderr
+    warnings = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and f"{checkpoint} cannot be read" in warnings[0], result.stderr
+    assert warnings[0].endswith(f"resuming from the previous checkpoint {_files.previous(checkpoint)}")
+    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+
+    # Both checkpoints unusable: one line, exit 2, nothing written.
+    for path in (hopeless / "checkpoint" / "stream.npz", _files.previous(hopeless / "checkpoint" / "stream.npz")):
+        path.write_bytes(path.read_bytes()[:1000])
+    result = sweep("--resume", "--out", hopeless, "--workers", 1)
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert result.returncode == 2 and len(errors) == 1, result.stderr
+    assert errors[0].startswith("error: no usable checkpoint:") and errors[0].endswith("run again with --overwrite")
+    assert "stream.npz cannot be read" in errors[0] and "stream.npz.prev cannot be read" in errors[0]
+    assert "Traceback" not in result.stderr and not (hopeless / "summary.csv").exists()

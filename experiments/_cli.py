@@ -6,28 +6,56 @@ from __future__ import annotations
 
 import functools
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from cartq_jax._errors import InputError
+from cartq_jax._errors import InputError, Interrupted, WorkerLost
 
 EXIT_BAD_INPUT = 2
 
 
 def entry_point(main: Callable[[list[str]], int]) -> Callable[[list[str] | None], int]:
-    """Wrap ``main(argv) -> exit code`` so that bad input (:class:`InputError`,
-    raised anywhere below it) prints one ``error:`` line and returns 2."""
+    """Wrap ``main(argv) -> exit code`` so that the ways a run ends on purpose
+    print one line, never a traceback:
+
+    * bad input (:class:`InputError`, raised anywhere below it): ``error:``, exit 2;
+    * SIGINT or SIGTERM (:class:`Interrupted`; training turns them into one
+      after its checkpoint): ``interrupted by ...``, exit 130 or 143;
+    * a training worker that died (:class:`WorkerLost`): ``error:``, exit 1.
+    """
 
     @functools.wraps(main)
     def wrapped(argv: list[str] | None = None) -> int:
+        before = signal.getsignal(signal.SIGTERM)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, _raise_interrupted)
         try:
             return main(sys.argv[1:] if argv is None else argv)
         except InputError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
+        except Interrupted as exc:
+            print(exc.line(), file=sys.stderr)
+            return exc.exit_code
+        except KeyboardInterrupt:
+            print(Interrupted(signal.SIGINT).line(), file=sys.stderr)
+            return 128 + signal.SIGINT
+        except WorkerLost as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        finally:
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, before)
 
     return wrapped
+
+
+def _raise_interrupted(signum: int, _frame) -> None:
+    """SIGTERM outside training: end as Ctrl-C does (the files being written are left as they were)."""
+    raise Interrupted(signum)
 
 
 def report_measurements(measured: dict, text: str, json_path: Path | None) -> int:

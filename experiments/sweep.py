@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import signal
 import sys
 from pathlib import Path
 
 import tyro
 
-from cartq_jax._errors import InputError
+from cartq_jax._errors import InputError, Interrupted
 from cartq_jax.engine import distributed
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep.config import RunConfig, SearchConfig, SweepConfig
@@ -201,7 +202,12 @@ def main(argv: list[str]) -> int:
         memory_budget_mb=args.memory_budget_mb,
         search=search,
     )
-    results = train(args, prepared)
+    try:
+        results = train(args, prepared)
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM, in training or after it
+        stopped = exc if isinstance(exc, Interrupted) else Interrupted(signal.SIGINT)
+        stopped.hint = f"continue with: python -m experiments.sweep --resume --out {prepared.out}"
+        raise stopped from None
     if not distributed.is_coordinator():
         print(f"process {distributed.process_index()}: training done; process 0 writes the results", file=sys.stderr)
         return 0

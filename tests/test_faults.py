@@ -1,14 +1,21 @@
-"""Faults a cluster job meets, end to end with real processes: a checkpoint
-cut short or corrupted on disk."""
+"""Faults a cluster job meets, end to end with real processes and signals:
+a checkpoint cut short or corrupted on disk, Ctrl-C, SIGTERM, a lost worker."""
 
+import contextlib
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import xarray as xr
 
 from cartq_jax import _files
-from tests._cli import kill_once_written, sweep
+from tests._cli import ROOT, kill_once_written, sweep
 
 GRID = """
 [run]
@@ -85,3 +92,107 @@ def test_a_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):
     assert errors[0].startswith("error: no usable checkpoint:") and errors[0].endswith("run again with --overwrite")
     assert "stream.npz cannot be read" in errors[0] and "stream.npz.prev cannot be read" in errors[0]
     assert "Traceback" not in result.stderr and not (hopeless / "summary.csv").exists()
+
+
+# ------------------------------------------------------------------ signals
+
+LONG = GRID.replace("max_episodes = 150", "max_episodes = 600")
+"""Long enough (a checkpoint every round) to be signalled while training."""
+
+
+def _group(pgid: int) -> list[int]:
+    """The live processes of process group ``pgid``."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                pids.append(int(stat.parent.name))
+    return pids
+
+
+def _workers(driver: int) -> list[int]:
+    """The driver's training worker processes (not multiprocessing's resource tracker)."""
+    found = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        with contextlib.suppress(OSError, IndexError):
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (proc / "cmdline").read_bytes()
+            if ppid == driver and b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+                found.append(int(proc.name))
+    return sorted(found)
+
+
+def _training(grid: Path, out: Path) -> subprocess.Popen:
+    """``experiments.sweep`` on 2 workers in its own process group, once it trains (a checkpoint is written)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out, "--workers", "2"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while not (out / "checkpoint" / "stream.npz").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.3)
+    assert proc.poll() is None and len(_workers(proc.pid)) == 2, "the run finished before it could be signalled"
+    return proc
+
+
+def _assert_nothing_left(pgid: int) -> None:
+    deadline = time.time() + 5  # multiprocessing's resource tracker ends once the driver has
+    while _group(pgid) and time.time() < deadline:
+        time.sleep(0.05)
+    assert _group(pgid) == [], "a process of the run outlived it"
+
+
+@pytest.fixture(scope="module")
+def long_reference(tmp_path_factory) -> tuple[Path, Path]:
+    tmp = tmp_path_factory.mktemp("faults")
+    grid = tmp / "long.toml"
+    grid.write_text(LONG)
+    assert sweep("--config", grid, "--out", tmp / "reference", "--workers", 2).returncode == 0
+    return grid, tmp / "reference"
+
+
+def _assert_resumes_to(out: Path, reference: Path) -> None:
+    result = sweep("--resume", "--out", out, "--workers", 1)  # another layout of executors
+    assert result.returncode == 0, result.stderr
+    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+
+
+@pytest.mark.parametrize(("signum", "to_group"), [(signal.SIGINT, True), (signal.SIGTERM, False)])
+def test_a_signal_writes_a_checkpoint_and_ends_in_one_line(long_reference, tmp_path, signum, to_group):
+    # Ctrl-C reaches the whole process group; a scheduler's SIGTERM, the driver.
+    grid, reference = long_reference
+    out = tmp_path / "signalled"
+    proc = _training(grid, out)
+    if to_group:
+        os.killpg(proc.pid, signum)
+    else:
+        os.kill(proc.pid, signum)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signum, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith(f"interrupted by {signal.Signals(signum).name} at ") and "agent-steps (" in last, stderr
+    assert last.endswith(f"continue with: python -m experiments.sweep --resume --out {out}")
+    assert "Traceback" not in stderr
+    _assert_nothing_left(proc.pid)
+    assert (out / "checkpoint" / "stream.npz").exists() and not (out / "summary.csv").exists()
+    _assert_resumes_to(out, reference)
+
+
+def test_a_lost_worker_stops_the_run_in_one_line(long_reference, tmp_path):
+    grid, reference = long_reference
+    out = tmp_path / "lost"
+    proc = _training(grid, out)
+    victim = _workers(proc.pid)[1]
+    os.kill(victim, signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: training worker 1 (pid {victim}) was killed by SIGKILL"), stderr
+    assert "Traceback" not in stderr
+    _assert_nothing_left(proc.pid)
+    _assert_resumes_to(out, reference)

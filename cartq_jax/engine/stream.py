@@ -32,12 +32,15 @@ the first round past every ``checkpoint_seconds``; :func:`drive` with
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import json
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -47,6 +50,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cartq_jax import _files, learning, trainer
+from cartq_jax._errors import Interrupted
 from cartq_jax.engine import classes as classes_lib
 from cartq_jax.engine import distributed, greedy, step, xla_cpu
 from cartq_jax.engine.batches import (
@@ -608,6 +612,10 @@ class _Ledger:
         for agent, episode, steps in progress:
             self.episodes[agent], self.steps[agent] = episode, steps
 
+    def totals(self) -> tuple[int, int, int]:
+        """Agent-steps and episodes trained so far (all sessions), and the run's episode budget."""
+        return int(self.steps.sum()), int(self.episodes.sum()), int(self.max_episodes.sum())
+
     def progress(self, active: int, rounds: Sequence[Round]) -> Progress:
         return Progress(
             episodes=int(self.episodes.sum()),
@@ -827,6 +835,26 @@ def _usable_checkpoint(path: Path) -> dict[str, np.ndarray]:
     raise CheckpointError(f"no usable checkpoint: {'; '.join(errors)}; run again with --overwrite")
 
 
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[list[int]]:
+    """While training: SIGINT and SIGTERM are noted in the list yielded
+    (and a second one while the checkpoint is written waits for it), not
+    acted on at once; the handlers before are restored after. Only the main
+    thread can set handlers: elsewhere signals keep theirs."""
+    caught: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield caught
+        return
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in before:
+        signal.signal(s, lambda signum, _frame: caught.append(signum))
+    try:
+        yield caught
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
+
+
 def _read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     """A checkpoint's arrays and metadata, on every process of a multi-process run."""
     if distributed.is_coordinator():
@@ -891,27 +919,34 @@ def drive(
     ledger = _Ledger(np.asarray(hparams.max_episodes), run.stops)
     saved_at = time.monotonic()
     rounds: list[Round] = []
-    while True:
-        due = path is not None and distributed.agree(time.monotonic() - saved_at >= checkpoint_seconds)
-        # While no stop can bring new work, rounds last about ROUND_SECONDS
-        # instead of one chunk: nothing waits on a round trip to the driver.
-        seconds = 0.0 if run.pending() else min(ROUND_SECONDS, checkpoint_seconds)
-        for executor, placed in zip(executors, run.place(), strict=True):
-            executor.send(placed, due, seconds)
-        rounds = [executor.receive() for executor in executors]
-        stops = run.collect(rounds, ledger)
-        if stops:
-            run.decide(stops)
-        if report is not None:
-            report(ledger.progress(run.busy(), rounds))
-        if due and distributed.is_coordinator():
-            run.save(path, rounds)
-        if due:
-            saved_at = time.monotonic()
-        if run.over():
-            if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
-                run.save(path, [])
-            break
+    with _signals_deferred() as caught:
+        while True:
+            # A signal ends the run after a round that snapshots every slot and is checkpointed.
+            stopping = distributed.agree(bool(caught))
+            due = path is not None and (
+                stopping or distributed.agree(time.monotonic() - saved_at >= checkpoint_seconds)
+            )
+            # While no stop can bring new work, rounds last about ROUND_SECONDS
+            # instead of one chunk: nothing waits on a round trip to the driver.
+            seconds = 0.0 if run.pending() or stopping else min(ROUND_SECONDS, checkpoint_seconds)
+            for executor, placed in zip(executors, run.place(), strict=True):
+                executor.send(placed, due, seconds)
+            rounds = [executor.receive() for executor in executors]
+            stops = run.collect(rounds, ledger)
+            if stops:
+                run.decide(stops)
+            if report is not None:
+                report(ledger.progress(run.busy(), rounds))
+            if due and distributed.is_coordinator():
+                run.save(path, rounds)
+            if due:
+                saved_at = time.monotonic()
+            if stopping:
+                raise Interrupted(caught[0] if caught else signal.SIGTERM, *ledger.totals())
+            if run.over():
+                if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
+                    run.save(path, [])
+                break
     return Outcome(
         run.finished, max((r.train_s for r in rounds), default=0.0), max((r.compile_s for r in rounds), default=0.0)
     )

@@ -19,6 +19,7 @@ import dataclasses
 import functools
 import os
 import queue as queue_lib
+import signal
 import sys
 import time
 import traceback
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cartq_jax._errors import WorkerLost
 from cartq_jax.engine import classes, distributed, greedy, step, stream
 from cartq_jax.engine.batches import AgentResults, Settings, Timings
 from cartq_jax.engine.scheduler import Scheduler
@@ -349,9 +351,9 @@ def _executors(workers: int, args: tuple):
         os.environ["XLA_FLAGS"] = env_flags
     try:
         yield remotes
+    finally:  # also when the driver stops on a signal or a lost worker
         for r in remotes:
             r.inbox.put(("stop", None))
-    finally:
         for r in remotes:
             r.process.join(timeout=10)
             if r.process.is_alive():
@@ -386,7 +388,11 @@ class RemoteExecutor:
             except queue_lib.Empty:
                 if not self.process.is_alive():
                     code = self.process.exitcode
-                    raise RuntimeError(f"training worker {self.worker} exited with code {code}") from None
+                    how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
+                    raise WorkerLost(
+                        f"training worker {self.worker} (pid {self.process.pid}) {how}; the other workers were "
+                        "stopped and the last checkpoint kept"
+                    ) from None
                 continue
             if kind == "error":
                 raise RuntimeError(f"training {payload}")
@@ -420,11 +426,14 @@ def _worker_main(worker, workers, core, inbox, outbox) -> None:
     """Entry point of a worker process: pinned to one core, one CPU device,
     one :class:`~cartq_jax.engine.stream.Programs` driven by the parent."""
     import ctypes
-    import signal
 
     # Die with the parent (e.g. on kill -9), never train on as an orphan.
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    # Ctrl-C reaches the whole process group, and SLURM signals every process:
+    # the driver decides when to stop (after a checkpoint), and stops the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if core is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {core})
     try:

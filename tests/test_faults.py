@@ -196,3 +196,24 @@ def test_a_lost_worker_stops_the_run_in_one_line(long_reference, tmp_path):
     assert "Traceback" not in stderr
     _assert_nothing_left(proc.pid)
     _assert_resumes_to(out, reference)
+
+
+# ------------------------------------------------------------ reading back
+
+
+@pytest.mark.parametrize("name", ["results.nc", "summary.csv", "metadata.json"])
+def test_a_truncated_results_file_is_named_in_one_line(long_reference, tmp_path, name):
+    import cartq_jax as cq
+    from cartq_jax.sweep.results import ResultsError
+
+    folder = tmp_path / "cut"
+    shutil.copytree(long_reference[1], folder)
+    path = folder / name
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    with pytest.raises(ResultsError, match=f"^{path}: cannot read"):
+        cq.open_results(folder)
+    render = ["experiments.render", "--results", folder, "--out", tmp_path / "a.gif"]
+    for argv in (["experiments.analyze", folder], render):
+        result = subprocess.run([sys.executable, "-m", *map(str, argv)], cwd=ROOT, capture_output=True, text=True)
+        assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+        assert result.stderr.startswith(f"error: {path}: cannot read") and "Traceback" not in result.stderr

@@ -532,13 +532,25 @@ def open_results(path: str | Path) -> Results:
         if not (path / name).is_file():
             raise ResultsError(f"{path}: no {name} (not a finished results folder)")
     as_text = dict.fromkeys(PARAMS, str)
-    try:
-        config = load_config(path / "config.toml")
-        dataset = xr.load_dataset(path / "results.nc", engine="h5netcdf")
-        agents = pd.read_csv(path / "summary.csv", dtype=as_text)
-        configs = pd.read_csv(path / "stats.csv", dtype=as_text).set_index("config")
-        metadata = json.loads((path / "metadata.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError, KeyError) as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ResultsError(f"{path}: cannot read ({reason})") from None
-    return Results(path=path, config=config, dataset=dataset, agents=agents, configs=configs, metadata=metadata)
+    readers = {
+        "config.toml": load_config,
+        "results.nc": lambda p: xr.load_dataset(p, engine="h5netcdf"),
+        "summary.csv": lambda p: pd.read_csv(p, dtype=as_text),
+        "stats.csv": lambda p: pd.read_csv(p, dtype=as_text).set_index("config"),
+        "metadata.json": lambda p: json.loads(p.read_text(encoding="utf-8")),
+    }
+    read = {}
+    for name, reader in readers.items():
+        try:
+            read[name] = reader(path / name)
+        except (OSError, ValueError, KeyError) as exc:
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ResultsError(f"{path / name}: cannot read (truncated or corrupt? {reason})") from None
+    return Results(
+        path=path,
+        config=read["config.toml"],
+        dataset=read["results.nc"],
+        agents=read["summary.csv"],
+        configs=read["stats.csv"],
+        metadata=read["metadata.json"],
+    )

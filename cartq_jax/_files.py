@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from cartq_jax._errors import InputError
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
@@ -129,3 +131,73 @@ def read_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
     if not np.array_equal(saved, _digest(arrays)):
         raise CorruptFile("does not match its checksum (corrupt)")
     return arrays
+
+
+LOCK_FILE = ".lock"
+"""A results folder's lock: ``<pid> <host>`` of the process writing it."""
+
+_held: set[Path] = set()
+
+
+def lock_folder(folder: str | Path) -> None:
+    """Mark ``folder`` as in use by this process, until :func:`unlock_folder`
+    or the process exits. A lock left by a process of this host that no
+    longer runs (a crash, ``kill -9``) is stale and taken over.
+
+    Raises:
+        FolderInUse: a live process holds it (or one on another host).
+    """
+    import atexit
+    import socket
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path, mine = folder / LOCK_FILE, f"{os.getpid()} {socket.gethostname()}"
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        check_unlocked(folder)
+        write_text(path, mine + "\n")  # stale, or already ours
+    else:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(mine + "\n")
+    if not _held:
+        atexit.register(lambda: [unlock_folder(p) for p in list(_held)])
+    _held.add(folder.resolve())
+
+
+def check_unlocked(folder: str | Path) -> None:
+    """Raise :class:`FolderInUse` if another live process holds ``folder``'s lock
+    (any process on another host, which cannot be checked from here)."""
+    import socket
+
+    path = Path(folder) / LOCK_FILE
+    try:
+        pid, _, host = path.read_text(encoding="utf-8").strip().partition(" ")
+    except OSError:
+        return
+    if host != socket.gethostname() or (pid.isdigit() and int(pid) != os.getpid() and _alive(int(pid))):
+        where = f"process {pid} on {host}"
+        raise FolderInUse(f"{folder}: in use by {where} (its lock {path}; remove it if that run is gone)")
+
+
+def unlock_folder(folder: str | Path) -> None:
+    """Release :func:`lock_folder`'s lock, if this process holds it."""
+    folder = Path(folder).resolve()
+    if folder in _held:
+        _held.discard(folder)
+        (folder / LOCK_FILE).unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's: it runs
+        return True
+    return True
+
+
+class FolderInUse(InputError):
+    """A results folder that another running process writes."""

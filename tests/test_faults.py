@@ -217,3 +217,49 @@ def test_a_truncated_results_file_is_named_in_one_line(long_reference, tmp_path,
         result = subprocess.run([sys.executable, "-m", *map(str, argv)], cwd=ROOT, capture_output=True, text=True)
         assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
         assert result.stderr.startswith(f"error: {path}: cannot read") and "Traceback" not in result.stderr
+
+
+# ------------------------------------------------------------ results folders
+
+
+def test_default_folders_of_runs_started_at_once_are_distinct(tmp_path):
+    from cartq_jax.sweep import folder
+
+    base = tmp_path / "results" / "tiny-20261221-120000"
+    claimed = [folder._claim(base, defaulted=True) for _ in range(3)]
+    assert [p.name for p in claimed] == [base.name, f"{base.name}-2", f"{base.name}-3"]
+    for p in claimed:
+        folder.release(p)
+        assert not (p / _files.LOCK_FILE).exists()
+    # Two sweeps at once, no --out: two folders, both complete.
+    grid = tmp_path / "grid.toml"
+    grid.write_text(GRID.replace("max_episodes = 150", "max_episodes = 20"))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    argv = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--workers", "1"]
+    procs = [
+        subprocess.Popen(list(map(str, argv)), cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
+    for p in procs:
+        assert p.wait(timeout=300) == 0, p.stderr.read()
+    made = sorted((tmp_path / "results").glob("grid-*"))
+    assert len(made) == 2 and all((m / "metadata.json").exists() and not (m / ".lock").exists() for m in made)
+
+
+def test_a_folder_in_use_is_refused_in_one_line(long_reference, tmp_path):
+    import socket
+
+    grid, _ = long_reference
+    out = tmp_path / "busy"
+    proc = _training(grid, out)
+    try:
+        result = sweep("--resume", "--out", out)
+        assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+        assert f"{out}: in use by process {proc.pid} on {socket.gethostname()}" in result.stderr
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # a crash: the lock it leaves is stale
+        proc.wait()
+    assert (out / _files.LOCK_FILE).exists()
+    result = sweep("--resume", "--out", out, "--workers", 1)
+    assert result.returncode == 0, result.stderr
+    assert not (out / _files.LOCK_FILE).exists()

@@ -356,7 +356,7 @@ def _saved(tmp_path: Path, search: str) -> Path:
 
     out = tmp_path / "saved"
     config = parse_config(TINY + search, str(tmp_path / "tiny.toml"))
-    run_lib.prepare(config, out, name="tiny")
+    run_lib.release(run_lib.prepare(config, out, name="tiny").out)  # the CLIs below may take the folder
     assert sorted(p.name for p in out.iterdir()) == ["config.toml"]
     assert config_lib.load_config(out / "config.toml").search == config.search != SearchConfig()
     return out
@@ -395,7 +395,7 @@ def test_python_resume_with_a_changed_search_is_refused(saved, tmp_path):
     changed = parse_config(TINY + HALVING.replace("reduction_factor = 2", "reduction_factor = 3"))
     with pytest.raises(InputError, match=r"changed \[search\] \(reduction_factor: 2 -> 3\)"):
         run_lib.prepare(changed, saved, name="t", resume=True, search=changed.search)
-    run_lib.prepare(changed, saved, name="t", resume=True)  # no search given: no comparison
+    run_lib.release(run_lib.prepare(changed, saved, name="t", resume=True).out)  # no search given: no comparison
     assert _contents(saved) == before
 
 

@@ -79,6 +79,8 @@ def _resolve_output(
 
     ``search``: the ``[search]`` the caller asked for (None: not given); resuming
     a run saved with another one is an error."""
+    if out is not None and out.is_dir():
+        _files.check_unlocked(out)  # a running sweep's folder, first: whatever else it holds
     if resume:
         if out is None:
             raise InputError("resuming needs the results folder of the run to continue (--out DIR)")
@@ -99,7 +101,8 @@ def _resolve_output(
                 "classes and checkpoints differ); resume with the saved settings or pass --overwrite"
             )
         return out, saved_config
-    out = out or default_out(name)
+    if out is None:  # a new folder, claimed by _claim (another run may take this name first)
+        return default_out(name), config
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
     if _holds_results(out) and not overwrite:
@@ -127,8 +130,10 @@ def prepare(
     search: SearchConfig | None = None,
 ) -> Prepared:
     """Check everything, then initialise the results folder (clear replaced
-    results, save the resolved config). In a multi-process run process 0
-    does this and the others receive its folder and config (or its error).
+    results, save the resolved config) and lock it for this run until
+    :func:`release` (which :func:`~cartq_jax.sweep.run.train_prepared` calls)
+    or the process ends. In a multi-process run process 0 does this and the
+    others receive its folder and config (or its error).
 
     ``search``: the ``[search]`` the user gave explicitly (a grid file or
     ``--search.*`` flags), None if none; with ``resume``, one that differs
@@ -163,12 +168,14 @@ def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search
     if not memory_budget_mb > 0:
         raise InputError(f"--memory-budget-mb must be > 0, got {memory_budget_mb}")
     budget = int(memory_budget_mb * 2**20)
+    out_given = out
     out, config = _resolve_output(config, None if out is None else Path(out), name, resume, overwrite, search)
     configs, agents = agents_lib.build_agents(config, budget)
     _check_budget(config, agents, budget)
     if config.space:  # every value [space] can give, before anything is written
         agents_lib.validate_space(config, budget)
     _check_search(config)
+    out = _claim(out, defaulted=out_given is None)
     if not resume:
         for fname in RESULT_FILES:
             (out / fname).unlink(missing_ok=True)
@@ -176,6 +183,30 @@ def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search
             shutil.rmtree(out / folder, ignore_errors=True)
         _files.write_text(out / "config.toml", config_lib.to_toml(config))
     return Prepared(out, config, configs, agents, budget, resume)
+
+
+def _claim(out: Path, defaulted: bool) -> Path:
+    """Lock ``out`` for this run (:func:`cartq_jax._files.lock_folder`). A
+    default folder is new: made with ``mkdir``, which fails if another run
+    made it first (two sweeps started in the same second), and then
+    ``<name>-2``, ``<name>-3``, ... is tried."""
+    if defaulted:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        base, n = out, 1
+        while True:
+            try:
+                out.mkdir()
+                break
+            except FileExistsError:
+                n += 1
+                out = base.with_name(f"{base.name}-{n}")
+    _files.lock_folder(out)
+    return out
+
+
+def release(out: Path) -> None:
+    """Release the run's lock on ``out`` (its files are written)."""
+    _files.unlock_folder(out)
 
 
 def _check_search(config: SweepConfig) -> None:

@@ -85,7 +85,10 @@ def run_folder(config: SweepConfig, out: Path, *, workers: int) -> Results | Non
     resume = (out / "config.toml").exists()
     search = config.search if resume else None  # resuming: the saved run's [search] and grid
     prepared = folder_lib.prepare(config, out, name=out.name, resume=resume, search=search)
-    return train_grid(prepared, workers=workers)
+    try:
+        return train_grid(prepared, workers=workers)
+    finally:
+        folder_lib.release(prepared.out)
 
 
 def best_config(per_config: list[dict[str, float]]) -> int | None:

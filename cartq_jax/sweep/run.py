@@ -30,6 +30,7 @@ from cartq_jax.sweep.folder import (
     default_workers,
     is_complete,
     prepare,
+    release,
     searched_configs,
 )
 from cartq_jax.sweep.grid import best_config
@@ -44,6 +45,7 @@ __all__ = [
     "default_workers",
     "is_complete",
     "prepare",
+    "release",
     "run_sweep",
     "searched_configs",
     "train_prepared",
@@ -80,16 +82,19 @@ def train_prepared(
     workers = default_workers() if workers is None else workers
     if log:
         _announce(prepared, workers, log)
-    if prepared.config.search.method in ("halving", "optuna", "pbt"):
-        return search_lib.run_search(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)
-    heldout = config_lib.heldout_count(prepared.config.search) > 0
-    results = grid_lib.train_grid(
-        prepared, workers=workers, slots=slots, on_progress=on_progress, keep_checkpoint=heldout
-    )
-    if results is None or not heldout:
-        return results
-    search_lib.finish_grid(prepared, results, workers=workers, log=log)
-    return results_lib.open_results(prepared.out)
+    try:
+        if prepared.config.search.method in ("halving", "optuna", "pbt"):
+            return search_lib.run_search(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)
+        heldout = config_lib.heldout_count(prepared.config.search) > 0
+        results = grid_lib.train_grid(
+            prepared, workers=workers, slots=slots, on_progress=on_progress, keep_checkpoint=heldout
+        )
+        if results is None or not heldout:
+            return results
+        search_lib.finish_grid(prepared, results, workers=workers, log=log)
+        return results_lib.open_results(prepared.out)
+    finally:
+        release(prepared.out)
 
 
 def run_sweep(

@@ -1,4 +1,4 @@
-"""The exception types a run ends with on purpose: bad input, a signal, a lost worker."""
+"""The exception types a run ends with on purpose: bad input, a signal, a lost worker, a full disk."""
 
 import signal
 
@@ -40,6 +40,17 @@ class Interrupted(KeyboardInterrupt):
         return f"interrupted by {signal.Signals(self.signum).name}{where}" + (f"; {self.hint}" if self.hint else "")
 
 
-class WorkerLost(RuntimeError):
+class RunFailed(RuntimeError):
+    """A run that cannot go on for a reason outside it (a lost worker, a full
+    disk): the message is one line, the last checkpoint is kept, and the
+    command-line tools print it and exit with code 1."""
+
+
+class WorkerLost(RunFailed):
     """A training worker process died (killed by a signal, or the OOM killer):
     the driver stopped the others; the last checkpoint is kept."""
+
+
+class DiskFull(RunFailed):
+    """A write failed for lack of space (or quota); the file it was to
+    replace, and the last checkpoint, are left as they were."""

@@ -13,9 +13,11 @@ still leave a truncated file, and a resume then falls back to the previous one.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 import zipfile
 from collections.abc import Iterator
@@ -24,7 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from cartq_jax._errors import InputError
+from cartq_jax._errors import DiskFull, InputError
+
+FULL_DISK_HOOK = "CARTQ_JAX_TEST_FULL_DISK"
+"""Tests only: writes of a file of this name fail as on a full disk (no tmpfs needed)."""
 
 
 @contextlib.contextmanager
@@ -36,18 +41,31 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     ``path`` is left as it was.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+        os.close(fd)
+        tmp = Path(tmp)
         yield tmp
+        if path.name == os.environ.get(FULL_DISK_HOOK):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp))
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        written = tmp.stat().st_size if tmp is not None and tmp.exists() else 0
+        free = shutil.disk_usage(path.parent).free if path.parent.exists() else 0
+        raise DiskFull(
+            f"{path}: no space left on the device ({written:,} bytes written of it when it failed, {free:,} free); "
+            "free some space and continue with --resume"
+        ) from None
     finally:
-        tmp.unlink(missing_ok=True)
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
 
 
 def write_text(path: str | Path, text: str) -> Path:

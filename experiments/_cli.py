@@ -12,7 +12,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from cartq_jax._errors import InputError, Interrupted, WorkerLost
+from cartq_jax._errors import InputError, Interrupted, RunFailed
 
 EXIT_BAD_INPUT = 2
 
@@ -24,7 +24,7 @@ def entry_point(main: Callable[[list[str]], int]) -> Callable[[list[str] | None]
     * bad input (:class:`InputError`, raised anywhere below it): ``error:``, exit 2;
     * SIGINT or SIGTERM (:class:`Interrupted`; training turns them into one
       after its checkpoint): ``interrupted by ...``, exit 130 or 143;
-    * a training worker that died (:class:`WorkerLost`): ``error:``, exit 1.
+    * a training worker that died or a full disk (:class:`RunFailed`): ``error:``, exit 1.
     """
 
     @functools.wraps(main)
@@ -43,7 +43,7 @@ def entry_point(main: Callable[[list[str]], int]) -> Callable[[list[str] | None]
         except KeyboardInterrupt:
             print(Interrupted(signal.SIGINT).line(), file=sys.stderr)
             return 128 + signal.SIGINT
-        except WorkerLost as exc:
+        except RunFailed as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
         finally:

@@ -62,11 +62,26 @@ def test_a_checkpoint_whose_bytes_changed_fails_its_checksum(tmp_path):
         _files.read_checkpoint(path)
 
 
-def test_a_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):
-    grid = tmp_path / "grid.toml"
+@pytest.fixture(scope="module")
+def short_reference(tmp_path_factory) -> tuple[Path, Path]:
+    """GRID's config and its folder, trained straight through."""
+    tmp = tmp_path_factory.mktemp("short")
+    grid = tmp / "grid.toml"
     grid.write_text(GRID)
-    reference, out = tmp_path / "reference", tmp_path / "killed"
-    assert sweep("--config", grid, "--out", reference, "--workers", 1).returncode == 0
+    assert sweep("--config", grid, "--out", tmp / "reference", "--workers", 1).returncode == 0
+    return grid, tmp / "reference"
+
+
+def _assert_same_files(out: Path, reference: Path) -> None:
+    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+
+
+def test_a_truncated_checkpoint_falls_back_to_the_previous_one(short_reference, tmp_path):
+    grid, reference = short_reference
+    out = tmp_path / "killed"
     checkpoint = out / "checkpoint" / "stream.npz"
     kill_once_written(_files.previous(checkpoint), "--config", grid, "--out", out, "--workers", 1)
     hopeless = tmp_path / "hopeless"
@@ -78,10 +93,7 @@ def test_a_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):
     warnings = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 1 and f"{checkpoint} cannot be read" in warnings[0], result.stderr
     assert warnings[0].endswith(f"resuming from the previous checkpoint {_files.previous(checkpoint)}")
-    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
-        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
-    a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
-    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+    _assert_same_files(out, reference)
 
     # Both checkpoints unusable: one line, exit 2, nothing written.
     for path in (hopeless / "checkpoint" / "stream.npz", _files.previous(hopeless / "checkpoint" / "stream.npz")):
@@ -156,10 +168,7 @@ def long_reference(tmp_path_factory) -> tuple[Path, Path]:
 def _assert_resumes_to(out: Path, reference: Path) -> None:
     result = sweep("--resume", "--out", out, "--workers", 1)  # another layout of executors
     assert result.returncode == 0, result.stderr
-    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
-        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
-    a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
-    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+    _assert_same_files(out, reference)
 
 
 @pytest.mark.parametrize(("signum", "to_group"), [(signal.SIGINT, True), (signal.SIGTERM, False)])
@@ -263,3 +272,38 @@ def test_a_folder_in_use_is_refused_in_one_line(long_reference, tmp_path):
     result = sweep("--resume", "--out", out, "--workers", 1)
     assert result.returncode == 0, result.stderr
     assert not (out / _files.LOCK_FILE).exists()
+
+
+# ------------------------------------------------------------------ full disk
+
+
+def test_a_full_disk_ends_in_one_line_and_resume_completes_the_folder(short_reference, tmp_path):
+    # The disk fills while results.nc is written (a test hook of _files: no tmpfs needed).
+    grid, reference = short_reference
+    out = tmp_path / "full"
+    argv = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out]
+    env = {**os.environ, _files.FULL_DISK_HOOK: "results.nc"}
+    result = subprocess.run(list(map(str, argv)), cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1, result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {out / 'results.nc'}: no space left on the device") and "free" in last
+    assert last.endswith("free some space and continue with --resume") and "Traceback" not in result.stderr
+    assert _files.read_checkpoint(out / "checkpoint" / "stream.npz")  # the last good checkpoint, intact
+    assert not (out / "results.nc").exists() and not (out / "metadata.json").exists()
+    _assert_resumes_to(out, reference)
+
+
+def test_a_run_that_cannot_fit_on_the_disk_is_refused_at_once(tmp_path):
+    import math
+
+    import cartq_jax as cq
+
+    bins = (40, 40, 40, 40)
+    per_agent = cq.Shapes(num_states=math.prod(bins), max_edges=41, max_episodes=1000, window=100).bytes_per_agent()
+    seeds = shutil.disk_usage(tmp_path).free // (3 * per_agent) + 1
+    grid = tmp_path / "huge.toml"
+    grid.write_text(f"[run]\nseeds = {seeds}\n[grid]\nbins = [[40, 40, 40, 40]]\n")
+    result = sweep("--config", grid, "--out", tmp_path / "huge")
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert "the run's files need about" in result.stderr and "MiB free" in result.stderr
+    assert not (tmp_path / "huge").exists()

@@ -110,13 +110,28 @@ def _resolve_output(
     return out, config
 
 
-def _check_budget(config: SweepConfig, agents: list[HParams], budget_bytes: int) -> None:
-    """Each shape class of the grid's configurations fits the budget."""
+def _check_budget(config: SweepConfig, agents: list[HParams], budget_bytes: int) -> classes.Layout:
+    """Each shape class of the grid's configurations fits the budget; the classes (one agent per configuration)."""
     layout = classes.plan(stack(agents[:: config.run.seeds]), window=config.run.window)
     try:
         classes.check_budget(layout, budget_bytes)
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    return layout
+
+
+def _check_space(out: Path, layout: classes.Layout, seeds: int) -> None:
+    """Refuse at once a run whose files clearly cannot fit on ``out``'s disk:
+    each agent's whole state, three times (``results.nc`` and
+    ``q_tables.npz``, the checkpoint, the one it replaces)."""
+    needed = 3 * seeds * sum(s.bytes_per_agent() * len(layout.agents(c)) for c, s in enumerate(layout.classes))
+    existing = next((p for p in (out, *out.parents) if p.exists()), Path("."))
+    free = shutil.disk_usage(existing).free
+    if needed > free:
+        raise InputError(
+            f"{out}: the run's files need about {needed / 2**20:,.1f} MiB and {existing} has "
+            f"{free / 2**20:,.1f} MiB free; free some space or choose another --out"
+        )
 
 
 def prepare(
@@ -171,7 +186,7 @@ def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search
     out_given = out
     out, config = _resolve_output(config, None if out is None else Path(out), name, resume, overwrite, search)
     configs, agents = agents_lib.build_agents(config, budget)
-    _check_budget(config, agents, budget)
+    _check_space(out, _check_budget(config, agents, budget), config.run.seeds)
     if config.space:  # every value [space] can give, before anything is written
         agents_lib.validate_space(config, budget)
     _check_search(config)

@@ -171,9 +171,12 @@ def _assert_resumes_to(out: Path, reference: Path) -> None:
     _assert_same_files(out, reference)
 
 
-@pytest.mark.parametrize(("signum", "to_group"), [(signal.SIGINT, True), (signal.SIGTERM, False)])
+@pytest.mark.parametrize(
+    ("signum", "to_group"), [(signal.SIGINT, True), (signal.SIGTERM, False), (signal.SIGKILL, False)]
+)
 def test_a_signal_writes_a_checkpoint_and_ends_in_one_line(long_reference, tmp_path, signum, to_group):
-    # Ctrl-C reaches the whole process group; a scheduler's SIGTERM, the driver.
+    # Ctrl-C reaches the whole process group; a scheduler's SIGTERM, the
+    # driver; SIGKILL (the OOM killer, a grace period's end) cannot be caught.
     grid, reference = long_reference
     out = tmp_path / "signalled"
     proc = _training(grid, out)
@@ -182,6 +185,11 @@ def test_a_signal_writes_a_checkpoint_and_ends_in_one_line(long_reference, tmp_p
     else:
         os.kill(proc.pid, signum)
     _, stderr = proc.communicate(timeout=60)
+    if signum == signal.SIGKILL:  # its workers die with it (PR_SET_PDEATHSIG)
+        assert proc.returncode == -signal.SIGKILL
+        _assert_nothing_left(proc.pid)
+        _assert_resumes_to(out, reference)
+        return
     assert proc.returncode == 128 + signum, stderr
     last = stderr.strip().splitlines()[-1]
     assert last.startswith(f"interrupted by {signal.Signals(signum).name} at ") and "agent-steps (" in last, stderr
@@ -307,3 +315,23 @@ def test_a_run_that_cannot_fit_on_the_disk_is_refused_at_once(tmp_path):
     assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
     assert "the run's files need about" in result.stderr and "MiB free" in result.stderr
     assert not (tmp_path / "huge").exists()
+
+
+def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_reference, tmp_path):
+    grid, reference = long_reference
+    out = tmp_path / "writing"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out, "--workers", "2"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while not (out / "plots").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.005)  # plots/ is made once training is done, while the agents are evaluated
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert stderr.strip().splitlines()[-1].startswith("interrupted by SIGINT; continue with:"), stderr
+    assert "Traceback" not in stderr
+    _assert_nothing_left(proc.pid)
+    assert not (out / "metadata.json").exists() and (out / "checkpoint").exists()
+    _assert_resumes_to(out, reference)

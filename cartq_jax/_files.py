@@ -33,8 +33,11 @@ FULL_DISK_HOOK = "CARTQ_JAX_TEST_FULL_DISK"
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
+def atomic_path(path: str | Path, size: int | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``.
+
+    ``size``: the bytes the file will take, where the writer knows them (for
+    the one line a full disk gives, :class:`~cartq_jax._errors.DiskFull`).
 
     The temporary file keeps ``path``'s suffix so writers that infer a format
     from it (matplotlib, numpy, pillow) behave. On error it is removed and
@@ -59,9 +62,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             raise
         written = tmp.stat().st_size if tmp is not None and tmp.exists() else 0
         free = shutil.disk_usage(path.parent).free if path.parent.exists() else 0
+        need = f"it needs about {size:,} bytes" if size else f"{written:,} bytes of it were written"
         raise DiskFull(
-            f"{path}: no space left on the device ({written:,} bytes written of it when it failed, {free:,} free); "
-            "free some space and continue with --resume"
+            f"{path}: no space left on the device ({need}, {free:,} free); free some space and continue with --resume"
         ) from None
     finally:
         if tmp is not None:
@@ -70,8 +73,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 def write_text(path: str | Path, text: str) -> Path:
     """Atomically write ``text`` (UTF-8) to ``path``."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(text, encoding="utf-8")
+    data = text.encode("utf-8")
+    with atomic_path(path, len(data)) as tmp:
+        tmp.write_bytes(data)
     return Path(path)
 
 
@@ -82,7 +86,7 @@ def write_json(path: str | Path, data: Any) -> Path:
 
 def write_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
     """Atomically write ``arrays`` as an uncompressed ``.npz`` (no pickles)."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with atomic_path(path, sum(np.asarray(a).nbytes for a in arrays.values())) as tmp, open(tmp, "wb") as f:
         np.savez(f, **arrays)
     return Path(path)
 
@@ -122,7 +126,7 @@ def write_checkpoint(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
     back and verified before it replaces ``path``, whose old content is kept
     as :func:`previous` until then."""
     path = Path(path)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, sum(np.asarray(a).nbytes for a in arrays.values())) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays, **{CHECKSUM: _digest(arrays)})
         read_checkpoint(tmp)

@@ -294,7 +294,8 @@ def test_a_full_disk_ends_in_one_line_and_resume_completes_the_folder(short_refe
     result = subprocess.run(list(map(str, argv)), cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 1, result.stderr
     last = result.stderr.strip().splitlines()[-1]
-    assert last.startswith(f"error: {out / 'results.nc'}: no space left on the device") and "free" in last
+    assert last.startswith(f"error: {out / 'results.nc'}: no space left on the device (it needs about "), last
+    assert " bytes, " in last and " free); " in last
     assert last.endswith("free some space and continue with --resume") and "Traceback" not in result.stderr
     assert _files.read_checkpoint(out / "checkpoint" / "stream.npz")  # the last good checkpoint, intact
     assert not (out / "results.nc").exists() and not (out / "metadata.json").exists()

@@ -169,7 +169,7 @@ def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, at
         f"Greedy return under the official CartPole-v1 rules, mean over {run.eval_episodes} episodes"
     )
     ds.attrs.update({k: json.dumps(v) if not isinstance(v, (str, int, float)) else v for k, v in attrs.items()})
-    with _files.atomic_path(path) as tmp:
+    with _files.atomic_path(path, ds.nbytes) as tmp:
         ds.to_netcdf(tmp, engine="h5netcdf")
     return path
 

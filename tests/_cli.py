@@ -1,6 +1,7 @@
-"""What the end-to-end tests of the searches share: the sweep CLI as a
-subprocess, CSV rows, and a run killed with SIGKILL once it has written a file."""
+"""What the end-to-end tests share: the sweep CLI as a subprocess, CSV rows,
+a run killed with SIGKILL once it has written a file, and its process group."""
 
+import contextlib
 import csv
 import os
 import signal
@@ -35,12 +36,13 @@ def rows(path: Path) -> list[dict[str, str]]:
 
 
 def kill_once_written(marker: Path, *args, settle: float = 0.3) -> None:
-    """Start ``experiments.sweep ARGS``, wait until ``marker`` exists (and
-    ``settle`` seconds more), then kill it with SIGKILL; fails if the run
-    ended first."""
+    """Start ``experiments.sweep ARGS`` in its own process group, wait until
+    ``marker`` exists (and ``settle`` seconds more), then kill the driver with
+    SIGKILL; fails if the run ended first, or if any of its processes (its
+    workers) outlives it."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
     )  # fmt: skip
     deadline = time.time() + 120
     while not marker.exists() and time.time() < deadline and proc.poll() is None:
@@ -49,3 +51,24 @@ def kill_once_written(marker: Path, *args, settle: float = 0.3) -> None:
     assert proc.poll() is None, "the run finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    assert_nothing_left(proc.pid)
+
+
+def process_group(pgid: int) -> list[int]:
+    """The live processes of process group ``pgid``."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                pids.append(int(stat.parent.name))
+    return pids
+
+
+def assert_nothing_left(pgid: int) -> None:
+    """No process of group ``pgid`` runs (within 5 s: multiprocessing's
+    resource tracker ends once the driver has; workers die with it)."""
+    deadline = time.time() + 5
+    while process_group(pgid) and time.time() < deadline:
+        time.sleep(0.05)
+    assert process_group(pgid) == [], "a process of the run outlived it"

@@ -15,7 +15,7 @@ import pytest
 import xarray as xr
 
 from cartq_jax import _files
-from tests._cli import ROOT, kill_once_written, sweep
+from tests._cli import ROOT, assert_nothing_left, kill_once_written, sweep
 
 GRID = """
 [run]
@@ -84,6 +84,8 @@ def test_a_truncated_checkpoint_falls_back_to_the_previous_one(short_reference, 
     out = tmp_path / "killed"
     checkpoint = out / "checkpoint" / "stream.npz"
     kill_once_written(_files.previous(checkpoint), "--config", grid, "--out", out, "--workers", 1)
+    if not checkpoint.exists():  # killed between its two renames: the previous one is there, the next is not
+        shutil.copy(_files.previous(checkpoint), checkpoint)
     hopeless = tmp_path / "hopeless"
     shutil.copytree(out, hopeless)
     checkpoint.write_bytes(checkpoint.read_bytes()[: checkpoint.stat().st_size // 2])  # a copy cut short
@@ -108,19 +110,8 @@ def test_a_truncated_checkpoint_falls_back_to_the_previous_one(short_reference, 
 
 # ------------------------------------------------------------------ signals
 
-LONG = GRID.replace("max_episodes = 150", "max_episodes = 600")
-"""Long enough (a checkpoint every round) to be signalled while training."""
-
-
-def _group(pgid: int) -> list[int]:
-    """The live processes of process group ``pgid``."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        with contextlib.suppress(OSError, IndexError):
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-            if int(fields[2]) == pgid and fields[0] != "Z":
-                pids.append(int(stat.parent.name))
-    return pids
+LONG = GRID.replace("max_episodes = 150", "max_episodes = 600").replace("chunk_steps = 100", "chunk_steps = 20")
+"""Long enough (short rounds, a checkpoint after each) to be signalled, and a CLI started, while it trains."""
 
 
 def _workers(driver: int) -> list[int]:
@@ -149,13 +140,6 @@ def _training(grid: Path, out: Path) -> subprocess.Popen:
     return proc
 
 
-def _assert_nothing_left(pgid: int) -> None:
-    deadline = time.time() + 5  # multiprocessing's resource tracker ends once the driver has
-    while _group(pgid) and time.time() < deadline:
-        time.sleep(0.05)
-    assert _group(pgid) == [], "a process of the run outlived it"
-
-
 @pytest.fixture(scope="module")
 def long_reference(tmp_path_factory) -> tuple[Path, Path]:
     tmp = tmp_path_factory.mktemp("faults")
@@ -171,12 +155,10 @@ def _assert_resumes_to(out: Path, reference: Path) -> None:
     _assert_same_files(out, reference)
 
 
-@pytest.mark.parametrize(
-    ("signum", "to_group"), [(signal.SIGINT, True), (signal.SIGTERM, False), (signal.SIGKILL, False)]
-)
+@pytest.mark.parametrize(("signum", "to_group"), [(signal.SIGINT, True), (signal.SIGTERM, False)])
 def test_a_signal_writes_a_checkpoint_and_ends_in_one_line(long_reference, tmp_path, signum, to_group):
-    # Ctrl-C reaches the whole process group; a scheduler's SIGTERM, the
-    # driver; SIGKILL (the OOM killer, a grace period's end) cannot be caught.
+    # Ctrl-C reaches the whole process group; a scheduler's SIGTERM, the driver.
+    # (SIGKILL of the driver: tests._cli.kill_once_written checks that no worker outlives it.)
     grid, reference = long_reference
     out = tmp_path / "signalled"
     proc = _training(grid, out)
@@ -185,33 +167,38 @@ def test_a_signal_writes_a_checkpoint_and_ends_in_one_line(long_reference, tmp_p
     else:
         os.kill(proc.pid, signum)
     _, stderr = proc.communicate(timeout=60)
-    if signum == signal.SIGKILL:  # its workers die with it (PR_SET_PDEATHSIG)
-        assert proc.returncode == -signal.SIGKILL
-        _assert_nothing_left(proc.pid)
-        _assert_resumes_to(out, reference)
-        return
     assert proc.returncode == 128 + signum, stderr
     last = stderr.strip().splitlines()[-1]
     assert last.startswith(f"interrupted by {signal.Signals(signum).name} at ") and "agent-steps (" in last, stderr
     assert last.endswith(f"continue with: python -m experiments.sweep --resume --out {out}")
     assert "Traceback" not in stderr
-    _assert_nothing_left(proc.pid)
+    assert_nothing_left(proc.pid)
     assert (out / "checkpoint" / "stream.npz").exists() and not (out / "summary.csv").exists()
     _assert_resumes_to(out, reference)
 
 
-def test_a_lost_worker_stops_the_run_in_one_line(long_reference, tmp_path):
+def test_a_folder_in_use_is_refused_and_a_lost_worker_stops_the_run(long_reference, tmp_path):
+    import socket
+
     grid, reference = long_reference
     out = tmp_path / "lost"
     proc = _training(grid, out)
-    victim = _workers(proc.pid)[1]
-    os.kill(victim, signal.SIGKILL)
-    _, stderr = proc.communicate(timeout=60)
+    try:
+        result = sweep("--resume", "--out", out)
+        assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+        assert f"{out}: in use by process {proc.pid} on {socket.gethostname()}" in result.stderr
+        victim = _workers(proc.pid)[1]
+        os.kill(victim, signal.SIGKILL)  # the OOM killer's way
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 1, stderr
     last = stderr.strip().splitlines()[-1]
     assert last.startswith(f"error: training worker 1 (pid {victim}) was killed by SIGKILL"), stderr
     assert "Traceback" not in stderr
-    _assert_nothing_left(proc.pid)
+    assert_nothing_left(proc.pid)
+    assert not (out / _files.LOCK_FILE).exists()  # released on the way out
     _assert_resumes_to(out, reference)
 
 
@@ -261,25 +248,6 @@ def test_default_folders_of_runs_started_at_once_are_distinct(tmp_path):
         assert p.wait(timeout=300) == 0, p.stderr.read()
     made = sorted((tmp_path / "results").glob("grid-*"))
     assert len(made) == 2 and all((m / "metadata.json").exists() and not (m / ".lock").exists() for m in made)
-
-
-def test_a_folder_in_use_is_refused_in_one_line(long_reference, tmp_path):
-    import socket
-
-    grid, _ = long_reference
-    out = tmp_path / "busy"
-    proc = _training(grid, out)
-    try:
-        result = sweep("--resume", "--out", out)
-        assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
-        assert f"{out}: in use by process {proc.pid} on {socket.gethostname()}" in result.stderr
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)  # a crash: the lock it leaves is stale
-        proc.wait()
-    assert (out / _files.LOCK_FILE).exists()
-    result = sweep("--resume", "--out", out, "--workers", 1)
-    assert result.returncode == 0, result.stderr
-    assert not (out / _files.LOCK_FILE).exists()
 
 
 # ------------------------------------------------------------------ full disk
@@ -333,6 +301,6 @@ def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_refer
     assert proc.returncode == 130, stderr
     assert stderr.strip().splitlines()[-1].startswith("interrupted by SIGINT; continue with:"), stderr
     assert "Traceback" not in stderr
-    _assert_nothing_left(proc.pid)
+    assert_nothing_left(proc.pid)
     assert not (out / "metadata.json").exists() and (out / "checkpoint").exists()
     _assert_resumes_to(out, reference)

@@ -62,14 +62,18 @@ def test_a_checkpoint_whose_bytes_changed_fails_its_checksum(tmp_path):
         _files.read_checkpoint(path)
 
 
+def _reference(tmp_path_factory, text: str, workers: int) -> tuple[Path, Path]:
+    """A grid file of ``text`` and its folder, trained straight through."""
+    tmp = tmp_path_factory.mktemp("reference")
+    grid = tmp / "grid.toml"
+    grid.write_text(text)
+    assert sweep("--config", grid, "--out", tmp / "reference", "--workers", workers).returncode == 0
+    return grid, tmp / "reference"
+
+
 @pytest.fixture(scope="module")
 def short_reference(tmp_path_factory) -> tuple[Path, Path]:
-    """GRID's config and its folder, trained straight through."""
-    tmp = tmp_path_factory.mktemp("short")
-    grid = tmp / "grid.toml"
-    grid.write_text(GRID)
-    assert sweep("--config", grid, "--out", tmp / "reference", "--workers", 1).returncode == 0
-    return grid, tmp / "reference"
+    return _reference(tmp_path_factory, GRID, workers=1)
 
 
 def _assert_same_files(out: Path, reference: Path) -> None:
@@ -142,11 +146,7 @@ def _training(grid: Path, out: Path) -> subprocess.Popen:
 
 @pytest.fixture(scope="module")
 def long_reference(tmp_path_factory) -> tuple[Path, Path]:
-    tmp = tmp_path_factory.mktemp("faults")
-    grid = tmp / "long.toml"
-    grid.write_text(LONG)
-    assert sweep("--config", grid, "--out", tmp / "reference", "--workers", 2).returncode == 0
-    return grid, tmp / "reference"
+    return _reference(tmp_path_factory, LONG, workers=2)
 
 
 def _assert_resumes_to(out: Path, reference: Path) -> None:

@@ -26,7 +26,9 @@ makes on it, is the same on every run of the same layout.
 The driver checkpoints the whole run (the scheduler's state, paused agents, the
 slots' contents, finished agents' results) in one atomic file at the end of
 the first round past every ``checkpoint_seconds``; :func:`drive` with
-``resume`` continues from it, slot for slot.
+``resume`` continues from it, slot for slot. A SIGINT or SIGTERM while it
+trains ends the run after one more round that is checkpointed
+(:class:`~cartq_jax._errors.Interrupted`), so a preempted job loses no work.
 """
 
 from __future__ import annotations
@@ -905,6 +907,11 @@ def drive(
 
     Returns:
         Every complete agent's results, and timings.
+
+    Raises:
+        Interrupted: SIGINT or SIGTERM came (in the main thread); the round in
+            flight and one more were trained and checkpointed first.
+        CheckpointError: ``resume`` with a checkpoint of another run, or none usable.
     """
     run = _Run(scheduler, executors, hparams, classes)
     path = None if checkpoint_dir is None else Path(checkpoint_dir) / CHECKPOINT_FILE

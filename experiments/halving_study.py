@@ -177,16 +177,21 @@ def _ci_text(score: dict) -> str:
 
 
 def report(out: Path, grid_dir: Path, halving_dir: Path, caveat: dict, labels: list[str], rungs: list[dict]) -> str:
+    """``report.md`` (the head-to-head table, then the caveat) and ``caveat.json``; the report's text."""
     grid = json.loads((grid_dir / "metadata.json").read_text())
     halv = json.loads((halving_dir / "metadata.json").read_text())
+    text = "\n".join([*_head_to_head(grid, halv, labels), *_caveat_lines(caveat, labels, rungs)])
+    _files.write_text(out / "report.md", text)
+    _files.write_json(out / "caveat.json", {**caveat, "by_min_episodes": rungs})
+    return text
+
+
+def _head_to_head(grid: dict, halv: dict, labels: list[str]) -> list[str]:
+    """The grid's and halving's winners on the held-out seeds, and what each search cost."""
     share = halv["agent_steps_search"] / grid["agent_steps_search"]
     g, h = grid["heldout"], halv["heldout"]
     within = g["iqm_ci"][0] <= h["iqm"] <= g["iqm_ci"][1]
-    groups = caveat["groups"]
-    n = len(groups)
-    dropped = [x for x in groups if x["halving_pick"] != caveat["best"]]
-    grid_missed = [x for x in groups if x["grid_pick"] != caveat["best"]]
-    lines = [
+    return [
         "# Successive halving against the full default grid",
         "",
         f"Grid: {len(labels)} configurations x {TUNING_SEEDS} tuning seeds, {HELDOUT_SEEDS} held-out seeds "
@@ -200,6 +205,16 @@ def report(out: Path, grid_dir: Path, halving_dir: Path, caveat: dict, labels: l
         f"Halving's winner {'lies' if within else 'does not lie'} within the grid best's held-out CI, "
         f"for {share:.1%} of the grid's agent-steps.",
         "",
+    ]
+
+
+def _caveat_lines(caveat: dict, labels: list[str], rungs: list[dict]) -> list[str]:
+    """How often halving, replayed on disjoint seed groups, drops the configuration every seed ranks best."""
+    groups = caveat["groups"]
+    n = len(groups)
+    dropped = [x for x in groups if x["halving_pick"] != caveat["best"]]
+    grid_missed = [x for x in groups if x["grid_pick"] != caveat["best"]]
+    return [
         f"## The pruning caveat, over {caveat['seeds']} seeds",
         "",
         f"The configuration all {caveat['seeds']} seeds rank best: {labels[caveat['best']]} "
@@ -234,10 +249,6 @@ def report(out: Path, grid_dir: Path, halving_dir: Path, caveat: dict, labels: l
         ),
         "",
     ]
-    text = "\n".join(lines)
-    _files.write_text(out / "report.md", text)
-    _files.write_json(out / "caveat.json", {**caveat, "by_min_episodes": rungs})
-    return text
 
 
 @_cli.entry_point

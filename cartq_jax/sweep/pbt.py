@@ -206,8 +206,19 @@ def exploit_explore(
     if n == 0:
         return Step(parent=index, values=values, exploited=jnp.zeros(members, bool))
     parent_key, coin_key, factor_key, sample_key = jax.random.split(key, 4)
+    parent, exploited = _exploit(parent_key, scores, group, n)
+    source = values[parent]  # (M, D)
+    explored = _explore((coin_key, factor_key, sample_key), source, dims, resample_probability, factors)
+    new_values = jnp.where(exploited[:, None], explored, values)  # (M, D)
+    return Step(parent=parent, values=new_values.astype(values.dtype), exploited=exploited)
 
-    # Rank: NaN last, then score descending, then index ascending.
+
+def _exploit(key: jax.Array, scores: jax.Array, group: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+    """Rank the members (NaN last, then score descending, then index) and let
+    each of the bottom ``n`` pick a top member of its own group uniformly:
+    ``(parent, exploited)``, each (M,)."""
+    members = scores.shape[0]
+    index = jnp.arange(members, dtype=jnp.int32)  # (M,)
     missing = jnp.isnan(scores)  # (M,)
     finite = jnp.where(missing, 0.0, scores)  # (M,)
     # index as the last key breaks ties; lax.sort compares 0.0 and -0.0 as equal.
@@ -215,17 +226,18 @@ def exploit_explore(
     rank = jnp.zeros(members, jnp.int32).at[order].set(index)  # (M,) 0 = best
     top = order[:n]  # (n,)
     bottom = rank >= members - n  # (M,)
-
-    # Exploit: a uniform choice among the top members of one's own group.
     candidate = group[top][None, :] == group[:, None]  # (M, n)
     logits = jnp.where(candidate, 0.0, -jnp.inf)  # (M, n)
-    choice = jax.random.categorical(parent_key, logits, axis=-1)  # (M,) index into top
+    choice = jax.random.categorical(key, logits, axis=-1)  # (M,) index into top
     exploited = bottom & candidate.any(axis=1)  # (M,)
-    parent = jnp.where(exploited, top[choice], index).astype(jnp.int32)  # (M,)
-    source = values[parent]  # (M, D)
+    return jnp.where(exploited, top[choice], index).astype(jnp.int32), exploited
 
-    # Explore.
-    dtype = values.dtype
+
+def _explore(keys, source: jax.Array, dims: Dims, resample_probability, factors: tuple[float, float]) -> jax.Array:
+    """``source`` (M, D) explored per (member, dim) by :func:`exploit_explore`'s
+    rules; ``keys``: the resample coin's, the factor coin's and the samples'."""
+    coin_key, factor_key, sample_key = keys
+    dtype = source.dtype
     kind = jnp.asarray(dims.kind)[None, :]  # (1, D)
     low = jnp.asarray(dims.low, dtype)[None, :]  # (1, D)
     high = jnp.asarray(dims.high, dtype)[None, :]  # (1, D)
@@ -252,12 +264,9 @@ def exploit_explore(
     new_float = jnp.clip(jnp.where(resample, drawn_float, perturbed_float), low, high)
     new_int = jnp.clip(jnp.where(resample, drawn_int, perturbed_int), low, high)
     new_index = jnp.clip(jnp.where(resample, drawn_index, perturbed_index), 0.0, last)
-    explored = jax.lax.select_n(
+    return jax.lax.select_n(
         jnp.broadcast_to(kind, shape), new_float, new_int, new_index, source
     )  # (M, D), by kind: CONTINUOUS, INTEGER, ORDINAL, FIXED
-
-    new_values = jnp.where(exploited[:, None], explored, values)  # (M, D)
-    return Step(parent=parent, values=new_values.astype(dtype), exploited=exploited)
 
 
 # --------------------------------------------------------------- the scheduler

@@ -9,7 +9,8 @@ the scheduler: an agent stops when its budget is spent, when it reached the
 threshold under ``stop_on_threshold``, or at the episode ``limit`` its work
 item gave it (a rung of a search). A stopped agent's slot is refilled in the
 next round, so slots never wait on a batch's slowest agent, and each
-class's chunk program is compiled once per executor (:class:`Programs`).
+class's chunk program is compiled once per process (:func:`compiled`), for
+every executor and every later run of the same shapes (:class:`Programs`).
 
 An agent stopped at a rung is *paused*: its whole state is kept and, if the
 scheduler resumes it, it continues exactly where it stopped. An agent's results
@@ -33,6 +34,7 @@ trains ends the run after one more round that is checkpointed
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import contextlib
 import dataclasses
@@ -44,7 +46,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -172,6 +174,66 @@ def _compiler() -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cartq-compile")
 
 
+class _Programs(NamedTuple):
+    """One shape class's jitted programs, each running the single-device
+    program on every device's own agents (``shard_map``)."""
+
+    chunk: Any  # (state, hparams) -> state: chunk_steps steps (state donated)
+    init: Any  # (key_data, hparams) -> state
+    refill: Any  # (state, key_data, hparams, mask) -> state (state donated)
+    summaries: Any  # (state, hparams, budget) -> (rolling means, policy tables, done)
+    evaluate: Any  # (keys, q_tables, hparams, count) -> (returns, lengths)
+
+
+@functools.lru_cache(maxsize=32)
+def _programs(shapes: Shapes, chunk_steps: int, eval_episodes: int, lanes: int, devices: tuple) -> _Programs:
+    """The jitted programs of one class on ``devices``, built once per process:
+    a later run (a second sweep in a notebook, a search's held-out retraining)
+    reuses their traces and, through :func:`compiled`, their executables."""
+    mesh = Mesh(np.asarray(devices), ("agents",))
+    spec = PartitionSpec("agents")
+
+    def sharded(fn, n_in, n_out=1):
+        outs = spec if n_out == 1 else (spec,) * n_out
+        return jax.shard_map(fn, mesh=mesh, in_specs=(spec,) * n_in, out_specs=outs, check_vma=False)
+
+    evaluate = functools.partial(_evaluate_device, shapes=shapes, num_episodes=eval_episodes, lanes=lanes)
+    return _Programs(
+        chunk=jax.jit(
+            sharded(functools.partial(step.run_batch_fn, shapes=shapes, num_steps=chunk_steps), 2), donate_argnums=0
+        ),
+        init=jax.jit(sharded(functools.partial(_init, shapes=shapes), 2)),
+        refill=jax.jit(sharded(functools.partial(_refill, shapes=shapes), 4), donate_argnums=0),
+        summaries=jax.jit(sharded(functools.partial(_summaries, shapes=shapes), 3, 3)),
+        evaluate=jax.jit(sharded(evaluate, 4, 2)),
+    )
+
+
+_EXECUTABLES: collections.OrderedDict[tuple, Any] = collections.OrderedDict()
+_EXECUTABLES_LOCK = threading.Lock()
+_MAX_EXECUTABLES = 32
+
+
+def compiled(program: Any, args: tuple, compile_fn: Callable[[], Any]) -> Any:
+    """``compile_fn()``'s executable of ``program`` for arguments like
+    ``args``, compiled once per process: the key is the program (one of
+    :func:`_programs`'), the arguments' tree, and each leaf's type (shape,
+    dtype, weak type) and sharding. The same executable gives the same bits,
+    so a hit changes no result; it keeps the last :data:`_MAX_EXECUTABLES`."""
+    leaves, tree = jax.tree.flatten(args)
+    key = (program, tree, tuple((jax.typeof(x), x.sharding) for x in leaves))
+    with _EXECUTABLES_LOCK:
+        if key in _EXECUTABLES:
+            _EXECUTABLES.move_to_end(key)
+            return _EXECUTABLES[key]
+    executable = compile_fn()  # outside the lock: compiles may overlap (a duplicate is only wasted time)
+    with _EXECUTABLES_LOCK:
+        _EXECUTABLES[key] = executable
+        while len(_EXECUTABLES) > _MAX_EXECUTABLES:
+            _EXECUTABLES.popitem(last=False)
+    return executable
+
+
 class SlotTrainer:
     """An executor: ``slots_per_device`` slots on each of this process's
     devices, one compiled chunk program for all of them.
@@ -203,30 +265,9 @@ class SlotTrainer:
         self.union = shapes if union is None else union
         self.devices = jax.devices()
         self.size = slots_per_device * len(self.devices)
-        mesh = Mesh(np.asarray(self.devices), ("agents",))
-        self.sharding = NamedSharding(mesh, PartitionSpec("agents"))
-        spec = PartitionSpec("agents")
-
-        def sharded(fn, n_in, n_out=1):
-            outs = spec if n_out == 1 else (spec,) * n_out
-            return jax.shard_map(fn, mesh=mesh, in_specs=(spec,) * n_in, out_specs=outs, check_vma=False)
-
-        # Every device runs the single-device program on its own agents.
-        self._chunk = jax.jit(
-            sharded(functools.partial(step.run_batch_fn, shapes=shapes, num_steps=chunk_steps), 2), donate_argnums=0
-        )
-        self._init = jax.jit(sharded(functools.partial(_init, shapes=shapes), 2))
-        self._refill = jax.jit(sharded(functools.partial(_refill, shapes=shapes), 4), donate_argnums=0)
-        self._summaries = jax.jit(sharded(functools.partial(_summaries, shapes=shapes), 3, 3))
-        self._evaluate = jax.jit(
-            sharded(
-                functools.partial(
-                    _evaluate_device, shapes=shapes, num_episodes=max(eval_episodes, 1), lanes=greedy.lanes()
-                ),
-                4,
-                2,
-            )
-        )
+        self.sharding = NamedSharding(Mesh(np.asarray(self.devices), ("agents",)), PartitionSpec("agents"))
+        programs = _programs(shapes, chunk_steps, max(eval_episodes, 1), greedy.lanes(), tuple(self.devices))
+        self._chunk, self._init, self._refill, self._summaries, self._evaluate = programs
         self._evaluator = None  # compiled at the first evaluation
         self._compiled = None
         self._compiling: concurrent.futures.Future | None = None
@@ -250,9 +291,13 @@ class SlotTrainer:
         def build():
             hp = self._put(self.hp_host)
             state = self._init(self._put(self.key_host), hp)
-            return step.compile_chunk(self._chunk, state, hp, self.size // len(self.devices))
+            return self._compile_chunk(state, hp)
 
         self._compiling = _compiler().submit(build)
+
+    def _compile_chunk(self, state: trainer.TrainState, hp: HParams):
+        per_device = self.size // len(self.devices)
+        return compiled(self._chunk, (state, hp), lambda: step.compile_chunk(self._chunk, state, hp, per_device))
 
     # ------------------------------------------------------------ host <-> device
 
@@ -316,8 +361,7 @@ class SlotTrainer:
                 if self._compiling is not None:
                     self._compiled = self._compiling.result()
                 else:
-                    per_device = self.size // len(self.devices)
-                    self._compiled = step.compile_chunk(self._chunk, self.state, self.hp_dev, per_device)
+                    self._compiled = self._compile_chunk(self.state, self.hp_dev)
                 self.compile_s += time.perf_counter() - t0
                 t0 = time.perf_counter()
             deadline = t0 + seconds
@@ -392,7 +436,7 @@ class SlotTrainer:
         )
         if self._evaluator is None:
             options = xla_cpu.chunk_compiler_options(greedy.lanes(), jax.default_backend())
-            self._evaluator = self._evaluate.lower(*args).compile(compiler_options=options)
+            self._evaluator = compiled(self._evaluate, args, lambda: self._evaluate.lower(*args).compile(options))
         returns = distributed.to_host(self._evaluator(*args)[0])[:n]
         return returns.mean(axis=1), returns.std(axis=1)
 

@@ -58,6 +58,15 @@ def lanes(backend: str | None = None) -> int:
     return CPU_LANES if backend == "cpu" else 1 << 30
 
 
+def evaluation_shapes(shapes: Shapes) -> Shapes:
+    """The part of ``shapes`` greedy play depends on (the table's layout:
+    rows, tilings, edges), the rest set to fixed values: classes and runs that
+    differ only in what training needs (episodes, window, history, features)
+    share one evaluation program."""
+    return Shapes(num_states=shapes.num_states, max_edges=shapes.max_edges, max_episodes=1, window=1,
+                  tilings=shapes.tilings)  # fmt: skip
+
+
 def _lane_rows(discs: tuple[ScalarDiscretizer, ...], tilings: jax.Array, state: env.EnvState, shapes: Shapes):
     """The (lanes, tilings) table rows of each lane's state."""
     obs = env.state_values(state)

@@ -182,22 +182,25 @@ class _Programs(NamedTuple):
     init: Any  # (key_data, hparams) -> state
     refill: Any  # (state, key_data, hparams, mask) -> state (state donated)
     summaries: Any  # (state, hparams, budget) -> (rolling means, policy tables, done)
-    evaluate: Any  # (keys, q_tables, hparams, count) -> (returns, lengths)
+
+
+def _sharded(fn, devices: tuple, n_in: int, n_out: int = 1):
+    """``fn`` run by every device of ``devices`` on its own agents (``shard_map`` over their leading axis)."""
+    spec = PartitionSpec("agents")
+    outs = spec if n_out == 1 else (spec,) * n_out
+    mesh = Mesh(np.asarray(devices), ("agents",))
+    return jax.shard_map(fn, mesh=mesh, in_specs=(spec,) * n_in, out_specs=outs, check_vma=False)
 
 
 @functools.lru_cache(maxsize=32)
-def _programs(shapes: Shapes, chunk_steps: int, eval_episodes: int, lanes: int, devices: tuple) -> _Programs:
+def _programs(shapes: Shapes, chunk_steps: int, devices: tuple) -> _Programs:
     """The jitted programs of one class on ``devices``, built once per process:
     a later run (a second sweep in a notebook, a search's held-out retraining)
     reuses their traces and, through :func:`compiled`, their executables."""
-    mesh = Mesh(np.asarray(devices), ("agents",))
-    spec = PartitionSpec("agents")
 
     def sharded(fn, n_in, n_out=1):
-        outs = spec if n_out == 1 else (spec,) * n_out
-        return jax.shard_map(fn, mesh=mesh, in_specs=(spec,) * n_in, out_specs=outs, check_vma=False)
+        return _sharded(fn, devices, n_in, n_out)
 
-    evaluate = functools.partial(_evaluate_device, shapes=shapes, num_episodes=eval_episodes, lanes=lanes)
     return _Programs(
         chunk=jax.jit(
             sharded(functools.partial(step.run_batch_fn, shapes=shapes, num_steps=chunk_steps), 2), donate_argnums=0
@@ -205,8 +208,17 @@ def _programs(shapes: Shapes, chunk_steps: int, eval_episodes: int, lanes: int, 
         init=jax.jit(sharded(functools.partial(_init, shapes=shapes), 2)),
         refill=jax.jit(sharded(functools.partial(_refill, shapes=shapes), 4), donate_argnums=0),
         summaries=jax.jit(sharded(functools.partial(_summaries, shapes=shapes), 3, 3)),
-        evaluate=jax.jit(sharded(evaluate, 4, 2)),
     )
+
+
+@functools.lru_cache(maxsize=32)
+def _evaluation_program(shapes: Shapes, num_episodes: int, lanes: int, devices: tuple):
+    """The jitted evaluation program ``(keys, q_tables, hparams, count) ->
+    (returns, lengths)`` of tables of ``shapes`` on ``devices``, one per
+    :func:`~cartq_jax.engine.greedy.evaluation_shapes` (``shapes`` is one):
+    every class and run whose tables are laid out alike shares it."""
+    evaluate = functools.partial(_evaluate_device, shapes=shapes, num_episodes=num_episodes, lanes=lanes)
+    return jax.jit(_sharded(evaluate, devices, 4, 2))
 
 
 _EXECUTABLES: collections.OrderedDict[tuple, Any] = collections.OrderedDict()
@@ -266,8 +278,10 @@ class SlotTrainer:
         self.devices = jax.devices()
         self.size = slots_per_device * len(self.devices)
         self.sharding = NamedSharding(Mesh(np.asarray(self.devices), ("agents",)), PartitionSpec("agents"))
-        programs = _programs(shapes, chunk_steps, max(eval_episodes, 1), greedy.lanes(), tuple(self.devices))
-        self._chunk, self._init, self._refill, self._summaries, self._evaluate = programs
+        devices = tuple(self.devices)
+        self._chunk, self._init, self._refill, self._summaries = _programs(shapes, chunk_steps, devices)
+        evaluation = greedy.evaluation_shapes(shapes)
+        self._evaluate = _evaluation_program(evaluation, max(eval_episodes, 1), greedy.lanes(), devices)
         self._evaluator = None  # compiled at the first evaluation
         self._compiled = None
         self._compiling: concurrent.futures.Future | None = None

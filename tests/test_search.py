@@ -2,6 +2,7 @@
 and ASHA over a grid's configurations, streamed through fixed slots, and the
 held-out ending every search shares."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -192,17 +193,19 @@ def test_a_search_does_not_depend_on_workers_or_chunks(searched, tmp_path, layou
 
 
 def test_a_search_resumed_after_kill_9_gives_identical_files(searched, tmp_path):
+    # The reference is the search run straight through (chunks of 300 steps): its files do not depend
+    # on the chunk size (the test above), and chunks of 50 give the checkpoints time to be killed.
     grid = _grid(tmp_path, chunk=50)
-    reference = tmp_path / "reference"
-    assert sweep("--config", grid, "--out", reference, "--workers", 1).returncode == 0
     out = tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 1)
     assert not (out / "search.csv").exists()
     result = sweep("--resume", "--out", out)
     assert result.returncode == 0, result.stderr
     for name in SEARCH_FILES:
-        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
-    assert load_config(out / "best.toml") == load_config(reference / "best.toml")
+        assert (out / name).read_bytes() == (searched / name).read_bytes(), name
+    want = load_config(searched / "best.toml")
+    want = dataclasses.replace(want, run=dataclasses.replace(want.run, chunk_steps=50))
+    assert load_config(out / "best.toml") == want
 
 
 def test_asha_with_brackets_promotes_by_the_recorded_order_of_arrival(full_grid, tmp_path):

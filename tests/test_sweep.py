@@ -195,10 +195,11 @@ def test_checkpoints_of_another_state_layout_are_refused_on_resume(finished, tmp
 
 
 @pytest.mark.parametrize("resume_processes", [2])  # one process: tests/test_classes.py, on a mixed sweep
-def test_resume_after_kill_9_gives_identical_results(tmp_path, resume_processes):
+def test_resume_after_kill_9_gives_identical_results(finished, tmp_path, resume_processes):
+    # The reference is `finished` (chunks of 500 steps, another layout): results depend on neither
+    # (test_results_do_not_depend_on_devices_processes_or_chunk_size); chunks of 100 give time to kill.
     grid = _grid(tmp_path, chunk=100)
-    reference = tmp_path / "reference"
-    assert sweep("--config", grid, "--out", reference).returncode == 0
+    reference = finished
     out = tmp_path / "killed"
     proc = subprocess.Popen(
         [
@@ -230,8 +231,10 @@ def test_resume_after_kill_9_gives_identical_results(tmp_path, resume_processes)
     else:  # process 0 reads the checkpoint and sends it to process 1
         for p in _multi_process(2, "--resume", "--out", out):
             assert p.returncode == 0, p.stderr[-3000:]
-    for name in ("summary.csv", "stats.csv", "q_tables.npz", "config.toml"):
+    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    config = (reference / "config.toml").read_text()
+    assert (out / "config.toml").read_text() == config.replace("chunk_steps = 500", "chunk_steps = 100")
     a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
     xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
     assert '"resumed": true' in (out / "metadata.json").read_text()

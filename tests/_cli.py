@@ -30,6 +30,11 @@ def assert_one_error_line(module: str, args, expected: str) -> None:
     assert expected in result.stderr and "Traceback" not in result.stderr
 
 
+def resolved_config(path: Path) -> str:
+    """A saved ``config.toml`` without its first line, which names the file it came from."""
+    return path.read_text().split("\n", 1)[1]
+
+
 def rows(path: Path) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))

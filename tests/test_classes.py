@@ -16,7 +16,7 @@ from cartq_jax.hparams import trace_length
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import run as run_lib
-from tests._cli import assert_one_error_line, kill_once_written, sweep
+from tests._cli import assert_one_error_line, kill_once_written, resolved_config, sweep
 
 COARSE = dict(bins=(1, 1, 6, 12), bounds=((-4.8, 4.8), (-0.5, 0.5), (-0.418879, 0.418879), (-0.872665, 0.872665)))
 PRESETS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
@@ -25,7 +25,7 @@ MIXED = """
 [run]
 seed = 3
 seeds = 2
-max_episodes = 40
+max_episodes = 120
 window = 10
 eval_episodes = 2
 chunk_steps = 100
@@ -117,12 +117,19 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in r.items() if k != "config"} for r in csv.DictReader(f)]
 
 
-def test_every_agent_of_a_mixed_sweep_trains_as_its_configuration_swept_alone(tmp_path):
+@pytest.fixture(scope="module")
+def mixed_run(tmp_path_factory) -> Path:
+    """The four-class grid, swept in this process on one executor."""
+    out = tmp_path_factory.mktemp("mixed") / "mixed"
+    run_lib.run_sweep(config_lib.parse_config(_mixed()), out, workers=1)
+    return out
+
+
+def test_every_agent_of_a_mixed_sweep_trains_as_its_configuration_swept_alone(mixed_run, tmp_path):
     config = config_lib.parse_config(_mixed())
     _, agents = agents_lib.build_agents(config, 1 << 30)
     layout = classes.plan(cq.stack(agents), window=config.run.window)
     assert len(layout.classes) == 4
-    run_lib.run_sweep(config, tmp_path / "mixed", workers=1)
     expected, tables = [], []
     for tilings in (1, 2):  # the grid's order: the discretizer axis, then lambda_
         for lam in ("0.0", "0.5"):
@@ -131,23 +138,25 @@ def test_every_agent_of_a_mixed_sweep_trains_as_its_configuration_swept_alone(tm
             expected += _rows(alone / "summary.csv")
             with np.load(alone / "q_tables.npz") as f:
                 tables.append(f["q_0"])
-    assert _rows(tmp_path / "mixed" / "summary.csv") == expected
-    with np.load(tmp_path / "mixed" / "q_tables.npz") as f:  # every agent's table, whatever program trained it
+    assert _rows(mixed_run / "summary.csv") == expected
+    with np.load(mixed_run / "q_tables.npz") as f:  # every agent's table, whatever program trained it
         for c, table in enumerate(tables):
             np.testing.assert_array_equal(f[f"q_{c}"], table)
 
 
-def test_resume_after_kill_9_during_a_mixed_sweep_gives_identical_files(tmp_path):
+def test_resume_after_kill_9_during_a_mixed_sweep_gives_identical_files(mixed_run, tmp_path):
+    # The reference is the module's run: one executor in this process; the killed run has two
+    # worker processes and resumes on one (results depend on neither).
     grid = tmp_path / "mixed.toml"
-    grid.write_text(_mixed().replace("max_episodes = 40", "max_episodes = 120"))
-    reference, out = tmp_path / "reference", tmp_path / "killed"
-    assert sweep("--config", grid, "--out", reference, "--workers", 2).returncode == 0
+    grid.write_text(_mixed())
+    reference, out = mixed_run, tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 2)
     assert not (out / "summary.csv").exists()
     result = sweep("--resume", "--out", out, "--workers", 1)  # another layout of executors
     assert result.returncode == 0, result.stderr
-    for name in ("summary.csv", "stats.csv", "q_tables.npz", "config.toml"):
+    for name in ("summary.csv", "stats.csv", "q_tables.npz"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert resolved_config(out / "config.toml") == resolved_config(reference / "config.toml")
     a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
     xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
     assert '"resumed": true' in (out / "metadata.json").read_text()

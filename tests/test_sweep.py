@@ -19,6 +19,7 @@ from PIL import Image
 
 import cartq_jax as cq
 from cartq_jax.sweep.config import load_config
+from tests._cli import resolved_config
 from tests.golden.hashes import folder_hashes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -157,10 +158,7 @@ def test_compile_cache_is_filled_then_loaded_with_the_same_results(finished, tmp
         for name in ("summary.csv", "stats.csv", "q_tables.npz"):
             assert (out / name).read_bytes() == (finished / name).read_bytes(), (run, name)
         assert json.loads((out / "metadata.json").read_text())["compile_cache"] == str(cache)
-    result = sweep("--config", _grid(tmp_path), "--out", tmp_path / "none", "--no-compile-cache",
-                   env={**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "unused")})  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    assert not (tmp_path / "unused").exists()
+    # --no-compile-cache: test_overwrite_flag_replaces.
 
 
 def test_existing_results_are_never_overwritten_without_a_flag(finished, tmp_path):
@@ -171,13 +169,17 @@ def test_existing_results_are_never_overwritten_without_a_flag(finished, tmp_pat
     assert (finished / "summary.csv").read_bytes() == before
 
 
-def test_overwrite_flag_replaces(tmp_path):
+def test_overwrite_flag_replaces(finished, tmp_path):
     out = tmp_path / "r"
-    grid = _grid(tmp_path)
-    assert sweep("--config", grid, "--out", out, "--run.max-episodes", 20).returncode == 0
-    result = sweep("--config", grid, "--out", out, "--run.max-episodes", 25, "--overwrite")
+    shutil.copytree(finished, out)
+    # The run also compiles without the cache: --no-compile-cache wins over $JAX_COMPILATION_CACHE_DIR.
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "unused")}
+    args = ("--run.max-episodes", 25, "--overwrite", "--no-compile-cache")
+    result = sweep("--config", _grid(tmp_path), "--out", out, *args, env=env)
     assert result.returncode == 0, result.stderr
     assert xr.open_dataset(out / "results.nc").sizes["episode"] == 25
+    assert not (tmp_path / "unused").exists()
+    assert json.loads((out / "metadata.json").read_text())["compile_cache"] is None
 
 
 def test_checkpoints_of_another_state_layout_are_refused_on_resume(finished, tmp_path):
@@ -233,8 +235,8 @@ def test_resume_after_kill_9_gives_identical_results(finished, tmp_path, resume_
             assert p.returncode == 0, p.stderr[-3000:]
     for name in ("summary.csv", "stats.csv", "q_tables.npz"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
-    config = (reference / "config.toml").read_text()
-    assert (out / "config.toml").read_text() == config.replace("chunk_steps = 500", "chunk_steps = 100")
+    config = resolved_config(reference / "config.toml").replace("chunk_steps = 500", "chunk_steps = 100")
+    assert resolved_config(out / "config.toml") == config
     a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
     xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
     assert '"resumed": true' in (out / "metadata.json").read_text()

@@ -11,6 +11,8 @@ if _OWN_CACHE:
     os.environ["CARTQ_JAX_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="cartq-jax-test-cache-")
 _cache = os.environ["CARTQ_JAX_TEST_COMPILE_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+# Every program, however quickly it compiles: the other worker and the subprocesses may load it.
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 # Every CLI, notebook and script subprocess the tests start checks key reuse too.
 os.environ["JAX_DEBUG_KEY_REUSE"] = "true"
 

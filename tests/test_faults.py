@@ -286,8 +286,8 @@ def test_a_run_that_cannot_fit_on_the_disk_is_refused_at_once(tmp_path):
     assert not (tmp_path / "huge").exists()
 
 
-def test_a_signal_while_results_are_written_leaves_a_resumable_folder(short_reference, tmp_path):
-    grid, reference = short_reference  # trained on one worker: results do not depend on the workers
+def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_reference, tmp_path):
+    grid, reference = long_reference
     out = tmp_path / "writing"
     proc = subprocess.Popen(
         [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out, "--workers", "2"],

@@ -420,10 +420,11 @@ def test_render_policy_directly(trained, tmp_path):
 
 
 def test_tile_coded_and_edge_tables_are_refused_in_one_line(tmp_path):
-    """render plays linspace-bin tables; a tile-coded or 162-boxes configuration gets one line and exit 2."""
+    """render plays linspace-bin tables; a tile-coded or 162-boxes configuration gets one line and exit 2
+    (before it plays: the sweep skips evaluation)."""
     grid = tmp_path / "grid.toml"
     grid.write_text(
-        "[run]\nseeds = 1\nmax_episodes = 3\neval_episodes = 1\nsave_q_tables = true\ncheckpoint_seconds = 0\n"
+        "[run]\nseeds = 1\nmax_episodes = 3\neval_episodes = 0\nsave_q_tables = true\ncheckpoint_seconds = 0\n"
         '[grid]\ndiscretizer = ["boxes162", {bins = [1, 1, 6, 12], bounds = [[-4.8, 4.8], [-0.5, 0.5], '
         "[-0.4, 0.4], [-0.9, 0.9]], tilings = 2}]\n"
     )

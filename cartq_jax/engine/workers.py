@@ -14,7 +14,6 @@ one pinned process per core avoids that. Results are identical either way.
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import dataclasses
 import functools
@@ -158,8 +157,8 @@ def stream_agents(
 def _evaluate(executors, agents: np.ndarray, finished: dict, meanwhile: Callable[[], None] | None) -> dict:
     """Greedy evaluation of ``agents`` in groups of at most :data:`greedy.GROUP`,
     dealt over the executors, every group one program of the same size; all
-    groups are queued first, and ``meanwhile`` (e.g. drawing the plots) runs
-    in a thread of this process while they are evaluated."""
+    groups are queued first, so ``meanwhile`` (e.g. drawing the plots) runs
+    in this process while the workers evaluate."""
     groups = -(-len(agents) // greedy.GROUP)
     groups = -(-groups // len(executors)) * len(executors)
     # Groups of agents of like final training means (how long their episodes
@@ -172,16 +171,12 @@ def _evaluate(executors, agents: np.ndarray, finished: dict, meanwhile: Callable
             executor = executors[i % len(executors)]
             executor.send_evaluate(part, np.stack([finished[a].policy for a in part]))
             sent.append((part, executor))
+    if meanwhile is not None:
+        meanwhile()
     out = {}
-    # ``meanwhile`` runs in a thread: beside remote workers, and beside this
-    # process's own evaluation, whose compiling and playing release the GIL.
-    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cartq-meanwhile") as thread:
-        drawing = None if meanwhile is None else thread.submit(meanwhile)
-        for part, executor in sent:
-            means, stds = executor.receive_evaluate()
-            out.update({int(a): (m, s) for a, m, s in zip(part, means, stds, strict=True)})
-        if drawing is not None:
-            drawing.result()
+    for part, executor in sent:
+        means, stds = executor.receive_evaluate()
+        out.update({int(a): (m, s) for a, m, s in zip(part, means, stds, strict=True)})
     return out
 
 

@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -30,6 +31,11 @@ from cartq_jax._errors import DiskFull, InputError
 
 FULL_DISK_HOOK = "CARTQ_JAX_TEST_FULL_DISK"
 """Tests only: writes of a file of this name fail as on a full disk (no tmpfs needed)."""
+
+SLOW_WRITE_HOOK = "CARTQ_JAX_TEST_SLOW_WRITE"
+"""Tests only: a file of this name waits :data:`SLOW_WRITE_SECONDS` before it is renamed into
+place, so a test can signal a run while it writes its results, whatever the machine's speed."""
+SLOW_WRITE_SECONDS = 60.0
 
 
 @contextlib.contextmanager
@@ -53,6 +59,8 @@ def atomic_path(path: str | Path, size: int | None = None) -> Iterator[Path]:
         yield tmp
         if path.name == os.environ.get(FULL_DISK_HOOK):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp))
+        if path.name == os.environ.get(SLOW_WRITE_HOOK):
+            time.sleep(SLOW_WRITE_SECONDS)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)

@@ -287,20 +287,24 @@ def test_a_run_that_cannot_fit_on_the_disk_is_refused_at_once(tmp_path):
 
 
 def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_reference, tmp_path):
+    # results.nc waits in its temporary file (a test hook of _files): the signal lands mid-write.
     grid, reference = long_reference
     out = tmp_path / "writing"
     proc = subprocess.Popen(
         [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out, "--workers", "2"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        env={**os.environ, _files.SLOW_WRITE_HOOK: "results.nc"},
     )  # fmt: skip
     deadline = time.time() + 120
-    while not (out / "plots").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.005)  # plots/ is made once training is done, while the agents are evaluated
+    while not list(out.glob(".results.nc.*")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    assert proc.poll() is None, "the run ended before it wrote results.nc"
     os.killpg(proc.pid, signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
     assert stderr.strip().splitlines()[-1].startswith("interrupted by SIGINT; continue with:"), stderr
     assert "Traceback" not in stderr
     assert_nothing_left(proc.pid)
+    assert not (out / "results.nc").exists() and not list(out.glob(".results.nc.*"))  # the temporary file removed
     assert not (out / "metadata.json").exists() and (out / "checkpoint").exists()
     _assert_resumes_to(out, reference)

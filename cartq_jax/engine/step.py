@@ -29,8 +29,11 @@ Every value here equals the reference trainer's, bit for bit
 
 from __future__ import annotations
 
+import collections
 import functools
-from typing import NamedTuple
+import threading
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -348,16 +351,36 @@ def _warn_once() -> None:
     xla_cpu.warn_if_slow()
 
 
-_COMPILED: dict = {}
+_COMPILED: collections.OrderedDict[tuple, Any] = collections.OrderedDict()
+_COMPILED_LOCK = threading.Lock()
+_MAX_COMPILED = 32
+
+
+def compiled(program: Any, args: tuple, compile_fn: Callable[[], Any]) -> Any:
+    """``compile_fn()``'s executable of ``program`` (a jitted function built
+    once per process, e.g. :func:`chunk_program`) for arguments like ``args``,
+    compiled once per process: the key is the program, the arguments' tree,
+    and each leaf's type (shape, dtype, weak type) and sharding. The same
+    executable gives the same bits, so a hit changes no result; it keeps the
+    last :data:`_MAX_COMPILED`."""
+    leaves, tree = jax.tree.flatten(args)
+    key = (program, tree, tuple((jax.typeof(x), x.sharding) for x in leaves))
+    with _COMPILED_LOCK:
+        if key in _COMPILED:
+            _COMPILED.move_to_end(key)
+            return _COMPILED[key]
+    executable = compile_fn()  # outside the lock: compiles may overlap (a duplicate is only wasted time)
+    with _COMPILED_LOCK:
+        _COMPILED[key] = executable
+        while len(_COMPILED) > _MAX_COMPILED:
+            _COMPILED.popitem(last=False)
+    return executable
 
 
 def _compiled_chunk(state: TrainState, hparams: HParams, shapes: Shapes, num_steps: int):
-    """:func:`compile_chunk` of :func:`chunk_program`, kept per signature."""
-    leaves = jax.tree.leaves((state, hparams))
-    signature = (shapes, num_steps, jax.tree.structure((state, hparams)), *((x.shape, x.dtype) for x in leaves))
-    if signature not in _COMPILED:
-        _COMPILED[signature] = compile_chunk(chunk_program(shapes, num_steps), state, hparams, state.step.shape[0])
-    return _COMPILED[signature]
+    """:func:`compile_chunk` of :func:`chunk_program`, kept per signature (:func:`compiled`)."""
+    program = chunk_program(shapes, num_steps)
+    return compiled(program, (state, hparams), lambda: compile_chunk(program, state, hparams, state.step.shape[0]))
 
 
 def train_batch(

@@ -9,7 +9,7 @@ the scheduler: an agent stops when its budget is spent, when it reached the
 threshold under ``stop_on_threshold``, or at the episode ``limit`` its work
 item gave it (a rung of a search). A stopped agent's slot is refilled in the
 next round, so slots never wait on a batch's slowest agent, and each
-class's chunk program is compiled once per process (:func:`compiled`), for
+class's chunk program is compiled once per process (:func:`~cartq_jax.engine.step.compiled`), for
 every executor and every later run of the same shapes (:class:`Programs`).
 
 An agent stopped at a rung is *paused*: its whole state is kept and, if the
@@ -34,7 +34,6 @@ trains ends the run after one more round that is checkpointed
 
 from __future__ import annotations
 
-import collections
 import concurrent.futures
 import contextlib
 import dataclasses
@@ -196,7 +195,7 @@ def _sharded(fn, devices: tuple, n_in: int, n_out: int = 1):
 def _programs(shapes: Shapes, chunk_steps: int, devices: tuple) -> _Programs:
     """The jitted programs of one class on ``devices``, built once per process:
     a later run (a second sweep in a notebook, a search's held-out retraining)
-    reuses their traces and, through :func:`compiled`, their executables."""
+    reuses their traces and, through :func:`~cartq_jax.engine.step.compiled`, their executables."""
 
     def sharded(fn, n_in, n_out=1):
         return _sharded(fn, devices, n_in, n_out)
@@ -219,31 +218,6 @@ def _evaluation_program(shapes: Shapes, num_episodes: int, lanes: int, devices: 
     every class and run whose tables are laid out alike shares it."""
     evaluate = functools.partial(_evaluate_device, shapes=shapes, num_episodes=num_episodes, lanes=lanes)
     return jax.jit(_sharded(evaluate, devices, 4, 2))
-
-
-_EXECUTABLES: collections.OrderedDict[tuple, Any] = collections.OrderedDict()
-_EXECUTABLES_LOCK = threading.Lock()
-_MAX_EXECUTABLES = 32
-
-
-def compiled(program: Any, args: tuple, compile_fn: Callable[[], Any]) -> Any:
-    """``compile_fn()``'s executable of ``program`` for arguments like
-    ``args``, compiled once per process: the key is the program (one of
-    :func:`_programs`'), the arguments' tree, and each leaf's type (shape,
-    dtype, weak type) and sharding. The same executable gives the same bits,
-    so a hit changes no result; it keeps the last :data:`_MAX_EXECUTABLES`."""
-    leaves, tree = jax.tree.flatten(args)
-    key = (program, tree, tuple((jax.typeof(x), x.sharding) for x in leaves))
-    with _EXECUTABLES_LOCK:
-        if key in _EXECUTABLES:
-            _EXECUTABLES.move_to_end(key)
-            return _EXECUTABLES[key]
-    executable = compile_fn()  # outside the lock: compiles may overlap (a duplicate is only wasted time)
-    with _EXECUTABLES_LOCK:
-        _EXECUTABLES[key] = executable
-        while len(_EXECUTABLES) > _MAX_EXECUTABLES:
-            _EXECUTABLES.popitem(last=False)
-    return executable
 
 
 class SlotTrainer:
@@ -311,7 +285,7 @@ class SlotTrainer:
 
     def _compile_chunk(self, state: trainer.TrainState, hp: HParams):
         per_device = self.size // len(self.devices)
-        return compiled(self._chunk, (state, hp), lambda: step.compile_chunk(self._chunk, state, hp, per_device))
+        return step.compiled(self._chunk, (state, hp), lambda: step.compile_chunk(self._chunk, state, hp, per_device))
 
     # ------------------------------------------------------------ host <-> device
 
@@ -450,7 +424,7 @@ class SlotTrainer:
         )
         if self._evaluator is None:
             options = xla_cpu.chunk_compiler_options(greedy.lanes(), jax.default_backend())
-            self._evaluator = compiled(self._evaluate, args, lambda: self._evaluate.lower(*args).compile(options))
+            self._evaluator = step.compiled(self._evaluate, args, lambda: self._evaluate.lower(*args).compile(options))
         returns = distributed.to_host(self._evaluator(*args)[0])[:n]
         return returns.mean(axis=1), returns.std(axis=1)
 

@@ -5,6 +5,10 @@ its lane count, compiled as the streaming engine compiles it."""
 from __future__ import annotations
 
 import functools
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -18,6 +22,8 @@ from cartq_jax.hparams import take
 from tests._cli import assert_one_error_line
 
 EPISODES = 12
+ROOT = Path(__file__).resolve().parents[1]
+
 COARSE = {"bins": (1, 1, 6, 12), "bounds": ((-4.8, 4.8), (-0.5, 0.5), (-0.418879, 0.418879), (-0.872665, 0.872665))}
 
 
@@ -103,6 +109,21 @@ def test_count_plays_only_the_first_agents():
     np.testing.assert_array_equal(returns[:1], want_returns[:1])
     np.testing.assert_array_equal(lengths[:1], want_lengths[:1])
     assert not returns[1:].any() and not lengths[1:].any()
+
+
+def test_the_engine_evaluates_alike_on_several_devices():
+    """The streaming engine's evaluation in a process of 2 CPU devices (each
+    playing its share of the group) gives the reference's returns. Played as
+    one program partitioned over the devices, XLA folded the constant rules
+    into the physics otherwise, and some 100-episode means moved by 0.01."""
+    done = subprocess.run(
+        [sys.executable, "-m", "tests._greedy_devices", "2", "100"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    got = json.loads(done.stdout)
+    assert got["lengths"][0] < 100 and got["lengths"][1] == 500  # short, long and capped episodes
+    assert got["engine"] == got["reference"]
 
 
 @pytest.mark.parametrize(

@@ -211,13 +211,19 @@ def _programs(shapes: Shapes, chunk_steps: int, devices: tuple) -> _Programs:
 
 
 @functools.lru_cache(maxsize=32)
-def _evaluation_program(shapes: Shapes, num_episodes: int, lanes: int, devices: tuple):
-    """The jitted evaluation program ``(keys, q_tables, hparams, count) ->
-    (returns, lengths)`` of tables of ``shapes`` on ``devices``, one per
-    :func:`~cartq_jax.engine.greedy.evaluation_shapes` (``shapes`` is one):
-    every class and run whose tables are laid out alike shares it."""
+def _evaluation_program(shapes: Shapes, num_episodes: int, lanes: int):
+    """The jitted one-device evaluation program ``(keys, q_tables, hparams,
+    count) -> (returns, lengths)`` of :data:`~cartq_jax.engine.greedy.GROUP`
+    tables of ``shapes``, one per :func:`~cartq_jax.engine.greedy.evaluation_shapes`
+    (``shapes`` is one): every class and run whose tables are laid out alike shares it.
+
+    It is never partitioned over devices: every device runs this same
+    one-device program on a group of its own. The rules are constants here
+    (the official CartPole-v1's), and XLA folds constants into the physics
+    differently inside a ``shard_map`` over several devices than in a
+    one-device program, which changed some episodes by a step."""
     evaluate = functools.partial(_evaluate_device, shapes=shapes, num_episodes=num_episodes, lanes=lanes)
-    return jax.jit(_sharded(evaluate, devices, 4, 2))
+    return jax.jit(evaluate)
 
 
 class SlotTrainer:
@@ -255,8 +261,7 @@ class SlotTrainer:
         devices = tuple(self.devices)
         self._chunk, self._init, self._refill, self._summaries = _programs(shapes, chunk_steps, devices)
         evaluation = greedy.evaluation_shapes(shapes)
-        self._evaluate = _evaluation_program(evaluation, max(eval_episodes, 1), greedy.lanes(), devices)
-        self._evaluator = None  # compiled at the first evaluation
+        self._evaluate = _evaluation_program(evaluation, max(eval_episodes, 1), greedy.lanes())
         self._compiled = None
         self._compiling: concurrent.futures.Future | None = None
         self.like = state_shapes(shapes)
@@ -408,25 +413,53 @@ class SlotTrainer:
     def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Greedy returns of ``agents`` (at most :data:`~cartq_jax.engine.greedy.GROUP`)
         with tables ``policies`` under the official CartPole-v1 rules, with
-        their evaluation keys: mean and std per agent. Every call runs one
-        program of ``GROUP`` agents; the rows past ``agents`` are not played."""
+        their evaluation keys: mean and std per agent.
+
+        The agents are split over the devices, and each device plays its
+        share with the one-device program of ``GROUP`` rows (the rows past its
+        share are not played), so an agent's returns are the same on any
+        number of devices and processes."""
         n, devices = len(agents), len(self.devices)
         if not 0 < n <= greedy.GROUP:
             raise ValueError(f"evaluate: 1 to {greedy.GROUP} agents at a time, got {n}")
-        per = -(-greedy.GROUP // devices)
-        rows = np.minimum(np.arange(per * devices), n - 1)
-        count = np.clip(n - per * np.arange(devices), 0, per).astype(np.int32)  # (devices,): real rows on each
+        share = -(-n // devices)
+        # (devices * GROUP,): device d plays agents[d * share:][:share], then repeats its last.
+        count = np.clip(n - np.arange(devices) * share, 0, share).astype(np.int32)  # (devices,)
+        within = np.minimum(np.arange(greedy.GROUP), np.maximum(count, 1)[:, None] - 1)  # (devices, GROUP)
+        rows = np.minimum(np.arange(devices)[:, None] * share + within, n - 1).reshape(-1)
         args = (
-            jax.random.wrap_key_data(self._put(self.eval_keys[agents[rows]])),
+            self._put(self.eval_keys[agents[rows]]),
             self._put(policies[rows]),
             self._put(take(self.hparams, agents[rows])),
             self._put(count),
         )
-        if self._evaluator is None:
-            options = xla_cpu.chunk_compiler_options(greedy.lanes(), jax.default_backend())
-            self._evaluator = step.compiled(self._evaluate, args, lambda: self._evaluate.lower(*args).compile(options))
-        returns = distributed.to_host(self._evaluator(*args)[0])[:n]
+        returns = distributed.to_host(self._evaluate_shards(args))
+        returns = returns.reshape(devices, greedy.GROUP, -1)
+        returns = np.concatenate([returns[d, : count[d]] for d in range(devices)])
         return returns.mean(axis=1), returns.std(axis=1)
+
+    def _evaluate_shards(self, args: tuple) -> jax.Array:
+        """The one-device program run by each of this process's devices on its
+        own rows of ``args`` (global arrays over the run's devices); returns
+        (devices * GROUP, episodes) as one global array. Each device needs an
+        executable of its own; they compile side by side."""
+        leaves, tree = jax.tree.flatten(args)
+        options = xla_cpu.chunk_compiler_options(greedy.lanes(), jax.default_backend())
+        shares = []
+        for index in range(len(leaves[0].addressable_shards)):
+            keys, tables, hp, count = jax.tree.unflatten(tree, [x.addressable_shards[index].data for x in leaves])
+            shares.append((jax.random.wrap_key_data(keys), tables, hp, count))
+
+        def executable(share: tuple):
+            return step.compiled(self._evaluate, share, lambda: self._evaluate.lower(*share).compile(options))
+
+        if len(shares) == 1:
+            executables = [executable(shares[0])]
+        else:
+            with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
+                executables = list(pool.map(executable, shares))
+        outs = [run(*share)[0] for run, share in zip(executables, shares, strict=True)]
+        return jax.make_array_from_single_device_arrays((leaves[0].shape[0], outs[0].shape[1]), self.sharding, outs)
 
 
 def _evaluate_device(keys, q_tables, hparams, count, *, shapes: Shapes, num_episodes: int, lanes: int):

@@ -438,24 +438,34 @@ def _bottom_legend(fig: Figure, title: str, handles: Sequence[Artist] | None = N
 
 
 def _fit_title(fig: Figure, title: Text) -> None:
-    """Re-wrap ``title`` (with :func:`_wrap`) so that it lies within the figure's width.
+    """Re-wrap ``title`` (with :func:`_wrap`) so that it lies within the figure's
+    width, and lay the figure out for good.
 
     A title is anchored to its axes, so a long one runs past the figure edge,
     where the PNG cuts it: constrained layout reserves a title's height, not
-    its width. Call this last, when everything else is in place: the axes are
-    laid out once without the title (its width does not move its anchor), then
-    the title is wrapped to ever fewer characters per line until it fits.
-    Titles that fit are left as they are; given line breaks are kept.
+    its width. Call this last, when everything else is in place. A title no
+    wider than the figure is tried in place: if it fits, that layout is kept
+    (saving lays nothing out again). Otherwise the axes are laid out once
+    without the title (a title too wide for the figure would collapse the
+    layout; its width does not move its anchor), then the title is wrapped to
+    ever fewer characters per line until it fits. Given line breaks are kept.
     """
+    engine, renderer = fig.get_layout_engine(), fig.canvas.get_renderer()
+    ha = title.get_horizontalalignment()
+    if title.get_window_extent(renderer).width <= fig.bbox.width - 2 * _TITLE_MARGIN_PX:
+        engine.execute(fig)
+        box = title.get_window_extent(renderer)
+        if box.width <= _title_room(fig.bbox, box, ha):
+            fig.set_layout_engine(None)  # laid out: saving draws it once, as it is
+            return
     text = title.get_text()
-    title.set_text("")  # a title too wide for the figure would collapse this layout
-    fig.draw_without_rendering()
+    title.set_text("")
+    engine.execute(fig)
     title.set_text(text)
-    renderer = fig.canvas.get_renderer()
     lines = text.split("\n")
     chars = max(len(line) for line in lines)
     box = title.get_window_extent(renderer)
-    while box.width > (room := _title_room(fig.bbox, box, title.get_horizontalalignment())) and chars > 8:
+    while box.width > (room := _title_room(fig.bbox, box, ha)) and chars > 8:
         chars = max(8, min(chars - 1, int(chars * room / box.width)))
         title.set_text("\n".join(_wrap(line, chars) for line in lines))
         box = title.get_window_extent(renderer)

@@ -16,15 +16,20 @@ Three layers:
 
 Evaluation: :func:`evaluate_batch`, :func:`rollout`. Bad input raises
 :class:`InputError` (a ``ValueError``) with a one-line message.
+
+Importing cartq_jax changes no environment variable and no JAX setting. Call
+:func:`configure` first, before JAX starts, for the engine's fast path on CPU
+(results are the same without it)::
+
+    import cartq_jax as cq
+    cq.configure()
 """
 
-from cartq_jax import (
-    engine,  # first: sets XLA:CPU's flags before JAX starts
-    schedules,
-)
+from cartq_jax import engine, schedules
 from cartq_jax._errors import InputError
 from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS, make_discretizer, state_index
 from cartq_jax.engine import init_batch, run_batch, train_batch
+from cartq_jax.engine.xla_cpu import configure
 from cartq_jax.env import EnvParams, EnvState, reset, step
 from cartq_jax.evaluation import evaluate_batch, rollout
 from cartq_jax.hparams import HParams, Shapes, make_hparams, stack, validate
@@ -43,6 +48,7 @@ __all__ = [
     "Shapes",
     "TrainState",
     "analyze",
+    "configure",
     "engine",
     "evaluate_batch",
     "init_batch",

@@ -29,6 +29,9 @@ def entry_point(main: Callable[[list[str]], int]) -> Callable[[list[str] | None]
 
     @functools.wraps(main)
     def wrapped(argv: list[str] | None = None) -> int:
+        from cartq_jax.engine import xla_cpu
+
+        xla_cpu.configure()  # before JAX starts: the engine's fast path (no-op once JAX runs)
         before = signal.getsignal(signal.SIGTERM)
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, _raise_interrupted)
@@ -74,13 +77,9 @@ def set_device_count(devices: int | None) -> None:
     count = 1 if devices is None else devices
     if count < 1:
         raise InputError(f"--devices must be >= 1, got {count}")
-    from cartq_jax.engine.xla_cpu import backends_started
+    from cartq_jax.engine import xla_cpu
 
-    if backends_started():
-        return  # JAX already runs (e.g. called from Python): use its devices
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+    xla_cpu.configure(devices=count)  # once JAX runs (e.g. called from Python): its devices
 
 
 def compile_cache_dir(folder: Path | None, disabled: bool, environ=os.environ) -> Path | None:

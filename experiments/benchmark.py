@@ -211,14 +211,6 @@ PILOT_SECONDS = 0.25
 """A pilot runs until it has lasted this long (at most ``--seconds / 4``)."""
 PILOT_MAX_CALLS = 64
 
-GYMNAX_XLA_OPTIONS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"
-"""The gymnax child's ``XLA_FLAGS`` entry: XLA:CPU's own default loop
-threshold (1024 bytes, ``xla/service/cpu/cpu_options.cc``), stated
-explicitly. The child imports ``cartq_jax`` (for the agent functions) before
-JAX starts, and that import would otherwise raise the threshold
-(:func:`cartq_jax.engine.xla_cpu.ensure_small_loops`); it leaves flags that
-already pass backend extra options alone, so gymnax runs with XLA's
-defaults, as its users run it."""
 DEVICE_COUNT_FLAG = "xla_force_host_platform_device_count"
 
 SEED = 0
@@ -655,15 +647,14 @@ def json_safe(value: Any) -> Any:
 def child_env(contender: str, devices: int) -> dict[str, str]:
     """Environment of a contender's subprocess: the repository on the path,
     and ``XLA_FLAGS`` as this process has them less any CPU device count and
-    less the small-loop flag that importing cartq_jax adds
+    less the small-loop flag that :func:`cartq_jax.configure` added here
     (:data:`cartq_jax.engine.xla_cpu.SMALL_LOOP_FLAG`), then:
 
-    * cartq_jax: nothing more. It runs on one CPU device, and the child's own
-      import of cartq_jax sets the loop compilation the sweep uses.
+    * cartq_jax: nothing more. It runs on one CPU device, and the child calls
+      :func:`cartq_jax.configure` itself, as the sweep's training processes do.
     * gymnax: ``devices`` CPU devices (the count in ``XLA_FLAGS``, if one is
-      there) and :data:`GYMNAX_XLA_OPTIONS`, which keeps XLA's default loop
-      threshold although the child imports cartq_jax (unless ``XLA_FLAGS``
-      already passes backend extra options: those are kept as they are).
+      there), and XLA's own loop compilation, as its users run it (backend
+      extra options of the user's own are kept).
     * the peers (no JAX): nothing more.
     """
     from cartq_jax.engine import xla_cpu
@@ -673,8 +664,6 @@ def child_env(contender: str, devices: int) -> dict[str, str]:
     given = env.get("XLA_FLAGS", "").split()
     flags = [f for f in given if DEVICE_COUNT_FLAG not in f and f != xla_cpu.SMALL_LOOP_FLAG]
     if contender == "gymnax":
-        if not any("xla_backend_extra_options" in f for f in flags):
-            flags.append(GYMNAX_XLA_OPTIONS)
         flags += [f for f in given if DEVICE_COUNT_FLAG in f] or [f"--{DEVICE_COUNT_FLAG}={devices}"]
     if flags:
         env["XLA_FLAGS"] = " ".join(flags)
@@ -1275,6 +1264,10 @@ def child_entry() -> int:
     spec = json.loads(sys.stdin.read())
     if spec.get("core") is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {spec["core"]})
+    if spec["contender"].startswith("cartq_jax"):
+        import cartq_jax
+
+        cartq_jax.configure()  # before JAX starts, as a sweep's training process
     import_rss = _peak_rss_mb()
     results = child_main(spec)
     for r in results:

@@ -18,6 +18,10 @@ os.environ["JAX_DEBUG_KEY_REUSE"] = "true"
 
 import jax  # noqa: E402  (after the cache folder is set)
 
+import cartq_jax  # noqa: E402
+
+cartq_jax.configure()  # the engine's fast path in the test processes, as the CLIs have it
+
 jax.config.update("jax_debug_key_reuse", True)
 
 

@@ -253,24 +253,19 @@ def test_defaults_and_quick():
 
 def test_child_env_flags(monkeypatch):
     loops = xla_cpu.SMALL_LOOP_FLAG
-    gymnax_loops = benchmark.GYMNAX_XLA_OPTIONS
-    # The user's flags, the small-loop flag this process's own cartq_jax import
-    # added, and a device count.
+    # The user's flags, the small-loop flag this process's configure() added,
+    # and a device count.
     monkeypatch.setenv("XLA_FLAGS", f"--xla_cpu_max_isa=AVX2 {loops} --xla_force_host_platform_device_count=7")
-    # cartq_jax: one device; its own import adds the small-loop flag back.
+    # cartq_jax: one device; the child's own configure() adds the small-loop flag back.
     assert benchmark.child_env("cartq_jax-1device", 2)["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX2"
     assert benchmark.child_env("cartq_jax", 2)["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX2"
     # gymnax: XLA's default loop threshold, the user's device count.
     assert benchmark.child_env("gymnax", 2)["XLA_FLAGS"].split() == [
         "--xla_cpu_max_isa=AVX2",
-        gymnax_loops,
         "--xla_force_host_platform_device_count=7",
     ]
     monkeypatch.delenv("XLA_FLAGS")
-    assert benchmark.child_env("gymnax", 3)["XLA_FLAGS"].split() == [
-        gymnax_loops,
-        "--xla_force_host_platform_device_count=3",
-    ]
+    assert benchmark.child_env("gymnax", 3)["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=3"]
     assert "XLA_FLAGS" not in benchmark.child_env("cartq_jax-1device", 3)
     assert "XLA_FLAGS" not in benchmark.child_env("numba", 3)
     assert str(REPO_ROOT) in benchmark.child_env("numba", 3)["PYTHONPATH"]
@@ -283,18 +278,20 @@ def test_child_env_flags(monkeypatch):
 
 
 def test_child_flags_after_importing_cartq_jax():
-    """In the children themselves: cartq_jax's import turns its loop compilation
-    on for cartq_jax and leaves gymnax at XLA's defaults."""
-    code = "import os, cartq_jax; print(os.environ.get('XLA_FLAGS', ''))"
+    """In the children themselves: importing cartq_jax changes no flag (gymnax
+    keeps XLA's defaults); cartq_jax.configure(), which a cartq_jax child calls,
+    turns the loop compilation on."""
+    flags = "print(os.environ.get('XLA_FLAGS', ''))"
+    code = f"import os, cartq_jax; {flags}; cartq_jax.configure(); {flags}"
     procs = {
         c: subprocess.Popen(
             [sys.executable, "-c", code], env=benchmark.child_env(c, 2), stdout=subprocess.PIPE, text=True
         )
         for c in ("cartq_jax-1device", "gymnax")
     }
-    flags = {c: p.communicate(timeout=120)[0].split() for c, p in procs.items()}
-    assert flags["cartq_jax-1device"] == [xla_cpu.SMALL_LOOP_FLAG]
-    assert flags["gymnax"] == [benchmark.GYMNAX_XLA_OPTIONS, "--xla_force_host_platform_device_count=2"]
+    flags = {c: [line.split() for line in p.communicate(timeout=120)[0].splitlines()] for c, p in procs.items()}
+    assert flags["cartq_jax-1device"] == [[], [xla_cpu.SMALL_LOOP_FLAG]]
+    assert flags["gymnax"][0] == ["--xla_force_host_platform_device_count=2"]
 
 
 def test_unavailable_is_skipped_only_when_not_installed():

@@ -121,13 +121,21 @@ def test_scalar_layout_equals_the_stacked_reference():
 
 # A mixed batch in a fresh process: the chunk compiled with the engine's
 # compiler options (one native loop) must equal XLA's default compilation, and
-# a process without the small-loop flag must give the same numbers too.
+# a process that never calls cartq_jax.configure() must give the same numbers
+# too, on the slower path, with one warning.
 SCRIPT = """
-import sys
-import jax, numpy as np
+import os, sys
+import jax
+environ, settings = dict(os.environ), dict(jax.config.values)
 import cartq_jax as cq
+assert dict(os.environ) == environ and dict(jax.config.values) == settings  # the import changed nothing
+print("configured", cq.configure() if sys.argv[2] == "configure" else None)
+import numpy as np
 from cartq_jax.engine import batches, xla_cpu
+"""
 
+
+BODY = """
 log = {"schedule": "log", "minimum": 0.1, "divisor": 25}
 expo = {"schedule": "exponential", "start": 1.0, "end": 0.05, "rate": 0.99}
 kinds = [((11, 11, 11, 11), 0.1, None, 0.99, False), ((1, 1, 6, 12), log, log, 1.0, True),
@@ -144,28 +152,28 @@ for name, options in [("default", {}), ("engine", xla_cpu.chunk_compiler_options
 assert all(np.array_equal(arrays["default"][k], arrays["engine"][k], equal_nan=True) for k in arrays["default"])
 np.savez(sys.argv[1], **arrays["engine"])
 print("episodes", int(arrays["default"]["episode"].sum()))
+cq.train_batch(jax.random.split(jax.random.key(1), 24), hp, shapes=shapes)  # the engine's path: warns if slow
 """
 
 
 def test_engine_compilation_gives_identical_results(tmp_path):
     runs = {}
-    for name, flags in [("fast", ""), ("xla defaults", xla_cpu.SMALL_LOOP_FLAG.replace("62", "0").split("=")[0])]:
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
-        env["XLA_FLAGS"] = (
-            "" if name == "fast" else "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1"
-        )
-        del flags
-        out = tmp_path / f"{name.replace(' ', '_')}.npz"
+    for name in ("configure", "skip"):
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"PYTHONPATH": str(ROOT)}
+        out = tmp_path / f"{name}.npz"
         result = subprocess.run(
-            [sys.executable, "-c", SCRIPT, str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
-        )
+            [sys.executable, "-c", SCRIPT + BODY, str(out), name],
+            cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
         assert result.returncode == 0, result.stderr[-3000:]
-        runs[name] = (result.stdout, dict(np.load(out)))
-    fast_out, fast = runs["fast"]
-    slow_out, slow = runs["xla defaults"]
-    # Importing cartq_jax set the small-loop flag: the engine's chunk is one native loop.
-    assert "default False" in fast_out and "engine True" in fast_out
-    assert "engine False" in slow_out  # the user's own flag kept: no native loop, same numbers
+        runs[name] = (result.stdout, result.stderr, dict(np.load(out)))
+    fast_out, fast_err, fast = runs["configure"]
+    slow_out, slow_err, slow = runs["skip"]
+    # configure() set the small-loop flag: the engine's chunk is one native loop.
+    assert "configured True" in fast_out and "default False" in fast_out and "engine True" in fast_out
+    assert "configured None" in slow_out  # without it: XLA's own loop threshold, the same numbers
+    assert "configure()" not in fast_err
+    assert slow_err.count("cartq_jax.configure() was not called before JAX started") == 1  # once, however many
     assert int(fast_out.split("episodes")[1]) > 24 * 50
     for k in fast:
         np.testing.assert_array_equal(fast[k], slow[k], err_msg=k)

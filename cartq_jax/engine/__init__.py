@@ -9,16 +9,12 @@ streaming agents through fixed slots with checkpoints (:mod:`.stream`), the
 shared settings and results (:mod:`.batches`), one pinned worker
 process per core (:mod:`.workers`), and multi-process runs (:mod:`.distributed`).
 
-Importing this package adds XLA:CPU's small-loop flag to ``XLA_FLAGS`` if JAX
-has not started yet (:func:`.xla_cpu.ensure_small_loops`), so
-:func:`train_batch` is the fast path with no set-up.
+Importing this package changes nothing in the process: call
+:func:`cartq_jax.configure` (:func:`.xla_cpu.configure`) before JAX starts for
+the fast path of :func:`train_batch`; the CLIs and training processes do.
 """
 
-from cartq_jax.engine import xla_cpu
-
-xla_cpu.ensure_small_loops()
-
-from cartq_jax.engine.step import (  # noqa: E402  (after the flag is set)
+from cartq_jax.engine.step import (
     AGENT_AXIS,
     MIN_AGENTS_PER_DEVICE,
     MIN_AGENTS_PER_DEVICE_METHODS,

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from cartq_jax._errors import WorkerLost
-from cartq_jax.engine import classes, distributed, greedy, step, stream
+from cartq_jax.engine import classes, distributed, greedy, step, stream, xla_cpu
 from cartq_jax.engine.batches import AgentResults, Settings, Timings
 from cartq_jax.engine.scheduler import Scheduler
 from cartq_jax.hparams import HParams, Shapes, stack
@@ -330,25 +330,19 @@ def _executors(workers: int, args: tuple):
 
     context = multiprocessing.get_context("spawn")
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    # Children get one CPU device each, whatever the parent was given.
-    env_flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = " ".join(f for f in env_flags.split() if "host_platform_device_count" not in f)
     remotes = []
-    try:
-        for w in range(workers):
-            core = cores[w % len(cores)] if cores else None
-            inbox, outbox = context.Queue(), context.Queue()
-            # The process gets only small arguments: spawn blocks the parent
-            # while the child unpickles them; the rest follows over its inbox.
-            process = context.Process(target=_worker_main, args=(w, workers, core, inbox, outbox), daemon=True)
-            remotes.append(RemoteExecutor(w, process, inbox, outbox, args[5]))  # one device per worker
-        with _main_module_hidden():
-            for r in remotes:
-                r.process.start()
+    for w in range(workers):
+        core = cores[w % len(cores)] if cores else None
+        inbox, outbox = context.Queue(), context.Queue()
+        # The process gets only small arguments: spawn blocks the parent
+        # while the child unpickles them; the rest follows over its inbox.
+        process = context.Process(target=_worker_main, args=(w, workers, core, inbox, outbox), daemon=True)
+        remotes.append(RemoteExecutor(w, process, inbox, outbox, args[5]))  # one device per worker
+    with _main_module_hidden():
         for r in remotes:
-            r.inbox.put(("init", args))
-    finally:
-        os.environ["XLA_FLAGS"] = env_flags
+            r.process.start()
+    for r in remotes:
+        r.inbox.put(("init", args))
     try:
         yield remotes
     finally:  # also when the driver stops on a signal or a lost worker
@@ -437,8 +431,7 @@ def _worker_main(worker, workers, core, inbox, outbox) -> None:
     if core is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {core})
     try:
-        import cartq_jax.engine  # noqa: F401  (sets XLA:CPU's flags before JAX starts)
-
+        xla_cpu.configure_worker()  # before JAX starts: one CPU device, the small-loop flag
         kind, args = inbox.get()
         slot_trainer = stream.Programs(*args)
         slot_trainer.start_compiling(worker, workers)

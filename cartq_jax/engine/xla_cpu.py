@@ -8,8 +8,9 @@ by the new fusion emitters and its size is under a byte threshold. So the
 engine
 
 * raises that threshold for the process through ``XLA_FLAGS``
-  (:func:`ensure_small_loops`, called when :mod:`cartq_jax.engine` is
-  imported, before JAX starts its backends: XLA reads the flag once), and
+  (:func:`configure`, which the CLIs and the training processes call, and
+  library users call before JAX starts its backends: XLA reads the flag
+  once; importing cartq_jax changes nothing), and
 * compiles each chunk of at most :data:`MAX_SMALL_LOOP_AGENTS` agents per
   device with the fusion emitters off, which emits the table update so that
   the loop qualifies, and for 512-bit vectors on AVX-512 hosts
@@ -48,16 +49,51 @@ def with_small_loops(flags: str) -> str:
     return f"{flags} {SMALL_LOOP_FLAG}".strip()
 
 
-def ensure_small_loops() -> bool:
-    """Add :data:`SMALL_LOOP_FLAG` to ``XLA_FLAGS`` if JAX has not started its
-    backends yet; returns whether the flag is in effect. Once the backends are
-    up XLA no longer reads the flag: training is then slower with few agents
-    per device, never different."""
+DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
+"""The ``XLA_FLAGS`` entry that splits the host into several CPU devices."""
+
+
+def configure(devices: int | None = None) -> bool:
+    """Set up XLA:CPU for cartq_jax's fast path: call it once, before JAX
+    starts its backends (before the first array or ``jax.devices()``).
+
+    It adds :data:`SMALL_LOOP_FLAG` to ``XLA_FLAGS`` (unless the process
+    already passes backend extra options of its own), and with ``devices``
+    the host's CPU device count (unless ``XLA_FLAGS`` already gives one).
+    Results are bit-identical with and without it: without it, training
+    chunks run on XLA:CPU's thunk runtime, slower with few agents per device,
+    and the first chunk compiled warns once. Importing cartq_jax changes no
+    environment variable and no JAX setting; the CLIs call this.
+
+    Args:
+        devices: CPU devices to split the host into, >= 1 (None: leave it to JAX, one).
+
+    Returns:
+        Whether the small-loop flag is in effect. Once JAX has started, this
+        changes nothing and only says so.
+    """
     flags = os.environ.get("XLA_FLAGS", "")
     if backends_started():
-        return SMALL_LOOP_FLAG in flags
-    os.environ["XLA_FLAGS"] = with_small_loops(flags)
-    return True
+        return small_loops_in_effect()
+    flags = with_small_loops(flags)
+    if devices is not None and DEVICE_COUNT_FLAG not in flags:
+        flags = f"{flags} {DEVICE_COUNT_FLAG}={devices}".strip()
+    os.environ["XLA_FLAGS"] = flags
+    return small_loops_in_effect()
+
+
+def configure_worker() -> bool:
+    """:func:`configure` for a training process: one CPU device, whatever
+    count its parent was given (it inherits the parent's ``XLA_FLAGS``)."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    os.environ["XLA_FLAGS"] = " ".join(f for f in flags if not f.startswith(DEVICE_COUNT_FLAG))
+    return configure()
+
+
+def small_loops_in_effect() -> bool:
+    """Whether ``XLA_FLAGS`` holds the small-loop flag, or backend extra options
+    the user chose (kept as they are, never warned about)."""
+    return "xla_backend_extra_options" in os.environ.get("XLA_FLAGS", "")
 
 
 def backends_started() -> bool:
@@ -97,12 +133,12 @@ def chunk_compiler_options(agents_per_device: int, backend: str) -> dict[str, An
 
 
 def warn_if_slow() -> None:
-    """Warn once if the small-loop flag could not be applied (JAX was used
-    before cartq_jax was imported)."""
-    if not ensure_small_loops():
+    """Warn if the small-loop flag is not in effect (:func:`configure` was not
+    called before JAX started); :mod:`cartq_jax.engine.step` calls it once."""
+    if not small_loops_in_effect():
         warnings.warn(
-            "cartq_jax: JAX's backends started before cartq_jax was imported, so training chunks run on "
-            "XLA:CPU's thunk runtime (slower with few agents per device; results identical). Import "
-            "cartq_jax first for the fast path.",
+            "cartq_jax: cartq_jax.configure() was not called before JAX started, so training chunks run on "
+            "XLA:CPU's thunk runtime (slower with few agents per device; results identical). Call "
+            "cartq_jax.configure() first, before any JAX array is made, for the fast path.",
             stacklevel=3,
         )

@@ -10,8 +10,9 @@ Three layers:
   (one agent, one ``lax.scan``) and :class:`TrainState`.
 - **Engine** (``cartq_jax.engine``): :func:`train_batch`, :func:`init_batch`,
   :func:`run_batch`, the same results bit for bit, at sweep speed.
-- **Sweeps** (``cartq_jax.sweep``): :func:`run_sweep` trains a grid and writes a
-  results folder, :func:`open_results` reads one back, :func:`analyze`
+- **Sweeps** (``cartq_jax.sweep``): :func:`run_sweep` trains a grid or runs a search
+  and writes a results folder, :func:`open_results` (a grid's) and
+  :func:`open_search` (a search's) read one back, :func:`analyze`
   writes its analysis for a paper; :func:`load_config` reads a grid file.
 
 Evaluation: :func:`evaluate_batch`, :func:`rollout`. Bad input raises
@@ -33,7 +34,7 @@ from cartq_jax.engine.xla_cpu import configure
 from cartq_jax.env import EnvParams, EnvState, reset, step
 from cartq_jax.evaluation import evaluate_batch, rollout
 from cartq_jax.hparams import HParams, Shapes, make_hparams, stack, validate
-from cartq_jax.sweep import analyze, load_config, open_results, run_sweep
+from cartq_jax.sweep import analyze, load_config, open_results, open_search, run_sweep
 from cartq_jax.trainer import TrainState, train
 
 __version__ = "0.1.0"
@@ -56,6 +57,7 @@ __all__ = [
     "make_discretizer",
     "make_hparams",
     "open_results",
+    "open_search",
     "reset",
     "rollout",
     "run_batch",

@@ -217,7 +217,7 @@ def _run(config, folder: Path, args: Args, what: str) -> dict:
         _log(f"{what}: resuming {folder}")
     else:
         _log(f"{what}: training -> {folder}")
-    run_lib.run_sweep(
+    done = run_lib.run_sweep(
         config,
         folder,
         resume=saved.exists() and not args.overwrite,
@@ -225,7 +225,7 @@ def _run(config, folder: Path, args: Args, what: str) -> dict:
         workers=args.workers,
         log=_log,
     )
-    return json.loads((folder / "metadata.json").read_text())
+    return done.metadata
 
 
 def _anytime(folder: Path) -> list[dict]:

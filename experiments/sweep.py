@@ -211,26 +211,24 @@ def main(argv: list[str]) -> int:
     if not distributed.is_coordinator():
         print(f"process {distributed.process_index()}: training done; process 0 writes the results", file=sys.stderr)
         return 0
-    if prepared.config.search.method == "grid":
+    if isinstance(results, run_lib.Results):
         print_best(results)
-    if (prepared.out / "search.csv").exists() or prepared.config.search.heldout_seeds:
-        print_search(prepared.out)
+    if "winner" in results.metadata:  # a search, or a grid's best retrained on held-out seeds
+        print_search(results.metadata, prepared.out)
     print(f"results: {prepared.out}", file=sys.stderr)
     return 0
 
 
-def print_search(out: Path) -> None:
-    """A search's cost and its winner's held-out score."""
-    import json
-
-    meta = json.loads((out / "metadata.json").read_text())
+def print_search(meta: dict, out: Path) -> None:
+    """A search's cost and its winner's held-out score (``meta``: its ``metadata.json``)."""
     held = meta["heldout"]
     print(
         f"search: {meta['agent_steps_search']:,} agent-steps, held-out retraining {meta['agent_steps_heldout']:,}",
         file=sys.stderr,
     )
+    what = "member" if meta["search"]["method"] == "pbt" else "configuration"
     print(
-        f"winner: configuration {meta['winner']}, held-out IQM {held['iqm']:.1f} "
+        f"winner: {what} {meta['winner']}, held-out IQM {held['iqm']:.1f} "
         f"[{held['iqm_ci'][0]:.1f}, {held['iqm_ci'][1]:.1f}] on {held['n']} seeds ({out / 'report.md'})"
     )
 

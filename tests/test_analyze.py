@@ -3,6 +3,7 @@ sweep, every file of its ``analysis/`` against what ``results.nc`` and
 ``stats.csv`` say, recomputed here; ``cartq_jax.analyze`` and the library on a
 halving search and a PBT folder; and bad input (one line, exit 2)."""
 
+import json
 import math
 import re
 import subprocess
@@ -214,11 +215,32 @@ bins = {choices = [[1, 1, 6, 12], [1, 1, 3, 6]]}
 """
 
 
+def _check_search_results(got, out: Path, name: str) -> None:
+    """``run_sweep`` returns every search's folder as a ``SearchResults``, PBT's
+    included, equal to the folder read back; a finished one resumes to the same."""
+    meta = json.loads((out / "metadata.json").read_text())
+    assert isinstance(got, cq.sweep.SearchResults) and got.path == out and got.method == name
+    assert got.metadata == meta and got.winner == meta["winner"]
+    assert len(got.trials) == len(pd.read_csv(out / "search.csv")) and got.winner in got.trials.index
+    if name == "pbt":  # the winner's schedule replayed on the held-out seeds
+        assert got.heldout is None and list(got.replay["seed"]) == [2, 3]
+        assert got.replay["final_mean"].mean() == pytest.approx(meta["heldout"]["mean"])
+        assert got.dataset["returns"].dims == ("member", "seed", "episode")
+    else:  # the winner retrained on held-out seeds: a grid of one configuration
+        assert got.replay is None and got.dataset is None
+        assert got.heldout.path == out / "heldout" and got.heldout.config.run.seeds == 3
+    again = cq.run_sweep(out / "config.toml", out, resume=True)  # finished: read back, nothing trained
+    assert again.metadata == got.metadata and again.trials.equals(got.trials)
+    with pytest.raises(ResultsError, match="a search's folder; read it with open_search"):
+        cq.open_results(out)
+
+
 @pytest.mark.parametrize(("name", "text"), [("halving", HALVING), ("pbt", SPACE)])
 def test_search_folders(tmp_path, name, text):
     (tmp_path / "c.toml").write_text(text)
     out = tmp_path / name
-    cq.run_sweep(tmp_path / "c.toml", out, workers=1)  # in this process: no second JAX start-up
+    got = cq.run_sweep(tmp_path / "c.toml", out, workers=1)  # in this process: no second JAX start-up
+    _check_search_results(got, out, name)
     result = analysis.analyze(out, reps=300)
     assert sorted(p.name for p in (out / "analysis").iterdir()) == sorted(FILES)
     importance = pd.read_csv(out / "analysis" / "importance.csv")

@@ -64,6 +64,8 @@ def searched(tmp_path_factory) -> Path:
     out = tmp / "halving"
     result = sweep("--config", _grid(tmp), "--out", out, "--workers", 1)
     assert result.returncode == 0, result.stderr
+    meta = cq.open_search(out).metadata
+    assert f"winner: configuration {meta['winner']}, held-out IQM {meta['heldout']['iqm']:.1f}" in result.stdout
     return out
 
 

@@ -475,6 +475,81 @@ class Results:
             raise ResultsError(f"{path}: not a readable .npz file ({exc})") from None
 
 
+@dataclasses.dataclass(frozen=True)
+class SearchResults:
+    """A finished search's folder (halving, Hyperband, ASHA, Optuna or PBT), read back.
+
+    Attributes:
+        path: The folder.
+        config: The resolved config it ran (``config.toml``).
+        metadata: ``metadata.json``: the winner (``winner``), its held-out
+            scores (``heldout``: IQM and its CI, mean, n), the agent-steps of
+            the search and of the held-out retraining, and the timings.
+        trials: ``search.csv`` as a DataFrame: one row per configuration,
+            trial or PBT member, with what the search gave it.
+        heldout: ``heldout/`` read back: the winner retrained on held-out
+            seeds, a grid of one configuration. None for PBT, whose held-out
+            run replays the winner's schedule, which no grid describes (``replay``).
+        replay: PBT's ``heldout.csv``: the winner's schedule replayed, one row
+            per held-out seed (``seed``, ``final_mean``, ``episodes``); None otherwise.
+        dataset: PBT's ``results.nc``: lineage and scores per generation and
+            member, every member's training records; None otherwise.
+    """
+
+    path: Path
+    config: SweepConfig
+    metadata: dict[str, Any]
+    trials: Any
+    heldout: Results | None = None
+    replay: Any = None
+    dataset: Any = None
+
+    @property
+    def method(self) -> str:
+        return self.config.search.method
+
+    @property
+    def winner(self) -> int:
+        """The winning configuration, trial or member (a row of :attr:`trials`)."""
+        return int(self.metadata["winner"])
+
+
+def _read(path: Path, reader) -> Any:
+    """``reader(path)``, or one :class:`ResultsError` line naming the file."""
+    if not path.is_file():
+        raise ResultsError(f"{path.parent}: no {path.name} (not a finished results folder)")
+    try:
+        return reader(path)
+    except (OSError, ValueError, KeyError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ResultsError(f"{path}: cannot read (truncated or corrupt? {reason})") from None
+
+
+def open_search(path: str | Path) -> SearchResults:
+    """Read a finished search's folder (one with ``search.csv``).
+
+    Raises:
+        ResultsError: naming the folder and the missing or unreadable file.
+    """
+    import pandas as pd
+    import xarray as xr
+
+    path = Path(path)
+    kind = finished_kind(path)
+    if not (path / "search.csv").is_file():
+        raise ResultsError(f"{path}: not a search's folder (no search.csv); read a grid's with open_results")
+    pbt = kind == "pbt"
+    return SearchResults(
+        path=path,
+        config=_read(path / "config.toml", load_config),
+        metadata=_read(path / "metadata.json", lambda p: json.loads(p.read_text(encoding="utf-8"))),
+        trials=_read(path / "search.csv", pd.read_csv),
+        heldout=None if pbt else open_results(path / "heldout"),
+        replay=_read(path / "heldout.csv", pd.read_csv) if pbt else None,
+        dataset=_read(path / "results.nc", lambda p: xr.load_dataset(p, engine="h5netcdf")) if pbt else None,
+    )
+
+
 def _numbers(table, column: str) -> np.ndarray:
     """``table[column]`` as floats, NaN where missing or not a number (all NaN
     without such a column)."""
@@ -517,7 +592,7 @@ def finished_kind(path: str | Path) -> str:
 
 
 def open_results(path: str | Path) -> Results:
-    """Read a finished results folder.
+    """Read a finished grid's results folder (a search's: :func:`open_search`).
 
     Raises:
         ResultsError: naming the folder and the missing or unreadable file.
@@ -528,29 +603,22 @@ def open_results(path: str | Path) -> Results:
     path = Path(path)
     if not path.is_dir():
         raise ResultsError(f"{path}: not a results folder")
+    if (path / "search.csv").is_file():
+        raise ResultsError(f"{path}: a search's folder; read it with open_search (its winner's grid is heldout/)")
     for name in ("config.toml", "metadata.json", "results.nc", "summary.csv", "stats.csv"):
         if not (path / name).is_file():
             raise ResultsError(f"{path}: no {name} (not a finished results folder)")
     as_text = dict.fromkeys(PARAMS, str)
-    readers = {
-        "config.toml": load_config,
-        "results.nc": lambda p: xr.load_dataset(p, engine="h5netcdf"),
-        "summary.csv": lambda p: pd.read_csv(p, dtype=as_text),
-        "stats.csv": lambda p: pd.read_csv(p, dtype=as_text).set_index("config"),
-        "metadata.json": lambda p: json.loads(p.read_text(encoding="utf-8")),
-    }
-    read = {}
-    for name, reader in readers.items():
-        try:
-            read[name] = reader(path / name)
-        except (OSError, ValueError, KeyError) as exc:
-            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ResultsError(f"{path / name}: cannot read (truncated or corrupt? {reason})") from None
     return Results(
         path=path,
-        config=read["config.toml"],
-        dataset=read["results.nc"],
-        agents=read["summary.csv"],
-        configs=read["stats.csv"],
-        metadata=read["metadata.json"],
+        config=_read(path / "config.toml", load_config),
+        dataset=_read(path / "results.nc", lambda p: xr.load_dataset(p, engine="h5netcdf")),
+        agents=_read(path / "summary.csv", lambda p: pd.read_csv(p, dtype=as_text)),
+        configs=_read(path / "stats.csv", lambda p: pd.read_csv(p, dtype=as_text).set_index("config")),
+        metadata=_read(path / "metadata.json", lambda p: json.loads(p.read_text(encoding="utf-8"))),
     )
+
+
+def open_any(path: str | Path) -> Results | SearchResults:
+    """Read a finished folder of any kind: a search's (:func:`open_search`) or a grid's (:func:`open_results`)."""
+    return open_search(path) if (Path(path) / "search.csv").is_file() else open_results(path)

@@ -34,7 +34,7 @@ from cartq_jax.sweep.folder import (
     searched_configs,
 )
 from cartq_jax.sweep.grid import best_config
-from cartq_jax.sweep.results import Results
+from cartq_jax.sweep.results import Results, SearchResults
 
 __all__ = [
     "DEFAULT_MEMORY_BUDGET_MB",
@@ -75,9 +75,11 @@ def train_prepared(
     slots: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
-) -> Results | None:
+) -> Results | SearchResults | None:
     """Train, evaluate and write every output file of a prepared sweep; the
-    results read back (None on processes other than 0 of a multi-process run)."""
+    folder read back: a grid's :class:`Results` (with held-out seeds too), a
+    search's :class:`SearchResults` (None on processes other than 0 of a
+    multi-process run)."""
     check_workers(workers)
     workers = default_workers() if workers is None else workers
     if log:
@@ -108,7 +110,7 @@ def run_sweep(
     memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
-) -> Results | None:
+) -> Results | SearchResults | None:
     """Train a sweep and write its results folder; one call from Python.
 
     Args:
@@ -129,8 +131,11 @@ def run_sweep(
         log: Called with one-line messages (what runs where).
 
     Returns:
-        The results folder read back (:func:`~cartq_jax.sweep.results.open_results`);
-        None on processes other than 0 of a multi-process run.
+        The results folder read back: a grid's
+        (:func:`~cartq_jax.sweep.results.open_results`, also when its best
+        configuration was retrained on held-out seeds), or a search's, PBT's
+        included (:func:`~cartq_jax.sweep.results.open_search`); None on
+        processes other than 0 of a multi-process run.
 
     Raises:
         InputError: bad input (the config, the folder, the budget), before
@@ -144,7 +149,7 @@ def run_sweep(
         if not distributed.is_coordinator():
             return None
         _resolve_output(config, Path(out), name, resume, overwrite, config.search)  # the same [search]
-        return results_lib.open_results(out)
+        return results_lib.open_any(out)
     prepared = prepare(
         config,
         None if out is None else Path(out),

@@ -219,10 +219,10 @@ def run_search(
     slots: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
-) -> results_lib.Results | None:
+) -> results_lib.SearchResults | None:
     """Search ``prepared``'s grid or space (its ``[search]``), retrain the
     winner and the incumbents on held-out seeds and write every file (module
-    docstring); returns the held-out folder read back (None off process 0)."""
+    docstring); returns the folder read back (None off process 0)."""
     started = time.perf_counter()
     config, method = prepared.config, prepared.config.search.method
     scheduler = make_scheduler(config, None if method == "halving" else prepared.out)
@@ -236,9 +236,8 @@ def run_search(
     agent_steps = int(sum(s.step for s in scheduler.last.values()))
     if method == "pbt":
         timings.update(scheduler.overhead_s)
-        return _finish_pbt(
-            prepared, scheduler, outcome, agent_steps, timings, workers=workers, log=log, started=started
-        )
+        _finish_pbt(prepared, scheduler, outcome, agent_steps, timings, workers=workers, log=log, started=started)
+        return results_lib.open_search(prepared.out)
     configs = prepared.configs
     if method == "optuna":
         configs = [config_lib.space_values(config, sample) for sample in scheduler.samples()]
@@ -255,7 +254,8 @@ def run_search(
         table=search_table(scheduler, configs, labels),
         settle=None if method != "optuna" else lambda: (scheduler.write_study(wait=True), scheduler.overhead_s)[1],
     )
-    return _finish(prepared, searched, workers=workers, log=log)
+    _finish(prepared, searched, workers=workers, log=log)
+    return results_lib.open_search(prepared.out)
 
 
 def replay_schedule(config: SweepConfig, schedule, checkpoint_dir: Path, *, workers: int, budget_bytes: int):
@@ -377,7 +377,7 @@ def _write_metadata(prepared, base: dict | None, configs: int, steps: tuple[int,
     _files.write_json(prepared.out / "metadata.json", meta)
 
 
-def _finish_pbt(prepared, scheduler, outcome, agent_steps: int, timings, *, workers, log, started):
+def _finish_pbt(prepared, scheduler, outcome, agent_steps: int, timings, *, workers, log, started) -> None:
     """PBT's ending: the winner's schedule replayed on held-out seeds, and
     ``lineage.csv``, ``schedule.csv``, ``search.csv``, ``results.nc``,
     ``heldout.csv``, ``anytime.csv``, ``plots/anytime.png``, ``report.md``,
@@ -402,7 +402,6 @@ def _finish_pbt(prepared, scheduler, outcome, agent_steps: int, timings, *, work
     ending = {"winner": winner, "scores": scores, "timings": timings, "wall_s": wall_s}
     _write_metadata(prepared, None, scheduler.members, (agent_steps, heldout_steps), ending, workers)
     shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
-    return None
 
 
 def _write_pbt_tables(out: Path, config: SweepConfig, scheduler, schedule, held, finals: np.ndarray) -> None:
@@ -501,7 +500,7 @@ def _pbt_report(config, scheduler, winner, schedule, scores, agent_steps, heldou
     return "\n".join(lines) + "\n"
 
 
-def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=None) -> results_lib.Results:
+def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=None) -> None:
     """A grid's held-out ending: its best configuration by final IQM retrained
     on held-out seeds, with the same files as a search."""
     best = results.best_config()
@@ -519,7 +518,7 @@ def finish_grid(prepared, results: results_lib.Results, *, workers: int, log=Non
         started=time.perf_counter() - float(results.metadata["wall_s"]),
         metadata=results.metadata,
     )
-    return _finish(prepared, searched, workers=workers, log=log)
+    _finish(prepared, searched, workers=workers, log=log)
 
 
 def _retrain_winner(prepared, searched: Searched, *, workers: int, log) -> tuple[results_lib.Results, dict, float]:
@@ -553,7 +552,7 @@ def _anytime(searched: Searched, scores: dict[int, dict]) -> list[dict[str, Any]
     return [a for a, b in zip(rows, [*rows[1:], None], strict=True) if b is None or b["agent_steps"] > a["agent_steps"]]
 
 
-def _finish(prepared, searched: Searched, *, workers: int, log: Callable[[str], None] | None) -> results_lib.Results:
+def _finish(prepared, searched: Searched, *, workers: int, log: Callable[[str], None] | None) -> None:
     """Retrain the winner and the incumbents on held-out seeds and write the
     search's files (``search.csv`` and ``report.md`` only for a search)."""
     from cartq_jax.sweep import search_report
@@ -584,7 +583,6 @@ def _finish(prepared, searched: Searched, *, workers: int, log: Callable[[str], 
     ending = {"winner": winner, "scores": scores, "timings": timings, "wall_s": wall_s}
     _write_metadata(prepared, searched.metadata, len(searched.configs), steps, ending, workers)
     shutil.rmtree(out / results_lib.CHECKPOINT_DIR, ignore_errors=True)
-    return heldout
 
 
 def _report_info(prepared, searched: Searched, search_text: str, scores, steps, timings, wall_s, anytime) -> dict:

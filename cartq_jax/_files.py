@@ -33,8 +33,10 @@ FULL_DISK_HOOK = "CARTQ_JAX_TEST_FULL_DISK"
 """Tests only: writes of a file of this name fail as on a full disk (no tmpfs needed)."""
 
 SLOW_WRITE_HOOK = "CARTQ_JAX_TEST_SLOW_WRITE"
-"""Tests only: a file of this name waits :data:`SLOW_WRITE_SECONDS` before it is renamed into
-place, so a test can signal a run while it writes its results, whatever the machine's speed."""
+"""Tests only: a file of this name waits :data:`SLOW_WRITE_SECONDS` once its temporary file
+exists, before its writer starts, so a test can signal a run while it writes its results,
+whatever the machine's speed. (The wait comes before the writer's own code, which may be in C,
+e.g. HDF5's, so the signal always lands in Python's interruptible sleep.)"""
 SLOW_WRITE_SECONDS = 60.0
 
 
@@ -56,11 +58,11 @@ def atomic_path(path: str | Path, size: int | None = None) -> Iterator[Path]:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
         os.close(fd)
         tmp = Path(tmp)
+        if path.name == os.environ.get(SLOW_WRITE_HOOK):
+            time.sleep(SLOW_WRITE_SECONDS)
         yield tmp
         if path.name == os.environ.get(FULL_DISK_HOOK):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp))
-        if path.name == os.environ.get(SLOW_WRITE_HOOK):
-            time.sleep(SLOW_WRITE_SECONDS)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)

@@ -681,13 +681,14 @@ def test_episodes_to_threshold_figure_rows_points_medians_and_counts():
     for line in medians:
         row = round(float(np.mean(line.get_ydata())))
         assert line.get_xdata()[0] == line.get_xdata()[1] == pytest.approx(table["median"][rows[row]])
-    points = [c for c in ax.collections if isinstance(c, PathCollection)]
-    assert len(points) == n_cfg - 2
-    for dots in points:
-        xy = dots.get_offsets()  # (seeds reached, 2)
-        row = round(float(xy[:, 1].mean()))
-        assert np.all(np.abs(xy[:, 1] - row) <= 0.22)
-        np.testing.assert_array_equal(np.sort(xy[:, 0]), np.sort(frame.loc[rows[row]].dropna().to_numpy()))
+    (dots,) = [c for c in ax.collections if isinstance(c, PathCollection)]  # every seed's dot, row after row
+    xy = np.asarray(dots.get_offsets())  # (seeds that reached it, 2)
+    row_of = np.round(xy[:, 1]).astype(int)
+    assert len(xy) == table["k"].sum() and np.all(np.abs(xy[:, 1] - row_of) <= 0.22)
+    assert np.all(np.diff(row_of) >= 0)  # drawn row after row, top first
+    assert sorted(set(row_of)) == [r for r, c in enumerate(rows) if table.k[c] > 0]
+    for row in set(row_of):
+        np.testing.assert_array_equal(np.sort(xy[row_of == row, 0]), np.sort(frame.loc[rows[row]].dropna().to_numpy()))
     assert ax.get_ylim() == (n_cfg - 0.5, -0.5)  # first row on top
     assert [line.get_xdata()[0] for line in ax.get_lines() if line.get_linestyle() == ":"] == [1000]
 

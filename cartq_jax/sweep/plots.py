@@ -948,17 +948,19 @@ def _draw_seeds(ax: Axes, rows: _ThresholdRows, max_episodes: int) -> tuple[list
     Returns the box plot input: per row with a success its values, and the rows.
     """
     rng = np.random.default_rng(0)
-    data, positions = [], []
+    data, positions, dots = [], [], []
     for row, c in enumerate(rows.order):
         vals = rows.eps[c][rows.reached[c]]  # (k[c],)
         if vals.size:
             data.append(vals)
             positions.append(row)
-            jitter = rng.uniform(-0.22, 0.22, size=vals.size)
-            ax.scatter(vals, row + jitter, s=12, color="#1f77b4", alpha=0.6, lw=0, zorder=3)
+            dots.append((vals, row + rng.uniform(-0.22, 0.22, size=vals.size)))
         elif rows.k.any():
             never = {"va": "center", "ha": "left", "color": "0.45", "style": "italic", "fontsize": 8}
             ax.text(0.01 * max_episodes, row, "never reached", **never)
+    if dots:  # one collection, drawn row after row as separate ones were
+        x, y = (np.concatenate(parts) for parts in zip(*dots, strict=True))
+        ax.scatter(x, y, s=12, color="#1f77b4", alpha=0.6, lw=0, zorder=3)
     return data, positions
 
 

@@ -211,7 +211,6 @@ PILOT_SECONDS = 0.25
 """A pilot runs until it has lasted this long (at most ``--seconds / 4``)."""
 PILOT_MAX_CALLS = 64
 
-DEVICE_COUNT_FLAG = "xla_force_host_platform_device_count"
 
 SEED = 0
 RESULT_MARKER = "BENCHMARK_RESULT "
@@ -662,9 +661,9 @@ def child_env(contender: str, devices: int) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
     given = env.get("XLA_FLAGS", "").split()
-    flags = [f for f in given if DEVICE_COUNT_FLAG not in f and f != xla_cpu.SMALL_LOOP_FLAG]
+    flags = [f for f in given if xla_cpu.DEVICE_COUNT_FLAG not in f and f != xla_cpu.SMALL_LOOP_FLAG]
     if contender == "gymnax":
-        flags += [f for f in given if DEVICE_COUNT_FLAG in f] or [f"--{DEVICE_COUNT_FLAG}={devices}"]
+        flags += [f for f in given if xla_cpu.DEVICE_COUNT_FLAG in f] or [f"{xla_cpu.DEVICE_COUNT_FLAG}={devices}"]
     if flags:
         env["XLA_FLAGS"] = " ".join(flags)
     else:

@@ -72,6 +72,8 @@ def configure(devices: int | None = None) -> bool:
         Whether the small-loop flag is in effect. Once JAX has started, this
         changes nothing and only says so.
     """
+    if devices is not None and devices < 1:
+        raise ValueError(f"configure: devices must be >= 1, got {devices}")
     flags = os.environ.get("XLA_FLAGS", "")
     if backends_started():
         return small_loops_in_effect()

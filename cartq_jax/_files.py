@@ -35,8 +35,8 @@ FULL_DISK_HOOK = "CARTQ_JAX_TEST_FULL_DISK"
 SLOW_WRITE_HOOK = "CARTQ_JAX_TEST_SLOW_WRITE"
 """Tests only: a file of this name waits :data:`SLOW_WRITE_SECONDS` once its temporary file
 exists, before its writer starts, so a test can signal a run while it writes its results,
-whatever the machine's speed. (The wait comes before the writer's own code, which may be in C,
-e.g. HDF5's, so the signal always lands in Python's interruptible sleep.)"""
+whatever the machine's speed. The wait comes before the writer's own code: a KeyboardInterrupt
+raised inside h5py (in a weakref callback) is dropped by Python, one raised in the sleep is not."""
 SLOW_WRITE_SECONDS = 60.0
 
 

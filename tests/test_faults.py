@@ -299,6 +299,9 @@ def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_refer
     while not list(out.glob(".results.nc.*")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.01)
     assert proc.poll() is None, "the run ended before it wrote results.nc"
+    # The hook's sleep follows the file's creation; a signal landing sooner may hit a garbage
+    # collection's weakref callback (h5py has many), where Python drops the KeyboardInterrupt.
+    time.sleep(2)
     os.killpg(proc.pid, signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr

@@ -301,9 +301,14 @@ def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_refer
     assert proc.poll() is None, "the run ended before it wrote results.nc"
     # The hook's sleep follows the file's creation; a signal landing sooner may hit a garbage
     # collection's weakref callback (h5py has many), where Python drops the KeyboardInterrupt.
+    # If it still does, the run sleeps on: Ctrl-C again, as a user would.
     time.sleep(2)
     os.killpg(proc.pid, signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
+    try:
+        _, stderr = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
     assert stderr.strip().splitlines()[-1].startswith("interrupted by SIGINT; continue with:"), stderr
     assert "Traceback" not in stderr

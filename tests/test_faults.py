@@ -290,11 +290,19 @@ def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_refer
     # results.nc waits in its temporary file (a test hook of _files): the signal lands mid-write.
     grid, reference = long_reference
     out = tmp_path / "writing"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out, "--workers", "2"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
-        env={**os.environ, _files.SLOW_WRITE_HOOK: "results.nc"},
-    )  # fmt: skip
+    # A child inherits an ignored SIGINT, and then Python installs no KeyboardInterrupt for it
+    # (training catches the signal itself, writing does not). In CI an earlier test in this
+    # pytest worker has left SIGINT ignored, so the child is started with a handler in place.
+    command = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out]
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        proc = subprocess.Popen(
+            [*command, "--workers", "2"],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+            env={**os.environ, _files.SLOW_WRITE_HOOK: "results.nc"},
+        )  # fmt: skip
+    finally:
+        signal.signal(signal.SIGINT, before)
     deadline = time.time() + 120
     while not list(out.glob(".results.nc.*")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.01)

@@ -352,18 +352,8 @@ def _step_values(points: list[dict], x: np.ndarray) -> np.ndarray:
     return np.where(i >= 0, py[np.clip(i, 0, None)], np.nan)
 
 
-def plot(path: Path, curves: dict, rows: list[dict], methods: tuple[str, ...], repeats: int) -> Path:
-    """``plots/anytime.png``: per method the mean over repeats of the incumbent's held-out IQM against
-    agent-steps, with the min..max band of the repeats."""
-    from cartq_jax.sweep.plots import _HIGHLIGHT_COLORS, _bottom_legend, _fit_title, _new_figure, _save
-
-    every = [p["agent_steps"] for (points, _) in curves.values() for p in points]
-    ends = [end for (_, end) in curves.values()]
-    x_min, x_end = max(1.0, min(every + ends)), float(max(every + ends))
-    xs = np.geomspace(x_min, x_end, 600) if x_end > x_min else np.array([x_end])
-    fig = _new_figure(10, 6.5)
-    ax = fig.add_subplot()
-    grid_rows = [r for r in rows if r["method"] == "grid"]
+def _draw_grid_reference(ax, grid_rows: list[dict]) -> None:
+    """The grid's best held-out IQM with its CI band, and the target's share of its agent-steps."""
     ci_low = float(np.mean([r["grid_iqm_ci_low"] for r in grid_rows]))
     ci_high = float(np.mean([r["grid_iqm_ci_high"] for r in grid_rows]))
     grid_iqm = float(np.mean([r["heldout_iqm"] for r in grid_rows]))
@@ -384,42 +374,61 @@ def plot(path: Path, curves: dict, rows: list[dict], methods: tuple[str, ...], r
         lw=1.3,
         label=f"{TARGET_SHARE:.0%} of the grid's agent-steps (the target's budget)",
     )
-    for k, method in enumerate(methods):
-        color = _HIGHLIGHT_COLORS[k % len(_HIGHLIGHT_COLORS)]
-        runs = [curves[(method, r)] for r in range(repeats)]
-        ys = np.array([_step_values(points, xs) for points, _ in runs])
-        finals = np.array([points[-1]["iqm"] for points, _ in runs])
-        spent = np.array([end for _, end in runs], float)
-        label = (
-            f"{method}: held-out IQM {np.mean(finals):.1f} [{finals.min():.1f}, {finals.max():.1f}] "
-            f"for {np.mean(spent):,.0f} agent-steps"
+
+
+def _draw_method(ax, xs: np.ndarray, x_end: float, method: str, runs: list, color) -> None:
+    """One method's repeats: the mean step curve with its min..max band, or one point with error bars."""
+    ys = np.array([_step_values(points, xs) for points, _ in runs])
+    finals = np.array([points[-1]["iqm"] for points, _ in runs])
+    spent = np.array([end for _, end in runs], float)
+    label = (
+        f"{method}: held-out IQM {np.mean(finals):.1f} [{finals.min():.1f}, {finals.max():.1f}] "
+        f"for {np.mean(spent):,.0f} agent-steps"
+    )
+    defined = np.all(np.isfinite(ys), axis=0)
+    stop = np.median(spent)
+    solid = defined & (xs <= stop)
+    if solid.sum() >= 2:
+        ax.fill_between(
+            xs[defined], ys[:, defined].min(0), ys[:, defined].max(0), step="post", color=color, alpha=0.15, lw=0
         )
-        defined = np.all(np.isfinite(ys), axis=0)
-        stop = np.median(spent)
-        solid = defined & (xs <= stop)
-        if solid.sum() >= 2:
-            ax.fill_between(
-                xs[defined], ys[:, defined].min(0), ys[:, defined].max(0), step="post", color=color, alpha=0.15, lw=0
-            )
-            ax.plot(xs[solid], ys[:, solid].mean(0), drawstyle="steps-post", color=color, lw=1.8, label=label)
-            if defined.sum() > solid.sum():  # the winner held after the search ends
-                after = defined & (xs >= xs[solid][-1])
-                ax.plot(xs[after], ys[:, after].mean(0), drawstyle="steps-post", color=color, lw=1.0, ls="--")
-            ax.plot([stop], [ys[:, solid][:, -1].mean()], "o", color=color, ms=5)
-        else:  # one point per repeat (PBT, grid): the mean, with the repeats' range on both axes
-            ax.errorbar(
-                [spent.mean()],
-                [finals.mean()],
-                xerr=[[spent.mean() - spent.min()], [spent.max() - spent.mean()]],
-                yerr=[[finals.mean() - finals.min()], [finals.max() - finals.mean()]],
-                fmt="o",
-                color=color,
-                ms=6,
-                capsize=4,
-                label=label,
-            )
-            if x_end > spent.max():
-                ax.plot([spent.mean(), x_end], [finals.mean()] * 2, color=color, lw=1.0, ls="--")
+        ax.plot(xs[solid], ys[:, solid].mean(0), drawstyle="steps-post", color=color, lw=1.8, label=label)
+        if defined.sum() > solid.sum():  # the winner held after the search ends
+            after = defined & (xs >= xs[solid][-1])
+            ax.plot(xs[after], ys[:, after].mean(0), drawstyle="steps-post", color=color, lw=1.0, ls="--")
+        ax.plot([stop], [ys[:, solid][:, -1].mean()], "o", color=color, ms=5)
+        return
+    # one point per repeat (PBT, grid): the mean, with the repeats' range on both axes
+    ax.errorbar(
+        [spent.mean()],
+        [finals.mean()],
+        xerr=[[spent.mean() - spent.min()], [spent.max() - spent.mean()]],
+        yerr=[[finals.mean() - finals.min()], [finals.max() - finals.mean()]],
+        fmt="o",
+        color=color,
+        ms=6,
+        capsize=4,
+        label=label,
+    )
+    if x_end > spent.max():
+        ax.plot([spent.mean(), x_end], [finals.mean()] * 2, color=color, lw=1.0, ls="--")
+
+
+def plot(path: Path, curves: dict, rows: list[dict], methods: tuple[str, ...], repeats: int) -> Path:
+    """``plots/anytime.png``: per method the mean over repeats of the incumbent's held-out IQM against
+    agent-steps, with the min..max band of the repeats."""
+    from cartq_jax.sweep.plots import _HIGHLIGHT_COLORS, _bottom_legend, _fit_title, _new_figure, _save
+
+    every = [p["agent_steps"] for (points, _) in curves.values() for p in points]
+    ends = [end for (_, end) in curves.values()]
+    x_min, x_end = max(1.0, min(every + ends)), float(max(every + ends))
+    xs = np.geomspace(x_min, x_end, 600) if x_end > x_min else np.array([x_end])
+    fig = _new_figure(10, 6.5)
+    ax = fig.add_subplot()
+    _draw_grid_reference(ax, [r for r in rows if r["method"] == "grid"])
+    for k, method in enumerate(methods):
+        runs = [curves[(method, r)] for r in range(repeats)]
+        _draw_method(ax, xs, x_end, method, runs, _HIGHLIGHT_COLORS[k % len(_HIGHLIGHT_COLORS)])
     if x_end / x_min > 20:
         ax.set_xscale("log")
     ax.set_xlabel("agent-steps spent by the search")

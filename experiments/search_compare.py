@@ -474,6 +474,34 @@ def _budget_text(args: Args) -> str:
     )
 
 
+def _verdict(s: dict, rows: list[dict]) -> str:
+    """The verdict line of method ``s`` (a summary row) over its runs in ``rows``."""
+    mine = [r for r in rows if r["method"] == s["method"]]
+    met = sum(r["meets_target"] for r in mine)
+    misses = []
+    none = sum(math.isnan(r["iqm_at_target_share"]) for r in mine)
+    worse = sum(not r["meets_target"] for r in mine) - none
+    if none:
+        misses.append(f"it had no incumbent yet at {TARGET_SHARE:.0%} of the grid's agent-steps in {none}")
+    if worse:
+        misses.append(f"its incumbent then was below the grid best's CI in {worse}")
+    verdict = "meets" if met == len(mine) else "misses" if met == 0 else "partly meets"
+    why = f": {'; '.join(misses)} of {len(mine)} repeat(s)" if misses else ""
+    return f"- **{s['method']}** {verdict} the target ({met}/{len(mine)} repeats){why}."
+
+
+def _run_row(r: dict) -> str:
+    """One run's row of the report's "Every run" table."""
+    label = str(r["winner_label"]).replace("|", "\\|")
+    return (
+        f"| {r['method']} | {r['repeat']} | {r['heldout_iqm']:.1f} [{r['heldout_iqm_ci_low']:.1f}, "
+        f"{r['heldout_iqm_ci_high']:.1f}] | [{r['grid_iqm_ci_low']:.1f}, {r['grid_iqm_ci_high']:.1f}] | "
+        f"{r['agent_steps_search']:,} | {_percent(r['share_of_grid'])} | {r['iqm_at_target_share']:.1f} | "
+        f"{r['trials']} | {label} | "
+        f"{'reference' if r['method'] == 'grid' else 'yes' if r['meets_target'] else 'no'} |"
+    )
+
+
 def report(
     out: Path, args: Args, config, methods: tuple[str, ...], rows: list[dict], summary: list[dict], settings: dict
 ) -> str:
@@ -514,21 +542,7 @@ def report(
             f"{s['search_wall_s_mean']:.1f} s |"
         )
     lines += ["", "![anytime](plots/anytime.png)", "", "## Verdict", ""]
-    for s in summary:
-        if s["method"] == "grid":
-            continue
-        mine = [r for r in rows if r["method"] == s["method"]]
-        met = sum(r["meets_target"] for r in mine)
-        misses = []
-        none = sum(math.isnan(r["iqm_at_target_share"]) for r in mine)
-        worse = sum(not r["meets_target"] for r in mine) - none
-        if none:
-            misses.append(f"it had no incumbent yet at {TARGET_SHARE:.0%} of the grid's agent-steps in {none}")
-        if worse:
-            misses.append(f"its incumbent then was below the grid best's CI in {worse}")
-        verdict = "meets" if met == len(mine) else "misses" if met == 0 else "partly meets"
-        why = f": {'; '.join(misses)} of {len(mine)} repeat(s)" if misses else ""
-        lines.append(f"- **{s['method']}** {verdict} the target ({met}/{len(mine)} repeats){why}.")
+    lines += [_verdict(s, rows) for s in summary if s["method"] != "grid"]
     lines += [
         "",
         "## Every run",
@@ -537,15 +551,7 @@ def report(
         f"| IQM at {TARGET_SHARE:.0%} | trials | winner | meets |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---|---|",
     ]
-    for r in rows:
-        label = str(r["winner_label"]).replace("|", "\\|")
-        lines.append(
-            f"| {r['method']} | {r['repeat']} | {r['heldout_iqm']:.1f} [{r['heldout_iqm_ci_low']:.1f}, "
-            f"{r['heldout_iqm_ci_high']:.1f}] | [{r['grid_iqm_ci_low']:.1f}, {r['grid_iqm_ci_high']:.1f}] | "
-            f"{r['agent_steps_search']:,} | {_percent(r['share_of_grid'])} | {r['iqm_at_target_share']:.1f} | "
-            f"{r['trials']} | {label} | "
-            f"{'reference' if r['method'] == 'grid' else 'yes' if r['meets_target'] else 'no'} |"
-        )
+    lines += [_run_row(r) for r in rows]
     lines += [
         "",
         "Held-out IQM: over the held-out seeds' final 100-episode mean return, with its 95% stratified bootstrap "

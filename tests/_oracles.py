@@ -199,3 +199,134 @@ def anytime_rows(leads: Sequence[tuple[int, int]], total_steps: int) -> list[tup
     rows = [lead for lead, after in zip(leads, [*leads[1:], None], strict=True) if after is None or after[1] > lead[1]]
     rows[-1] = (rows[-1][0], max(rows[-1][1], total_steps))
     return rows
+
+
+# ---------------------------------------------------------------------------------------------- racing
+#
+# Racing over seeds (F-Race, Birattari et al. 2002; irace, López-Ibáñez et al. 2016), from
+# docs/search.md: every configuration starts on seeds 0 .. min_seeds - 1; after each stage the
+# configurations still in the race are tested on the seeds they share, the beaten leave, and the
+# survivors get step_seeds more seeds (or, racing in two dimensions, the next episode rung when the
+# test dropped no one or no seeds are left to add). The race ends with one configuration left, or
+# at max_seeds and the last rung.
+
+
+@dataclass
+class RaceOutcome:
+    """What the rules say of one configuration in a race."""
+
+    status: str = "running"  # then "stopped" or "finished"
+    seeds: int = 0
+    stage: int = 0
+    rung: int = 0
+    scores: dict[int, float] = field(default_factory=dict)  # stage -> score
+
+
+def poi_upper_bound(x: np.ndarray, y: np.ndarray, confidence: float, rng: np.random.Generator, reps: int) -> float:
+    """Upper bound of the percentile-bootstrap CI of ``P(X > Y) + ½ P(X = Y)``
+    (rliable's probability of improvement), resampling X's runs, then Y's."""
+    xs = x[rng.integers(0, len(x), size=(reps, len(x), 1))[..., 0]]  # (reps, n)
+    ys = y[rng.integers(0, len(y), size=(reps, len(y), 1))[..., 0]]  # (reps, m)
+    wins = (xs[:, :, None] > ys[:, None, :]) + 0.5 * (xs[:, :, None] == ys[:, None, :])
+    boot = wins.sum(axis=(1, 2)) / (len(x) * len(y))
+    return float(np.quantile(boot, 1 - (1 - confidence) / 2))
+
+
+def wilcoxon_p(d: np.ndarray) -> float:
+    """Two-sided p-value of the paired signed-rank test, normal approximation with continuity
+    correction and tie-corrected variance, zero differences dropped (R's ``wilcox.test(exact = FALSE)``)."""
+    d = d[d != 0]
+    n = len(d)
+    if n == 0:
+        return math.nan
+    ranks = scipy_stats.rankdata(np.abs(d))
+    w = ranks[d > 0].sum()
+    _, counts = np.unique(ranks, return_counts=True)
+    sigma = math.sqrt(n * (n + 1) * (2 * n + 1) / 24 - (counts**3 - counts).sum() / 48)
+    z = w - n * (n + 1) / 4
+    z = (z - math.copysign(0.5, z)) / sigma if sigma else math.nan
+    return float(2 * min(scipy_stats.norm.cdf(z), scipy_stats.norm.sf(z)))
+
+
+def f_race(alive: Sequence[int], x: dict[int, np.ndarray], confidence: float) -> tuple[int, list[int]]:
+    """irace's ``aux.friedman`` on higher-is-better scores: the best and the dropped."""
+    alpha = 1 - confidence
+    if len(alive) == 2:
+        a, b = alive
+        d = x[a] - x[b]
+        best, worst = (a, b) if np.median(d) >= 0 else (b, a)
+        p = wilcoxon_p(d)
+        return best, [worst] if not math.isnan(p) and p < alpha else []
+    table = np.stack([x[c] for c in alive], axis=1)  # (seeds, configurations)
+    ranks = np.stack([scipy_stats.rankdata(-row) for row in table])  # 1 = best
+    sums = ranks.sum(axis=0)
+    best_i = int(np.argmin(sums))
+    with np.errstate(all="ignore"):
+        try:
+            p = scipy_stats.friedmanchisquare(*table.T).pvalue
+        except (ValueError, ZeroDivisionError):
+            p = math.nan
+    if math.isnan(p) or p >= alpha:
+        return alive[best_i], []
+    n, k = table.shape
+    dof = (n - 1) * (k - 1)
+    critical = scipy_stats.t.ppf(1 - alpha / 2, dof) * math.sqrt(2 * (n * (ranks**2).sum() - (sums**2).sum()) / dof)
+    return alive[best_i], [c for i, c in enumerate(alive) if abs(sums[i] - sums[best_i]) > critical]
+
+
+def race(
+    curves: Curves,
+    configs: int,
+    ladder: Sequence[int],
+    *,
+    min_seeds: int,
+    step_seeds: int,
+    max_seeds: int,
+    test: str,
+    confidence: float,
+    metric: str,
+    seed: int,
+    reps: int = 2000,
+) -> tuple[dict[int, RaceOutcome], list[dict]]:
+    """The race's outcome per configuration, and its stages (``seeds``, ``episodes``,
+    ``alive``, ``eliminated``, ``incumbent``, ``agent_steps`` spent by the stage's end)."""
+    out = {c: RaceOutcome() for c in range(configs)}
+    alive, seeds, k, stage, stages = list(range(configs)), min_seeds, 0, 0, []
+    while True:
+        episodes = ladder[k]
+        x = {}
+        for c in alive:
+            x[c] = np.asarray([curves.rolling_mean(c * curves.seeds + s, episodes) for s in range(seeds)])
+            out[c].seeds, out[c].stage, out[c].rung = seeds, stage, k
+            out[c].scores[stage] = METRICS[metric](x[c])
+        if test == "bootstrap":
+            best = ranked(alive, lambda c, st=stage: out[c].scores[st])[0]
+            rng = np.random.default_rng([seed, stage])
+            dropped = [c for c in alive if c != best and poi_upper_bound(x[c], x[best], confidence, rng, reps) < 0.5]
+        else:
+            best, dropped = f_race(alive, x, confidence)
+        spent = sum(curves.steps(c * curves.seeds + s, ladder[o.rung]) for c, o in out.items() for s in range(o.seeds))
+        stages.append(
+            {
+                "stage": stage,
+                "seeds": seeds,
+                "episodes": episodes,
+                "alive": len(alive),
+                "eliminated": len(dropped),
+                "incumbent": best,
+                "agent_steps": spent,
+            }
+        )
+        for c in dropped:
+            out[c].status = "stopped"
+        alive = [c for c in alive if c not in dropped]
+        last_rung = k == len(ladder) - 1
+        if len(alive) == 1 or (seeds == max_seeds and last_rung):
+            for c in alive:
+                out[c].status = "finished"
+            return out, stages
+        if seeds < max_seeds and (dropped or last_rung):
+            seeds = min(seeds + step_seeds, max_seeds)
+        else:
+            k += 1
+        stage += 1

@@ -79,7 +79,11 @@ def test_search_defaults_are_todays_grid():
     search = SearchConfig()
     assert (search.method, search.min_episodes, search.reduction_factor, search.brackets) == ("grid", 100, 3, 1)
     assert (search.asynchronous, search.metric, search.heldout_seeds) == (False, "iqm", None)
-    assert SEARCH_METHODS == ("grid", "halving", "optuna", "pbt") and SEARCH_METRICS == ("iqm", "mean", "median")
+    assert SEARCH_METHODS == ("grid", "halving", "optuna", "pbt", "race") and SEARCH_METRICS == (
+        "iqm",
+        "mean",
+        "median",
+    )
     assert parse_config("").search == search
     assert parse_config(TINY).search == search
     assert hash(search) == hash(SearchConfig())

@@ -436,11 +436,14 @@ _RUN = TypeAdapter(RunConfig)
 
 # ------------------------------------------------------------------------ [search]
 
-SEARCH_METHODS = ("grid", "halving", "optuna", "pbt")
+SEARCH_METHODS = ("grid", "halving", "optuna", "pbt", "race")
 """Values of ``[search] method``: ``"grid"`` trains every configuration in full; ``"halving"`` is
 successive halving (Hyperband with ``brackets > 1``, ASHA with ``asynchronous``); ``"optuna"`` asks an
 Optuna sampler for ``trials`` configurations of ``[space]``; ``"pbt"`` is population-based training of
-``trials`` configurations of ``[space]``."""
+``trials`` configurations of ``[space]``; ``"race"`` races the grid's configurations over seeds (F-Race)."""
+
+RACE_TESTS = ("bootstrap", "friedman")
+"""Values of ``[search] test``: when a race drops a configuration (:mod:`cartq_jax.sweep.race`)."""
 
 SAMPLERS = ("tpe", "cmaes", "random", "qmc")
 """Values of ``[search] sampler``, Optuna's ``TPESampler``, ``CmaEsSampler``, ``RandomSampler`` and
@@ -513,6 +516,20 @@ class SearchConfig:
     agent_steps: Annotated[_Int, Field(ge=1)] | None = None
     """optuna: ask no new trial once the search has spent this many agent-steps (>= 1; None: trials alone bound
     it); the trials running then finish, so the search spends a little more."""
+    min_seeds: Annotated[_Int, Field(ge=2)] | None = None
+    """race: the seeds every configuration starts on (>= 2, <= max_seeds; None: 2)."""
+    step_seeds: Annotated[_Int, Field(ge=1)] | None = None
+    """race: the seeds added to the configurations still in the race after each stage (>= 1; None: 1)."""
+    max_seeds: Annotated[_Int, Field(ge=2)] | None = None
+    """race: the seeds at which the race ends (<= run.seeds; None: run.seeds)."""
+    test: Annotated[str, BeforeValidator(_name_of("test", RACE_TESTS))] | None = None
+    """race: "bootstrap" drops a configuration when the upper CI bound of its probability of improvement over
+    the incumbent is below 0.5; "friedman" is F-Race's Friedman test with Conover's post-hoc (None: bootstrap)."""
+    confidence: Annotated[_Number, Field(gt=0, lt=1)] | None = None
+    """race: the confidence level of the test (0 < confidence < 1; None: 0.95)."""
+    episode_rungs: _Flag | None = None
+    """race: race in two dimensions, seeds and episodes, on the rungs of min_episodes and reduction_factor
+    (min_episodes < run.max_episodes); None: false, every stage trains to run.max_episodes."""
 
     @model_validator(mode="before")
     @classmethod
@@ -522,6 +539,16 @@ class SearchConfig:
 
 _SEARCH_FIELDS = tuple(f.name for f in dataclasses.fields(SearchConfig))
 _SEARCH = TypeAdapter(SearchConfig)
+
+RACE_DEFAULTS = {"min_seeds": 2, "step_seeds": 1, "test": "bootstrap", "confidence": 0.95, "episode_rungs": False}
+"""What an unset race field means (``max_seeds``: ``run.seeds``)."""
+
+
+def race_settings(run: RunConfig, search: SearchConfig) -> dict[str, Any]:
+    """A race's settings with the unset ones resolved (:data:`RACE_DEFAULTS`)."""
+    given = {name: getattr(search, name) for name in (*RACE_DEFAULTS, "max_seeds")}
+    resolved = {name: default if given[name] is None else given[name] for name, default in RACE_DEFAULTS.items()}
+    return {**resolved, "max_seeds": run.seeds if given["max_seeds"] is None else given["max_seeds"]}
 
 
 def heldout_count(search: SearchConfig) -> int:
@@ -546,7 +573,18 @@ def _search_problem(
         return f'[space] needs search.method = "optuna" or "pbt", got {_show(method)}'
     if method in _SPACE_METHODS and not space:
         return f"search.method = {_show(method)} needs a [space] table"
+    if method != "race":
+        for name in (*RACE_DEFAULTS, "max_seeds"):
+            if getattr(search, name) is not None:
+                return f'search.{name} is a race setting: give it with search.method = "race", not {_show(method)}'
+    else:
+        race = race_settings(run, search)
+        if race["max_seeds"] > run.seeds:
+            return f"search.max_seeds must be <= run.seeds ({run.seeds}), got {race['max_seeds']}"
+        if race["min_seeds"] > race["max_seeds"]:
+            return f"search.min_seeds must be <= max_seeds ({race['max_seeds']}), got {race['min_seeds']}"
     pruned = method == "halving" or (method == "optuna" and search.pruner != "none")
+    pruned = pruned or (method == "race" and bool(search.episode_rungs))
     if pruned and not search.min_episodes < run.max_episodes:
         return f"search.min_episodes must be < run.max_episodes ({run.max_episodes}), got {search.min_episodes}"
     if method == "pbt" and not search.interval < run.max_episodes:
@@ -1297,8 +1335,7 @@ def to_toml(config: SweepConfig) -> str:
         lines += ["", "[search]"]
         for name in _SEARCH_FIELDS:
             value = getattr(config.search, name)
-            unset = f"# {name} is not set ({heldout_count(config.search)} held-out seeds)"
-            lines.append(unset if value is None else f"{name} = {_toml_value(value)}")
+            lines.append(_unset_search(config, name) if value is None else f"{name} = {_toml_value(value)}")
     lines += ["", "[grid]"]
     for axis, values in config.grid.items():
         product = _product(values) if axis == "discretizer" else None
@@ -1317,6 +1354,18 @@ def to_toml(config: SweepConfig) -> str:
             key = _space_key(config, axis)
             lines.append(f"{key} = {_toml_value(_space_table(axis, key, dimension))}")
     return "\n".join(lines) + "\n"
+
+
+def _unset_search(config: SweepConfig, name: str) -> str:
+    """The comment ``to_toml`` writes for an unset ``[search]`` field: what it means."""
+    if name == "heldout_seeds":
+        return f"# heldout_seeds is not set ({heldout_count(config.search)} held-out seeds)"
+    if name == "agent_steps":
+        return "# agent_steps is not set (no budget)"
+    meaning = config.run.seeds if name == "max_seeds" else RACE_DEFAULTS[name]
+    if config.search.method != "race":
+        return f"# {name} is not set (a race setting)"
+    return f"# {name} is not set ({_show(meaning)})"
 
 
 def _product(values: Iterable[dict[str, Any]]) -> tuple[list[Any], list[Any]] | None:

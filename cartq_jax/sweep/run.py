@@ -85,7 +85,7 @@ def train_prepared(
     if log:
         _announce(prepared, workers, log)
     try:
-        if prepared.config.search.method in ("halving", "optuna", "pbt"):
+        if prepared.config.search.method != "grid":
             return search_lib.run_search(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)
         heldout = config_lib.heldout_count(prepared.config.search) > 0
         results = grid_lib.train_grid(

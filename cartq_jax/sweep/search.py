@@ -46,6 +46,9 @@ from cartq_jax.sweep import halving
 from cartq_jax.sweep import results as results_lib
 from cartq_jax.sweep.config import SearchConfig, SweepConfig
 
+GRID_METHODS = ("halving", "race")
+"""The search methods over a ``[grid]``'s configurations (the others sample a ``[space]``)."""
+
 SEARCH_FILES = ("search.csv", "best.toml", "anytime.csv", "report.md")
 """Files a search adds to a results folder, besides ``heldout/``."""
 
@@ -78,8 +81,9 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
     """The search's scheduler for ``config``: a
     :class:`~cartq_jax.sweep.halving.HalvingScheduler`,
     :class:`~cartq_jax.sweep.samplers.OptunaScheduler` (its study written to
-    ``out / study.db``, if ``out`` is given) or
-    :class:`~cartq_jax.sweep.pbt.PBTScheduler`."""
+    ``out / study.db``, if ``out`` is given),
+    :class:`~cartq_jax.sweep.pbt.PBTScheduler` or
+    :class:`~cartq_jax.sweep.race.RaceScheduler`."""
     s, run = config.search, config.run
     if s.method == "halving":
         return halving.HalvingScheduler(
@@ -92,6 +96,19 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
             asynchronous=s.asynchronous,
             metric=s.metric,
             seed=run.seed,
+        )
+    if s.method == "race":
+        from cartq_jax.sweep import race
+
+        return race.RaceScheduler(
+            num_configs=config.num_configs,
+            seeds=run.seeds,
+            max_episodes=run.max_episodes,
+            min_episodes=s.min_episodes,
+            reduction_factor=s.reduction_factor,
+            metric=s.metric,
+            seed=run.seed,
+            **config_lib.race_settings(run, s),
         )
     from cartq_jax.sweep import pbt, samplers
 
@@ -184,7 +201,7 @@ def retrain_incumbents(
 def _stream_search(prepared, scheduler, *, workers: int, slots, on_progress):
     """Train ``prepared``'s search under ``scheduler``; the stream's outcome."""
     config, run = prepared.config, prepared.config.run
-    if config.search.method == "halving":
+    if config.search.method in GRID_METHODS:
         table = stack(prepared.agents)
         shapes = classes.plan(table, window=run.window)  # every configuration in its own shape class
         count = len(prepared.configs)
@@ -225,7 +242,7 @@ def run_search(
     docstring); returns the folder read back (None off process 0)."""
     started = time.perf_counter()
     config, method = prepared.config, prepared.config.search.method
-    scheduler = make_scheduler(config, None if method == "halving" else prepared.out)
+    scheduler = make_scheduler(config, None if method in GRID_METHODS else prepared.out)
     outcome = _stream_search(prepared, scheduler, workers=workers, slots=slots, on_progress=on_progress)
     if method == "optuna" and distributed.is_coordinator():
         scheduler.write_study()  # in the background, while the held-out retraining runs
@@ -252,6 +269,7 @@ def run_search(
         timings=timings,
         started=started,
         table=search_table(scheduler, configs, labels),
+        stages=getattr(scheduler, "stages", None),
         settle=None if method != "optuna" else lambda: (scheduler.write_study(wait=True), scheduler.overhead_s)[1],
     )
     _finish(prepared, searched, workers=workers, log=log)
@@ -304,6 +322,8 @@ class Searched:
         timings: Seconds of its parts so far.
         started: ``time.perf_counter()`` when the run started.
         table: ``search.csv``'s rows; None for a grid, which has its own files.
+        stages: A race's stages (seeds, episodes, configurations alive and
+            eliminated, the incumbent, agent-steps by then); None otherwise.
         settle: Called before ``metadata.json`` is written (e.g. to wait for
             ``study.db``); returns more timings.
         metadata: The grid's ``metadata.json``, to which the search's keys are
@@ -319,6 +339,7 @@ class Searched:
     timings: dict[str, float]
     started: float
     table: list[dict[str, Any]] | None = None
+    stages: list[dict[str, Any]] | None = None
     settle: Callable[[], dict[str, float]] | None = None
     metadata: dict[str, Any] | None = None
 
@@ -610,4 +631,5 @@ def _report_info(prepared, searched: Searched, search_text: str, scores, steps, 
         "wall_s": wall_s,
         "timings_s": timings,
         "anytime": anytime,
+        "stages": searched.stages,
     }

@@ -375,6 +375,34 @@ def _rungs(search: pd.DataFrame, rungs: Sequence[int], columns: Sequence[str]) -
     ]
 
 
+def _stages(stages: Sequence[Mapping[str, Any]]) -> list[str]:
+    """A race's stages: seeds and episodes, configurations in the race and out of it after the test."""
+    if not stages:
+        return []
+    rows = [
+        [
+            int(s["stage"]),
+            int(s["seeds"]),
+            f"{int(s['episodes']):,}",
+            int(s["alive"]),
+            int(s["eliminated"]),
+            int(s["incumbent"]),
+            _steps(s["agent_steps"]),
+        ]
+        for s in stages
+    ]
+    headers = ["stage", "seeds", "episodes", "in the race", "eliminated", "incumbent", "agent-steps by then"]
+    return [
+        "## Stages",
+        "",
+        "Each stage trains the configurations still in the race on the seeds shown, then tests them against "
+        "the incumbent; those found worse leave the race.",
+        "",
+        *_table(headers, rows, [True, True, True, True, True, True, True]),
+        "",
+    ]
+
+
 def _incumbents(anytime: Sequence[Mapping[str, Any]]) -> list[str]:
     if not anytime:
         return []
@@ -477,7 +505,10 @@ def write_report(path: str | os.PathLike[str], info: Mapping[str, Any]) -> Path:
             ``"grid_agent_steps"`` (int, or None when unknown);
             ``"wall_s"`` (seconds), ``"timings_s"`` (name -> seconds);
             ``"anytime"``: the incumbents, dicts ``{"config", "label",
-            "agent_steps", "iqm", "ci_low", "ci_high"}`` (may be empty).
+            "agent_steps", "iqm", "ci_low", "ci_high"}`` (may be empty);
+            optional ``"stages"``: a race's stages, dicts ``{"stage",
+            "seeds", "episodes", "alive", "eliminated", "incumbent",
+            "agent_steps"}``.
 
     Returns:
         ``Path(path)``. Scores have one decimal, CIs read ``487.3 [470.1,
@@ -499,6 +530,7 @@ def write_report(path: str | os.PathLike[str], info: Mapping[str, Any]) -> Path:
         *_won(info),
         *_cost(info),
         *_rungs(search, rungs, columns),
+        *_stages(info.get("stages") or []),
         *_incumbents(info.get("anytime") or []),
         *_every_config(search, rungs, columns),
     ]

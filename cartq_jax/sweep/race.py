@@ -1,0 +1,332 @@
+"""Racing over seeds (F-Race, Birattari et al. 2002; irace, López-Ibáñez et
+al. 2016) as a :class:`~cartq_jax.engine.scheduler.Scheduler` of the
+streaming engine.
+
+Seeds are the race's instances: agent ``c * seeds + s`` is seed ``s`` of
+configuration ``c``, and seed ``s`` has the same key in every configuration
+(common random numbers), so a seed is a block of a paired design.
+
+* **Stage 0** trains every configuration on seeds ``0 .. min_seeds - 1``.
+* **After each stage** the configurations still in the race (*alive*) are
+  tested against each other on the seeds they all have; those the test finds
+  worse than the best leave the race (STOP), and the survivors get
+  ``step_seeds`` more seeds, up to ``max_seeds``.
+* **The race ends** when one configuration is left, or when the survivors
+  have ``max_seeds`` seeds (at ``R`` episodes). The winner is the best of the
+  survivors.
+
+A seed's score is its rolling mean return once it reached the stage's episode
+budget (or finished earlier); a configuration's is ``metric`` over its seeds.
+Two tests (``test``), each at ``confidence``:
+
+* ``"bootstrap"``: for each alive configuration ``c`` but the incumbent
+  ``b`` (the best by ``metric``, ties to the lower index), the probability of
+  improvement ``P(X_c > X_b)`` (:func:`cartq_jax.stats.probability_of_improvement`,
+  rliable's) with its stratified-bootstrap CI, 2,000 resamples drawn from one
+  generator per stage, ``default_rng([seed, stage])``, configurations in
+  index order. ``c`` leaves when the CI's upper bound is below 0.5.
+* ``"friedman"``: F-Race's rule, as irace's ``aux.friedman``. Seeds are
+  blocks; within each, configurations are ranked (average ranks for ties,
+  the highest score ranked 1). When the Friedman statistic (with its tie
+  correction) rejects equality at ``1 - confidence``, Conover's post-hoc
+  comparison keeps the configuration of the lowest rank sum (the incumbent)
+  and those within the critical difference of it (Conover 1999, pp. 369-371).
+  With two configurations left, a paired Wilcoxon signed-rank test (normal
+  approximation with continuity correction, zero differences dropped) decides,
+  and the one with the lower median difference leaves.
+
+**In two dimensions** (``episode_rungs = true``) stages also have an episode
+budget, on halving's rungs ``min_episodes · η^k`` then ``R``
+(:func:`cartq_jax.sweep.halving.rungs`). After a stage's test the scheduler
+decides where the survivors go: when the test eliminated someone, the scores
+at this budget already separate configurations, so it adds seeds (cheap at a
+short budget); when it eliminated no one, more seeds at this length would not
+help as much as longer training, so it moves to the next rung. At
+``max_seeds`` only episodes are added, and at ``R`` only seeds.
+
+Every decision depends only on the scores, so a race is reproducible from its
+seed on any layout of slots, workers and devices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from cartq_jax import stats
+from cartq_jax.engine.scheduler import SeedGroups, Stop, Work
+from cartq_jax.sweep import halving
+
+TESTS = ("bootstrap", "friedman")
+"""Values of ``[search] test``."""
+
+REPS = 2000
+"""Bootstrap resamples of each probability of improvement."""
+
+
+@dataclasses.dataclass
+class RaceState:
+    """One configuration's place in the race.
+
+    Attributes:
+        seeds: Seeds it has been given (``0 .. seeds - 1``).
+        rung: Index into the episode ladder of the budget it trains to.
+        scores: ``metric`` over its seeds after each stage it took part in, by stage.
+        status: ``"running"``, ``"waiting"`` (its stage is done, the others' not
+            yet), ``"stopped"`` (eliminated) or ``"finished"`` (in the race at its end).
+        stage: The last stage it took part in.
+        arrived: Its agents that reached the current stage.
+    """
+
+    seeds: int
+    rung: int = 0
+    scores: dict[int, float] = dataclasses.field(default_factory=dict)
+    status: str = "running"
+    stage: int = 0
+    arrived: list[int] = dataclasses.field(default_factory=list)
+
+
+def probability_of_improvement_highs(
+    scores: np.ndarray, best: int, confidence: float, rng: np.random.Generator
+) -> dict[int, float]:
+    """Upper CI bounds of ``P(X_c > X_best)`` for every row ``c`` of ``scores``
+    ((configurations, seeds)) but ``best``, drawn from ``rng`` in row order."""
+    highs = {}
+    for c in range(len(scores)):
+        if c != best:
+            _, _, high = stats.probability_of_improvement(
+                scores[c], scores[best], reps=REPS, confidence=confidence, rng=rng
+            )
+            highs[c] = high
+    return highs
+
+
+def friedman_keep(scores: np.ndarray, confidence: float) -> tuple[np.ndarray, int]:
+    """F-Race's test on ``scores`` ((configurations, seeds), higher is better):
+    which configurations stay, and the one of the best rank sum (irace's
+    ``aux.friedman``; module docstring)."""
+    from scipy import stats as scipy_stats
+
+    k, n = scores.shape
+    alpha = 1.0 - confidence
+    keep = np.ones(k, bool)
+    if k == 2:
+        differences = scores[0] - scores[1]
+        best = 0 if np.median(differences) >= 0 else 1  # irace: the second wins when median(V1 - V2) < 0
+        nonzero = differences[differences != 0]
+        if len(nonzero):
+            p = scipy_stats.wilcoxon(nonzero, correction=True, method="approx").pvalue
+            if math.isfinite(p) and p < alpha:
+                keep[1 - best] = False
+        return keep, best
+    ranks = np.stack([scipy_stats.rankdata(-scores[:, s]) for s in range(n)], axis=1)  # (k, n), 1 = best
+    sums = ranks.sum(axis=1)  # (k,)
+    best = int(np.argmin(sums))  # ties to the lower index
+    ties = sum(float((counts**3 - counts).sum()) for counts in (np.unique(r, return_counts=True)[1] for r in ranks.T))
+    denominator = n * k * (k + 1) - ties / (k - 1)
+    if denominator <= 0 or n < 2:
+        return keep, best  # every seed ties every configuration: nothing to tell apart
+    statistic = 12 * float(((sums - n * (k + 1) / 2) ** 2).sum()) / denominator
+    if scipy_stats.chi2.sf(statistic, k - 1) < alpha:
+        squares = float((ranks**2).sum())
+        dof = (n - 1) * (k - 1)
+        critical = scipy_stats.t.ppf(1 - alpha / 2, dof) * math.sqrt(2 * (n * squares - (sums**2).sum()) / dof)
+        keep = np.abs(sums - sums[best]) <= critical
+    return keep, best
+
+
+class RaceScheduler(SeedGroups):
+    """Racing over seeds (module docstring).
+
+    Args:
+        num_configs: Configurations of the grid.
+        seeds: Seeds per configuration in the run (the most any can get).
+        max_episodes: ``R``.
+        min_seeds: Seeds every configuration starts on (>= 2).
+        step_seeds: Seeds added to the survivors per stage (>= 1).
+        max_seeds: Seeds at which the race ends (``min_seeds .. seeds``).
+        test: A value of :data:`TESTS`.
+        confidence: Of the test, in (0, 1).
+        episode_rungs: Race in two dimensions, on ``min_episodes`` and ``reduction_factor``'s rungs.
+        min_episodes, reduction_factor: The episode rungs (with ``episode_rungs``).
+        metric: A key of :data:`~cartq_jax.sweep.halving.METRICS`.
+        seed: Master seed (the bootstrap's generators).
+    """
+
+    STATE = ("configs", "stage", "history", "stages")
+    reactive = True  # the last stop of a stage starts the next one
+
+    def __init__(
+        self,
+        num_configs: int,
+        seeds: int,
+        max_episodes: int,
+        min_seeds: int = 2,
+        step_seeds: int = 1,
+        max_seeds: int | None = None,
+        test: str = "bootstrap",
+        confidence: float = 0.95,
+        episode_rungs: bool = False,
+        min_episodes: int = 100,
+        reduction_factor: int = 3,
+        metric: str = "iqm",
+        seed: int = 0,
+    ):
+        super().__init__(seeds, metric, halving.METRICS[metric])
+        self.max_seeds = seeds if max_seeds is None else max_seeds
+        self.step_seeds, self.test, self.confidence, self.seed = step_seeds, test, confidence, seed
+        self.ladder = halving.rungs(min_episodes, reduction_factor, max_episodes) if episode_rungs else [max_episodes]
+        self.configs = [RaceState(seeds=min_seeds) for _ in range(num_configs)]
+        self.stage = 0
+        self.history: list[dict[str, Any]] = []
+        self.stages: list[dict[str, Any]] = []
+        for c in range(num_configs):
+            self._send(c, range(min_seeds))
+        self._run_stages()
+
+    # --------------------------------------------------------------- stages
+
+    def alive(self) -> list[int]:
+        """The configurations still in the race, in index order."""
+        return [c for c, s in enumerate(self.configs) if s.status not in ("stopped", "finished")]
+
+    def _send(self, c: int, seeds: range) -> None:
+        """Train configuration ``c``'s seeds ``seeds`` to its current budget;
+        its other seeds count as arrived."""
+        state = self.configs[c]
+        state.status, state.arrived, state.stage = "running", [], self.stage
+        limit = self.ladder[state.rung]
+        for s in range(state.seeds):
+            a = c * self.seeds + s
+            last = self.last.get(a)
+            if s in seeds and not (last is not None and last.complete):
+                self.resume([Work(a, limit)])
+            else:
+                state.arrived.append(a)  # done already (finished early, or already at this budget)
+        if len(state.arrived) == state.seeds:
+            state.status = "waiting"
+
+    def _run_stages(self) -> None:
+        """Decide every stage whose configurations have all arrived (one, or
+        more when a stage needs no training: every seed finished early)."""
+        alive = self.alive()
+        while alive and all(self.configs[o].status == "waiting" for o in alive):
+            self._decide()
+            alive = self.alive()
+
+    def seed_scores(self, c: int) -> np.ndarray:
+        """(seeds given,) each seed's latest rolling mean."""
+        agents = range(c * self.seeds, c * self.seeds + self.configs[c].seeds)
+        return np.asarray([self.last[a].rolling_mean for a in agents], float)
+
+    def _order(self, members: Sequence[int]) -> list[int]:
+        """``members`` best first by their scores at this stage; NaN last, ties by index."""
+
+        def key(o: int) -> tuple[bool, float, int]:
+            score = self.configs[o].scores[self.stage]
+            return (math.isnan(score), -score if not math.isnan(score) else 0.0, o)
+
+        return sorted(members, key=key)
+
+    def _decide(self) -> None:
+        """Every alive configuration finished this stage: test, eliminate, and send the survivors on."""
+        alive = self.alive()
+        for c in alive:
+            self.configs[c].scores[self.stage] = float(self._score(self.seed_scores(c)))
+        scores = np.nan_to_num(np.stack([self.seed_scores(c) for c in alive]), nan=-np.inf)  # (alive, seeds)
+        best, out = self._test(alive, scores)
+        for c in out:
+            self.configs[c].status = "stopped"
+            self.stop(c * self.seeds + s for s in range(self.configs[c].seeds))
+        survivors = [c for c in alive if c not in out]
+        seeds, rung = self.configs[best].seeds, self.configs[best].rung
+        self.stages.append(
+            {
+                "stage": self.stage,
+                "seeds": seeds,
+                "episodes": self.ladder[rung],
+                "alive": len(alive),
+                "eliminated": len(out),
+                "incumbent": best,
+                "agent_steps": self.steps,
+            }
+        )
+        if not self.history or self.history[-1]["config"] != best:
+            score = self.configs[best].scores[self.stage]
+            self.history.append(
+                {"config": best, "episodes": self.ladder[rung], "score": score, "agent_steps": self.steps}
+            )
+        more_seeds = seeds < self.max_seeds
+        longer = rung < len(self.ladder) - 1
+        if len(survivors) == 1 or not (more_seeds or longer):
+            for c in survivors:
+                self.configs[c].status = "finished"
+            return
+        self.stage += 1
+        add_seeds = more_seeds and (out or not longer)  # module docstring: separated -> seeds, else longer
+        for c in survivors:
+            state = self.configs[c]
+            if add_seeds:
+                first, state.seeds = state.seeds, min(state.seeds + self.step_seeds, self.max_seeds)
+                self._send(c, range(first, state.seeds))
+            else:
+                state.rung += 1
+                self._send(c, range(state.seeds))
+
+    def _test(self, alive: list[int], scores: np.ndarray) -> tuple[int, list[int]]:
+        """The incumbent and the configurations that leave, of ``alive`` (``scores``: (alive, seeds))."""
+        if self.test == "friedman":
+            keep, best = friedman_keep(scores, self.confidence)
+            return alive[best], [c for c, k in zip(alive, keep, strict=True) if not k]
+        best = self._order(alive)[0]
+        rng = np.random.default_rng([self.seed, self.stage])
+        highs = probability_of_improvement_highs(scores, alive.index(best), self.confidence, rng)
+        return best, [alive[i] for i, high in highs.items() if high < 0.5]
+
+    # ------------------------------------------------------------- results
+
+    def incumbent(self) -> int | None:
+        """The best configuration after the latest stage."""
+        return self.history[-1]["config"] if self.history else None
+
+    def winner(self) -> int:
+        """The best configuration at the race's end."""
+        return self.history[-1]["config"]
+
+    def rows(self) -> list[dict[str, Any]]:
+        """``search.csv``'s columns of every configuration: ``bracket`` (0),
+        ``status``, ``rung_reached`` (episodes), ``seeds`` given, ``stage``
+        (of its elimination, or the last), agent-steps and ``score_at_<episodes>``
+        (its score at the last stage it trained to that budget)."""
+        steps = self.steps_per_config(len(self.configs))
+        rows = []
+        for c, state in enumerate(self.configs):
+            at: dict[int, float] = {}
+            for stage, score in sorted(state.scores.items()):
+                at[self.stages[stage]["episodes"]] = score
+            rows.append(
+                {
+                    "bracket": 0,
+                    "status": state.status,
+                    "rung_reached": self.ladder[state.rung] if state.scores else 0,
+                    "seeds": state.seeds,
+                    "stage": state.stage,
+                    "agent_steps": int(steps[c]),
+                    **{f"score_at_{e}": at.get(e, float("nan")) for e in self.ladder},
+                }
+            )
+        return rows
+
+    # ------------------------------------------------------------- decisions
+
+    def on_result(self, stop: Stop) -> None:
+        c = stop.agent // self.seeds
+        state = self.configs[c]
+        state.arrived.append(stop.agent)
+        if len(state.arrived) == state.seeds:
+            state.status = "waiting"
+            self._run_stages()

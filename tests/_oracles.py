@@ -8,8 +8,10 @@ search's ``search.csv`` and ``anytime.csv`` against it.
 
 - Rungs: ``r, r·η, r·η², ...`` episodes below ``R``, then ``R``.
 - A configuration's score at a rung: ``metric`` over its seeds of each seed's
-  rolling mean return over its last ``min(window, episodes)`` episodes
-  (a seed that stopped earlier counts with its last rolling mean).
+  rung score: below the end of its curve, its ``rung_metric`` (``"auc"``: the
+  mean return of its first ``episodes`` episodes; ``"rolling"``: the mean of
+  its last ``min(window, episodes)``); a seed whose curve ended by then counts
+  with its last rolling mean.
 - Successive halving (Jamieson & Talwalkar 2016; Li et al. 2018, Algorithm 1's
   inner loop): of the ``n`` configurations at a rung the best
   ``max(1, floor(n / η))`` go on; NaN ranks last, ties go to the lower index.
@@ -80,9 +82,17 @@ class Curves:
     def steps(self, agent: int, episodes: int) -> int:
         return int(self.lengths[agent, :episodes].sum())
 
-    def score(self, config: int, episodes: int, metric: str) -> float:
-        means = [self.rolling_mean(a, episodes) for a in range(config * self.seeds, (config + 1) * self.seeds)]
-        return METRICS[metric](np.asarray(means, float))
+    def seed_score(self, agent: int, episodes: int, rung_metric: str = "auc") -> float:
+        """The seed's score after ``episodes`` episodes: its rung metric while its curve goes on, else
+        its last rolling mean."""
+        done = int(np.isfinite(self.returns[agent]).sum())
+        if rung_metric == "auc" and episodes < done:
+            return float(self.returns[agent, :episodes].mean()) if episodes else math.nan
+        return self.rolling_mean(agent, episodes)
+
+    def score(self, config: int, episodes: int, metric: str, rung_metric: str = "auc") -> float:
+        agents = range(config * self.seeds, (config + 1) * self.seeds)
+        return METRICS[metric](np.asarray([self.seed_score(a, episodes, rung_metric) for a in agents], float))
 
     def config_steps(self, config: int, episodes: int) -> int:
         return sum(self.steps(a, episodes) for a in range(config * self.seeds, (config + 1) * self.seeds))
@@ -286,6 +296,7 @@ def race(
     confidence: float,
     metric: str,
     seed: int,
+    rung_metric: str = "auc",
     reps: int = 2000,
 ) -> tuple[dict[int, RaceOutcome], list[dict]]:
     """The race's outcome per configuration, and its stages (``seeds``, ``episodes``,
@@ -296,7 +307,7 @@ def race(
         episodes = ladder[k]
         x = {}
         for c in alive:
-            x[c] = np.asarray([curves.rolling_mean(c * curves.seeds + s, episodes) for s in range(seeds)])
+            x[c] = np.asarray([curves.seed_score(c * curves.seeds + s, episodes, rung_metric) for s in range(seeds)])
             out[c].seeds, out[c].stage, out[c].rung = seeds, stage, k
             out[c].scores[stage] = METRICS[metric](x[c])
         if test == "bootstrap":

@@ -31,6 +31,7 @@ arguments, so schedulers must be deterministic.
 from __future__ import annotations
 
 import dataclasses
+import math
 import pickle
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, ClassVar
@@ -74,6 +75,8 @@ class Stop:
         complete: Its training is over (budget spent, or the threshold
             reached under ``stop_on_threshold``); otherwise it is paused at
             its work's limit and can be resumed.
+        mean_return: Mean return of all its episodes so far, the area under
+            its learning curve over the episodes (NaN before the first).
     """
 
     agent: int
@@ -81,6 +84,19 @@ class Stop:
     step: int
     rolling_mean: float
     complete: bool
+    mean_return: float = math.nan
+
+    def rung_score(self, metric: str) -> float:
+        """What ranks it at a rung: its ``rolling_mean`` once complete, else
+        the rung metric ``metric`` (a value of :data:`RUNG_METRICS`)."""
+        return self.mean_return if metric == "auc" and not self.complete else self.rolling_mean
+
+
+RUNG_METRICS = ("auc", "rolling")
+"""What ranks a paused seed at a rung below its budget: ``"auc"``, the mean
+return of every episode so far (the area under its curve), or
+``"rolling"``, the rolling mean of the last ``window`` episodes. A complete
+seed always counts with its rolling mean: its final score."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,24 +226,26 @@ class Scheduler:
 class SeedGroups(Scheduler):
     """A scheduler of configurations whose seeds move together: agent
     ``c * seeds + s`` is seed ``s`` of configuration ``c``, and a
-    configuration's score is ``metric`` over its seeds' rolling means.
+    configuration's score is ``metric`` over its seeds' rung scores.
 
     Args:
         seeds: Seeds per configuration.
         metric: Its name (reported), and ``score``: the statistic over seeds.
+        rung_metric: A value of :data:`RUNG_METRICS`.
     """
 
-    def __init__(self, seeds: int, metric: str, score: Callable[[np.ndarray], Any]):
+    def __init__(self, seeds: int, metric: str, score: Callable[[np.ndarray], Any], rung_metric: str = "rolling"):
         super().__init__()
-        self.seeds, self.metric, self._score = seeds, metric, score
+        self.seeds, self.metric, self._score, self.rung_metric = seeds, metric, score, rung_metric
 
     def agents(self, c: int) -> range:
         """Configuration ``c``'s agents, one per seed."""
         return range(c * self.seeds, (c + 1) * self.seeds)
 
     def score(self, c: int) -> float:
-        """``metric`` over configuration ``c``'s seeds of their latest rolling means."""
-        means = np.asarray([self.last[a].rolling_mean for a in self.agents(c)], float)
+        """``metric`` over configuration ``c``'s seeds of their latest rung
+        scores (:meth:`Stop.rung_score`)."""
+        means = np.asarray([self.last[a].rung_score(self.rung_metric) for a in self.agents(c)], float)
         return float(self._score(means))
 
     def steps_per_config(self, count: int) -> np.ndarray:

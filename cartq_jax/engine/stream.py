@@ -39,6 +39,7 @@ import contextlib
 import dataclasses
 import functools
 import json
+import math
 import signal
 import sys
 import threading
@@ -614,8 +615,9 @@ ROUND_SECONDS = 0.5
 """Seconds a round lasts while no new work can come (otherwise one chunk)."""
 
 CHECKPOINT_FILE = "stream.npz"
-CHECKPOINT_FORMAT = 6
-"""Version of the checkpoint file; 6: the scheduler's state pickled (:meth:`.Scheduler.checkpoint`)."""
+CHECKPOINT_FORMAT = 7
+"""Version of the checkpoint file; 6: the scheduler's state pickled (:meth:`.Scheduler.checkpoint`); 7: each
+stop's mean return (:attr:`.Stop.mean_return`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -766,7 +768,9 @@ class _Run:
                 agent = int(self.occupant[e][out.slot])
                 self.occupant[e][out.slot] = -1
                 state = out.state
-                stop = Stop(agent, int(state["episode"]), int(state["step"]), out.final_mean, out.complete)
+                episode = int(state["episode"])
+                auc = float(np.mean(state["records"][:episode, 0], dtype=np.float64)) if episode else math.nan
+                stop = Stop(agent, episode, int(state["step"]), out.final_mean, out.complete, auc)
                 stops.append(stop)
                 ledger.stopped(stop)
                 if stop.complete:
@@ -816,8 +820,8 @@ class _Run:
         arrays["queued"] = np.asarray([(w.agent, w.limit) for w, s in self.waiting if s is None], np.int64)
         arrays["queued"] = arrays["queued"].reshape(-1, 2)
         arrays["stops"] = np.asarray(
-            [(s.agent, s.episode, s.step, s.rolling_mean, s.complete) for s in self.stops], np.float64
-        ).reshape(-1, 5)
+            [(s.agent, s.episode, s.step, s.rolling_mean, s.complete, s.mean_return) for s in self.stops], np.float64
+        ).reshape(-1, 6)
         arrays["scheduler"] = np.frombuffer(self.scheduler.checkpoint(), np.uint8)
         arrays["meta"] = np.frombuffer(json.dumps(self._meta()).encode(), np.uint8)
         _files.write_checkpoint(path, arrays)
@@ -865,8 +869,8 @@ class _Run:
                 self.paused[int(a)] = state
             where = arrays[f"slots{c}:where"].reshape(-1, 4)
             held += [(*map(int, w), s) for w, s in zip(where, _unstack(arrays, f"slots{c}", len(where)), strict=True)]
-        for agent, episode, steps, mean, complete in arrays["stops"]:
-            self.stops.append(Stop(int(agent), int(episode), int(steps), float(mean), bool(complete)))
+        for agent, episode, steps, mean, complete, auc in arrays["stops"]:
+            self.stops.append(Stop(int(agent), int(episode), int(steps), float(mean), bool(complete), float(auc)))
         # Checkpointed agents go back to their own slots where this layout has
         # them; the others wait for the first free slots of their class.
         for e, slot, agent, limit, state in sorted(held, key=lambda h: (h[0] < 0, h[0], h[1])):

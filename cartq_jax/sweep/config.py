@@ -77,6 +77,7 @@ from pydantic_core import PydanticCustomError
 from cartq_jax import schedules
 from cartq_jax._errors import InputError
 from cartq_jax.discretize import BOXES_162_EDGES
+from cartq_jax.engine import scheduler as _scheduler
 from cartq_jax.env import OBS_DIM, EnvParams
 from cartq_jax.hparams import (
     ALGORITHMS,
@@ -453,6 +454,9 @@ PRUNERS = ("none", "halving", "hyperband")
 """Values of ``[search] pruner``: none, Optuna's ``SuccessiveHalvingPruner`` or ``HyperbandPruner``, with
 ``min_episodes`` as their ``min_resource`` and ``reduction_factor`` as their ``reduction_factor``."""
 
+RUNG_METRICS = _scheduler.RUNG_METRICS
+"""Values of ``[search] rung_metric`` (:data:`cartq_jax.engine.scheduler.RUNG_METRICS`)."""
+
 SEARCH_METRICS = ("iqm", "mean", "median")
 """Values of ``[search] metric``: the statistic over a configuration's tuning seeds."""
 
@@ -490,8 +494,11 @@ class SearchConfig:
     """ASHA semantics: promote a configuration as soon as it is in the best 1/eta of those that reached its rung,
     instead of waiting for the whole rung."""
     metric: Annotated[str, BeforeValidator(_name_of("metric", SEARCH_METRICS))] = "iqm"
-    """Statistic over a configuration's tuning seeds of the rolling mean return at the rung: "iqm", "mean" or
-    "median"."""
+    """Statistic over a configuration's tuning seeds of their scores at the rung: "iqm", "mean" or "median"."""
+    rung_metric: Annotated[str, BeforeValidator(_name_of("rung_metric", RUNG_METRICS))] = "auc"
+    """A seed's score at a rung below its budget (halving, the optuna pruners, a race's episode rungs): "auc", the
+    mean return of all its episodes so far, or "rolling", the mean of its last run.window; at run.max_episodes
+    (or once it finished early) always the rolling mean."""
     heldout_seeds: Annotated[_Int, Field(ge=2)] | None = None
     """Seeds that retrain the best configuration after the search, after the tuning seeds (>= 2); None: 32 for
     halving, optuna and pbt, no retraining for grid (a value asks grid to retrain its best too)."""

@@ -5,7 +5,9 @@ Rungs are ``r, r·η, r·η², ...`` episodes below ``R`` (``max_episodes``),
 then ``R``. A configuration's seeds always move together: it reaches a rung
 when every one of its seeds has trained to it (or finished earlier, at its
 threshold or step budget), and its score there is ``metric`` (IQM, mean or
-median) over its seeds of the rolling mean return at that moment.
+median) over its seeds of their rung scores at that moment
+(:meth:`~cartq_jax.engine.scheduler.Stop.rung_score`: by default the mean return
+of all episodes so far below ``R``, the rolling mean at ``R``).
 
 * Synchronous (the default; Jamieson & Talwalkar 2016): once every
   configuration of a bracket reached a rung, the best
@@ -135,6 +137,8 @@ class HalvingScheduler(SeedGroups):
         asynchronous: ASHA's rule instead of synchronous rungs.
         metric: A key of :data:`METRICS`.
         seed: Master seed (deals configurations to brackets).
+        rung_metric: A seed's score at a rung
+            (:data:`~cartq_jax.engine.scheduler.RUNG_METRICS`).
     """
 
     STATE = ("configs", "recorded", "history")
@@ -151,9 +155,10 @@ class HalvingScheduler(SeedGroups):
         asynchronous: bool = False,
         metric: str = "iqm",
         seed: int = 0,
+        rung_metric: str = "auc",
     ):
         check(num_configs, min_episodes, reduction_factor, max_episodes, brackets)
-        super().__init__(seeds, metric, METRICS[metric])
+        super().__init__(seeds, metric, METRICS[metric], rung_metric)
         self.eta, self.asynchronous = reduction_factor, asynchronous
         self.ladder = rungs(min_episodes, reduction_factor, max_episodes)
         order = np.arange(num_configs)
@@ -318,6 +323,7 @@ def replay(
                     step=int(lengths[a, :episode].sum()),
                     rolling_mean=float(recent.mean()) if episode else float("nan"),
                     complete=episode >= int(done[a]),
+                    mean_return=float(returns[a, :episode].mean()) if episode else float("nan"),
                 )
             )
         running = []

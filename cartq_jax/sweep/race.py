@@ -16,7 +16,10 @@ configuration ``c``, and seed ``s`` has the same key in every configuration
   survivors.
 
 A seed's score is its rolling mean return once it reached the stage's episode
-budget (or finished earlier); a configuration's is ``metric`` over its seeds.
+budget (or finished earlier): at ``R``, its final score; below ``R`` (racing
+in two dimensions), its ``rung_metric``
+(:meth:`~cartq_jax.engine.scheduler.Stop.rung_score`). A configuration's score
+is ``metric`` over its seeds.
 Two tests (``test``), each at ``confidence``:
 
 * ``"bootstrap"``: for each alive configuration ``c`` but the incumbent
@@ -155,6 +158,8 @@ class RaceScheduler(SeedGroups):
         min_episodes, reduction_factor: The episode rungs (with ``episode_rungs``).
         metric: A key of :data:`~cartq_jax.sweep.halving.METRICS`.
         seed: Master seed (the bootstrap's generators).
+        rung_metric: A seed's score below ``R``
+            (:data:`~cartq_jax.engine.scheduler.RUNG_METRICS`).
     """
 
     STATE = ("configs", "stage", "history", "stages")
@@ -175,8 +180,9 @@ class RaceScheduler(SeedGroups):
         reduction_factor: int = 3,
         metric: str = "iqm",
         seed: int = 0,
+        rung_metric: str = "auc",
     ):
-        super().__init__(seeds, metric, halving.METRICS[metric])
+        super().__init__(seeds, metric, halving.METRICS[metric], rung_metric)
         self.max_seeds = seeds if max_seeds is None else max_seeds
         self.step_seeds, self.test, self.confidence, self.seed = step_seeds, test, confidence, seed
         self.ladder = halving.rungs(min_episodes, reduction_factor, max_episodes) if episode_rungs else [max_episodes]
@@ -219,9 +225,9 @@ class RaceScheduler(SeedGroups):
             alive = self.alive()
 
     def seed_scores(self, c: int) -> np.ndarray:
-        """(seeds given,) each seed's latest rolling mean."""
+        """(seeds given,) each seed's latest rung score (:meth:`~cartq_jax.engine.scheduler.Stop.rung_score`)."""
         agents = range(c * self.seeds, c * self.seeds + self.configs[c].seeds)
-        return np.asarray([self.last[a].rolling_mean for a in agents], float)
+        return np.asarray([self.last[a].rung_score(self.rung_metric) for a in agents], float)
 
     def _order(self, members: Sequence[int]) -> list[int]:
         """``members`` best first by their scores at this stage; NaN last, ties by index."""
@@ -267,7 +273,7 @@ class RaceScheduler(SeedGroups):
                 self.configs[c].status = "finished"
             return
         self.stage += 1
-        add_seeds = more_seeds and (out or not longer)  # module docstring: separated -> seeds, else longer
+        add_seeds = self.add_seeds(bool(out), more_seeds, longer)
         for c in survivors:
             state = self.configs[c]
             if add_seeds:
@@ -276,6 +282,12 @@ class RaceScheduler(SeedGroups):
             else:
                 state.rung += 1
                 self._send(c, range(state.seeds))
+
+    def add_seeds(self, dropped: bool, more_seeds: bool, longer: bool) -> bool:
+        """Whether the survivors get more seeds (else more episodes): seeds when
+        the test ``dropped`` someone at this budget, episodes when it did not
+        (module docstring); whichever axis is left at its end."""
+        return more_seeds and (dropped or not longer)
 
     def _test(self, alive: list[int], scores: np.ndarray) -> tuple[int, list[int]]:
         """The incumbent and the configurations that leave, of ``alive`` (``scores``: (alive, seeds))."""

@@ -224,7 +224,7 @@ class OptunaScheduler(SeedGroups):
     def __init__(self, config: SweepConfig, build: Callable[[dict[str, Any]], HParams], study_path: Path | None):
         optuna = _optuna()
         s, run = config.search, config.run
-        super().__init__(run.seeds, s.metric, halving.METRICS[s.metric])
+        super().__init__(run.seeds, s.metric, halving.METRICS[s.metric], s.rung_metric)
         self.space, self.build, self.study_path = config.space, build, study_path
         self.trials_wanted = s.trials
         self.budget = s.agent_steps

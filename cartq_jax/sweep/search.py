@@ -96,6 +96,7 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
             asynchronous=s.asynchronous,
             metric=s.metric,
             seed=run.seed,
+            rung_metric=s.rung_metric,
         )
     if s.method == "race":
         from cartq_jax.sweep import race
@@ -108,6 +109,7 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
             reduction_factor=s.reduction_factor,
             metric=s.metric,
             seed=run.seed,
+            rung_metric=s.rung_metric,
             **config_lib.race_settings(run, s),
         )
     from cartq_jax.sweep import pbt, samplers

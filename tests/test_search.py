@@ -267,3 +267,147 @@ def test_brackets_beyond_the_rungs_are_refused(tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "search.brackets must be <= 3" in lines[0], result.stderr
     assert not out.exists()
+
+
+# --------------------------------------------------------------------------------------------- racing
+
+RACE = 'test = "friedman"\nstep_seeds = 2\nepisode_rungs = true'
+"""F-Race in two dimensions on the grid above: on its curves it moves 2 seeds along rungs 10 and 30 to 90, drops
+two configurations at 4 seeds and ends at 8 (see the replay test below), so the real run pauses, resumes,
+adds seeds and stops."""
+
+RACE_SETTINGS = {"min_seeds": 2, "step_seeds": 2, "max_seeds": SEEDS, "test": "friedman", "confidence": 0.95}
+
+
+@pytest.fixture(scope="module")
+def raced(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("race")
+    out = tmp / "race"
+    result = sweep("--config", _grid(tmp, method="race", extra=RACE), "--out", out, "--workers", 1)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def _race_expected(curves: oracle.Curves, ladder, **settings):
+    return oracle.race(curves, 6, ladder, metric="iqm", seed=11, **{**RACE_SETTINGS, **settings})
+
+
+def test_a_race_follows_the_rules_on_real_training(raced, full_grid):
+    # Paused agents resume exactly where they stopped and a new seed trains as it would in the grid, so
+    # the full grid's curves are the race's; the oracle (tests/_oracles.py) applies the race's rules to them.
+    import json
+
+    curves = _curves(full_grid)
+    expected, stages = _race_expected(curves, [10, 30, 90])
+    assert [s["eliminated"] for s in stages] == [0, 0, 0, 2, 0, 0] and stages[-1]["seeds"] == SEEDS
+    rows = _rows(raced / "search.csv")
+    ladder = [10, 30, 90]
+    for c, want in expected.items():
+        row = rows[c]
+        got = (row["status"], int(row["seeds"]), int(row["stage"]), int(row["rung_reached"]))
+        assert got == (want.status, want.seeds, want.stage, ladder[want.rung]), c
+        steps = sum(curves.steps(c * SEEDS + s, ladder[want.rung]) for s in range(want.seeds))
+        assert int(row["agent_steps"]) == steps, c
+        last_at = {stages[k]["episodes"]: score for k, score in sorted(want.scores.items())}
+        for e in ladder:
+            if e in last_at:
+                np.testing.assert_allclose(float(row[f"score_at_{e}"]), last_at[e], rtol=1e-6, err_msg=str(c))
+            else:
+                assert row[f"score_at_{e}"] == "", (c, e)
+    meta = json.loads((raced / "metadata.json").read_text())
+    assert meta["winner"] == stages[-1]["incumbent"]
+    assert meta["agent_steps_search"] == sum(int(r["agent_steps"]) for r in rows) == stages[-1]["agent_steps"]
+    # anytime.csv: who led after each stage, dated to the agent-steps spent by then.
+    leads = [
+        (s["incumbent"], s["agent_steps"])
+        for k, s in enumerate(stages)
+        if k == 0 or s["incumbent"] != stages[k - 1]["incumbent"]
+    ]
+    anytime = _rows(raced / "anytime.csv")
+    assert [(int(a["config"]), int(a["agent_steps"])) for a in anytime] == oracle.anytime_rows(
+        leads, stages[-1]["agent_steps"]
+    )
+    report = (raced / "report.md").read_text()
+    assert "## Stages" in report and f"| 3 | 4 | 90 | 6 | 2 | {stages[3]['incumbent']} |" in report
+
+
+@pytest.mark.parametrize("test", ["bootstrap", "friedman"])
+@pytest.mark.parametrize(("episode_rungs", "min_seeds", "step_seeds"), [(False, 2, 1), (True, 3, 2), (True, 2, 1)])
+@pytest.mark.parametrize("rung_metric", ["auc", "rolling"])
+def test_every_race_setting_follows_the_rules_on_the_real_curves(
+    full_grid, test, episode_rungs, min_seeds, step_seeds, rung_metric
+):
+    """The race scheduler replayed on the real curves (the same decisions as in training, by the test above)
+    against the oracle, for both tests, in one and two dimensions, under both rung metrics."""
+    from cartq_jax.sweep import race
+
+    curves = _curves(full_grid)
+    settings = {"test": test, "min_seeds": min_seeds, "step_seeds": step_seeds, "rung_metric": rung_metric}
+    source = race.RaceScheduler(
+        6, SEEDS, 90, min_episodes=10, reduction_factor=3, episode_rungs=episode_rungs, seed=11, **settings
+    )
+    halving.replay(source, curves.returns, curves.lengths, curves.window, 16)
+    ladder = [10, 30, 90] if episode_rungs else [90]
+    expected, stages = _race_expected(curves, ladder, **settings)
+    got = [(c.status, c.seeds, c.stage, c.rung) for c in source.configs]
+    assert got == [(o.status, o.seeds, o.stage, o.rung) for o in expected.values()]
+    assert source.stages == stages
+    assert source.winner() == stages[-1]["incumbent"]
+    for c, want in expected.items():
+        np.testing.assert_allclose(
+            [source.configs[c].scores[k] for k in want.scores], list(want.scores.values()), rtol=1e-6
+        )
+
+
+def test_a_race_eliminates_only_what_its_test_beats():
+    # 4 configurations x 6 seeds with known final scores (one episode each, window 1): 1 is far below 0 on every
+    # seed, 2 ties 0 on every seed, 3 is 0 shifted down by less than the seed-to-seed spread.
+    from cartq_jax.sweep import race
+
+    base = np.array([100.0, 140.0, 90.0, 130.0, 120.0, 110.0])
+    returns = np.stack([base, base - 80, base, base - 5]).reshape(-1, 1)  # (configs * seeds, 1 episode)
+    status = {}
+    for test in ("bootstrap", "friedman"):
+        source = halving.replay(race.RaceScheduler(4, 6, 1, min_seeds=6, test=test), returns, np.ones((24, 1)), 1, 24)
+        status[test] = [c.status for c in source.configs]
+        assert source.winner() == 0  # 0 and 2 tie: the lower index leads
+    # The bootstrap compares distributions: 3's scores overlap 0's, so P(3 > 0)'s CI reaches 0.5. Friedman
+    # compares ranks within each seed, where 3 is below 0 every time, and drops it too.
+    assert status["bootstrap"] == ["finished", "stopped", "finished", "finished"]
+    assert status["friedman"] == ["finished", "stopped", "finished", "stopped"]
+
+
+def test_the_race_tests_agree_with_the_oracles_on_tied_scores():
+    # Returns of 500 (a solved CartPole) tie often: small integer scores make ties in nearly every block.
+    from cartq_jax.sweep import race
+
+    rng = np.random.default_rng(0)
+    dropped_any = 0
+    for _ in range(300):
+        k, n = int(rng.integers(2, 6)), int(rng.integers(2, 9))
+        scores = rng.integers(0, 4, size=(k, n)).astype(float)
+        keep, best = race.friedman_keep(scores, 0.9)
+        want_best, want_dropped = oracle.f_race(list(range(k)), dict(enumerate(scores)), 0.9)
+        assert (best, sorted(np.flatnonzero(~keep).tolist())) == (want_best, sorted(want_dropped)), scores
+        dropped_any += bool(want_dropped)
+    assert dropped_any > 5  # the comparison saw eliminations, not only "no difference"
+    # An upper bound of exactly 0.5 is not "below 0.5": x = [1, 2] against y = [2, 3] resamples to [2, 2] vs
+    # [2, 2] (P = 0.5) in 1/16 of the draws, more than the 2.5% above the 95% CI's upper bound.
+    source = race.RaceScheduler(2, 2, 1, test="bootstrap")
+    halving.replay(source, np.array([[2.0], [3.0], [1.0], [2.0]]), np.ones((4, 1)), 1, 4)
+    assert [c.status for c in source.configs] == ["finished", "finished"]
+    assert (
+        oracle.poi_upper_bound(np.array([1.0, 2]), np.array([2.0, 3]), 0.95, np.random.default_rng([0, 0]), 2000) == 0.5
+    )
+
+
+def test_a_race_resumed_after_kill_9_on_another_layout_gives_identical_files(raced, tmp_path):
+    # Killed in chunks of 50 steps on one worker, resumed on two: the files equal the straight run's.
+    grid = _grid(tmp_path, method="race", chunk=50, extra=RACE)
+    out = tmp_path / "killed"
+    kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 1)
+    assert not (out / "search.csv").exists()
+    result = sweep("--resume", "--out", out, "--workers", 2)
+    assert result.returncode == 0, result.stderr
+    for name in SEARCH_FILES:
+        assert (out / name).read_bytes() == (raced / name).read_bytes(), name

@@ -181,6 +181,57 @@ def test_file_errors(text, expected):
     assert expected in parse_error(text)
 
 
+RACE = '[run]\nseeds = 8\n[search]\nmethod = "race"\n'
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        (RACE + "min_seeds = 1\n", "sweep.toml:5: search.min_seeds must be >= 2, got 1"),
+        (RACE + "min_seeds = 6\nmax_seeds = 4\n", "sweep.toml:5: search.min_seeds must be <= max_seeds (4), got 6"),
+        (RACE + "min_seeds = 9\n", "sweep.toml:5: search.min_seeds must be <= max_seeds (8), got 9"),
+        (RACE + "max_seeds = 9\n", "sweep.toml:5: search.max_seeds must be <= run.seeds (8), got 9"),
+        (RACE + "step_seeds = 0\n", "sweep.toml:5: search.step_seeds must be >= 1, got 0"),
+        (RACE + "confidence = 1.0\n", "sweep.toml:5: search.confidence must be < 1, got 1.0"),
+        (RACE + "confidence = 0\n", "sweep.toml:5: search.confidence must be > 0, got 0"),
+        (RACE + 'test = "ttest"\n', 'sweep.toml:5: search.test: unknown test "ttest"; valid: bootstrap, friedman'),
+        (
+            '[search]\nmethod = "halving"\nmin_seeds = 3\n',
+            'sweep.toml:3: search.min_seeds is a race setting: give it with search.method = "race", not "halving"',
+        ),
+        (
+            '[search]\ntest = "friedman"\n',
+            'sweep.toml:2: search.test is a race setting: give it with search.method = "race", not "grid"',
+        ),
+        (
+            RACE + "episode_rungs = true\nmin_episodes = 1000\n",
+            "sweep.toml:6: search.min_episodes must be < run.max_episodes (1000), got 1000",
+        ),
+        ('[search]\nmethod = "halving"\nrung_metric = "last"\n', 'search.rung_metric: unknown rung_metric "last"'),
+    ],
+)
+def test_race_errors_name_the_key_and_its_line(text, expected):
+    assert expected in parse_error(text)
+
+
+def test_race_settings_resolve_the_unset_fields():
+    config = parse_config(RACE)
+    assert config_lib.race_settings(config.run, config.search) == {
+        "min_seeds": 2,
+        "step_seeds": 1,
+        "test": "bootstrap",
+        "confidence": 0.95,
+        "episode_rungs": False,
+        "max_seeds": 8,
+    }
+    text = to_toml(config)
+    assert "# max_seeds is not set (8)" in text and '# test is not set ("bootstrap")' in text
+    assert parse_config(text) == config
+    given = parse_config(RACE + 'min_seeds = 3\nstep_seeds = 2\nmax_seeds = 6\ntest = "friedman"\nconfidence = 0.9\n')
+    assert parse_config(to_toml(given)) == given
+    assert config_lib.race_settings(given.run, given.search)["max_seeds"] == 6
+
+
 def test_min_episodes_only_bounded_for_halving():
     assert parse_config("[run]\nmax_episodes = 10\n[search]\nmin_episodes = 100\n").search.min_episodes == 100
 
@@ -331,6 +382,8 @@ def test_tuning_and_heldout_seeds_never_overlap():
         ("", ("--search.method", "hyperband"), 'override: search.method: unknown method "hyperband"'),
         ("", ("--search.reduction-factor", "1"), "override: search.reduction_factor must be >= 2, got 1"),
         ("", ("--search.method", "halving", "--search.min-episodes", "20"), "override: search.min_episodes must be <"),
+        ("", ("--search.method", "race", "--search.min-seeds", "3"), "override: search.min_seeds must be <= max_seeds"),
+        ("", ("--search.min-seeds", "3"), "override: search.min_seeds is a race setting"),
     ],
 )
 def test_cli_search_errors_get_one_line_and_exit_2(tmp_path, text, flags, expected):

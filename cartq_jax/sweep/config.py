@@ -495,10 +495,6 @@ class SearchConfig:
     instead of waiting for the whole rung."""
     metric: Annotated[str, BeforeValidator(_name_of("metric", SEARCH_METRICS))] = "iqm"
     """Statistic over a configuration's tuning seeds of their scores at the rung: "iqm", "mean" or "median"."""
-    rung_metric: Annotated[str, BeforeValidator(_name_of("rung_metric", RUNG_METRICS))] = "auc"
-    """A seed's score at a rung below its budget (halving, the optuna pruners, a race's episode rungs): "auc", the
-    mean return of all its episodes so far, or "rolling", the mean of its last run.window; at run.max_episodes
-    (or once it finished early) always the rolling mean."""
     heldout_seeds: Annotated[_Int, Field(ge=2)] | None = None
     """Seeds that retrain the best configuration after the search, after the tuning seeds (>= 2); None: 32 for
     halving, optuna and pbt, no retraining for grid (a value asks grid to retrain its best too)."""
@@ -537,6 +533,10 @@ class SearchConfig:
     episode_rungs: _Flag | None = None
     """race: race in two dimensions, seeds and episodes, on the rungs of min_episodes and reduction_factor
     (min_episodes < run.max_episodes); None: false, every stage trains to run.max_episodes."""
+    rung_metric: Annotated[str, BeforeValidator(_name_of("rung_metric", RUNG_METRICS))] = "auc"
+    """A seed's score at a rung below its budget (halving, the optuna pruners, a race's episode rungs): "auc", the
+    mean return of all its episodes so far, or "rolling", the mean of its last run.window; at run.max_episodes
+    (or once it finished early) always the rolling mean."""
 
     @model_validator(mode="before")
     @classmethod
@@ -933,6 +933,7 @@ _EXPECTED = {
     "greater_than": "must be > {gt}",
     "greater_than_equal": "must be >= {ge}",
     "less_than_equal": "must be <= {le}",
+    "less_than": "must be < {lt}",
 }
 """What messages say for pydantic's error types; ours (made by ``_invalid``) carry their own text."""
 _KEY_ERRORS = ("unknown_key", "missing_key")

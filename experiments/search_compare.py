@@ -11,6 +11,9 @@ repeat:
   retrained on the held-out seeds. Its search agent-steps are the budget ``B``.
 * ``halving``: successive halving of the same grid (``[search] min_episodes``,
   ``reduction_factor``); it spends what it spends.
+* ``race``: racing the same grid over seeds and episodes (``[search] method =
+  "race"``, ``episode_rungs = true``, the first rung at :data:`RACE_FIRST_RUNG`
+  of the episodes); it spends what it spends.
 * ``random``, ``tpe`` (with Optuna's successive-halving pruner), ``cmaes``:
   Optuna studies of ``[space]`` that ask no new trial once they have spent
   ``--budget-fraction`` x ``B`` agent-steps (``[search] agent_steps``);
@@ -49,13 +52,14 @@ from experiments import _cli
 
 PRESET = Path(__file__).resolve().parent / "configs" / "search.toml"
 
-METHODS = ("grid", "random", "halving", "tpe", "cmaes", "pbt")
+METHODS = ("grid", "random", "halving", "race", "tpe", "cmaes", "pbt")
 """The methods, in the order they run and are shown; ``grid`` always runs (its agent-steps are the budget)."""
 
 SEARCHES: dict[str, dict[str, Any]] = {
     "grid": {"method": "grid"},
     "random": {"method": "optuna", "sampler": "random", "pruner": "none"},
     "halving": {"method": "halving"},
+    "race": {"method": "race", "episode_rungs": True},  # its first rung: RACE_FIRST_RUNG of the episodes
     "tpe": {"method": "optuna", "sampler": "tpe", "pruner": "halving"},
     "cmaes": {"method": "optuna", "sampler": "cmaes", "pruner": "none"},
     "pbt": {"method": "pbt"},
@@ -65,8 +69,12 @@ SEARCHES: dict[str, dict[str, Any]] = {
 SPACE_METHODS = ("random", "tpe", "cmaes", "pbt")
 """The methods that search ``[space]``."""
 
+RACE_FIRST_RUNG = 0.3
+"""The race's first episode rung, as a fraction of ``run.max_episodes`` (300 of 1,000): earlier rungs mis-rank the
+schedules that decay slowly, and a race drops what its test finds worse there (docs/search.md, "Racing")."""
+
 TARGET_SHARE = 0.25
-"""The target: a held-out IQM within the grid best's CI for at most this share of the grid's agent-steps."""
+"""The default target: a held-out IQM within the grid best's CI for at most this share of the grid's agent-steps."""
 
 TRIALS_CAP = 512
 """Trials of an Optuna study that stops at an agent-step budget (``[search] agent_steps``), when it has one."""
@@ -76,7 +84,7 @@ MIN_TRIALS = 4
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    """Compare grid, random, halving, TPE, CMA-ES and PBT on one search space at an equal agent-step budget."""
+    """Compare grid, random, halving, race, TPE, CMA-ES and PBT on one search space at an equal agent-step budget."""
 
     config: Path | None = None
     """File with a [grid] and a [space] over the same hyperparameters; default: experiments/configs/search.toml."""
@@ -87,6 +95,9 @@ class Args:
     methods: tuple[str, ...] = METHODS
     """Methods to run (grid always runs: its agent-steps are the budget)."""
     budget_fraction: float = 0.25
+    target_share: float = TARGET_SHARE
+    """The target's budget: a held-out IQM within the grid best's CI for at most this fraction of the grid's
+    agent-steps (0 < f <= 1)."""
     """Agent-step budget of random, tpe, cmaes and pbt, as a fraction of the grid's in the same repeat (0 < f <= 1)."""
     trials: int | None = None
     """Trials of every Optuna study and PBT's population, instead of the agent-step budget of --budget-fraction."""
@@ -108,6 +119,8 @@ def _check_args(args: Args) -> tuple[str, ...]:
         raise InputError(f"--repeats must be >= 1, got {args.repeats}")
     if not (0 < args.budget_fraction <= 1) or not math.isfinite(args.budget_fraction):
         raise InputError(f"--budget-fraction must be in (0, 1], got {args.budget_fraction}")
+    if not (0 < args.target_share <= 1) or not math.isfinite(args.target_share):
+        raise InputError(f"--target-share must be in (0, 1], got {args.target_share}")
     if args.trials is not None and args.trials < 1:
         raise InputError(f"--trials must be >= 1, got {args.trials}")
     if args.workers is not None and args.workers < 1:
@@ -148,6 +161,8 @@ def method_config(config, method: str, repeat: int):
 
     search = dict(SEARCHES[method])
     search["heldout_seeds"] = config.search.heldout_seeds or config_lib.DEFAULT_HELDOUT_SEEDS
+    if method == "race":
+        search["min_episodes"] = max(1, int(RACE_FIRST_RUNG * config.run.max_episodes))
     if method in SPACE_METHODS:
         base = _space_only(config)
         search["trials"] = MIN_TRIALS
@@ -236,15 +251,15 @@ def _anytime(folder: Path) -> list[dict]:
     ]
 
 
-def row(method: str, repeat: int, folder: Path, meta: dict, grid: dict) -> dict:
+def row(method: str, repeat: int, folder: Path, meta: dict, grid: dict, target_share: float = TARGET_SHARE) -> dict:
     """The ``compare.csv`` row of one run (``grid``: the metadata of the repeat's grid)."""
     held, ref = meta["heldout"], grid["heldout"]
     share = meta["agent_steps_search"] / grid["agent_steps_search"]
     within = held["iqm"] >= ref["iqm_ci"][0]
     anytime = _anytime(folder)
     # The target reads the anytime curve: the incumbent's held-out IQM when the
-    # search had spent TARGET_SHARE of the grid's agent-steps (NaN: no incumbent yet).
-    budget = TARGET_SHARE * grid["agent_steps_search"]
+    # search had spent target_share of the grid's agent-steps (NaN: no incumbent yet).
+    budget = target_share * grid["agent_steps_search"]
     early = [a for a in anytime if a["agent_steps"] <= budget + 1e-9]
     at_target = early[-1]["iqm"] if early else math.nan
     return {
@@ -298,7 +313,7 @@ def run_all(args: Args, config, methods: tuple[str, ...], out: Path) -> tuple[li
 
                     c = config_lib.with_overrides(c, search=fields)
                 meta = _run(c, folder, args, f"[repeat {repeat}] {method}")
-            rows.append(row(method, repeat, folder, meta, grid))
+            rows.append(row(method, repeat, folder, meta, grid, args.target_share))
             curves[(method, repeat)] = (_anytime(folder), int(meta["agent_steps_search"]))
     return rows, curves
 
@@ -352,7 +367,7 @@ def _step_values(points: list[dict], x: np.ndarray) -> np.ndarray:
     return np.where(i >= 0, py[np.clip(i, 0, None)], np.nan)
 
 
-def _draw_grid_reference(ax, grid_rows: list[dict]) -> None:
+def _draw_grid_reference(ax, grid_rows: list[dict], target_share: float) -> None:
     """The grid's best held-out IQM with its CI band, and the target's share of its agent-steps."""
     ci_low = float(np.mean([r["grid_iqm_ci_low"] for r in grid_rows]))
     ci_high = float(np.mean([r["grid_iqm_ci_high"] for r in grid_rows]))
@@ -368,11 +383,11 @@ def _draw_grid_reference(ax, grid_rows: list[dict]) -> None:
     )
     grid_steps = float(np.mean([r["agent_steps_search"] for r in grid_rows]))
     ax.axvline(
-        TARGET_SHARE * grid_steps,
+        target_share * grid_steps,
         ls=":",
         color="0.25",
         lw=1.3,
-        label=f"{TARGET_SHARE:.0%} of the grid's agent-steps (the target's budget)",
+        label=f"{target_share:.0%} of the grid's agent-steps (the target's budget)",
     )
 
 
@@ -414,7 +429,14 @@ def _draw_method(ax, xs: np.ndarray, x_end: float, method: str, runs: list, colo
         ax.plot([spent.mean(), x_end], [finals.mean()] * 2, color=color, lw=1.0, ls="--")
 
 
-def plot(path: Path, curves: dict, rows: list[dict], methods: tuple[str, ...], repeats: int) -> Path:
+def plot(
+    path: Path,
+    curves: dict,
+    rows: list[dict],
+    methods: tuple[str, ...],
+    repeats: int,
+    target_share: float = TARGET_SHARE,
+) -> Path:
     """``plots/anytime.png``: per method the mean over repeats of the incumbent's held-out IQM against
     agent-steps, with the min..max band of the repeats."""
     from cartq_jax.sweep.plots import _HIGHLIGHT_COLORS, _bottom_legend, _fit_title, _new_figure, _save
@@ -425,7 +447,7 @@ def plot(path: Path, curves: dict, rows: list[dict], methods: tuple[str, ...], r
     xs = np.geomspace(x_min, x_end, 600) if x_end > x_min else np.array([x_end])
     fig = _new_figure(10, 6.5)
     ax = fig.add_subplot()
-    _draw_grid_reference(ax, [r for r in rows if r["method"] == "grid"])
+    _draw_grid_reference(ax, [r for r in rows if r["method"] == "grid"], target_share)
     for k, method in enumerate(methods):
         runs = [curves[(method, r)] for r in range(repeats)]
         _draw_method(ax, xs, x_end, method, runs, _HIGHLIGHT_COLORS[k % len(_HIGHLIGHT_COLORS)])
@@ -474,7 +496,7 @@ def _budget_text(args: Args) -> str:
     )
 
 
-def _verdict(s: dict, rows: list[dict]) -> str:
+def _verdict(s: dict, rows: list[dict], target_share: float) -> str:
     """The verdict line of method ``s`` (a summary row) over its runs in ``rows``."""
     mine = [r for r in rows if r["method"] == s["method"]]
     met = sum(r["meets_target"] for r in mine)
@@ -482,7 +504,7 @@ def _verdict(s: dict, rows: list[dict]) -> str:
     none = sum(math.isnan(r["iqm_at_target_share"]) for r in mine)
     worse = sum(not r["meets_target"] for r in mine) - none
     if none:
-        misses.append(f"it had no incumbent yet at {TARGET_SHARE:.0%} of the grid's agent-steps in {none}")
+        misses.append(f"it had no incumbent yet at {target_share:.0%} of the grid's agent-steps in {none}")
     if worse:
         misses.append(f"its incumbent then was below the grid best's CI in {worse}")
     verdict = "meets" if met == len(mine) else "misses" if met == 0 else "partly meets"
@@ -505,7 +527,7 @@ def _run_row(r: dict) -> str:
 def report(
     out: Path, args: Args, config, methods: tuple[str, ...], rows: list[dict], summary: list[dict], settings: dict
 ) -> str:
-    run = config.run
+    run, share = config.run, args.target_share
     heldout = rows[0]["heldout_seeds"]
     lines = [
         "# Search methods at an equal agent-step budget",
@@ -526,8 +548,8 @@ def report(
         "## Summary",
         "",
         f"Target: a held-out IQM within the grid best's 95% CI (or above it) for at most "
-        f"{TARGET_SHARE:.0%} of the grid's agent-steps, in the same repeat. It is read off each search's anytime "
-        f"curve: the held-out IQM of the search's incumbent when it had spent {TARGET_SHARE:.0%} of the grid's "
+        f"{share:.0%} of the grid's agent-steps, in the same repeat. It is read off each search's anytime "
+        f"curve: the held-out IQM of the search's incumbent when it had spent {share:.0%} of the grid's "
         "agent-steps (a search that ran on keeps that point). The held-out IQM columns are the final winner's.",
         "",
         "| method | held-out IQM, median [min, max] | agent-steps, mean share of the grid [min, max] "
@@ -542,13 +564,13 @@ def report(
             f"{s['search_wall_s_mean']:.1f} s |"
         )
     lines += ["", "![anytime](plots/anytime.png)", "", "## Verdict", ""]
-    lines += [_verdict(s, rows) for s in summary if s["method"] != "grid"]
+    lines += [_verdict(s, rows, share) for s in summary if s["method"] != "grid"]
     lines += [
         "",
         "## Every run",
         "",
         "| method | repeat | held-out IQM [95% CI] | grid best's CI | agent-steps (search) | share of the grid "
-        f"| IQM at {TARGET_SHARE:.0%} | trials | winner | meets |",
+        f"| IQM at {share:.0%} | trials | winner | meets |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---|---|",
     ]
     lines += [_run_row(r) for r in rows]
@@ -570,10 +592,12 @@ def _settings_text(config) -> str:
     s = config.search
     keys = {
         "grid": ("method",),
-        "halving": ("method", "min_episodes", "reduction_factor"),
+        "halving": ("method", "min_episodes", "reduction_factor", "rung_metric"),
         "optuna": ("method", "sampler", "pruner", "trials", "agent_steps")
-        + (("min_episodes", "reduction_factor") if s.pruner != "none" else ()),
+        + (("min_episodes", "reduction_factor", "rung_metric") if s.pruner != "none" else ()),
         "pbt": ("method", "trials", "interval", "quantile", "resample_probability"),
+        "race": ("method", "test", "min_seeds", "step_seeds", "max_seeds", "episode_rungs")
+        + (("min_episodes", "reduction_factor", "rung_metric") if s.episode_rungs else ()),
     }[s.method]
     text = [f"{k} = {getattr(s, k)!r}".replace("'", '"') for k in keys if getattr(s, k, None) is not None]
     if s.method == "optuna" and getattr(s, "agent_steps", None) is not None:
@@ -604,7 +628,7 @@ def main(argv: list[str]) -> int:
     summary = summarize(rows, methods)
     _files.write_text(out / "compare.csv", _csv(rows))
     _files.write_text(out / "summary.csv", _csv(summary))
-    plot(out / "plots" / "anytime.png", curves, rows, methods, args.repeats)
+    plot(out / "plots" / "anytime.png", curves, rows, methods, args.repeats, args.target_share)
     print(report(out, args, config, methods, rows, summary, settings))
     return 0
 

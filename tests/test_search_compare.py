@@ -79,8 +79,9 @@ def test_every_method_runs_at_a_matched_budget_and_complete_runs_are_reused(tmp_
     out = tmp_path / "study"
     # A sampler and PBT against the grid (halving and the other samplers run the same code paths and have their
     # own tests: tests/test_search.py, tests/test_samplers.py).
-    methods = ("grid", "tpe", "pbt")
+    methods = ("grid", "race", "tpe", "pbt")
     flags = ("--config", config, "--out", out, "--repeats", 2, "--workers", 1, "--methods", *methods)
+    flags = (*flags, "--target-share", 0.15)
     done = _compare(*flags)
     assert done.returncode == 0, done.stderr[-3000:]
     for name in ("compare.csv", "summary.csv", "report.md", "plots/anytime.png"):
@@ -106,12 +107,14 @@ def test_every_method_runs_at_a_matched_budget_and_complete_runs_are_reused(tmp_
         assert search["agent_steps"] == int(0.25 * metas["grid", repeat]["agent_steps_search"])
         assert metas["pbt", repeat]["search"]["trials"] == 4 and metas["pbt", repeat]["search"]["interval"] == 20
         assert metas["tpe", repeat]["search"]["pruner"] == "halving"
+        race = metas["race", repeat]["search"]
+        assert (race["method"], race["episode_rungs"], race["min_episodes"]) == ("race", True, 18)  # 0.3 x 60
     summary = {r["method"]: r for r in _rows(out / "summary.csv")}
     assert list(summary) == list(methods)
     assert summary["grid"]["meets_target"] == "reference"
     assert all(summary[m]["meets_target"].endswith("/2") for m in methods[1:])
-    for r in rows:  # the target is read off the anytime curve at a quarter of the grid's agent-steps
-        budget = 0.25 * metas["grid", int(r["repeat"])]["agent_steps_search"]
+    for r in rows:  # the target is read off the anytime curve at --target-share of the grid's agent-steps
+        budget = 0.15 * metas["grid", int(r["repeat"])]["agent_steps_search"]
         anytime = _rows(out / r["method"] / f"repeat-{r['repeat']}" / "anytime.csv")
         early = [float(a["iqm"]) for a in anytime if float(a["agent_steps"]) <= budget]
         assert (early[-1] if early else math.nan) == pytest.approx(float(r["iqm_at_target_share"]), nan_ok=True)
@@ -138,10 +141,10 @@ def test_every_method_runs_at_a_matched_budget_and_complete_runs_are_reused(tmp_
 
     # A second invocation reads every complete folder back: no training.
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/repeat-*/metadata.json")}
-    assert len(stamps) == 6
+    assert len(stamps) == 8
     again = _compare(*flags)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stderr.count("reusing") == 6 and "training ->" not in again.stderr
+    assert again.stderr.count("reusing") == 8 and "training ->" not in again.stderr
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert _rows(out / "compare.csv") == rows
 
@@ -153,6 +156,7 @@ def test_every_method_runs_at_a_matched_budget_and_complete_runs_are_reused(tmp_
         (("--repeats", "0"), "--repeats must be >= 1, got 0"),
         (("--budget-fraction", "0"), "--budget-fraction must be in (0, 1], got 0.0"),
         (("--budget-fraction", "1.5"), "--budget-fraction must be in (0, 1], got 1.5"),
+        (("--target-share", "0"), "--target-share must be in (0, 1], got 0.0"),
     ],
 )  # fmt: skip
 def test_bad_flags_get_one_line_and_exit_2(tmp_path, capsys, flags, message):

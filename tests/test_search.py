@@ -316,6 +316,7 @@ def test_a_race_follows_the_rules_on_real_training(raced, full_grid):
                 assert row[f"score_at_{e}"] == "", (c, e)
     meta = json.loads((raced / "metadata.json").read_text())
     assert meta["winner"] == stages[-1]["incumbent"]
+    assert 0 <= meta["search_timings_s"]["race_tests"] <= meta["search_timings_s"]["search"]  # the tests' own cost
     assert meta["agent_steps_search"] == sum(int(r["agent_steps"]) for r in rows) == stages[-1]["agent_steps"]
     # anytime.csv: who led after each stage, dated to the agent-steps spent by then.
     leads = [

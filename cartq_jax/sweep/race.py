@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -190,6 +191,7 @@ class RaceScheduler(SeedGroups):
         self.stage = 0
         self.history: list[dict[str, Any]] = []
         self.stages: list[dict[str, Any]] = []
+        self.overhead_s = {"race_tests": 0.0}  # seconds in the statistical tests (this session), for search_timings_s
         for c in range(num_configs):
             self._send(c, range(min_seeds))
         self._run_stages()
@@ -244,7 +246,9 @@ class RaceScheduler(SeedGroups):
         for c in alive:
             self.configs[c].scores[self.stage] = float(self._score(self.seed_scores(c)))
         scores = np.nan_to_num(np.stack([self.seed_scores(c) for c in alive]), nan=-np.inf)  # (alive, seeds)
+        t0 = time.perf_counter()
         best, out = self._test(alive, scores)
+        self.overhead_s["race_tests"] += time.perf_counter() - t0
         for c in out:
             self.configs[c].status = "stopped"
             self.stop(c * self.seeds + s for s in range(self.configs[c].seeds))

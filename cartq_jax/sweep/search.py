@@ -253,8 +253,9 @@ def run_search(
         return None
     timings = {"search_compile": outcome.compile_s, "search_train": outcome.train_s, "search": search_s}
     agent_steps = int(sum(s.step for s in scheduler.last.values()))
-    if method == "pbt":
+    if method in ("pbt", "race"):
         timings.update(scheduler.overhead_s)
+    if method == "pbt":
         _finish_pbt(prepared, scheduler, outcome, agent_steps, timings, workers=workers, log=log, started=started)
         return results_lib.open_search(prepared.out)
     configs = prepared.configs

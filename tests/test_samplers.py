@@ -292,7 +292,7 @@ def test_a_copy_gives_the_agent_the_others_tables():
     [
         (("sampler = \"tpe\"", "sampler = \"sobol\""), 'search.sampler: unknown sampler "sobol"; valid: tpe, cmaes'),
         (("pruner = \"halving\"", "pruner = \"median\""), 'unknown pruner "median"; valid: none, halving, hyperband'),
-        (("method = \"optuna\"", "method = \"grid\""), '[space] needs search.method = "optuna" or "pbt", got "grid"'),
+        (("method = \"optuna\"", "method = \"grid\""), 'needs search.method = "optuna", "pbt" or "race", got "grid"'),
         (("gamma = {low = 0.9, high = 1.0}", "gamma = {low = 1.0, high = 0.9}"), "space.gamma: low must be < high"),
         (("high = 1.0}", "high = 1.5}"), "space.gamma: gamma must be in [0, 1]"),
         (("alpha = {low = 0.05,", "alpha = {low = 0.0,"), "space.alpha: log = true needs low > 0, got 0.0"),

@@ -412,3 +412,57 @@ def test_a_race_resumed_after_kill_9_on_another_layout_gives_identical_files(rac
     assert result.returncode == 0, result.stderr
     for name in SEARCH_FILES:
         assert (out / name).read_bytes() == (raced / name).read_bytes(), name
+
+
+SPACE_RACE = """
+[run]
+seed = 3
+seeds = 4
+max_episodes = 40
+window = 10
+eval_episodes = 0
+checkpoint_seconds = 0
+
+[search]
+method = "race"
+trials = 6
+heldout_seeds = 2
+
+[grid]
+epsilon = [{schedule = "log", minimum = 0.1, divisor = 25}]
+bins = [[1, 1, 6, 12]]
+bounds = [[[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]]
+
+[space]
+alpha = {schedule = "log", minimum = {low = 0.05, high = 0.5, log = true}, divisor = 25}
+gamma = {low = 0.9, high = 1.0}
+bootstrap_terminal = {choices = [false, true]}
+"""
+
+
+def test_a_race_over_a_space_races_the_configurations_the_random_sampler_draws(tmp_path):
+    from cartq_jax.sweep import config as config_lib
+    from cartq_jax.sweep import samplers
+
+    path = tmp_path / "space.toml"
+    path.write_text(SPACE_RACE)
+    out = tmp_path / "race"
+    result = sweep("--config", path, "--out", out, "--workers", 1)
+    assert result.returncode == 0, result.stderr
+    config = load_config(path)
+    draws = samplers.sample_space(config_lib.space_params(config), 6, 3)
+    # The same draws as the first trials of sampler = "random" (one way to sample a space).
+    optuna = samplers._optuna()
+    study = optuna.create_study(sampler=samplers.make_sampler("random", 3), direction="maximize")
+    assert draws == [samplers.suggest(study.ask(), config_lib.space_params(config)) for _ in range(6)]
+    rows = _rows(out / "search.csv")
+    assert len(rows) == 6
+    for row, draw in zip(rows, draws, strict=True):
+        assert float(row["gamma"]) == pytest.approx(draw["gamma"], rel=1e-12)
+        assert row["bootstrap_terminal"] == str(draw["bootstrap_terminal"]).lower()
+        assert f"'minimum': {draw['alpha.minimum']!r}" in row["alpha"]
+    import json
+
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["winner"] in range(6) and rows[meta["winner"]]["status"] == "finished"
+    assert load_config(out / "best.toml").space == {}  # the winner as a plain grid on the held-out seeds

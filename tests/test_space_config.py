@@ -402,10 +402,10 @@ RANGE = "\n[space]\nalpha = {low = 0.1, high = 0.5}\n"
 @pytest.mark.parametrize(
     ("text", "expected"),
     [
-        (RANGE, 'sweep.toml:2: [space] needs search.method = "optuna" or "pbt", got "grid"'),
+        (RANGE, 'sweep.toml:2: [space] needs search.method = "optuna", "pbt" or "race", got "grid"'),
         (
             '[search]\nmethod = "halving"\nmin_episodes = 10\n' + RANGE,
-            'sweep.toml:5: [space] needs search.method = "optuna" or "pbt", got "halving"',
+            'sweep.toml:5: [space] needs search.method = "optuna", "pbt" or "race", got "halving"',
         ),
         ('[search]\nmethod = "pbt"\n', 'sweep.toml:2: search.method = "pbt" needs a [space] table'),
         (
@@ -467,11 +467,11 @@ def test_overrides_recheck_the_space(tmp_path):
     path = tmp_path / "grid.toml"
     path.write_text("[run]\nmax_episodes = 100\n" + RANGE)
     message = parse_error(path.read_text())
-    assert message == 'sweep.toml:4: [space] needs search.method = "optuna" or "pbt", got "grid"'
+    assert message == 'sweep.toml:4: [space] needs search.method = "optuna", "pbt" or "race", got "grid"'
     config = config_lib.load_config(path, check_search=False)
     with pytest.raises(ConfigError) as info:
         with_search_overrides(config, trials=3)  # the file's own problem, at its line
-    assert str(info.value) == f'{path}:4: [space] needs search.method = "optuna" or "pbt", got "grid"'
+    assert str(info.value) == f'{path}:4: [space] needs search.method = "optuna", "pbt" or "race", got "grid"'
     fixed = with_search_overrides(config, method="optuna")
     assert fixed.search.method == "optuna" and fixed.space == config.space
     with pytest.raises(ConfigError) as info:
@@ -480,7 +480,7 @@ def test_overrides_recheck_the_space(tmp_path):
     assert with_search_overrides(config, method="pbt", interval=10).search.interval == 10
     with pytest.raises(ConfigError) as info:
         with_search_overrides(fixed, method="halving", min_episodes=10)
-    assert str(info.value) == 'override: [space] needs search.method = "optuna" or "pbt", got "halving"'
+    assert str(info.value) == 'override: [space] needs search.method = "optuna", "pbt" or "race", got "halving"'
     plain = parse_config("[run]\nmax_episodes = 100\n")
     with pytest.raises(ConfigError) as info:
         with_search_overrides(plain, method="optuna")

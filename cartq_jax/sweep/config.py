@@ -576,8 +576,8 @@ def _search_problem(
     """What is wrong between ``[search]`` and ``[run]``, ``[space]`` or ``[grid]`` (one line, starting with
     the key that :func:`_search_line` looks up), or None."""
     method = search.method
-    if space and method not in _SPACE_METHODS:
-        return f'[space] needs search.method = "optuna" or "pbt", got {_show(method)}'
+    if space and method not in (*_SPACE_METHODS, "race"):
+        return f'[space] needs search.method = "optuna", "pbt" or "race", got {_show(method)}'
     if method in _SPACE_METHODS and not space:
         return f"search.method = {_show(method)} needs a [space] table"
     if method != "race":
@@ -596,7 +596,7 @@ def _search_problem(
         return f"search.min_episodes must be < run.max_episodes ({run.max_episodes}), got {search.min_episodes}"
     if method == "pbt" and not search.interval < run.max_episodes:
         return f"search.interval must be < run.max_episodes ({run.max_episodes}), got {search.interval}"
-    for axis, values in grid.items() if method in _SPACE_METHODS else ():
+    for axis, values in grid.items() if space else ():
         if len(values) > 1 and axis not in space:  # [space] overrides its axes
             advice = f"with search.method = {_show(method)} give one, or search it in [space]"
             return f"grid.{_grid_name(axis, values)} has {len(values)} values; {advice}"

@@ -247,8 +247,8 @@ def settings(run: RunConfig, *, evaluate: bool = True) -> Settings:
 
 def searched_configs(config: SweepConfig) -> int:
     """Configurations a run trains: the grid's, or ``[search] trials`` for
-    a sampler or PBT, which make theirs up from ``[space]``."""
-    return config.search.trials if config.search.method in ("optuna", "pbt") else config.num_configs
+    a sampler, PBT or a race over ``[space]``, which draw theirs from it."""
+    return config.search.trials if config.space else config.num_configs
 
 
 def default_workers() -> int:

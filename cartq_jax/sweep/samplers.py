@@ -139,6 +139,17 @@ def suggest(trial: optuna.trial.Trial, space: dict[str, Any]) -> dict[str, Any]:
     return sample
 
 
+def sample_space(space: dict[str, Any], count: int, seed: int) -> list[dict[str, Any]]:
+    """``count`` configurations of ``space`` drawn at random (Optuna's
+    ``RandomSampler`` seeded with ``seed``: uniform, log-uniform on a ``log``
+    range), as :func:`suggest` returns them: what a race over ``[space]``
+    races, as irace's first iteration samples; the same draws as the first
+    ``count`` trials of ``sampler = "random"``."""
+    optuna = _optuna()
+    study = optuna.create_study(sampler=make_sampler("random", seed), direction="maximize")
+    return [suggest(study.ask(), space) for _ in range(count)]
+
+
 def write_study(trials: Sequence[optuna.trial.FrozenTrial], user_attrs: dict[str, Any], path: Path) -> None:
     """A study of ``trials`` as a fresh SQLite database at ``path``, atomically."""
     optuna = _optuna()

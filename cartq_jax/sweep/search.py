@@ -102,7 +102,7 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
         from cartq_jax.sweep import race
 
         return race.RaceScheduler(
-            num_configs=config.num_configs,
+            num_configs=folder_lib.searched_configs(config),
             seeds=run.seeds,
             max_episodes=run.max_episodes,
             min_episodes=s.min_episodes,

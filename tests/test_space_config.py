@@ -76,7 +76,7 @@ def space(body: str) -> dict:
 
 
 def test_new_search_fields_and_defaults():
-    assert SEARCH_METHODS == ("grid", "halving", "optuna", "pbt")
+    assert SEARCH_METHODS == ("grid", "halving", "optuna", "pbt", "race")
     assert SAMPLERS == ("tpe", "cmaes", "random", "qmc") and PRUNERS == ("none", "halving", "hyperband")
     search = SearchConfig()
     assert (search.sampler, search.trials, search.pruner, search.interval) == ("tpe", 64, "none", 100)
@@ -131,7 +131,7 @@ def test_parse_new_search_fields():
         (
             '[search]\nmethod = "pbtt"\n',
             "sweep.toml:2: search.method: unknown method \"pbtt\" (did you mean 'pbt'?); "
-            "valid: grid, halving, optuna, pbt",
+            "valid: grid, halving, optuna, pbt, race",
         ),
     ],
 )

@@ -49,6 +49,10 @@ help as much as longer training, so it moves to the next rung. At
 
 Every decision depends only on the scores, so a race is reproducible from its
 seed on any layout of slots, workers and devices.
+
+A race over a ``[space]`` races ``[search] trials`` configurations drawn from
+it at random (:func:`cartq_jax.sweep.samplers.sample_space`), as irace's first
+iteration does; :func:`cartq_jax.sweep.agents.build_agents` makes them.
 """
 
 from __future__ import annotations

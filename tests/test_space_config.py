@@ -91,8 +91,15 @@ def test_new_search_fields_and_defaults():
         "quantile",
         "resample_probability",
         "agent_steps",
+        "min_seeds",
+        "step_seeds",
+        "max_seeds",
+        "test",
+        "confidence",
+        "episode_rungs",
+        "rung_metric",
     ]
-    for method, count in (("grid", 0), ("halving", 32), ("optuna", 32), ("pbt", 32)):
+    for method, count in (("grid", 0), ("halving", 32), ("optuna", 32), ("pbt", 32), ("race", 32)):
         assert heldout_count(SearchConfig(method=method)) == count
     assert heldout_count(SearchConfig(method="pbt", heldout_seeds=4)) == 4
 

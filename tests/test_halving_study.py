@@ -12,6 +12,7 @@ import pytest
 from scipy import stats as scipy_stats
 
 import cartq_jax as cq
+from experiments import halving_study
 from tests import _oracles as oracle
 from tests._cli import rows
 
@@ -80,6 +81,23 @@ def test_the_study_compares_halving_with_the_grid_and_measures_the_caveat(tmp_pa
         assert group["grid_agent_steps"] == sum(curves.config_steps(c, 60) for c in range(4))
         assert group["grid_pick"] == int(np.argmax([iqm(f[inside]) for f in final]))
         assert group["halving_pick_iqm_outside"] == pytest.approx(iqm(final[pick, outside]), rel=1e-12)
+        # The races replayed on the same group pick what the oracle's race picks (over seeds alone, the first
+        # setting; in two dimensions from 18 episodes, the 300 of 1000 scaled to 60, the fifth).
+        for k, race_ladder in ((0, [60]), (4, oracle.rungs(18, 3, 60))):
+            settings = caveat["races"][k]["settings"]
+            _, stages = oracle.race(
+                curves, 4, race_ladder, min_seeds=2, step_seeds=1, max_seeds=16, confidence=0.95, metric="iqm",
+                seed=group["group"], test=settings["test"],
+            )  # fmt: skip
+            assert caveat["races"][k]["rows"][group["group"]]["pick"] == stages[-1]["incumbent"]
+    assert [r["settings"] for r in caveat["races"]] == [
+        {**r, **({"min_episodes": r["min_episodes"] * 60 // 1000} if "min_episodes" in r else {})}
+        for r in halving_study.RACES
+    ]
+    assert "## Racing over seeds" in report and "## Rung metrics" in report
+    assert [t["episodes"] for t in caveat["taus"]] == sorted(
+        {max(1, e * 60 // 1000) for e in halving_study.TAU_EPISODES}
+    )
 
 
 def _curves(folder: Path, seeds: int, inside: np.ndarray | None = None) -> oracle.Curves:

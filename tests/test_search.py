@@ -440,9 +440,9 @@ bootstrap_terminal = {choices = [false, true]}
 """
 
 
-def test_a_race_over_a_space_races_the_configurations_the_random_sampler_draws(tmp_path):
+def test_a_race_over_a_space_iterates_as_irace_on_any_layout(tmp_path):
     from cartq_jax.sweep import config as config_lib
-    from cartq_jax.sweep import samplers
+    from cartq_jax.sweep import race, samplers
 
     path = tmp_path / "space.toml"
     path.write_text(SPACE_RACE)
@@ -450,19 +450,52 @@ def test_a_race_over_a_space_races_the_configurations_the_random_sampler_draws(t
     result = sweep("--config", path, "--out", out, "--workers", 1)
     assert result.returncode == 0, result.stderr
     config = load_config(path)
-    draws = samplers.sample_space(config_lib.space_params(config), 6, 3)
-    # The same draws as the first trials of sampler = "random" (one way to sample a space).
+    space = config_lib.space_params(config)
+    # 3 searched parameters: floor(2 + log2 3) = 3 races of 2 new configurations each; the first race's are the
+    # first draws of sampler = "random" (Optuna's RandomSampler seeded with [run] seed).
+    assert race.irace_iterations(len(space)) == 3
     optuna = samplers._optuna()
     study = optuna.create_study(sampler=samplers.make_sampler("random", 3), direction="maximize")
-    assert draws == [samplers.suggest(study.ask(), config_lib.space_params(config)) for _ in range(6)]
+    first = [samplers.suggest(study.ask(), space) for _ in range(2)]
     rows = _rows(out / "search.csv")
-    assert len(rows) == 6
-    for row, draw in zip(rows, draws, strict=True):
+    assert [int(r["iteration"]) for r in rows] == [0, 0, 1, 1, 2, 2]
+    for row, draw in zip(rows, first, strict=False):
         assert float(row["gamma"]) == pytest.approx(draw["gamma"], rel=1e-12)
-        assert row["bootstrap_terminal"] == str(draw["bootstrap_terminal"]).lower()
         assert f"'minimum': {draw['alpha.minimum']!r}" in row["alpha"]
+    for row in rows:  # every later sample stays in its range
+        assert 0.9 <= float(row["gamma"]) <= 1.0 and row["bootstrap_terminal"] in ("true", "false")
     import json
 
     meta = json.loads((out / "metadata.json").read_text())
-    assert meta["winner"] in range(6) and rows[meta["winner"]]["status"] == "finished"
+    assert rows[meta["winner"]]["status"] == "finished" and int(rows[meta["winner"]]["stage"]) == max(
+        int(r["stage"]) for r in rows
+    )
     assert load_config(out / "best.toml").space == {}  # the winner as a plain grid on the held-out seeds
+    # The samples and the decisions depend on the seed alone: two workers and other chunks give the same files.
+    again = tmp_path / "again"
+    result = sweep("--config", path, "--out", again, "--workers", 2, "--run.chunk-steps", 77)
+    assert result.returncode == 0, result.stderr
+    for name in ("search.csv", "anytime.csv"):
+        assert (again / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_sampling_around_elites_follows_iraces_model():
+    from cartq_jax.sweep import race
+    from cartq_jax.sweep.config import Choices, Range
+
+    space = {"x": Range(1.0, 100.0, log=True), "n": Range(1, 5, integer=True), "c": Choices(("a", "b", "c"))}
+    model = race.uniform_model(space)
+    assert model.sd["x"] == pytest.approx(np.log(100) / 2) and model.sd["n"] == 2.0
+    assert model.probabilities["c"] == pytest.approx((1 / 3,) * 3)
+    elites = [({"x": 10.0, "n": 2, "c": "b"}, model), ({"x": 50.0, "n": 4, "c": "a"}, model)]
+    drawn = race.sample_around(space, elites, 400, 1, 4, np.random.default_rng(0))
+    assert len(drawn) == 400
+    for sample, child in drawn:
+        assert 1.0 <= sample["x"] <= 100.0 and sample["n"] in range(1, 6) and sample["c"] in ("a", "b", "c")
+        assert child.sd["x"] == pytest.approx(model.sd["x"] * (1 / 400) ** (1 / 3))  # shrinks with the sample size
+        # A choice moves a quarter (iteration 1 of 4) of the way to the parent's.
+        assert max(child.probabilities["c"]) == pytest.approx(1 / 3 * 0.75 + 0.25)
+    # The better elite is the parent twice as often (rank weights 2 : 1): its choice "b" is drawn more often.
+    picks = [s["c"] for s, _ in drawn]
+    assert picks.count("b") > picks.count("a") > picks.count("c")
+    assert race.sample_around(space, elites, 0, 1, 4, np.random.default_rng(0)) == []

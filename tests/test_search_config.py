@@ -208,6 +208,10 @@ RACE = '[run]\nseeds = 8\n[search]\nmethod = "race"\n'
             "sweep.toml:6: search.min_episodes must be < run.max_episodes (1000), got 1000",
         ),
         ('[search]\nmethod = "halving"\nrung_metric = "last"\n', 'search.rung_metric: unknown rung_metric "last"'),
+        (
+            RACE + "episode_rungs = true\n[space]\ngamma = {low = 0.9, high = 1.0}\n",
+            "sweep.toml:5: search.episode_rungs must be false for a race over [space], which races over seeds alone",
+        ),
     ],
 )
 def test_race_errors_name_the_key_and_its_line(text, expected):

@@ -68,22 +68,13 @@ def key_data(master_seed: int, num_configs: int, seeds: int, first_seed: int = 0
 
 
 def build_agents(config: SweepConfig, max_table_bytes: int) -> tuple[list[dict[str, Any]], list[HParams]]:
-    """Expanded configurations and per-agent hyperparameters (configuration-major):
-    the grid's, or for a race over ``[space]`` its ``trials`` configurations
-    drawn from it (:func:`cartq_jax.sweep.samplers.sample_space`, seeded with
-    ``[run] seed``).
+    """Expanded configurations and per-agent hyperparameters (configuration-major).
 
     Raises:
         InputError: for an invalid configuration, naming the file and the grid
             entry (``grid.gamma[1]: gamma must be in [0, 1], got 1.5``).
     """
-    if config.space and config.search.method == "race":
-        from cartq_jax.sweep import samplers
-
-        draws = samplers.sample_space(config_lib.space_params(config), config.search.trials, config.run.seed)
-        configs = [config_lib.space_values(config, sample) for sample in draws]
-    else:
-        configs = config_lib.expand(config)
+    configs = config_lib.expand(config)
     limit = min(hparams_lib.MAX_TABLE_BYTES, max_table_bytes)
     per_config = []
     for values in configs:

@@ -590,6 +590,8 @@ def _search_problem(
             return f"search.max_seeds must be <= run.seeds ({run.seeds}), got {race['max_seeds']}"
         if race["min_seeds"] > race["max_seeds"]:
             return f"search.min_seeds must be <= max_seeds ({race['max_seeds']}), got {race['min_seeds']}"
+        if space and race["episode_rungs"]:
+            return "search.episode_rungs must be false for a race over [space], which races over seeds alone"
     pruned = method == "halving" or (method == "optuna" and search.pruner != "none")
     pruned = pruned or (method == "race" and bool(search.episode_rungs))
     if pruned and not search.min_episodes < run.max_episodes:

@@ -50,9 +50,15 @@ help as much as longer training, so it moves to the next rung. At
 Every decision depends only on the scores, so a race is reproducible from its
 seed on any layout of slots, workers and devices.
 
-A race over a ``[space]`` races ``[search] trials`` configurations drawn from
-it at random (:func:`cartq_jax.sweep.samplers.sample_space`), as irace's first
-iteration does; :func:`cartq_jax.sweep.agents.build_agents` makes them.
+**Over a ``[space]``** the race is iterated, as irace's (López-Ibáñez et al.
+2016, section 3): ``N_iter = floor(2 + log2(D))`` races for ``D`` searched
+parameters, the ``[search] trials`` new configurations split evenly among them.
+The first race's are drawn at random (:func:`cartq_jax.sweep.samplers.sample_space`,
+the first trials of ``sampler = "random"``). Each later race runs the best
+``N_min = floor(2 + log2(D))`` survivors of the one before (the *elites*, whose
+trained seeds count again) with new configurations sampled around them
+(:func:`sample_around`). The winner is the last race's incumbent. A race over a
+space races over seeds alone (no ``episode_rungs``).
 """
 
 from __future__ import annotations
@@ -60,13 +66,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
 from cartq_jax import stats
 from cartq_jax.engine.scheduler import SeedGroups, Stop, Work
+from cartq_jax.hparams import HParams
 from cartq_jax.sweep import halving
 
 TESTS = ("bootstrap", "friedman")
@@ -74,6 +81,87 @@ TESTS = ("bootstrap", "friedman")
 
 REPS = 2000
 """Bootstrap resamples of each probability of improvement."""
+
+
+def irace_iterations(dimensions: int) -> int:
+    """irace's races and its elites kept per race: ``floor(2 + log2(D))`` for ``D`` searched parameters."""
+    return int(2 + math.log2(max(1, dimensions)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """What a configuration passes on to those sampled around it (irace's sampling model).
+
+    Attributes:
+        sd: Per numeric parameter, the standard deviation of the truncated normal around its value (on the
+            log scale for a ``log`` range).
+        probabilities: Per ``Choices`` parameter, the probability of each choice.
+    """
+
+    sd: dict[str, float]
+    probabilities: dict[str, tuple[float, ...]]
+
+
+def uniform_model(space: dict[str, Any]) -> Model:
+    """The model of a configuration of the first race: half the range, every choice alike."""
+    from cartq_jax.sweep.config import Range
+
+    sd, probabilities = {}, {}
+    for name, dim in space.items():
+        if isinstance(dim, Range):
+            low, high = (math.log(dim.low), math.log(dim.high)) if dim.log else (dim.low, dim.high)
+            sd[name] = (high - low) / 2
+        else:
+            probabilities[name] = tuple([1 / len(dim.values)] * len(dim.values))
+    return Model(sd, probabilities)
+
+
+def sample_around(
+    space: dict[str, Any],
+    elites: Sequence[tuple[dict[str, Any], Model]],
+    count: int,
+    iteration: int,
+    iterations: int,
+    rng: np.random.Generator,
+) -> list[tuple[dict[str, Any], Model]]:
+    """``count`` new configurations of race ``iteration`` (from 1), each around an elite, as irace samples.
+
+    Elites are best first; the parent of each new configuration is elite ``r`` (from 0) with probability
+    ``(n - r) / (n (n + 1) / 2)``. A numeric parameter is drawn from a normal around the parent's value
+    (log scale for ``log``), truncated to its range (redrawn until inside), with the parent's standard
+    deviation times ``(1 / count) ** (1 / D)``; an integer is rounded. A choice is drawn from the parent's
+    probabilities moved towards the parent's choice: ``p · (1 - t) + t · [v = parent's]``, ``t = iteration /
+    iterations``. Draws come from ``rng`` in this order: parent, then each parameter in ``space`` order."""
+    from cartq_jax.sweep.config import Range
+
+    if count == 0:
+        return []
+    weights = np.arange(len(elites), 0, -1, dtype=float)
+    weights /= weights.sum()
+    shrink = (1 / count) ** (1 / len(space))
+    t = iteration / iterations
+    out = []
+    for _ in range(count):
+        parent, model = elites[int(rng.choice(len(elites), p=weights))]
+        sample, sd, probabilities = {}, {}, {}
+        for name, dim in space.items():
+            if isinstance(dim, Range):
+                low, high = (math.log(dim.low), math.log(dim.high)) if dim.log else (float(dim.low), float(dim.high))
+                centre = math.log(parent[name]) if dim.log else float(parent[name])
+                sd[name] = model.sd[name] * shrink
+                x = rng.normal(centre, sd[name])
+                while not low <= x <= high:
+                    x = rng.normal(centre, sd[name])
+                value = math.exp(x) if dim.log else x
+                sample[name] = int(min(max(round(value), dim.low), dim.high)) if dim.integer else float(value)
+            else:
+                chosen = dim.values.index(parent[name])
+                p = np.asarray(model.probabilities[name]) * (1 - t)
+                p[chosen] += t
+                probabilities[name] = tuple(float(q) for q in p / p.sum())
+                sample[name] = dim.values[int(rng.choice(len(dim.values), p=probabilities[name]))]
+        out.append((sample, Model(sd, probabilities)))
+    return out
 
 
 @dataclasses.dataclass
@@ -88,6 +176,9 @@ class RaceState:
             yet), ``"stopped"`` (eliminated) or ``"finished"`` (in the race at its end).
         stage: The last stage it took part in.
         arrived: Its agents that reached the current stage.
+        trained: The most seeds it was given in any race (an elite starts
+            each race again at ``min_seeds``, its trained seeds counting).
+        iteration: The race it was sampled for (over a ``[space]``; 0 on a grid).
     """
 
     seeds: int
@@ -96,6 +187,8 @@ class RaceState:
     status: str = "running"
     stage: int = 0
     arrived: list[int] = dataclasses.field(default_factory=list)
+    trained: int = 0
+    iteration: int = 0
 
 
 def probability_of_improvement_highs(
@@ -122,6 +215,8 @@ def friedman_keep(scores: np.ndarray, confidence: float) -> tuple[np.ndarray, in
     k, n = scores.shape
     alpha = 1.0 - confidence
     keep = np.ones(k, bool)
+    if k == 1:
+        return keep, 0
     if k == 2:
         differences = scores[0] - scores[1]
         best = 0 if np.median(differences) >= 0 else 1  # irace: the second wins when median(V1 - V2) < 0
@@ -165,9 +260,13 @@ class RaceScheduler(SeedGroups):
         seed: Master seed (the bootstrap's generators).
         rung_metric: A seed's score below ``R``
             (:data:`~cartq_jax.engine.scheduler.RUNG_METRICS`).
+        space, build, trials: Race over a space (module docstring): what is
+            sampled (:func:`cartq_jax.sweep.config.space_params`), one agent's
+            hyperparameters from a sample, and the configurations sampled in
+            all; ``num_configs`` is then ignored.
     """
 
-    STATE = ("configs", "stage", "history", "stages")
+    STATE = ("configs", "stage", "history", "stages", "drawn", "models", "iteration")
     reactive = True  # the last stop of a stage starts the next one
 
     def __init__(
@@ -186,18 +285,47 @@ class RaceScheduler(SeedGroups):
         metric: str = "iqm",
         seed: int = 0,
         rung_metric: str = "auc",
+        space: dict[str, Any] | None = None,
+        build: Callable[[dict[str, Any]], HParams] | None = None,
+        trials: int = 0,
     ):
         super().__init__(seeds, metric, halving.METRICS[metric], rung_metric)
         self.max_seeds = seeds if max_seeds is None else max_seeds
-        self.step_seeds, self.test, self.confidence, self.seed = step_seeds, test, confidence, seed
+        self.min_seeds, self.step_seeds, self.test, self.confidence = min_seeds, step_seeds, test, confidence
+        self.seed = seed
         self.ladder = halving.rungs(min_episodes, reduction_factor, max_episodes) if episode_rungs else [max_episodes]
-        self.configs = [RaceState(seeds=min_seeds) for _ in range(num_configs)]
-        self.stage = 0
+        self.space, self.build = space or {}, build
+        self.iterations = irace_iterations(len(self.space)) if self.space else 1
+        self.per_race = [trials // self.iterations + (j < trials % self.iterations) for j in range(self.iterations)]
+        self.stage, self.iteration = 0, 0
         self.history: list[dict[str, Any]] = []
         self.stages: list[dict[str, Any]] = []
+        self.drawn: list[dict[str, Any]] = []  # over a space: each configuration's sample
+        self.models: list[Model] = []
         self.overhead_s = {"race_tests": 0.0}  # seconds in the statistical tests (this session), for search_timings_s
-        for c in range(num_configs):
-            self._send(c, range(min_seeds))
+        if self.space:
+            from cartq_jax.sweep import samplers
+
+            self.configs: list[RaceState] = []
+            first = samplers.sample_space(self.space, self.per_race[0], seed)
+            self._start_race([], [(sample, uniform_model(self.space)) for sample in first])
+        else:
+            self.configs = [RaceState(seeds=min_seeds) for _ in range(num_configs)]
+            for c in range(num_configs):
+                self._send(c, range(min_seeds))
+            self._run_stages()
+
+    def _start_race(self, elites: list[int], new: list[tuple[dict[str, Any], Model]]) -> None:
+        """Race ``elites`` (configurations of the race before) and ``new`` (samples and their models) from
+        ``min_seeds`` seeds."""
+        for sample, model in new:
+            self.configs.append(RaceState(seeds=self.min_seeds, iteration=self.iteration))
+            self.drawn.append(sample)
+            self.models.append(model)
+        members = [*elites, *range(len(self.configs) - len(new), len(self.configs))]
+        for c in members:
+            self.configs[c].seeds = self.min_seeds
+            self._send(c, range(self.min_seeds))
         self._run_stages()
 
     # --------------------------------------------------------------- stages
@@ -212,11 +340,13 @@ class RaceScheduler(SeedGroups):
         state = self.configs[c]
         state.status, state.arrived, state.stage = "running", [], self.stage
         limit = self.ladder[state.rung]
+        state.trained = max(state.trained, state.seeds)
+        hparams = self.build(self.drawn[c]) if self.build is not None else None
         for s in range(state.seeds):
             a = c * self.seeds + s
             last = self.last.get(a)
             if s in seeds and not (last is not None and last.complete):
-                self.resume([Work(a, limit)])
+                self.resume([Work(a, limit, hparams)])
             else:
                 state.arrived.append(a)  # done already (finished early, or already at this budget)
         if len(state.arrived) == state.seeds:
@@ -277,8 +407,7 @@ class RaceScheduler(SeedGroups):
         more_seeds = seeds < self.max_seeds
         longer = rung < len(self.ladder) - 1
         if len(survivors) == 1 or not (more_seeds or longer):
-            for c in survivors:
-                self.configs[c].status = "finished"
+            self._end_race(survivors)
             return
         self.stage += 1
         add_seeds = self.add_seeds(bool(out), more_seeds, longer)
@@ -290,6 +419,26 @@ class RaceScheduler(SeedGroups):
             else:
                 state.rung += 1
                 self._send(c, range(state.seeds))
+
+    def _end_race(self, survivors: list[int]) -> None:
+        """The race is over: its survivors finish, or, over a space with races to come, the best
+        ``N_min`` of them race again with configurations sampled around them."""
+        if sum(self.per_race[self.iteration + 1 :]) == 0:  # the last race (or no new configurations to come)
+            for c in survivors:
+                self.configs[c].status = "finished"
+            return
+        order = self._order(survivors)
+        best = self.stages[-1]["incumbent"]
+        elites = [best, *(c for c in order if c != best)][: irace_iterations(len(self.space))]
+        for c in survivors:
+            if c not in elites:
+                self.configs[c].status = "stopped"
+        self.iteration += 1
+        self.stage += 1
+        rng = np.random.default_rng([self.seed, self.iteration])
+        parents = [(self.drawn[c], self.models[c]) for c in elites]
+        new = sample_around(self.space, parents, self.per_race[self.iteration], self.iteration, self.iterations, rng)
+        self._start_race(elites, new)
 
     def add_seeds(self, dropped: bool, more_seeds: bool, longer: bool) -> bool:
         """Whether the survivors get more seeds (else more episodes): seeds when
@@ -308,6 +457,10 @@ class RaceScheduler(SeedGroups):
         return best, [alive[i] for i, high in highs.items() if high < 0.5]
 
     # ------------------------------------------------------------- results
+
+    def samples(self) -> list[dict[str, Any]]:
+        """Over a space: every configuration's sample, in index order."""
+        return list(self.drawn)
 
     def incumbent(self) -> int | None:
         """The best configuration after the latest stage."""
@@ -333,8 +486,9 @@ class RaceScheduler(SeedGroups):
                     "bracket": 0,
                     "status": state.status,
                     "rung_reached": self.ladder[state.rung] if state.scores else 0,
-                    "seeds": state.seeds,
+                    "seeds": max(state.seeds, state.trained),
                     "stage": state.stage,
+                    **({"iteration": state.iteration} if self.space else {}),
                     "agent_steps": int(steps[c]),
                     **{f"score_at_{e}": at.get(e, float("nan")) for e in self.ladder},
                 }

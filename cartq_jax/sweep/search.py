@@ -98,11 +98,16 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
             seed=run.seed,
             rung_metric=s.rung_metric,
         )
+
+    def build(sample: dict[str, Any]):
+        return agents_lib.hparams_for(config_lib.space_values(config, sample), run)
+
     if s.method == "race":
         from cartq_jax.sweep import race
 
+        space = {"space": config_lib.space_params(config), "build": build, "trials": s.trials} if config.space else {}
         return race.RaceScheduler(
-            num_configs=folder_lib.searched_configs(config),
+            num_configs=config.num_configs,
             seeds=run.seeds,
             max_episodes=run.max_episodes,
             min_episodes=s.min_episodes,
@@ -111,11 +116,9 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
             seed=run.seed,
             rung_metric=s.rung_metric,
             **config_lib.race_settings(run, s),
+            **space,
         )
     from cartq_jax.sweep import pbt, samplers
-
-    def build(sample: dict[str, Any]):
-        return agents_lib.hparams_for(config_lib.space_values(config, sample), run)
 
     if s.method == "optuna":
         return samplers.OptunaScheduler(config, build, None if out is None else out / samplers.STUDY_FILE)
@@ -203,7 +206,7 @@ def retrain_incumbents(
 def _stream_search(prepared, scheduler, *, workers: int, slots, on_progress):
     """Train ``prepared``'s search under ``scheduler``; the stream's outcome."""
     config, run = prepared.config, prepared.config.run
-    if config.search.method in GRID_METHODS:
+    if config.search.method in GRID_METHODS and not config.space:
         table = stack(prepared.agents)
         shapes = classes.plan(table, window=run.window)  # every configuration in its own shape class
         count = len(prepared.configs)
@@ -244,7 +247,7 @@ def run_search(
     docstring); returns the folder read back (None off process 0)."""
     started = time.perf_counter()
     config, method = prepared.config, prepared.config.search.method
-    scheduler = make_scheduler(config, None if method in GRID_METHODS else prepared.out)
+    scheduler = make_scheduler(config, None if method != "optuna" else prepared.out)
     outcome = _stream_search(prepared, scheduler, workers=workers, slots=slots, on_progress=on_progress)
     if method == "optuna" and distributed.is_coordinator():
         scheduler.write_study()  # in the background, while the held-out retraining runs
@@ -259,7 +262,7 @@ def run_search(
         _finish_pbt(prepared, scheduler, outcome, agent_steps, timings, workers=workers, log=log, started=started)
         return results_lib.open_search(prepared.out)
     configs = prepared.configs
-    if method == "optuna":
+    if config.space:  # optuna, or a race over the space
         configs = [config_lib.space_values(config, sample) for sample in scheduler.samples()]
     labels = _labels(config, configs)
     searched = Searched(

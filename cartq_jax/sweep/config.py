@@ -503,7 +503,7 @@ class SearchConfig:
     (QMCSampler)."""
     trials: Annotated[_Int, Field(ge=1)] = 64
     """optuna: the trials (configurations asked of the sampler); pbt: the population size (configurations, each
-    trained on run.seeds seeds); race over a [space]: the configurations drawn from it at random (>= 1)."""
+    trained on run.seeds seeds); race over a [space]: the new configurations of all its races (>= 1)."""
     pruner: Annotated[str, BeforeValidator(_name_of("pruner", PRUNERS))] = "none"
     """Optuna's pruner: "none", "halving" (SuccessiveHalvingPruner) or "hyperband" (HyperbandPruner), with
     min_episodes as min_resource and reduction_factor as reduction_factor (with a pruner, min_episodes <

@@ -12,8 +12,8 @@ configuration ``c``, and seed ``s`` has the same key in every configuration
   worse than the best leave the race (STOP), and the survivors get
   ``step_seeds`` more seeds, up to ``max_seeds``.
 * **The race ends** when one configuration is left, or when the survivors
-  have ``max_seeds`` seeds (at ``R`` episodes). The winner is the best of the
-  survivors.
+  have ``max_seeds`` seeds (at ``R`` episodes). The winner is the incumbent
+  of the last stage.
 
 A seed's score is its rolling mean return once it reached the stage's episode
 budget (or finished earlier): at ``R``, its final score; below ``R`` (racing
@@ -75,9 +75,6 @@ from cartq_jax import stats
 from cartq_jax.engine.scheduler import SeedGroups, Stop, Work
 from cartq_jax.hparams import HParams
 from cartq_jax.sweep import halving
-
-TESTS = ("bootstrap", "friedman")
-"""Values of ``[search] test``."""
 
 REPS = 2000
 """Bootstrap resamples of each probability of improvement."""
@@ -252,7 +249,7 @@ class RaceScheduler(SeedGroups):
         min_seeds: Seeds every configuration starts on (>= 2).
         step_seeds: Seeds added to the survivors per stage (>= 1).
         max_seeds: Seeds at which the race ends (``min_seeds .. seeds``).
-        test: A value of :data:`TESTS`.
+        test: ``"bootstrap"`` or ``"friedman"`` (:data:`cartq_jax.sweep.config.RACE_TESTS`).
         confidence: Of the test, in (0, 1).
         episode_rungs: Race in two dimensions, on ``min_episodes`` and ``reduction_factor``'s rungs.
         min_episodes, reduction_factor: The episode rungs (with ``episode_rungs``).

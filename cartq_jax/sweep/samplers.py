@@ -6,7 +6,9 @@ whenever slots free up and nothing else waits for them, so the whole
 population trains together in one compiled program instead of one process per
 trial. A trial is one configuration drawn from ``[space]``, trained on the
 tuning seeds; its seeds always move together, and its score is ``metric``
-(IQM, mean or median) over the seeds of the rolling mean return.
+(IQM, mean or median) over the seeds of their rung scores
+(:meth:`~cartq_jax.engine.scheduler.Stop.rung_score`: ``rung_metric`` below
+``max_episodes``, the rolling mean return at it).
 
 * ``pruner = "none"``: every trial trains to ``max_episodes`` and is told its
   final score.

@@ -17,7 +17,8 @@ inflated by the selection. These two functions present the result:
 Units: agent-steps are environment steps summed over every agent (one agent is
 one configuration on one seed); scores and IQMs are episode returns (CartPole:
 one point per step the pole stays up), a score being the seeds' statistic of
-the trailing 100-episode mean return; times are wall-clock seconds.
+their rung scores (the trailing 100-episode mean return at the last rung;
+below it, ``rung_metric``'s); times are wall-clock seconds.
 
 Both files are written atomically (:func:`cartq_jax._files.write_text` and
 :func:`cartq_jax.sweep.plots._save`), so a reader never sees half a file.
@@ -348,7 +349,7 @@ def _cost(info: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def _rungs(search: pd.DataFrame, rungs: Sequence[int], columns: Sequence[str]) -> list[str]:
+def _rungs(search: pd.DataFrame, rungs: Sequence[int], columns: Sequence[str], rung_metric: str) -> list[str]:
     rows = []
     for k, (rung, column) in enumerate(zip(rungs, columns, strict=True)):
         scores = pd.to_numeric(search[column], errors="coerce")
@@ -369,8 +370,14 @@ def _rungs(search: pd.DataFrame, rungs: Sequence[int], columns: Sequence[str]) -
             [True, True, True, True, True, False],
         ),
         "",
-        "A configuration's score at a rung is the statistic over its tuning seeds of the trailing 100-episode "
-        "mean return once every seed had trained that many episodes.",
+        "A configuration's score at a rung is the statistic over its tuning seeds of each seed's score once every "
+        "seed had trained that many episodes: "
+        + (
+            'below the last rung, the mean return of all its episodes so far (`rung_metric = "auc"`); at the '
+            "last rung, or once a seed finished early, its trailing 100-episode mean return."
+            if rung_metric == "auc"
+            else "its trailing 100-episode mean return."
+        ),
         "",
     ]
 
@@ -529,7 +536,7 @@ def write_report(path: str | os.PathLike[str], info: Mapping[str, Any]) -> Path:
         *_searched(info),
         *_won(info),
         *_cost(info),
-        *_rungs(search, rungs, columns),
+        *_rungs(search, rungs, columns, (info.get("settings") or {}).get("rung_metric", "rolling")),
         *_stages(info.get("stages") or []),
         *_incumbents(info.get("anytime") or []),
         *_every_config(search, rungs, columns),

@@ -466,20 +466,21 @@ def _rungs_of(row: dict[str, str]) -> list[int]:
 
 class _RungReplay(Scheduler):
     """Each agent trained to each of its rungs in turn, paused there as the
-    search paused it; the rolling mean and agent-steps at every rung."""
+    search paused it; its rung score (the search's ``rung_metric``) and
+    agent-steps at every rung."""
 
     reactive = True
 
-    def __init__(self, rungs: dict[int, list[int]]):
+    def __init__(self, rungs: dict[int, list[int]], rung_metric: str):
         super().__init__()
-        self.rungs, self.at = rungs, {a: 0 for a in rungs}
+        self.rungs, self.at, self.rung_metric = rungs, {a: 0 for a in rungs}, rung_metric
         self.resume(Work(a, r[0]) for a, r in rungs.items() if r)
         self.means: dict[int, dict[int, float]] = {a: {} for a in rungs}
 
     def on_result(self, stop: Stop) -> None:
         a, rungs = stop.agent, self.rungs[stop.agent]
         for episodes in rungs[self.at[a] :] if stop.complete else rungs[self.at[a] : self.at[a] + 1]:
-            self.means[a][episodes] = stop.rolling_mean  # an agent that finished early counts as there
+            self.means[a][episodes] = stop.rung_score(self.rung_metric)  # finished early: there, with its final score
         self.at[a] = len(rungs) if stop.complete else self.at[a] + 1
         if self.at[a] < len(rungs):
             self.resume([Work(a, rungs[self.at[a]])])
@@ -498,7 +499,9 @@ def _verify_rungs(plan: _RungPlan, workers: int) -> Check:
     run, seeds = plan.config.run, plan.config.run.seeds
     metric = plan.config.search.metric
     agents = [c * seeds + s for c in plan.chosen for s in range(seeds)]
-    replay = _RungReplay({i: _rungs_of(plan.rows[a // seeds]) for i, a in enumerate(agents)})
+    replay = _RungReplay(
+        {i: _rungs_of(plan.rows[a // seeds]) for i, a in enumerate(agents)}, plan.config.search.rung_metric
+    )
     table = stack([plan.hparams[a] for a in agents])
     shapes = classes.plan(table, window=run.window)  # each configuration in its class, as in the search
     settings = Settings(chunk_steps=run.chunk_steps, checkpoint_seconds=1e9, eval_episodes=0, keep_q_tables=False)

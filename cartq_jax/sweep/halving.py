@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -88,6 +88,16 @@ def bracket_sizes(num_configs: int, brackets: int, ladder: int, reduction_factor
         free = [b for b in free if b not in empty]
         left -= len(empty)
     return sizes
+
+
+def best_first(members: Sequence[int], score_of: Callable[[int], float]) -> list[int]:
+    """``members`` (configuration indices) best first by ``score_of``; NaN last, ties to the lower index."""
+
+    def key(o: int) -> tuple[bool, float, int]:
+        score = score_of(o)
+        return (math.isnan(score), -score if not math.isnan(score) else 0.0, o)
+
+    return sorted(members, key=key)
 
 
 def check(num_configs: int, min_episodes: int, reduction_factor: int, max_episodes: int, brackets: int) -> None:
@@ -231,12 +241,7 @@ class HalvingScheduler(SeedGroups):
 
     def rank(self, members: Sequence[int], episodes: int) -> list[int]:
         """``members`` best first by their score at ``episodes``; NaN last, ties by index."""
-
-        def key(o: int) -> tuple[bool, float, int]:
-            score = self.configs[o].scores[episodes]
-            return (math.isnan(score), -score if not math.isnan(score) else 0.0, o)
-
-        return sorted(members, key=key)
+        return best_first(members, lambda o: self.configs[o].scores[episodes])
 
     def incumbent(self) -> int | None:
         """The best configuration at the deepest rung reached so far."""

@@ -173,8 +173,6 @@ class RaceState:
             yet), ``"stopped"`` (eliminated) or ``"finished"`` (in the race at its end).
         stage: The last stage it took part in.
         arrived: Its agents that reached the current stage.
-        trained: The most seeds it was given in any race (an elite starts
-            each race again at ``min_seeds``, its trained seeds counting).
         iteration: The race it was sampled for (over a ``[space]``; 0 on a grid).
     """
 
@@ -184,7 +182,6 @@ class RaceState:
     status: str = "running"
     stage: int = 0
     arrived: list[int] = dataclasses.field(default_factory=list)
-    trained: int = 0
     iteration: int = 0
 
 
@@ -337,7 +334,6 @@ class RaceScheduler(SeedGroups):
         state = self.configs[c]
         state.status, state.arrived, state.stage = "running", [], self.stage
         limit = self.ladder[state.rung]
-        state.trained = max(state.trained, state.seeds)
         hparams = self.build(self.drawn[c]) if self.build is not None else None
         for s in range(state.seeds):
             a = c * self.seeds + s
@@ -357,6 +353,11 @@ class RaceScheduler(SeedGroups):
             self._decide()
             alive = self.alive()
 
+    def seeds_trained(self, c: int) -> int:
+        """Seeds configuration ``c`` has trained in any race (an elite starts each race again at
+        ``min_seeds``, its trained seeds counting)."""
+        return sum(c * self.seeds + s in self.last for s in range(self.seeds))
+
     def seed_scores(self, c: int) -> np.ndarray:
         """(seeds given,) each seed's latest rung score (:meth:`~cartq_jax.engine.scheduler.Stop.rung_score`)."""
         agents = range(c * self.seeds, c * self.seeds + self.configs[c].seeds)
@@ -364,12 +365,7 @@ class RaceScheduler(SeedGroups):
 
     def _order(self, members: Sequence[int]) -> list[int]:
         """``members`` best first by their scores at this stage; NaN last, ties by index."""
-
-        def key(o: int) -> tuple[bool, float, int]:
-            score = self.configs[o].scores[self.stage]
-            return (math.isnan(score), -score if not math.isnan(score) else 0.0, o)
-
-        return sorted(members, key=key)
+        return halving.best_first(members, lambda o: self.configs[o].scores[self.stage])
 
     def _decide(self) -> None:
         """Every alive configuration finished this stage: test, eliminate, and send the survivors on."""
@@ -483,7 +479,7 @@ class RaceScheduler(SeedGroups):
                     "bracket": 0,
                     "status": state.status,
                     "rung_reached": self.ladder[state.rung] if state.scores else 0,
-                    "seeds": max(state.seeds, state.trained),
+                    "seeds": self.seeds_trained(c),
                     "stage": state.stage,
                     **({"iteration": state.iteration} if self.space else {}),
                     "agent_steps": int(steps[c]),

@@ -85,19 +85,18 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
     :class:`~cartq_jax.sweep.pbt.PBTScheduler` or
     :class:`~cartq_jax.sweep.race.RaceScheduler`."""
     s, run = config.search, config.run
+    rungs = {  # what halving and the race share: the grid, its seeds, the episode rungs and the scores
+        "num_configs": config.num_configs,
+        "seeds": run.seeds,
+        "max_episodes": run.max_episodes,
+        "min_episodes": s.min_episodes,
+        "reduction_factor": s.reduction_factor,
+        "metric": s.metric,
+        "seed": run.seed,
+        "rung_metric": s.rung_metric,
+    }
     if s.method == "halving":
-        return halving.HalvingScheduler(
-            num_configs=config.num_configs,
-            seeds=run.seeds,
-            max_episodes=run.max_episodes,
-            min_episodes=s.min_episodes,
-            reduction_factor=s.reduction_factor,
-            brackets=s.brackets,
-            asynchronous=s.asynchronous,
-            metric=s.metric,
-            seed=run.seed,
-            rung_metric=s.rung_metric,
-        )
+        return halving.HalvingScheduler(**rungs, brackets=s.brackets, asynchronous=s.asynchronous)
 
     def build(sample: dict[str, Any]):
         return agents_lib.hparams_for(config_lib.space_values(config, sample), run)
@@ -106,18 +105,7 @@ def make_scheduler(config: SweepConfig, out: Path | None = None):
         from cartq_jax.sweep import race
 
         space = {"space": config_lib.space_params(config), "build": build, "trials": s.trials} if config.space else {}
-        return race.RaceScheduler(
-            num_configs=config.num_configs,
-            seeds=run.seeds,
-            max_episodes=run.max_episodes,
-            min_episodes=s.min_episodes,
-            reduction_factor=s.reduction_factor,
-            metric=s.metric,
-            seed=run.seed,
-            rung_metric=s.rung_metric,
-            **config_lib.race_settings(run, s),
-            **space,
-        )
+        return race.RaceScheduler(**rungs, **config_lib.race_settings(run, s), **space)
     from cartq_jax.sweep import pbt, samplers
 
     if s.method == "optuna":

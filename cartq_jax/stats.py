@@ -46,8 +46,9 @@ NaN policy (NaN means "missing", never "bad value"):
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -55,18 +56,28 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "area_under_curve",
     "bootstrap_ci",
+    "curve_statistic",
+    "curve_with_ci",
+    "descending_order",
     "intervals_overlap",
     "iqm",
     "iqm_curve",
     "iqm_with_ci",
+    "last_finite",
     "optimality_gap",
     "performance_profile",
     "probability_of_improvement",
     "probability_of_improvement_matrix",
+    "rank_configs",
     "rank_distribution",
     "rolling_mean",
+    "sensitivity_table",
+    "statistic_curves",
     "summarize",
 ]
+
+Statistic = Literal["iqm", "mean"]
+"""The across-seed statistic of a learning curve or a pooled cell."""
 
 # iqm_curve evaluates at most this many bootstrap statistics at once, so memory
 # stays bounded (~64 MB of float64) for long curves.
@@ -837,3 +848,165 @@ def rank_distribution(
     )  # (reps, K, K)
     low, high = _percentile_interval(boot, confidence, axis=0)
     return point, np.asarray(low), np.asarray(high)
+
+
+# ------------------------------------------- learning curves and rankings
+
+
+def check_statistic(statistic: str) -> None:
+    """Refuses a curve statistic other than :data:`Statistic`'s (``ValueError``)."""
+    if statistic not in ("iqm", "mean"):
+        raise ValueError(f"statistic must be 'iqm' or 'mean', got {statistic!r}")
+
+
+def curve_with_ci(
+    curves: NDArray[np.float64], statistic: str, reps: int, seed: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(seeds, episodes) -> the pointwise ``statistic`` (:func:`iqm_curve` or
+    :func:`mean_curve`) with its 95% bootstrap band: ``(point, low, high)``."""
+    if statistic == "iqm":
+        return iqm_curve(curves, reps=reps, confidence=0.95, seed=seed)
+    return mean_curve(curves, reps=reps, confidence=0.95, seed=seed)
+
+
+def statistic_curves(returns: ArrayLike, window: int = 100, statistic: Statistic = "iqm") -> NDArray[np.float64]:
+    """Per configuration, the across-seed statistic of the per-seed rolling mean.
+
+    Args:
+        returns: Shape ``(configs, seeds, episodes)``; NaN = no record.
+        window: Trailing window of :func:`rolling_mean`.
+        statistic: ``"iqm"`` (pointwise IQM over the seeds with a value) or
+            ``"mean"``.
+
+    Returns:
+        Shape ``(configs, episodes)``; NaN where no seed has a value.
+    """
+    check_statistic(statistic)
+    x = np.asarray(returns, dtype=np.float64)
+    if x.ndim != 3:
+        raise ValueError(f"returns must be (configs, seeds, episodes), got shape {x.shape}")
+    return curve_statistic(rolling_mean(x, window), statistic)
+
+
+def curve_statistic(smoothed: NDArray[np.float64], statistic: str) -> NDArray[np.float64]:
+    """(configs, seeds, episodes) -> (configs, episodes): the across-seed point
+    ``statistic`` of each episode over the seeds with a value (NaN: none)."""
+    if statistic == "mean":
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
+            return np.nanmean(smoothed, axis=1)
+    # reps does not affect the point estimate; 1 keeps this cheap.
+    return np.stack([iqm_curve(c, reps=1, seed=0)[0] for c in smoothed])
+
+
+def last_finite(curves: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """Per row of (rows, episodes): last finite value (NaN if none) and its index (-1)."""
+    finite = np.isfinite(curves)
+    n = curves.shape[-1]
+    last = np.where(finite.any(axis=-1), n - 1 - np.argmax(finite[:, ::-1], axis=-1), -1)
+    values = np.where(last >= 0, curves[np.arange(len(curves)), np.maximum(last, 0)], np.nan)
+    return values, last
+
+
+def descending_order(final: NDArray[np.float64]) -> NDArray[np.intp]:
+    """Indices by descending value, NaN last, ties by index (stable)."""
+    key = np.where(np.isnan(final), np.inf, -final)
+    return np.argsort(key, kind="stable")
+
+
+def rank_configs(
+    returns: ArrayLike, window: int = 100, statistic: Statistic = "iqm"
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Rank configurations by the final point of their learning curve.
+
+    The curve of a configuration is :func:`statistic_curves` (the across-seed
+    ``statistic`` of the per-seed ``window``-episode trailing mean); its final
+    point is the last finite value, so a configuration whose seeds all stopped
+    early is judged at the last episode any seed ran.
+
+    Args:
+        returns: Shape ``(configs, seeds, episodes)``; NaN = no record.
+        window: Rolling-mean window in episodes.
+        statistic: ``"iqm"`` or ``"mean"``.
+
+    Returns:
+        ``(order, final)``: ``order`` of shape ``(configs,)`` lists config
+        indices best first (highest final value; configurations without any
+        record last; ties keep index order); ``final`` of shape ``(configs,)``
+        is each configuration's final value (NaN without any record).
+    """
+    final, _ = last_finite(statistic_curves(returns, window, statistic))
+    return descending_order(final), final
+
+
+def _distinct(values: Sequence[str]) -> list[str]:
+    return list(dict.fromkeys(values))
+
+
+def _pooled_statistic(values: NDArray[np.float64], statistic: str) -> float:
+    v = values[~np.isnan(values)]
+    if v.size == 0:
+        return float("nan")
+    return float(iqm(v)) if statistic == "iqm" else float(v.mean())
+
+
+def _scores_by_config(
+    final_scores: ArrayLike, axis_values: Mapping[str, Sequence[str]], axes: Sequence[str]
+) -> NDArray[np.float64]:
+    """``final_scores`` as (configs, seeds), checked against ``axis_values[axis]`` for ``axes``."""
+    scores = np.asarray(final_scores, dtype=np.float64)
+    if scores.ndim == 1:
+        scores = scores[:, None]
+    if scores.ndim != 2:
+        raise ValueError(f"final_scores must be (configs, seeds), got shape {scores.shape}")
+    n_cfg = scores.shape[0]
+    for axis in axes:
+        if axis not in axis_values:
+            raise KeyError(f"unknown axis {axis!r}; known: {', '.join(axis_values)}")
+        if len(axis_values[axis]) != n_cfg:
+            raise ValueError(f"axis {axis!r} has {len(axis_values[axis])} values for {n_cfg} configurations")
+    return scores
+
+
+def sensitivity_table(
+    final_scores: ArrayLike,
+    axis_values: Mapping[str, Sequence[str]],
+    x_axis: str,
+    y_axis: str,
+    statistic: Statistic = "iqm",
+) -> tuple[list[str], list[str], NDArray[np.float64], NDArray[np.int64]]:
+    """The cells of :func:`cartq_jax.sweep.plots.sensitivity_figure`.
+
+    Args:
+        final_scores: Shape ``(configs, seeds)``, e.g. each agent's mean return
+            over its last 100 episodes; NaN entries are ignored.
+        axis_values: Axis name -> ``configs`` value labels (strings).
+        x_axis, y_axis: Keys of ``axis_values``. If equal, the table has one
+            row (``y_values == ["all"]``) pooling only by ``x_axis``.
+        statistic: ``"iqm"`` (:func:`iqm` of the pooled
+            agents) or ``"mean"``.
+
+    Returns:
+        ``(x_values, y_values, table, counts)``: distinct values in order of
+        first appearance; ``table`` of shape ``(ny, nx)`` with the statistic
+        over all agents (all seeds of all configurations) having that pair of
+        values, NaN for a cell without any finite score; ``counts`` of shape
+        ``(ny, nx)``, the number of configurations pooled in each cell.
+    """
+    check_statistic(statistic)
+    scores = _scores_by_config(final_scores, axis_values, (x_axis, y_axis))  # (configs, seeds)
+    n_cfg = scores.shape[0]
+    xs = [str(v) for v in axis_values[x_axis]]
+    ys = ["all"] * n_cfg if y_axis == x_axis else [str(v) for v in axis_values[y_axis]]
+    x_values, y_values = _distinct(xs), _distinct(ys)
+    table = np.full((len(y_values), len(x_values)), np.nan)
+    counts = np.zeros((len(y_values), len(x_values)), dtype=np.int64)
+    xi = np.array([x_values.index(v) for v in xs], dtype=np.intp)  # (configs,)
+    yi = np.array([y_values.index(v) for v in ys], dtype=np.intp)  # (configs,)
+    for r in range(len(y_values)):
+        for c in range(len(x_values)):
+            sel = (yi == r) & (xi == c)
+            counts[r, c] = int(sel.sum())
+            if counts[r, c]:
+                table[r, c] = _pooled_statistic(scores[sel].ravel(), statistic)
+    return x_values, y_values, table, counts

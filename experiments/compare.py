@@ -33,6 +33,7 @@ import numpy as np
 from cartq_jax import _files
 from cartq_jax._errors import InputError
 from cartq_jax.engine import distributed
+from cartq_jax.sweep import labels
 from experiments import _cli, sweep
 
 PRESET = "algorithms"
@@ -88,31 +89,28 @@ def representation_names(entries: list[dict[str, Any]]) -> list[str]:
     """A short, distinct name per ``discretizer`` entry: ``"11·11·11·11 bins"``,
     ``"boxes162"`` (a named preset), ``"8 tilings of 1·1·6·12"``, ``"edges 3·3·6·3"``;
     entries that would share a name get their bounds added."""
-    from cartq_jax.sweep import plots
     from cartq_jax.sweep.config import representation_preset
 
     def name(d: dict[str, Any]) -> str:
         if d["edges"] is not None:
-            return representation_preset(d["edges"]) or f"edges {plots.describe_value('bins', d['bins'])}"
-        bins = plots.describe_value("bins", d["bins"])
+            return representation_preset(d["edges"]) or f"edges {labels.describe_value('bins', d['bins'])}"
+        bins = labels.describe_value("bins", d["bins"])
         return f"{d['tilings']} tilings of {bins}" if d["tilings"] > 1 else f"{bins} bins"
 
     names = [name(d) for d in entries]
     for i, d in enumerate(entries):
         if names.count(name(d)) > 1 and d["bounds"] is not None:
-            names[i] = f"{name(d)} on {plots.describe_value('bounds', d['bounds'])}"
+            names[i] = f"{name(d)} on {labels.describe_value('bounds', d['bounds'])}"
     return [n if names.count(n) == 1 else f"{n} #{i}" for i, n in enumerate(names)]
 
 
 def _describe_representation(d: dict[str, Any]) -> str:
-    from cartq_jax.sweep import plots
-
-    bins = plots.describe_value("bins", d["bins"])
+    bins = labels.describe_value("bins", d["bins"])
     states = int(np.prod(d["bins"]))
     if d["edges"] is not None:
         edges = "; ".join(",".join(f"{e:.4g}" for e in dim) or "-" for dim in d["edges"])
         return f"explicit edges ({edges}), {bins} = {states:,} boxes"
-    bounds = plots.describe_value("bounds", d["bounds"])
+    bounds = labels.describe_value("bounds", d["bounds"])
     if d["tilings"] > 1:
         tiles = f"{d['tilings']} × {states:,} tiles"
         return f"tile coding: {d['tilings']} offset tilings of {bins} bins on {bounds} ({tiles})"
@@ -157,9 +155,7 @@ class Comparison:
 
     def note(self, config: int) -> str:
         """The tuned hyperparameters of ``config``, e.g. ``α=0.1 λ=0``; "" if none vary."""
-        from cartq_jax.sweep import plots
-
-        return plots.short_label(self.expanded[config], self.tuned_axes) if self.tuned_axes else ""
+        return labels.short_label(self.expanded[config], self.tuned_axes) if self.tuned_axes else ""
 
     def column_order(self, r: int) -> list[int]:
         """The algorithms on representation ``r``, best final IQM first (ties: grid order)."""
@@ -318,8 +314,7 @@ def _plot_curves(n: Comparison, path: Path) -> None:
 
     run = n.results.config.run
     best = [n.best_of_algorithm(a) for a in range(len(n.algorithms))]
-    plots.plot_comparison_curves(
-        path,
+    figure = plots.comparison_curves_figure(
         held_returns(n.results)[best],
         [_curve_label(n, a, c) for a, c in enumerate(best)],
         window=run.window,
@@ -331,6 +326,7 @@ def _plot_curves(n: Comparison, path: Path) -> None:
             f"of the {run.window}-episode mean return"
         ),
     )
+    plots.save(figure, path)
 
 
 def _plot_heatmap(n: Comparison, path: Path) -> None:
@@ -339,8 +335,7 @@ def _plot_heatmap(n: Comparison, path: Path) -> None:
     run = n.results.config.run
     shape = n.cells.shape
     cell = [[n.final[int(n.cells[a, r])] for r in range(shape[1])] for a in range(shape[0])]
-    plots.plot_comparison_heatmap(
-        path,
+    figure = plots.comparison_heatmap_figure(
         [[i.value for i in row] for row in cell],
         n.algorithms,
         n.representations,
@@ -354,6 +349,7 @@ def _plot_heatmap(n: Comparison, path: Path) -> None:
         ),
         vmin=0.0,
     )
+    plots.save(figure, path)
 
 
 def _code(name: str) -> str:
@@ -361,8 +357,6 @@ def _code(name: str) -> str:
 
 
 def _setup(n: Comparison) -> list[str]:
-    from cartq_jax.sweep import plots
-
     results, run = n.results, n.results.config.run
     wall = results.metadata.get("wall_s")
     took = f"; the run took {wall:.0f} s, compiling included (`metadata.json`)" if isinstance(wall, int | float) else ""
@@ -387,8 +381,8 @@ def _setup(n: Comparison) -> list[str]:
         values = []
         for axis in n.tuned_axes:
             choices = grid.get(axis, ())
-            text = ", ".join(plots.describe_value(axis, v) for v in choices)
-            values.append(f"{plots.AXIS_SYMBOLS.get(axis, axis)} ∈ {{{text}}}")
+            text = ", ".join(labels.describe_value(axis, v) for v in choices)
+            values.append(f"{labels.AXIS_SYMBOLS.get(axis, axis)} ∈ {{{text}}}")
         lines.append("- Tuned per cell (the other varied axes): " + "; ".join(values) + ".")
     else:
         lines.append("- Nothing else is varied: each cell is one configuration.")

@@ -168,7 +168,7 @@ def write_paper_outputs(out: Path, compare: Path | None = None) -> None:
     """``paper.csv``, ``plots/paper_figure.png`` and ``report.md`` of a
     finished paper run in ``out`` (and its ``official/`` run)."""
     import cartq_jax as cq
-    from cartq_jax.sweep import plots
+    from cartq_jax.sweep import labels, plots
 
     results = cq.open_results(out)
     official = cq.open_results(out / "official")
@@ -184,9 +184,8 @@ def write_paper_outputs(out: Path, compare: Path | None = None) -> None:
     # that, so the curve is not the mean of the seeds that have not crossed yet.
     returns = ds.episode_return.values  # (seeds, episodes)
     held = np.where(np.isnan(returns), ds.final_mean.values[:, None], returns)
-    label = plots.short_label(results.expanded()[0], ["bins", "alpha", "gamma", "epsilon"])
-    plots.plot_learning_curves(
-        out / "plots" / "paper_figure.png",
+    label = labels.short_label(results.expanded()[0], ["bins", "alpha", "gamma", "epsilon"])
+    figure = plots.learning_curves_figure(
         held[None],
         [f"the paper's agent ({label})"],
         window=run.window,
@@ -198,6 +197,7 @@ def write_paper_outputs(out: Path, compare: Path | None = None) -> None:
             "a seed that has crossed the threshold is held at its final value"
         ),
     )
+    plots.save(figure, out / "plots" / "paper_figure.png")
     comparison = cq.open_results(compare) if compare is not None else None
     _files.write_text(out / "report.md", _report(results, official, paper_eval, comparison))
 

@@ -439,18 +439,18 @@ def plot(
 ) -> Path:
     """``plots/anytime.png``: per method the mean over repeats of the incumbent's held-out IQM against
     agent-steps, with the min..max band of the repeats."""
-    from cartq_jax.sweep.plots import _HIGHLIGHT_COLORS, _bottom_legend, _fit_title, _new_figure, _save
+    from cartq_jax.sweep.plots import HIGHLIGHT_COLORS, bottom_legend, fit_title, new_figure, save
 
     every = [p["agent_steps"] for (points, _) in curves.values() for p in points]
     ends = [end for (_, end) in curves.values()]
     x_min, x_end = max(1.0, min(every + ends)), float(max(every + ends))
     xs = np.geomspace(x_min, x_end, 600) if x_end > x_min else np.array([x_end])
-    fig = _new_figure(10, 6.5)
+    fig = new_figure(10, 6.5)
     ax = fig.add_subplot()
     _draw_grid_reference(ax, [r for r in rows if r["method"] == "grid"], target_share)
     for k, method in enumerate(methods):
         runs = [curves[(method, r)] for r in range(repeats)]
-        _draw_method(ax, xs, x_end, method, runs, _HIGHLIGHT_COLORS[k % len(_HIGHLIGHT_COLORS)])
+        _draw_method(ax, xs, x_end, method, runs, HIGHLIGHT_COLORS[k % len(HIGHLIGHT_COLORS)])
     if x_end / x_min > 20:
         ax.set_xscale("log")
     ax.set_xlabel("agent-steps spent by the search")
@@ -464,9 +464,9 @@ def plot(
         "the grid's best) is its mean, with the repeats' min..max as error bars. Legend: mean [min, max] of the "
         "final held-out IQM."
     )
-    _bottom_legend(fig, caption)
-    _fit_title(fig, title)
-    return _save(fig, path)
+    bottom_legend(fig, caption)
+    fit_title(fig, title)
+    return save(fig, path)
 
 
 def _percent(x: float) -> str:

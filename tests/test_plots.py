@@ -22,6 +22,7 @@ from matplotlib.text import Annotation, Text
 from PIL import Image
 
 from cartq_jax import _files, stats
+from cartq_jax.sweep import labels as labels_lib
 from cartq_jax.sweep import plots
 
 SCHED_LOG = {"schedule": "log", "minimum": 0.1, "divisor": 25.0}
@@ -81,14 +82,14 @@ def _check_png(path, min_size=(400, 300)):
     ],
 )
 def test_describe_value(axis, value, text):
-    assert plots.describe_value(axis, value) == text
-    assert " " not in plots.describe_value(axis, value)
+    assert labels_lib.describe_value(axis, value) == text
+    assert " " not in labels_lib.describe_value(axis, value)
 
 
 def test_describe_value_is_exact():
     a, b = 0.20943951023931953, 0.2094395
-    assert plots.describe_value("theta_threshold_radians", a) != plots.describe_value("x", b)
-    assert float(plots.describe_value("gamma", a)) == a
+    assert labels_lib.describe_value("theta_threshold_radians", a) != labels_lib.describe_value("x", b)
+    assert float(labels_lib.describe_value("gamma", a)) == a
 
 
 def test_short_label():
@@ -102,12 +103,14 @@ def test_short_label():
         "q_init": 0.0,
     }
     axes = ("alpha", "gamma", "epsilon", "bins", "bootstrap_terminal")
-    assert plots.short_label(config, axes) == "α=log(0.1,25) γ=0.99 ε=linear(1,0,1e-05) bins=11·11·11·11 boot_term=T"
+    assert (
+        labels_lib.short_label(config, axes) == "α=log(0.1,25) γ=0.99 ε=linear(1,0,1e-05) bins=11·11·11·11 boot_term=T"
+    )
     config["alpha"] = {"schedule": "constant", "value": 0.1}
-    assert plots.short_label(config, ["alpha"]) == "α=0.1"
-    assert plots.short_label(config, ["q_init", "bounds"]) == "Q0=0 bounds=±2.4,±4,±0.2095,±4"
-    assert plots.short_label(config, ["discretizer"]) == "disc=11·11·11·11|±2.4,±4,±0.2095,±4"
-    assert plots.short_label(config, []) == "default"
+    assert labels_lib.short_label(config, ["alpha"]) == "α=0.1"
+    assert labels_lib.short_label(config, ["q_init", "bounds"]) == "Q0=0 bounds=±2.4,±4,±0.2095,±4"
+    assert labels_lib.short_label(config, ["discretizer"]) == "disc=11·11·11·11|±2.4,±4,±0.2095,±4"
+    assert labels_lib.short_label(config, []) == "default"
 
 
 def test_short_label_on_expanded_config():
@@ -116,16 +119,16 @@ def test_short_label_on_expanded_config():
     from experiments.presets import load_preset
 
     cfg = load_preset("default")
-    labels = [plots.short_label(c, cfg.varied) for c in expand(cfg)]
+    labels = [labels_lib.short_label(c, cfg.varied) for c in expand(cfg)]
     assert len(set(labels)) == len(labels)  # distinct configs, distinct labels
 
 
 def test_wrap():
-    assert plots._wrap("short", 10) == "short"
-    wrapped = plots._wrap("α=0.1 ε=linear(1,0,1e-05) γ=0.99", 12)
+    assert labels_lib.wrap("short", 10) == "short"
+    wrapped = labels_lib.wrap("α=0.1 ε=linear(1,0,1e-05) γ=0.99", 12)
     assert all(len(line) <= 18 for line in wrapped.split("\n"))
     assert wrapped.replace("\n", "").replace(" ", "") == "α=0.1ε=linear(1,0,1e-05)γ=0.99"
-    assert plots._wrap("abcdefghij", 4) == "abcd\nefgh\nij"  # no break point: hard cut
+    assert labels_lib.wrap("abcdefghij", 4) == "abcd\nefgh\nij"  # no break point: hard cut
 
 
 # ----------------------------------------------------------------- statistics
@@ -156,7 +159,7 @@ def test_statistic_curves():
     x = _curves(3, 8, 50)
     x[1, :3, 30:] = np.nan
     for statistic in ("iqm", "mean"):
-        curves = plots.statistic_curves(x, 10, statistic)
+        curves = stats.statistic_curves(x, 10, statistic)
         assert curves.shape == (3, 50)
         sm = stats.rolling_mean(x, 10)
         c, t = 1, 40  # 5 valid seeds
@@ -164,17 +167,17 @@ def test_statistic_curves():
         expect = stats.iqm(v) if statistic == "iqm" else v.mean()
         assert curves[c, t] == pytest.approx(expect)
     with pytest.raises(ValueError, match="statistic"):
-        plots.statistic_curves(x, 10, "median")
+        stats.statistic_curves(x, 10, "median")
 
 
 def test_rank_configs_known_order():
     x = _curves(6, 8, 300)  # config c better for larger c
     perm = np.array([3, 0, 5, 1, 4, 2])
-    order, final = plots.rank_configs(x[perm], window=50, statistic="iqm")
+    order, final = stats.rank_configs(x[perm], window=50, statistic="iqm")
     np.testing.assert_array_equal(order, np.argsort(-perm))  # best = where perm is largest
     assert final.shape == (6,)
     assert np.all(np.diff(final[order]) <= 0)
-    order_mean, _ = plots.rank_configs(x[perm], window=50, statistic="mean")
+    order_mean, _ = stats.rank_configs(x[perm], window=50, statistic="mean")
     np.testing.assert_array_equal(order_mean, order)
 
 
@@ -186,7 +189,7 @@ def test_rank_configs_nan_tails_and_empty_config():
     x[1, :, 10:15] = 100.0
     x[2] = np.nan  # no record at all
     x[3] = 1.0
-    order, final = plots.rank_configs(x, window=1, statistic="mean")
+    order, final = stats.rank_configs(x, window=1, statistic="mean")
     assert list(order) == [1, 0, 3, 2]
     assert final[1] == 100.0 and np.isnan(final[2])
 
@@ -195,8 +198,8 @@ def test_rank_configs_outlier_seed_iqm_vs_mean():
     x = np.full((2, 8, 10), 100.0)
     x[1] = 90.0
     x[1, 0] = 1000.0  # one outlier seed: wins on the mean, not on the IQM
-    assert list(plots.rank_configs(x, 5, "iqm")[0]) == [0, 1]
-    assert list(plots.rank_configs(x, 5, "mean")[0]) == [1, 0]
+    assert list(stats.rank_configs(x, 5, "iqm")[0]) == [0, 1]
+    assert list(stats.rank_configs(x, 5, "mean")[0]) == [1, 0]
 
 
 def test_sensitivity_table_matches_direct_computation():
@@ -213,7 +216,7 @@ def test_sensitivity_table_matches_direct_computation():
     scores = rng.normal(300, 50, size=(len(grid), 5))
     scores[0, 0] = np.nan  # ignored
     for statistic in ("iqm", "mean"):
-        xs, ys, table, counts = plots.sensitivity_table(scores, axis_values, "alpha", "gamma", statistic)
+        xs, ys, table, counts = stats.sensitivity_table(scores, axis_values, "alpha", "gamma", statistic)
         assert xs == alphas and ys == gammas
         assert table.shape == counts.shape == (2, 2)
         np.testing.assert_array_equal(counts, 2)
@@ -225,7 +228,7 @@ def test_sensitivity_table_matches_direct_computation():
                 expect = stats.iqm(v) if statistic == "iqm" else v.mean()
                 assert table[r, c] == pytest.approx(expect)
     # same axis twice: one row, pooled by x only
-    xs, ys, table, counts = plots.sensitivity_table(scores, axis_values, "gamma", "gamma")
+    xs, ys, table, counts = stats.sensitivity_table(scores, axis_values, "gamma", "gamma")
     assert xs == gammas and ys == ["all"] and table.shape == (1, 2)
     np.testing.assert_array_equal(counts, [[4, 4]])
     v = scores[[i for i, (_, g, _) in enumerate(grid) if g == "1"]].ravel()
@@ -235,15 +238,15 @@ def test_sensitivity_table_matches_direct_computation():
 def test_sensitivity_table_first_appearance_order_and_empty_cells():
     axis_values = {"a": ["z", "y", "z"], "b": ["p", "q", "q"]}
     scores = np.array([[1.0, 2.0], [3.0, np.nan], [np.nan, np.nan]])
-    xs, ys, table, counts = plots.sensitivity_table(scores, axis_values, "a", "b", "mean")
+    xs, ys, table, counts = stats.sensitivity_table(scores, axis_values, "a", "b", "mean")
     assert xs == ["z", "y"] and ys == ["p", "q"]
     np.testing.assert_array_equal(counts, [[1, 0], [1, 1]])
     assert table[0, 0] == 1.5 and table[1, 1] == 3.0
     assert np.isnan(table[0, 1]) and np.isnan(table[1, 0])  # no config / only NaN
     with pytest.raises(KeyError):
-        plots.sensitivity_table(scores, axis_values, "a", "nope")
+        stats.sensitivity_table(scores, axis_values, "a", "nope")
     with pytest.raises(ValueError):
-        plots.sensitivity_table(scores[:2], axis_values, "a", "b")
+        stats.sensitivity_table(scores[:2], axis_values, "a", "b")
 
 
 # -------------------------------------------------------------------- figures
@@ -254,11 +257,11 @@ def test_learning_curves_png(tmp_path):
     x[0, :2, 250:] = np.nan  # NaN tails
     x[2] = np.nan  # config without any record
     labels = [f"α={a} γ=0.99 ε=linear(1,0,1e-05) bins=11·11·11·11" for a in range(5)]
-    out = plots.plot_learning_curves(tmp_path / "curves.png", x, labels, window=50, threshold=475.0)
+    out = plots.save(plots.learning_curves_figure(x, labels, window=50, threshold=475.0), tmp_path / "curves.png")
     assert out == tmp_path / "curves.png"
     w, h = _check_png(out)
     assert (w, h) == (1200, 720)  # 10x6 in at dpi 120
-    out = plots.plot_learning_curves(tmp_path / "mean.png", x, labels, statistic="mean", highlight=10)
+    out = plots.save(plots.learning_curves_figure(x, labels, statistic="mean", highlight=10), tmp_path / "mean.png")
     _check_png(out)
 
 
@@ -269,50 +272,59 @@ def test_learning_curves_png(tmp_path):
 )
 def test_learning_curves_edge_shapes(tmp_path, shape):
     x = _curves(*shape)
-    out = plots.plot_learning_curves(
-        tmp_path / "sub" / "c.png", x, [f"config {i}" for i in range(shape[0])], highlight=2, max_curves=1
+    out = plots.save(
+        plots.learning_curves_figure(x, [f"config {i}" for i in range(shape[0])], highlight=2, max_curves=1),
+        tmp_path / "sub" / "c.png",
     )
     _check_png(out)
 
 
 def test_learning_curves_all_nan_and_no_highlight(tmp_path):
     x = np.full((2, 3, 20), np.nan)
-    _check_png(plots.plot_learning_curves(tmp_path / "a.png", x, ["a", "b"], threshold=1.0))
-    _check_png(plots.plot_learning_curves(tmp_path / "b.png", _curves(3, 2, 20), ["a", "b", "c"], highlight=0))
+    _check_png(plots.save(plots.learning_curves_figure(x, ["a", "b"], threshold=1.0), tmp_path / "a.png"))
+    _check_png(
+        plots.save(plots.learning_curves_figure(_curves(3, 2, 20), ["a", "b", "c"], highlight=0), tmp_path / "b.png")
+    )
 
 
 def test_learning_curves_validation(tmp_path):
     with pytest.raises(ValueError, match="labels"):
-        plots.plot_learning_curves(tmp_path / "a.png", _curves(2, 2, 10), ["a"])
+        plots.save(plots.learning_curves_figure(_curves(2, 2, 10), ["a"]), tmp_path / "a.png")
     with pytest.raises(ValueError, match="configs, seeds, episodes"):
-        plots.plot_learning_curves(tmp_path / "a.png", np.zeros((2, 10)), ["a", "b"])
+        plots.save(plots.learning_curves_figure(np.zeros((2, 10)), ["a", "b"]), tmp_path / "a.png")
     with pytest.raises(ValueError, match="statistic"):
-        plots.plot_learning_curves(tmp_path / "a.png", _curves(2, 2, 10), ["a", "b"], statistic="max")
+        plots.save(plots.learning_curves_figure(_curves(2, 2, 10), ["a", "b"], statistic="max"), tmp_path / "a.png")
     assert not list(tmp_path.iterdir())
 
 
 def test_learning_curves_at_default_sweep_size(tmp_path):
     x = _curves(32, 16, 1000)
-    path = plots.plot_learning_curves(tmp_path / "c.png", x, [f"c{i}" for i in range(32)], threshold=475.0)
+    path = plots.save(
+        plots.learning_curves_figure(x, [f"c{i}" for i in range(32)], threshold=475.0), tmp_path / "c.png"
+    )
     with Image.open(path) as img:
         assert img.format == "PNG" and img.size[0] > 600
 
 
 def test_output_is_deterministic_and_overwrites(tmp_path):
     x = _curves(4, 5, 200)
-    a = plots.plot_learning_curves(tmp_path / "a.png", x, list("abcd")).read_bytes()
+    a = plots.save(plots.learning_curves_figure(x, list("abcd")), tmp_path / "a.png").read_bytes()
     target = tmp_path / "b.png"
     target.write_bytes(b"old")
-    b = plots.plot_learning_curves(target, x, list("abcd")).read_bytes()
+    b = plots.save(plots.learning_curves_figure(x, list("abcd")), target).read_bytes()
     assert a == b
     final = x[:, :, -20:].mean(axis=2)
     av = {"k": list("aabb"), "j": list("xyxy")}
-    s1 = plots.plot_sensitivity(tmp_path / "s1.png", final, av, "k", "j").read_bytes()
-    s2 = plots.plot_sensitivity(tmp_path / "s2.png", final, av, "k", "j").read_bytes()
+    s1 = plots.save(plots.sensitivity_figure(final, av, "k", "j"), tmp_path / "s1.png").read_bytes()
+    s2 = plots.save(plots.sensitivity_figure(final, av, "k", "j"), tmp_path / "s2.png").read_bytes()
     assert s1 == s2
     eps = np.where(final > 300, 100.0, np.nan)
-    e1 = plots.plot_episodes_to_threshold(tmp_path / "e1.png", eps, list("abcd"), max_episodes=200, threshold=3)
-    e2 = plots.plot_episodes_to_threshold(tmp_path / "e2.png", eps, list("abcd"), max_episodes=200, threshold=3)
+    e1 = plots.save(
+        plots.episodes_to_threshold_figure(eps, list("abcd"), max_episodes=200, threshold=3), tmp_path / "e1.png"
+    )
+    e2 = plots.save(
+        plots.episodes_to_threshold_figure(eps, list("abcd"), max_episodes=200, threshold=3), tmp_path / "e2.png"
+    )
     assert e1.read_bytes() == e2.read_bytes()
 
 
@@ -325,14 +337,21 @@ def test_sensitivity_png(tmp_path):
     }
     scores = rng.uniform(0, 500, size=(8, 4))
     scores[3] = np.nan
-    _check_png(plots.plot_sensitivity(tmp_path / "s.png", scores, av, "epsilon", "alpha"), (500, 300))
-    _check_png(plots.plot_sensitivity(tmp_path / "same.png", scores, av, "alpha", "alpha"), (500, 250))
-    _check_png(plots.plot_sensitivity(tmp_path / "single.png", scores, av, "gamma", "alpha"), (400, 250))
+    _check_png(plots.save(plots.sensitivity_figure(scores, av, "epsilon", "alpha"), tmp_path / "s.png"), (500, 300))
+    _check_png(plots.save(plots.sensitivity_figure(scores, av, "alpha", "alpha"), tmp_path / "same.png"), (500, 250))
+    _check_png(plots.save(plots.sensitivity_figure(scores, av, "gamma", "alpha"), tmp_path / "single.png"), (400, 250))
     _check_png(
-        plots.plot_sensitivity(tmp_path / "m.png", scores, av, "alpha", "epsilon", statistic="mean", vmin=0, vmax=500)
+        plots.save(
+            plots.sensitivity_figure(scores, av, "alpha", "epsilon", statistic="mean", vmin=0, vmax=500),
+            tmp_path / "m.png",
+        )
     )
-    _check_png(plots.plot_sensitivity(tmp_path / "one.png", scores[:1, :1], {"a": ["x"]}, "a", "a"), (400, 250))
-    _check_png(plots.plot_sensitivity(tmp_path / "nan.png", np.full((2, 2), np.nan), {"a": ["x", "y"]}, "a", "a"))
+    _check_png(
+        plots.save(plots.sensitivity_figure(scores[:1, :1], {"a": ["x"]}, "a", "a"), tmp_path / "one.png"), (400, 250)
+    )
+    _check_png(
+        plots.save(plots.sensitivity_figure(np.full((2, 2), np.nan), {"a": ["x", "y"]}, "a", "a"), tmp_path / "nan.png")
+    )
 
 
 def test_episodes_to_threshold_png(tmp_path):
@@ -343,22 +362,31 @@ def test_episodes_to_threshold_png(tmp_path):
     eps[-3:] = np.nan
     labels = [f"α=log(0.1,25) ε=linear(1,0,1e-05) γ=0.99 bins=11·11·11·11 boot_term=T #{i}" for i in range(n)]
     _, h = _check_png(
-        plots.plot_episodes_to_threshold(tmp_path / "e.png", eps, labels, max_episodes=1000, threshold=475)
+        plots.save(
+            plots.episodes_to_threshold_figure(eps, labels, max_episodes=1000, threshold=475), tmp_path / "e.png"
+        )
     )
     _, h8 = _check_png(
-        plots.plot_episodes_to_threshold(tmp_path / "e8.png", eps[:8], labels[:8], max_episodes=1000, threshold=475)
+        plots.save(
+            plots.episodes_to_threshold_figure(eps[:8], labels[:8], max_episodes=1000, threshold=475),
+            tmp_path / "e8.png",
+        )
     )
     assert h > 2 * h8  # height grows with the number of configs
     assert h / n >= 30  # about 0.3 in (36 px) per row at dpi 120
     _check_png(
-        plots.plot_episodes_to_threshold(
-            tmp_path / "none.png", np.full((3, 4), np.nan), ["a", "b", "c"], max_episodes=500, threshold=475
+        plots.save(
+            plots.episodes_to_threshold_figure(
+                np.full((3, 4), np.nan), ["a", "b", "c"], max_episodes=500, threshold=475
+            ),
+            tmp_path / "none.png",
         ),
         (400, 250),
     )
     _check_png(
-        plots.plot_episodes_to_threshold(
-            tmp_path / "one.png", np.array([[42.0]]), ["x"], max_episodes=100, threshold=1
+        plots.save(
+            plots.episodes_to_threshold_figure(np.array([[42.0]]), ["x"], max_episodes=100, threshold=1),
+            tmp_path / "one.png",
         ),
         (400, 250),
     )
@@ -374,7 +402,7 @@ def test_atomic_write_cleans_up_on_error(tmp_path, monkeypatch):
     target = tmp_path / "c.png"
     target.write_bytes(b"previous")
     with pytest.raises(RuntimeError, match="disk full"):
-        plots.plot_learning_curves(target, _curves(2, 2, 10), ["a", "b"])
+        plots.save(plots.learning_curves_figure(_curves(2, 2, 10), ["a", "b"]), target)
     assert target.read_bytes() == b"previous"
     assert [p.name for p in tmp_path.iterdir()] == ["c.png"]
 
@@ -390,9 +418,11 @@ def test_pngs_are_written_through_atomic_path(tmp_path, monkeypatch):
     monkeypatch.setattr(plots, "atomic_path", contextlib.contextmanager(recording))
     x = _curves(2, 3, 20)
     out = [
-        plots.plot_learning_curves(tmp_path / "c.png", x, ["a", "b"], window=5, reps=20),
-        plots.plot_sensitivity(tmp_path / "s.png", x[:, :, -1], {"k": ["p", "q"]}, "k", "k"),
-        plots.plot_episodes_to_threshold(tmp_path / "e.png", x[:, :, 0], ["a", "b"], max_episodes=20, threshold=1),
+        plots.save(plots.learning_curves_figure(x, ["a", "b"], window=5, reps=20), tmp_path / "c.png"),
+        plots.save(plots.sensitivity_figure(x[:, :, -1], {"k": ["p", "q"]}, "k", "k"), tmp_path / "s.png"),
+        plots.save(
+            plots.episodes_to_threshold_figure(x[:, :, 0], ["a", "b"], max_episodes=20, threshold=1), tmp_path / "e.png"
+        ),
     ]
     assert [path for _, path in used] == out
     assert all(tmp.parent == path.parent and tmp.suffix == ".png" and not tmp.exists() for tmp, path in used)
@@ -481,7 +511,7 @@ def ranked() -> _Ranked:
     fig = plots.learning_curves_figure(x, labels, window=window, threshold=475.0, reps=reps, seed=seed)
     smoothed = _trailing_mean(x, window)
     curves = _across_seeds(smoothed, "iqm")
-    np.testing.assert_allclose(plots.statistic_curves(x, window), curves, rtol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(stats.statistic_curves(x, window), curves, rtol=1e-12, equal_nan=True)
     final, last = _last_valid(curves)
     ranking = pd.Series(final).sort_values(ascending=False, na_position="last", kind="stable").index.tolist()
     assert ranking == [1, 0, 4, 2, 3]  # by construction of the data; 3 has no record
@@ -627,7 +657,7 @@ def test_sensitivity_figure_cells_match_a_pandas_pivot(statistic):
     assert (image.norm.vmin, image.norm.vmax) == pytest.approx((np.nanmin(expected), np.nanmax(expected)))
     assert [t.get_text() for t in ax.get_xticklabels()] == list(columns)
     assert [t.get_text() for t in ax.get_yticklabels()] == list(rows)
-    assert (ax.get_xlabel(), ax.get_ylabel()) == (plots.AXIS_NAMES["alpha"], plots.AXIS_NAMES["gamma"])
+    assert (ax.get_xlabel(), ax.get_ylabel()) == (labels_lib.AXIS_NAMES["alpha"], labels_lib.AXIS_NAMES["gamma"])
     texts = _cell_texts(ax)
     assert len(texts) == expected.size
     for r in range(len(rows)):

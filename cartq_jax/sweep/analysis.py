@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from cartq_jax import _files, stats
+from cartq_jax.sweep import labels as labels_lib
 from cartq_jax.sweep import results as results_lib
 from cartq_jax.sweep.results import ResultsError
 
@@ -191,8 +192,6 @@ def _load_grid(path: Path) -> Subject:
 def _grid_trials(config, expanded: list[dict[str, Any]], values, score: str) -> dict[str, Any]:
     """The importance inputs of a grid: every ``[grid]`` axis, numbers as
     numbers and everything else (schedules, discretizers, flags) as labels."""
-    from cartq_jax.sweep import plots
-
     keys = ("bins", "bounds", "tilings", "edges")
     axes = [a for a, v in config.grid.items() if len(v) > 1]
     fixed = [a for a, v in config.grid.items() if len(v) <= 1]
@@ -201,7 +200,9 @@ def _grid_trials(config, expanded: list[dict[str, Any]], values, score: str) -> 
     for axis in axes:
         if axis == "discretizer":
             raw = [tuple(json.dumps(c[k]) for k in keys) for c in expanded]
-            names = {v: plots.describe_representation(c, with_bounds=True) for v, c in zip(raw, expanded, strict=True)}
+            names = {
+                v: labels_lib.describe_representation(c, with_bounds=True) for v, c in zip(raw, expanded, strict=True)
+            }
             if len(set(names.values())) < len(names):  # two entries that read alike stay two categories
                 names = {v: f"{name} #{i}" for i, (v, name) in enumerate(names.items())}
             column: list[Any] = [names[v] for v in raw]
@@ -209,7 +210,7 @@ def _grid_trials(config, expanded: list[dict[str, Any]], values, score: str) -> 
             column = [c[axis] for c in expanded]
         numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in column)
         if not numeric and axis != "discretizer":
-            column = [plots.describe_value(axis, v) for v in column]
+            column = [labels_lib.describe_value(axis, v) for v in column]
         distributions[axis] = _distribution(column, numeric)
         for p, v in zip(params, column, strict=True):
             p[axis] = float(v) if numeric else v
@@ -612,7 +613,7 @@ def _figures(out: Path, subject: Subject, positions, matrix, importance, reps: i
     files = []
     # Performance profile: the best PROFILES configurations.
     taus = np.linspace(0.0, subject.target, TAUS)
-    fig = plots._new_figure(9.0, 5.0)
+    fig = plots.new_figure(9.0, 5.0)
     ax = fig.add_subplot()
     for rank, i in enumerate(positions[:PROFILES]):
         rng = np.random.default_rng(np.random.SeedSequence([subject.seed, 4, i]))
@@ -627,13 +628,13 @@ def _figures(out: Path, subject: Subject, positions, matrix, importance, reps: i
     ax.grid(alpha=0.3)
     ax.set_title(f"Performance profiles (score distributions) with {CONFIDENCE:.0%} bootstrap bands", fontsize=10)
     fig.legend(fontsize=7, loc="outside lower center", ncols=1)
-    files.append(plots._save(fig, out / "performance_profile.png"))
+    files.append(plots.save(fig, out / "performance_profile.png"))
 
     # Probability of improvement as a matrix.
     p, low, high = matrix
     k = len(positions)
     size = max(4.0, 0.55 * k + 2.5)
-    fig = plots._new_figure(size + 1.0, size)
+    fig = plots.new_figure(size + 1.0, size)
     ax = fig.add_subplot()
     shown = np.where(np.eye(k, dtype=bool), np.nan, p)
     image = ax.imshow(shown, cmap="RdBu", vmin=0.0, vmax=1.0)
@@ -651,10 +652,10 @@ def _figures(out: Path, subject: Subject, positions, matrix, importance, reps: i
     title = "P(X > Y) over seeds; * : the 95% CI excludes 0.5" if k > 1 else "one configuration: no pairs"
     ax.set_title(title, fontsize=10)
     fig.colorbar(image, ax=ax, shrink=0.8)
-    files.append(plots._save(fig, out / "probability_of_improvement.png"))
+    files.append(plots.save(fig, out / "probability_of_improvement.png"))
 
     # Importance.
-    fig = plots._new_figure(7.0, max(2.5, 0.45 * len(importance) + 1.5))
+    fig = plots.new_figure(7.0, max(2.5, 0.45 * len(importance) + 1.5))
     ax = fig.add_subplot()
     if len(importance):
         names = importance["hyperparameter"].tolist()[::-1]
@@ -665,7 +666,7 @@ def _figures(out: Path, subject: Subject, positions, matrix, importance, reps: i
         ax.text(0.5, 0.5, subject.note or "no hyperparameter importance", ha="center", va="center")
         ax.set_axis_off()
     ax.set_title("Hyperparameter importance" + (f": {subject.trials.score}" if subject.trials else ""), fontsize=10)
-    files.append(plots._save(fig, out / "importance.png"))
+    files.append(plots.save(fig, out / "importance.png"))
     return files
 
 

@@ -349,7 +349,7 @@ class Encoding:
         """A sample for tables: choices as their short labels (``1·1·6·12``),
         numbers as they are."""
         from cartq_jax.sweep.config import Choices
-        from cartq_jax.sweep.plots import describe_value
+        from cartq_jax.sweep.labels import describe_value
 
         dims = dict(self.columns)
 

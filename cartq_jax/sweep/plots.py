@@ -15,19 +15,18 @@ long configuration labels are wrapped.
   of values, i.e. marginalising over the other axes.
 * :func:`episodes_to_threshold_figure`: per configuration, a box and strip plot
   of the episodes each seed needed to reach the threshold, with ``k/n reached``.
-* :func:`plot_learning_curves`, :func:`plot_sensitivity`,
-  :func:`plot_episodes_to_threshold`: the same figures, written as PNGs.
 * :func:`comparison_curves_figure`: one learning curve per method (e.g. each
   algorithm at its best configuration), every one in colour with its band.
 * :func:`comparison_heatmap_figure`: a table of scores over two factors (e.g.
   algorithm × representation), each cell with its CI and a note, the best
   cell of each column outlined.
-* :func:`plot_comparison_curves`, :func:`plot_comparison_heatmap`: those, as PNGs.
-* :func:`short_label`, :func:`describe_value`: compact text for configurations
-  (``α=log(0.1,25) γ=0.99 bins=11·11·11·11 boot_term=T``) and single values.
+* :func:`save`: any of these figures (or another, built with
+  :func:`new_figure`, :func:`bottom_legend` and :func:`fit_title`) as a PNG.
 
-The pure helpers behind the figures are public and tested on their own:
-:func:`statistic_curves`, :func:`rank_configs`, :func:`sensitivity_table`.
+The statistics behind the figures are :mod:`cartq_jax.stats`'
+(:func:`~cartq_jax.stats.statistic_curves`, :func:`~cartq_jax.stats.rank_configs`,
+:func:`~cartq_jax.stats.sensitivity_table`); their labels are
+:mod:`cartq_jax.sweep.labels`'.
 
 Rendering uses matplotlib's Agg canvas through :class:`matplotlib.figure.Figure`
 (no ``pyplot`` and no global state, so it is safe in threads and in headless
@@ -50,12 +49,11 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import matplotlib
 import numpy as np
@@ -72,86 +70,26 @@ from numpy.typing import ArrayLike, NDArray
 
 from cartq_jax import stats
 from cartq_jax._files import atomic_path
+from cartq_jax.sweep.labels import AXIS_NAMES, wrap
 
 __all__ = [
-    "AXIS_NAMES",
-    "AXIS_SYMBOLS",
+    "HIGHLIGHT_COLORS",
+    "bottom_legend",
     "comparison_curves_figure",
     "comparison_heatmap_figure",
-    "describe_value",
     "episodes_to_threshold_figure",
+    "fit_title",
     "learning_curves_figure",
-    "plot_comparison_curves",
-    "plot_comparison_heatmap",
-    "plot_episodes_to_threshold",
-    "plot_learning_curves",
-    "plot_sensitivity",
-    "rank_configs",
+    "new_figure",
+    "save",
     "sensitivity_figure",
-    "sensitivity_table",
-    "short_label",
-    "statistic_curves",
 ]
-
-Statistic = Literal["iqm", "mean"]
 
 MAX_POINTS = 2000
 """Learning curves longer than this are drawn at about this many episodes (the
 statistics are computed at full resolution first)."""
 
-AXIS_SYMBOLS: dict[str, str] = {
-    "alpha": "α",
-    "epsilon": "ε",
-    "gamma": "γ",
-    "bins": "bins",
-    "bounds": "bounds",
-    "discretizer": "disc",
-    "bootstrap_terminal": "boot_term",
-    "q_init": "Q0",
-    "theta_threshold_radians": "θ_max",
-    "x_threshold": "x_max",
-    "semi_implicit": "semi_impl",
-    "sutton_barto_reward": "sb_reward",
-    "force_mag": "force",
-    "algorithm": "alg",
-    "n_step": "n",
-    "lambda_": "λ",
-    "exploration": "explore",
-    "temperature": "τ",
-    "shaping_x": "w_x",
-    "shaping_theta": "w_θ",
-    "representation": "repr",
-}
-"""Short names used by :func:`short_label`; other axes keep their own name."""
-
-AXIS_NAMES: dict[str, str] = {
-    "alpha": "α (learning rate)",
-    "epsilon": "ε (exploration rate)",
-    "gamma": "γ (discount)",
-    "bins": "bins per observation dimension (x·ẋ·θ·θ̇)",
-    "bounds": "clipping bounds (x, ẋ, θ, θ̇)",
-    "discretizer": "discretizer (bins | bounds)",
-    "bootstrap_terminal": "bootstrap from terminal states",
-    "q_init": "initial Q value",
-    "theta_threshold_radians": "pole angle limit (rad)",
-    "x_threshold": "cart position limit",
-    "semi_implicit": "semi-implicit Euler",
-    "sutton_barto_reward": "Sutton-Barto reward",
-    "force_mag": "push force",
-    "algorithm": "algorithm",
-    "n_step": "n-step return length",
-    "lambda_": "λ (trace decay)",
-    "exploration": "exploration",
-    "temperature": "τ (softmax temperature)",
-    "shaping_x": "shaping weight w_x (1/m²)",
-    "shaping_theta": "shaping weight w_θ (1/rad²)",
-    "tilings": "tilings",
-    "edges": "explicit bin edges",
-    "representation": "state representation",
-}
-"""Human-readable axis titles for figures; other axes keep their own name."""
-
-_HIGHLIGHT_COLORS = (
+HIGHLIGHT_COLORS = (
     "#1f77b4",
     "#d62728",
     "#2ca02c",
@@ -165,240 +103,20 @@ _HIGHLIGHT_COLORS = (
 )
 
 
-# ------------------------------------------------------------------- labels
-
-
-def _num(x: float) -> str:
-    """Shortest round-trip text of a number, without a trailing ``.0``."""
-    x = float(x)
-    if math.isfinite(x) and x == int(x) and abs(x) < 1e15:
-        return str(int(x))
-    return repr(x)
-
-
-def _bounds_text(bounds: Sequence[Sequence[float]]) -> str:
-    parts = []
-    for low, high in bounds:
-        if float(low) == -float(high):
-            parts.append(f"±{_num(high)}")
-        else:
-            parts.append(f"[{_num(low)},{_num(high)}]")
-    return ",".join(parts)
-
-
-_REPRESENTATION_KEYS = ("bins", "bounds", "tilings", "edges")
-
-
-def describe_representation(config: Mapping[str, Any], with_bounds: bool = False) -> str:
-    """A state representation in a few characters: ``"11·11·11·11"`` (bins),
-    ``"8×1·1·6·12"`` (8 tilings), ``"boxes162"`` (the 1983 boxes) or
-    ``"edges3·3·6·3"`` (other explicit edges); ``with_bounds`` appends a
-    bins representation's bounds after ``|``."""
-    from cartq_jax.sweep.config import representation_preset
-
-    bins = describe_value("bins", config["bins"])
-    if config.get("edges") is not None:
-        return representation_preset(config["edges"]) or f"edges{bins}"
-    text = f"{config['tilings']}×{bins}" if config.get("tilings", 1) > 1 else bins
-    return f"{text}|{describe_value('bounds', config['bounds'])}" if with_bounds else text
-
-
-def describe_value(axis: str, value: Any) -> str:
-    """Compact, space-free text of one hyperparameter value.
-
-    The text is exact (numbers use their shortest round-trip form), so two
-    different values never get the same description.
-
-    Args:
-        axis: The parameter name (``"alpha"``, ``"bins"``, ...). It only matters
-            for ``"bins"`` / ``"bounds"`` / ``"discretizer"``; values are
-            otherwise described by their type.
-        value: A normalised value as produced by ``cartq_jax.sweep.config.expand``:
-            a schedule dict, a bins tuple of ints, a bounds tuple of
-            ``(low, high)`` pairs, a ``{"bins", "bounds"}`` dict, a float, a
-            bool, or anything else (shown with ``str``).
-
-    Returns:
-        E.g. ``"0.1"`` for ``{"schedule": "constant", "value": 0.1}`` or
-        ``0.1``; ``"log(0.1,25)"``; ``"linear(1,0,1e-05)"``;
-        ``"11·11·11·11"``; ``"±2.4,±4,±0.2095,±4"``; ``"T"`` / ``"F"``.
-    """
-    if isinstance(value, bool | np.bool_):
-        return "T" if value else "F"
-    if axis == "edges" and value is not None:
-        return "|".join(",".join(_num(e) for e in dim) or "-" for dim in value)
-    if isinstance(value, Mapping):
-        if "schedule" in value:
-            params = [v for k, v in value.items() if k != "schedule"]
-            if value["schedule"] == "constant" and len(params) == 1:
-                return _num(params[0])
-            return f"{value['schedule']}({','.join(_num(p) for p in params)})"
-        if set(value) == {"bins", "bounds"}:
-            return f"{describe_value('bins', value['bins'])}|{describe_value('bounds', value['bounds'])}"
-        return ",".join(f"{k}:{describe_value(str(k), v)}" for k, v in value.items())
-    if isinstance(value, int | float | np.integer | np.floating):
-        return _num(value)
-    if isinstance(value, Sequence) and not isinstance(value, str):
-        if axis == "bounds" or (value and all(isinstance(p, Sequence) and len(p) == 2 for p in value)):
-            return _bounds_text(value)
-        return "·".join(describe_value(axis, v) for v in value)
-    return str(value)
-
-
-def short_label(config: Mapping[str, Any], axes: Sequence[str]) -> str:
-    """A compact one-line label of a configuration, naming only ``axes``.
-
-    Args:
-        config: One dict of ``cartq_jax.sweep.config.expand`` (parameter -> value).
-            ``"discretizer"`` in ``axes`` is read from ``config["bins"]`` and
-            ``config["bounds"]`` when the dict has no such key.
-        axes: The parameters to show, in order (typically
-            ``SweepConfig.varied``).
-
-    Returns:
-        ``"α=log(0.1,25) γ=0.99 ε=linear(1,0,1e-05) bins=11·11·11·11
-        boot_term=T"``: ``symbol=value`` pairs separated by single spaces,
-        symbols from :data:`AXIS_SYMBOLS`, values from :func:`describe_value`.
-        ``"default"`` when ``axes`` is empty (nothing is varied).
-    """
-    parts = []
-    # A grid of tilings or edges gets one representation label for bins, bounds, tilings and edges
-    # (without the bounds: representations that differ only in bounds share a label).
-    if "tilings" in axes or "edges" in axes:
-        at = min(axes.index(a) for a in _REPRESENTATION_KEYS if a in axes)
-        rest = [a for a in axes if a not in _REPRESENTATION_KEYS]
-        axes = [*rest[:at], "representation", *rest[at:]]
-    for axis in axes:
-        if axis == "representation":
-            parts.append(f"repr={describe_representation(config)}")
-            continue
-        if axis == "discretizer" and axis not in config:
-            value: Any = {"bins": config["bins"], "bounds": config["bounds"]}
-        else:
-            value = config[axis]
-        parts.append(f"{AXIS_SYMBOLS.get(axis, axis)}={describe_value(axis, value)}")
-    return " ".join(parts) if parts else "default"
-
-
-def _wrap(text: str, width: int) -> str:
-    """Greedy line wrap that may break after spaces, commas, ``·`` and ``|``.
-
-    Pieces longer than ``width`` without such a break are cut every ``width``
-    characters.
-    """
-    pieces = [t for t in re.split(r"(?<=[ ,·|])", text) if t]
-    tokens = [p[i : i + width] for p in pieces for i in range(0, len(p), max(width, 1))]
-    lines: list[str] = []
-    line = ""
-    for tok in tokens:
-        if line and len(line) + len(tok.rstrip()) > width:
-            lines.append(line.rstrip())
-            line = ""
-        line += tok
-    if line.strip():
-        lines.append(line.rstrip())
-    return "\n".join(lines) if lines else text
-
-
-# --------------------------------------------------------------- statistics
-
-
-def _check_statistic(statistic: str) -> None:
-    if statistic not in ("iqm", "mean"):
-        raise ValueError(f"statistic must be 'iqm' or 'mean', got {statistic!r}")
-
-
-def _curve_with_ci(
-    curves: NDArray[np.float64], statistic: str, reps: int, seed: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    if statistic == "iqm":
-        return stats.iqm_curve(curves, reps=reps, confidence=0.95, seed=seed)
-    return stats.mean_curve(curves, reps=reps, confidence=0.95, seed=seed)
-
-
-def statistic_curves(returns: ArrayLike, window: int = 100, statistic: Statistic = "iqm") -> NDArray[np.float64]:
-    """Per configuration, the across-seed statistic of the per-seed rolling mean.
-
-    Args:
-        returns: Shape ``(configs, seeds, episodes)``; NaN = no record.
-        window: Trailing window of :func:`cartq_jax.stats.rolling_mean`.
-        statistic: ``"iqm"`` (pointwise IQM over the seeds with a value) or
-            ``"mean"``.
-
-    Returns:
-        Shape ``(configs, episodes)``; NaN where no seed has a value.
-    """
-    _check_statistic(statistic)
-    x = np.asarray(returns, dtype=np.float64)
-    if x.ndim != 3:
-        raise ValueError(f"returns must be (configs, seeds, episodes), got shape {x.shape}")
-    return _point_curves(stats.rolling_mean(x, window), statistic)
-
-
-def _point_curves(smoothed: NDArray[np.float64], statistic: str) -> NDArray[np.float64]:
-    """(configs, seeds, episodes) -> (configs, episodes) point statistic, NaN-aware."""
-    if statistic == "mean":
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
-            return np.nanmean(smoothed, axis=1)
-    # reps does not affect the point estimate; 1 keeps this cheap.
-    return np.stack([stats.iqm_curve(c, reps=1, seed=0)[0] for c in smoothed])
-
-
-def _last_finite(curves: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
-    """Per row of (rows, episodes): last finite value (NaN if none) and its index (-1)."""
-    finite = np.isfinite(curves)
-    n = curves.shape[-1]
-    last = np.where(finite.any(axis=-1), n - 1 - np.argmax(finite[:, ::-1], axis=-1), -1)
-    values = np.where(last >= 0, curves[np.arange(len(curves)), np.maximum(last, 0)], np.nan)
-    return values, last
-
-
-def _order(final: NDArray[np.float64]) -> NDArray[np.intp]:
-    """Indices by descending value, NaN last, ties by index (stable)."""
-    key = np.where(np.isnan(final), np.inf, -final)
-    return np.argsort(key, kind="stable")
-
-
-def rank_configs(
-    returns: ArrayLike, window: int = 100, statistic: Statistic = "iqm"
-) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
-    """Rank configurations by the final point of their learning curve.
-
-    The curve of a configuration is :func:`statistic_curves` (the across-seed
-    ``statistic`` of the per-seed ``window``-episode trailing mean); its final
-    point is the last finite value, so a configuration whose seeds all stopped
-    early is judged at the last episode any seed ran.
-
-    Args:
-        returns: Shape ``(configs, seeds, episodes)``; NaN = no record.
-        window: Rolling-mean window in episodes.
-        statistic: ``"iqm"`` or ``"mean"``.
-
-    Returns:
-        ``(order, final)``: ``order`` of shape ``(configs,)`` lists config
-        indices best first (highest final value; configurations without any
-        record last; ties keep index order); ``final`` of shape ``(configs,)``
-        is each configuration's final value (NaN without any record).
-    """
-    final, _ = _last_finite(statistic_curves(returns, window, statistic))
-    return _order(final), final
-
-
 # ------------------------------------------------------------------- output
 
 _TITLE_MARGIN_PX = 4.0
 """Least room between a title and the figure's left and right edges, in pixels."""
 
 
-def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
+def save(fig: Figure, path: str | os.PathLike[str]) -> Path:
     """Render ``fig`` as PNG to ``path`` atomically (:func:`cartq_jax._files.atomic_path`)."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", metadata={"Software": None})
     return Path(path)
 
 
-def _new_figure(width: float, height: float) -> Figure:
+def new_figure(width: float, height: float) -> Figure:
     fig = Figure(figsize=(width, height), dpi=120, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
@@ -421,7 +139,7 @@ def _title_room(figure: Bbox, title: Bbox, ha: str) -> float:
     return 2.0 * min(centre - left, right - centre)
 
 
-def _bottom_legend(fig: Figure, title: str, handles: Sequence[Artist] | None = None) -> None:
+def bottom_legend(fig: Figure, title: str, handles: Sequence[Artist] | None = None) -> None:
     """The figure's legend in one column below the axes, ``title`` (what the
     marks mean) wrapped above its entries."""
     kwargs = {} if handles is None else {"handles": handles}
@@ -430,15 +148,15 @@ def _bottom_legend(fig: Figure, title: str, handles: Sequence[Artist] | None = N
         loc="outside lower center",
         ncols=1,
         fontsize=8,
-        title=_wrap(title, 140),
+        title=wrap(title, 140),
         title_fontsize=8,
         frameon=False,
         alignment="left",
     )
 
 
-def _fit_title(fig: Figure, title: Text) -> None:
-    """Re-wrap ``title`` (with :func:`_wrap`) so that it lies within the figure's
+def fit_title(fig: Figure, title: Text) -> None:
+    """Re-wrap ``title`` (with :func:`~cartq_jax.sweep.labels.wrap`) so that it lies within the figure's
     width, and lay the figure out for good.
 
     A title is anchored to its axes, so a long one runs past the figure edge,
@@ -467,7 +185,7 @@ def _fit_title(fig: Figure, title: Text) -> None:
     box = title.get_window_extent(renderer)
     while box.width > (room := _title_room(fig.bbox, box, ha)) and chars > 8:
         chars = max(8, min(chars - 1, int(chars * room / box.width)))
-        title.set_text("\n".join(_wrap(line, chars) for line in lines))
+        title.set_text("\n".join(wrap(line, chars) for line in lines))
         box = title.get_window_extent(renderer)
 
 
@@ -514,7 +232,7 @@ class _Curves:
 def _curve_data(
     returns: ArrayLike, n_labels: int, window: int, statistic: str, highlight: int, max_curves: int
 ) -> _Curves:
-    _check_statistic(statistic)
+    stats.check_statistic(statistic)
     x = np.asarray(returns, dtype=np.float64)  # (configs, seeds, episodes)
     if x.ndim != 3:
         raise ValueError(f"returns must be (configs, seeds, episodes), got shape {x.shape}")
@@ -522,9 +240,9 @@ def _curve_data(
     if n_labels != n_cfg:
         raise ValueError(f"{n_labels} labels for {n_cfg} configurations")
     smoothed = stats.rolling_mean(x, window)
-    curves = _point_curves(smoothed, statistic)
-    final, last = _last_finite(curves)
-    order = [int(i) for i in _order(final)]
+    curves = stats.curve_statistic(smoothed, statistic)
+    final, last = stats.last_finite(curves)
+    order = [int(i) for i in stats.descending_order(final)]
     best = order[: max(0, highlight)]
     rest = order[len(best) :]
     grey = _spread([c for c in rest if last[c] >= 0], max(0, max_curves))
@@ -550,13 +268,13 @@ def _draw_highlight(
     ax: Axes, data: _Curves, rank: int, c: int, label: str, statistic: str, reps: int, seed: int
 ) -> Artist:
     """Config ``c``, ranked ``rank`` (0 = best), in colour with its band; returns its line."""
-    color = _HIGHLIGHT_COLORS[rank % len(_HIGHLIGHT_COLORS)]
-    name = _wrap(str(label), 100)
+    color = HIGHLIGHT_COLORS[rank % len(HIGHLIGHT_COLORS)]
+    name = wrap(str(label), 100)
     if data.last[c] < 0:
         (h,) = ax.plot([], [], color=color, lw=2, label=f"#{rank + 1}  no recorded episodes:  {name}")
         return h
     episodes = data.episodes
-    point, low, high = _curve_with_ci(data.smoothed[c][:, data.idx], statistic, reps, seed)  # (points,) each
+    point, low, high = stats.curve_with_ci(data.smoothed[c][:, data.idx], statistic, reps, seed)  # (points,) each
     ax.fill_between(episodes, low, high, color=color, alpha=0.18, lw=0, zorder=2 + rank)
     j = int(np.searchsorted(data.idx, data.last[c]))  # drawn position of the final value
     ci = f" (CI {_fmt(low[j])}–{_fmt(high[j])})" if data.smoothed.shape[1] > 1 else ""
@@ -612,7 +330,7 @@ def _decorate_curves(
         )
     else:
         legend_title = f"{n_cfg} configurations, none highlighted"
-    _bottom_legend(fig, legend_title, handles)
+    bottom_legend(fig, legend_title, handles)
     return title_text
 
 
@@ -622,7 +340,7 @@ def learning_curves_figure(
     *,
     window: int = 100,
     threshold: float | None = None,
-    statistic: Statistic = "iqm",
+    statistic: stats.Statistic = "iqm",
     highlight: int = 3,
     reps: int = 1000,
     seed: int = 0,
@@ -646,7 +364,7 @@ def learning_curves_figure(
     Args:
         returns: Shape ``(configs, seeds, episodes)``, episode returns; NaN
             where an agent has no record.
-        labels: ``configs`` strings, e.g. from :func:`short_label`.
+        labels: ``configs`` strings, e.g. from :func:`~cartq_jax.sweep.labels.short_label`.
         window: Rolling-mean window in episodes.
         threshold: If given, drawn as a dashed horizontal line.
         statistic: ``"iqm"`` or ``"mean"`` across seeds.
@@ -661,97 +379,16 @@ def learning_curves_figure(
         A 10 x 6 inch, 120 dpi figure on an Agg canvas, laid out.
     """
     data = _curve_data(returns, len(labels), window, statistic, highlight, max_curves)
-    fig = _new_figure(10, 6)
+    fig = new_figure(10, 6)
     ax = fig.add_subplot()
     handles = _draw_curves(ax, data, labels, threshold, statistic, reps, seed)
     _curve_limits(ax, data, threshold)
-    _fit_title(fig, _decorate_curves(fig, ax, data, handles, window, statistic, title))
+    fit_title(fig, _decorate_curves(fig, ax, data, handles, window, statistic, title))
     return fig
 
 
-def plot_learning_curves(
-    path: str | os.PathLike[str], returns: ArrayLike, labels: Sequence[str], **options: Any
-) -> Path:
-    """Writes :func:`learning_curves_figure` (the same arguments; ``options`` are its
-    keywords) as a PNG to ``path``, atomically, creating parent folders;
-    returns ``Path(path)``."""
-    return _save(learning_curves_figure(returns, labels, **options), path)
-
 
 # -------------------------------------------------------------- sensitivity
-
-
-def _distinct(values: Sequence[str]) -> list[str]:
-    return list(dict.fromkeys(values))
-
-
-def _pooled_statistic(values: NDArray[np.float64], statistic: str) -> float:
-    v = values[~np.isnan(values)]
-    if v.size == 0:
-        return float("nan")
-    return float(stats.iqm(v)) if statistic == "iqm" else float(v.mean())
-
-
-def _scores_by_config(
-    final_scores: ArrayLike, axis_values: Mapping[str, Sequence[str]], axes: Sequence[str]
-) -> NDArray[np.float64]:
-    """``final_scores`` as (configs, seeds), checked against ``axis_values[axis]`` for ``axes``."""
-    scores = np.asarray(final_scores, dtype=np.float64)
-    if scores.ndim == 1:
-        scores = scores[:, None]
-    if scores.ndim != 2:
-        raise ValueError(f"final_scores must be (configs, seeds), got shape {scores.shape}")
-    n_cfg = scores.shape[0]
-    for axis in axes:
-        if axis not in axis_values:
-            raise KeyError(f"unknown axis {axis!r}; known: {', '.join(axis_values)}")
-        if len(axis_values[axis]) != n_cfg:
-            raise ValueError(f"axis {axis!r} has {len(axis_values[axis])} values for {n_cfg} configurations")
-    return scores
-
-
-def sensitivity_table(
-    final_scores: ArrayLike,
-    axis_values: Mapping[str, Sequence[str]],
-    x_axis: str,
-    y_axis: str,
-    statistic: Statistic = "iqm",
-) -> tuple[list[str], list[str], NDArray[np.float64], NDArray[np.int64]]:
-    """The cells of :func:`sensitivity_figure`.
-
-    Args:
-        final_scores: Shape ``(configs, seeds)``, e.g. each agent's mean return
-            over its last 100 episodes; NaN entries are ignored.
-        axis_values: Axis name -> ``configs`` value labels (strings).
-        x_axis, y_axis: Keys of ``axis_values``. If equal, the table has one
-            row (``y_values == ["all"]``) pooling only by ``x_axis``.
-        statistic: ``"iqm"`` (:func:`cartq_jax.stats.iqm` of the pooled
-            agents) or ``"mean"``.
-
-    Returns:
-        ``(x_values, y_values, table, counts)``: distinct values in order of
-        first appearance; ``table`` of shape ``(ny, nx)`` with the statistic
-        over all agents (all seeds of all configurations) having that pair of
-        values, NaN for a cell without any finite score; ``counts`` of shape
-        ``(ny, nx)``, the number of configurations pooled in each cell.
-    """
-    _check_statistic(statistic)
-    scores = _scores_by_config(final_scores, axis_values, (x_axis, y_axis))  # (configs, seeds)
-    n_cfg = scores.shape[0]
-    xs = [str(v) for v in axis_values[x_axis]]
-    ys = ["all"] * n_cfg if y_axis == x_axis else [str(v) for v in axis_values[y_axis]]
-    x_values, y_values = _distinct(xs), _distinct(ys)
-    table = np.full((len(y_values), len(x_values)), np.nan)
-    counts = np.zeros((len(y_values), len(x_values)), dtype=np.int64)
-    xi = np.array([x_values.index(v) for v in xs], dtype=np.intp)  # (configs,)
-    yi = np.array([y_values.index(v) for v in ys], dtype=np.intp)  # (configs,)
-    for r in range(len(y_values)):
-        for c in range(len(x_values)):
-            sel = (yi == r) & (xi == c)
-            counts[r, c] = int(sel.sum())
-            if counts[r, c]:
-                table[r, c] = _pooled_statistic(scores[sel].ravel(), statistic)
-    return x_values, y_values, table, counts
 
 
 def _text_color(rgba: Sequence[float]) -> str:
@@ -772,14 +409,14 @@ class _HeatmapLayout:
 
 def _heatmap_layout(x_values: Sequence[str], y_values: Sequence[str]) -> _HeatmapLayout:
     nx, ny = len(x_values), len(y_values)
-    x_ticks = [_wrap(v, 16) for v in x_values]
+    x_ticks = [wrap(v, 16) for v in x_values]
     longest_x = max((len(line) for t in x_ticks for line in t.split("\n")), default=1)
     width = min(max(6.0, 1.05 * nx + 4.0), 18.0)
     rotate = longest_x * 0.085 > 0.95 * (width - 3.5) / nx  # tick labels wider than their cells
     if rotate:  # rotated labels read better on one line
-        x_ticks = [_wrap(v, 40) for v in x_values]
+        x_ticks = [wrap(v, 40) for v in x_values]
     height = min(max(3.6, 0.62 * ny + 2.6), 14.0)
-    return _HeatmapLayout(x_ticks, [_wrap(v, 22) for v in y_values], rotate, width, height)
+    return _HeatmapLayout(x_ticks, [wrap(v, 22) for v in y_values], rotate, width, height)
 
 
 def _heatmap_norm(table: NDArray[np.float64], vmin: float | None, vmax: float | None) -> Normalize:
@@ -845,7 +482,7 @@ def _decorate_heatmap(
         f"each cell: {statistic.upper()} over all seeds of the configurations with {what}, pooled over the other axes"
     )
     title_text = ax.set_title(title, fontsize=11, loc="left")
-    fig.supxlabel(_wrap(caption, int(layout.width * 17)), fontsize=8, color="0.3")
+    fig.supxlabel(wrap(caption, int(layout.width * 17)), fontsize=8, color="0.3")
     return title_text
 
 
@@ -856,7 +493,7 @@ def sensitivity_figure(
     y_axis: str,
     *,
     title: str | None = None,
-    statistic: Statistic = "iqm",
+    statistic: stats.Statistic = "iqm",
     score_label: str = "final return",
     vmin: float | None = None,
     vmax: float | None = None,
@@ -883,31 +520,18 @@ def sensitivity_figure(
     Returns:
         A 120 dpi figure on an Agg canvas, laid out, sized to the table.
     """
-    x_values, y_values, table, counts = sensitivity_table(final_scores, axis_values, x_axis, y_axis, statistic)
+    x_values, y_values, table, counts = stats.sensitivity_table(final_scores, axis_values, x_axis, y_axis, statistic)
     layout = _heatmap_layout(x_values, y_values)
-    fig = _new_figure(layout.width, layout.height)
+    fig = new_figure(layout.width, layout.height)
     ax = fig.add_subplot()
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
     norm = _heatmap_norm(table, vmin, vmax)
     image = ax.imshow(np.ma.masked_invalid(table), cmap=cmap, norm=norm, aspect="auto")  # (ny, nx)
     _annotate_cells(ax, table, counts, cmap, norm)
     title_text = _decorate_heatmap(fig, ax, image, layout, x_axis, y_axis, statistic, score_label, title)
-    _fit_title(fig, title_text)
+    fit_title(fig, title_text)
     return fig
 
-
-def plot_sensitivity(
-    path: str | os.PathLike[str],
-    final_scores: ArrayLike,
-    axis_values: Mapping[str, Sequence[str]],
-    x_axis: str,
-    y_axis: str,
-    **options: Any,
-) -> Path:
-    """Writes :func:`sensitivity_figure` (the same arguments; ``options`` are its
-    keywords) as a PNG to ``path``, atomically, creating parent folders;
-    returns ``Path(path)``."""
-    return _save(sensitivity_figure(final_scores, axis_values, x_axis, y_axis, **options), path)
 
 
 # ------------------------------------------------------- episodes to threshold
@@ -1011,7 +635,7 @@ def _decorate_threshold(
     n_cfg, n_seeds = rows.eps.shape
     ax.set_ylim(n_cfg - 0.5, -0.5)
     ax.set_xlim(0, max_episodes * 1.02)
-    row_labels = [_wrap(str(labels[c]), wrap_at) for c in rows.order]
+    row_labels = [wrap(str(labels[c]), wrap_at) for c in rows.order]
     ax.set_yticks(range(n_cfg), row_labels, fontsize=8 if n_cfg > 12 else 9)
     right = ax.secondary_yaxis("right")
     right.set_yticks(range(n_cfg), [f"{rows.k[c]}/{n_seeds} reached" for c in rows.order], fontsize=8)
@@ -1028,7 +652,7 @@ def _decorate_threshold(
         "rows: fastest median first, configurations where no seed reached the threshold last; "
         "dots: seeds; box: quartiles and median (red) of the seeds that reached it; whiskers: min to max"
     )
-    fig.supxlabel(_wrap(caption, 150), fontsize=8, color="0.3")
+    fig.supxlabel(wrap(caption, 150), fontsize=8, color="0.3")
     return title_text
 
 
@@ -1064,7 +688,7 @@ def episodes_to_threshold_figure(
     rows = _threshold_rows(episodes, len(labels))
     n_cfg = rows.eps.shape[0]
     longest = max((len(str(lb)) for lb in labels), default=0)
-    fig = _new_figure(12 if longest > 45 else 10, min(max(3.4, 0.32 * n_cfg + 2.1), 40.0))
+    fig = new_figure(12 if longest > 45 else 10, min(max(3.4, 0.32 * n_cfg + 2.1), 40.0))
     ax = fig.add_subplot()
     data, positions = _draw_seeds(ax, rows, max_episodes)
     if data:
@@ -1072,17 +696,9 @@ def episodes_to_threshold_figure(
     else:
         _draw_none_reached(ax, threshold, max_episodes)
     wrap_at = 60 if longest > 60 else max(longest, 1)
-    _fit_title(fig, _decorate_threshold(fig, ax, rows, labels, wrap_at, max_episodes, threshold, title))
+    fit_title(fig, _decorate_threshold(fig, ax, rows, labels, wrap_at, max_episodes, threshold, title))
     return fig
 
-
-def plot_episodes_to_threshold(
-    path: str | os.PathLike[str], episodes: ArrayLike, labels: Sequence[str], **options: Any
-) -> Path:
-    """Writes :func:`episodes_to_threshold_figure` (the same arguments; ``options`` are its
-    keywords) as a PNG to ``path``, atomically, creating parent folders;
-    returns ``Path(path)``."""
-    return _save(episodes_to_threshold_figure(episodes, labels, **options), path)
 
 
 # ------------------------------------------------------------- comparisons
@@ -1094,7 +710,7 @@ def comparison_curves_figure(
     *,
     window: int = 100,
     threshold: float | None = None,
-    statistic: Statistic = "mean",
+    statistic: stats.Statistic = "mean",
     reps: int = 1000,
     seed: int = 0,
     title: str | None = None,
@@ -1120,7 +736,7 @@ def comparison_curves_figure(
         A 10 x 6 inch, 120 dpi figure on an Agg canvas, laid out.
     """
     data = _curve_data(returns, len(labels), window, statistic, len(labels), 0)
-    fig = _new_figure(10, 6)
+    fig = new_figure(10, 6)
     ax = fig.add_subplot()
     handles = _draw_curves(ax, data, labels, threshold, statistic, reps, seed)
     _curve_limits(ax, data, threshold)
@@ -1133,18 +749,10 @@ def comparison_curves_figure(
     title_text = ax.set_title(title)
     band = "; CI and shaded band: 95% bootstrap confidence interval over seeds" if n_seeds > 1 else ""
     legend_title = f"Ranked by the final {statistic.upper()} (the value at the last recorded episode, dot){band}"
-    _bottom_legend(fig, legend_title, handles)
-    _fit_title(fig, title_text)
+    bottom_legend(fig, legend_title, handles)
+    fit_title(fig, title_text)
     return fig
 
-
-def plot_comparison_curves(
-    path: str | os.PathLike[str], returns: ArrayLike, labels: Sequence[str], **options: Any
-) -> Path:
-    """Writes :func:`comparison_curves_figure` (the same arguments; ``options`` are its
-    keywords) as a PNG to ``path``, atomically, creating parent folders;
-    returns ``Path(path)``."""
-    return _save(comparison_curves_figure(returns, labels, **options), path)
 
 
 def _column_best(table: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -1181,7 +789,7 @@ def _comparison_cells(
             if finite and low is not None and high is not None and np.isfinite(low[r, c]):
                 texts.append((f"[{_fmt(low[r, c])}–{_fmt(high[r, c])}]", {"fontsize": fs - 2}))
             if notes is not None and notes[r][c]:
-                texts.append((_wrap(str(notes[r][c]), width_chars), {"fontsize": fs - 3}))
+                texts.append((wrap(str(notes[r][c]), width_chars), {"fontsize": fs - 3}))
             heights = [1.25 * style["fontsize"] * (1 + t.count("\n")) for t, style in texts]  # points
             top = sum(heights) / 2.0
             for (t, style), h in zip(texts, heights, strict=True):
@@ -1253,7 +861,7 @@ def comparison_heatmap_figure(
     layout = _heatmap_layout([str(v) for v in column_labels], [str(v) for v in row_labels])
     lines = 1 + (low is not None) + 2 * (notes is not None)
     height = min(max(3.6, (0.3 + 0.27 * lines) * ny + 2.6), 16.0)
-    fig = _new_figure(max(layout.width, 1.9 * nx + 3.0), height)
+    fig = new_figure(max(layout.width, 1.9 * nx + 3.0), height)
     ax = fig.add_subplot()
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
     norm = _heatmap_norm(values, vmin, vmax)
@@ -1281,19 +889,7 @@ def comparison_heatmap_figure(
         if notes is not None:
             parts.append("and where it comes from")
         caption = " ".join(parts) + f"; outlined: the best {row_title} of each {column_title}"
-    fig.supxlabel(_wrap(caption, int(fig.get_figwidth() * 17)), fontsize=8, color="0.3")
-    _fit_title(fig, title_text)
+    fig.supxlabel(wrap(caption, int(fig.get_figwidth() * 17)), fontsize=8, color="0.3")
+    fit_title(fig, title_text)
     return fig
 
-
-def plot_comparison_heatmap(
-    path: str | os.PathLike[str],
-    table: ArrayLike,
-    row_labels: Sequence[str],
-    column_labels: Sequence[str],
-    **options: Any,
-) -> Path:
-    """Writes :func:`comparison_heatmap_figure` (the same arguments; ``options`` are its
-    keywords) as a PNG to ``path``, atomically, creating parent folders;
-    returns ``Path(path)``."""
-    return _save(comparison_heatmap_figure(table, row_labels, column_labels, **options), path)

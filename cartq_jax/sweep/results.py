@@ -29,6 +29,7 @@ from cartq_jax import _files, stats
 from cartq_jax._errors import InputError
 from cartq_jax.engine.batches import AgentResults, Timings
 from cartq_jax.stats import episodes_or_nan
+from cartq_jax.sweep import labels as labels_lib
 from cartq_jax.sweep.config import PARAMS, RunConfig, SweepConfig, load_config
 
 RESULT_FILES = ("config.toml", "metadata.json", "results.nc", "summary.csv", "stats.csv", "q_tables.npz")
@@ -41,13 +42,11 @@ CHECKPOINT_DIR = "checkpoint"
 def coordinate_values(configs: Sequence[dict[str, Any]]) -> dict[str, list]:
     """Per-configuration hyperparameter values as plain columns: numbers and
     flags as such, schedules, bins and bounds as short strings."""
-    from cartq_jax.sweep import plots  # matplotlib: only when drawing or labelling
-
     columns: dict[str, list] = {}
     for key in PARAMS:
         values = [c[key] for c in configs]
         if any(isinstance(v, (dict, tuple, list)) or v is None for v in values):
-            values = ["" if v is None else plots.describe_value(key, v) for v in values]
+            values = ["" if v is None else labels_lib.describe_value(key, v) for v in values]
         columns[key] = values
     return columns
 
@@ -207,27 +206,31 @@ def write_q_tables(path: Path, configs, results: AgentResults, seeds: int, only:
 
 def write_plots(out: Path, configs, varied: Sequence[str], results: AgentResults, run: RunConfig) -> list[Path]:
     """Learning curves, sensitivity heatmap and episodes-to-threshold plots."""
-    from cartq_jax.sweep import plots  # matplotlib: only when drawing or labelling
+    from cartq_jax.sweep import plots  # matplotlib: only when drawing
 
     n, seeds = len(configs), run.seeds
     axes = list(varied) or ["alpha"]
-    labels = [plots.short_label(c, axes) for c in configs]
+    labels = [labels_lib.short_label(c, axes) for c in configs]
     folder = out / "plots"
     paths = [
-        plots.plot_learning_curves(
+        plots.save(
+            plots.learning_curves_figure(
+                _by_config(results.returns, n, seeds),
+                labels,
+                window=run.window,
+                threshold=run.threshold,
+                title=f"Learning curves: {n} configurations x {seeds} seeds",
+            ),
             folder / "learning_curves.png",
-            _by_config(results.returns, n, seeds),
-            labels,
-            window=run.window,
-            threshold=run.threshold,
-            title=f"Learning curves: {n} configurations x {seeds} seeds",
         ),
-        plots.plot_episodes_to_threshold(
+        plots.save(
+            plots.episodes_to_threshold_figure(
+                _by_config(episodes_or_nan(results.episodes_to_threshold), n, seeds),
+                labels,
+                max_episodes=run.max_episodes,
+                threshold=run.threshold,
+            ),
             folder / "episodes_to_threshold.png",
-            _by_config(episodes_or_nan(results.episodes_to_threshold), n, seeds),
-            labels,
-            max_episodes=run.max_episodes,
-            threshold=run.threshold,
         ),
     ]
     heat_axes = [a for a in axes if a != "bounds"][:2]
@@ -235,13 +238,15 @@ def write_plots(out: Path, configs, varied: Sequence[str], results: AgentResults
         columns = coordinate_values(configs)
         x_axis, y_axis = heat_axes[0], heat_axes[-1]
         paths.append(
-            plots.plot_sensitivity(
+            plots.save(
+                plots.sensitivity_figure(
+                    _by_config(results.final_mean, n, seeds),
+                    {k: [str(v) for v in columns[k]] for k in heat_axes},
+                    x_axis,
+                    y_axis,
+                    title=f"Final {run.window}-episode mean return (IQM over seeds and other axes)",
+                ),
                 folder / "sensitivity.png",
-                _by_config(results.final_mean, n, seeds),
-                {k: [str(v) for v in columns[k]] for k in heat_axes},
-                x_axis,
-                y_axis,
-                title=f"Final {run.window}-episode mean return (IQM over seeds and other axes)",
             )
         )
     return paths
@@ -418,10 +423,8 @@ class Results:
 
     def labels(self) -> list[str]:
         """A short label per configuration, naming its varied hyperparameters."""
-        from cartq_jax.sweep import plots  # matplotlib: only when drawing or labelling
-
         axes = list(self.varied) or ["alpha"]
-        return [plots.short_label(c, axes) for c in self.expanded()]
+        return [labels_lib.short_label(c, axes) for c in self.expanded()]
 
     def expanded(self) -> list[dict[str, Any]]:
         """Each configuration's hyperparameters (``cartq_jax.sweep.config.expand``)."""

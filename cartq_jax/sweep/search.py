@@ -43,6 +43,7 @@ from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import folder as folder_lib
 from cartq_jax.sweep import grid as grid_lib
 from cartq_jax.sweep import halving
+from cartq_jax.sweep import labels as labels_lib
 from cartq_jax.sweep import results as results_lib
 from cartq_jax.sweep.config import SearchConfig, SweepConfig
 
@@ -127,13 +128,11 @@ def search_table(scheduler: Any, configs: list[dict[str, Any]], labels: list[str
 
 
 def _labels(config: SweepConfig, configs: list[dict[str, Any]]) -> list[str]:
-    from cartq_jax.sweep import plots
-
     searched = ["bins" if k == "discretizer" else k for k in config.space]
     axes = list(dict.fromkeys([*config.varied, *searched])) or ["alpha"]
     if config.space:  # sampled numbers: 4 significant digits are enough to tell them apart
         configs = [_rounded(c) for c in configs]
-    return [plots.short_label(c, axes) for c in configs]
+    return [labels_lib.short_label(c, axes) for c in configs]
 
 
 def _rounded(value: Any) -> Any:

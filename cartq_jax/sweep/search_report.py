@@ -21,7 +21,7 @@ their rung scores (the trailing 100-episode mean return at the last rung;
 below it, ``rung_metric``'s); times are wall-clock seconds.
 
 Both files are written atomically (:func:`cartq_jax._files.write_text` and
-:func:`cartq_jax.sweep.plots._save`), so a reader never sees half a file.
+:func:`cartq_jax.sweep.plots.save`), so a reader never sees half a file.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from cartq_jax._files import write_text
-from cartq_jax.sweep.plots import _HIGHLIGHT_COLORS, _bottom_legend, _fit_title, _new_figure, _save
+from cartq_jax.sweep.plots import HIGHLIGHT_COLORS, bottom_legend, fit_title, new_figure, save
 
 __all__ = ["plot_anytime", "write_report"]
 
@@ -145,10 +145,10 @@ def _anytime_figure(
     x_end = float(every_x.max())
     x_min = float(every_x.min())
 
-    fig = _new_figure(10, 6)
+    fig = new_figure(10, 6)
     ax = fig.add_subplot()
     for i, c in enumerate(checked):
-        _draw_anytime_curve(ax, c, _HIGHLIGHT_COLORS[i % len(_HIGHLIGHT_COLORS)], x_end)
+        _draw_anytime_curve(ax, c, HIGHLIGHT_COLORS[i % len(HIGHLIGHT_COLORS)], x_end)
     if reference is not None:
         _draw_anytime_reference(ax, reference)
     if x_min > 0 and x_end / x_min > LOG_SPAN:
@@ -163,8 +163,8 @@ def _anytime_figure(
         "Each point: the held-out IQM of the configuration the search held as its best once it had spent that "
         "many agent-steps; the line stays flat until the incumbent changes; shaded: 95% confidence interval"
     )
-    _bottom_legend(fig, caption)
-    _fit_title(fig, title_text)
+    bottom_legend(fig, caption)
+    fit_title(fig, title_text)
     return fig
 
 
@@ -209,7 +209,7 @@ def plot_anytime(
             empty, or its agent-steps are not increasing; or there is neither a
             curve nor a reference.
     """
-    return _save(_anytime_figure(curves, reference, title), path)
+    return save(_anytime_figure(curves, reference, title), path)
 
 
 # ------------------------------------------------------------------- report

@@ -1,8 +1,10 @@
-"""What the end-to-end tests share: the sweep CLI as a subprocess, CSV rows,
-a run killed with SIGKILL once it has written a file, and its process group."""
+"""What the end-to-end tests share: the sweep CLI as a subprocess, many
+bad-input command lines in one subprocess, CSV rows, a run killed with SIGKILL
+once it has written a file, and its process group."""
 
 import contextlib
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -19,6 +21,29 @@ def sweep(*args) -> subprocess.CompletedProcess:
         [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
+
+
+def run_many(module: str, calls, timeout: float = 300) -> list[subprocess.CompletedProcess]:
+    """``python -m MODULE ARGS`` for each ``(args, env)`` of ``calls`` (``env``: variables
+    added to this process's), all in one subprocess (``tests/_cli_batch.py``): for command
+    lines that end on bad input, where a process each would mostly import JAX again.
+    Returns one result per call, with its own exit code, stdout and stderr."""
+    import tempfile
+
+    path_var = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "calls.json"
+        spec = [{"module": module, "argv": [str(a) for a in args], "env": dict(env)} for args, env in calls]
+        path.write_text(json.dumps(spec))
+        done = subprocess.run(
+            [sys.executable, str(ROOT / "tests" / "_cli_batch.py"), str(path)],
+            cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+            env={**os.environ, "PYTHONPATH": path_var},
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr[-3000:]
+        results = json.loads(Path(str(path) + ".out").read_text())
+    return [subprocess.CompletedProcess([module, *map(str, args)], r["returncode"], r["stdout"], r["stderr"])
+            for (args, _), r in zip(calls, results, strict=True)]  # fmt: skip
 
 
 def assert_one_error_line(module: str, args, expected: str) -> None:

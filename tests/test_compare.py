@@ -18,6 +18,7 @@ from PIL import Image
 
 from cartq_jax import stats
 from cartq_jax.sweep import plots
+from tests._cli import run_many
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 3
@@ -255,20 +256,32 @@ def test_resume_of_a_finished_run_only_rewrites_the_report(run):
     assert after == before  # the same report and plots, byte for byte
 
 
-@pytest.mark.parametrize(
-    ("args", "expected"),
-    [
-        (("--config", "{tmp}/missing.toml"), "cannot read config file"),
-        (("--run.seeds", "0"), "run.seeds must be >= 1"),
-        (("--coordinator-address", "localhost:1234", "--num-processes", "2"), "runs in one process"),
-        (("--resume",), "nothing to resume (no config.toml)"),
-    ],
-)
-def test_bad_input_gets_one_line_and_exit_2(tmp_path, args, expected):
-    out = tmp_path / "out"
-    if "--resume" in args:
-        out.mkdir()
-    done = compare("--out", out, *(a.format(tmp=tmp_path) for a in args))
+BAD_INPUT = [
+    (("--config", "{tmp}/missing.toml"), "cannot read config file"),
+    (("--run.seeds", "0"), "run.seeds must be >= 1"),
+    (("--coordinator-address", "localhost:1234", "--num-processes", "2"), "runs in one process"),
+    (("--resume",), "nothing to resume (no config.toml)"),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_runs(tmp_path_factory) -> dict:
+    """Every command line of :data:`BAD_INPUT` in one subprocess (:func:`tests._cli.run_many`),
+    each with a folder of its own: ``{args: (out, result)}``."""
+    outs, calls = [], []
+    for i, (args, _) in enumerate(BAD_INPUT):
+        tmp = tmp_path_factory.mktemp(f"bad{i}")
+        if "--resume" in args:
+            (tmp / "out").mkdir()
+        outs.append(tmp / "out")
+        calls.append((["--out", tmp / "out", *(a.format(tmp=tmp) for a in args)], {}))
+    results = run_many("experiments.compare", calls)
+    return {args: (out, r) for (args, _), out, r in zip(BAD_INPUT, outs, results, strict=True)}
+
+
+@pytest.mark.parametrize(("args", "expected"), BAD_INPUT)
+def test_bad_input_gets_one_line_and_exit_2(bad_runs, args, expected):
+    out, done = bad_runs[args]
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], done.stderr

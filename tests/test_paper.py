@@ -12,6 +12,8 @@ import pandas as pd
 import pytest
 import xarray as xr
 
+from tests._cli import run_many
+
 ROOT = Path(__file__).resolve().parents[1]
 # A low threshold (24 on the 100-episode mean) that some seeds cross and some do not.
 SMALL = ("--seeds", "8", "--run.max-episodes", "150", "--run.threshold", "24", "--run.eval-episodes", "3")
@@ -117,17 +119,30 @@ def test_without_compare_the_report_says_how_to_add_it(tmp_path):
     assert re.search(r"No seed crossed 1000 within 20 episodes", report)
 
 
-@pytest.mark.parametrize(
-    ("args", "expected"),
-    [
-        (("--coordinator-address", "localhost:1234", "--num-processes", "2"), "runs in one process"),
-        (("--compare", "{tmp}"), "not a results folder (no stats.csv)"),
-        (("--run.seeds", "0"), "run.seeds must be >= 1"),
-    ],
-)
-def test_bad_input_gets_one_line_and_exit_2(tmp_path, args, expected):
-    done = paper("--out", tmp_path / "out", *(a.format(tmp=tmp_path) for a in args))
+BAD_INPUT = [
+    (("--coordinator-address", "localhost:1234", "--num-processes", "2"), "runs in one process"),
+    (("--compare", "{tmp}"), "not a results folder (no stats.csv)"),
+    (("--run.seeds", "0"), "run.seeds must be >= 1"),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_runs(tmp_path_factory) -> dict:
+    """Every command line of :data:`BAD_INPUT` in one subprocess (:func:`tests._cli.run_many`),
+    each with a folder of its own: ``{args: (out, result)}``."""
+    outs, calls = [], []
+    for i, (args, _) in enumerate(BAD_INPUT):
+        tmp = tmp_path_factory.mktemp(f"bad{i}")
+        outs.append(tmp / "out")
+        calls.append((["--out", tmp / "out", *(a.format(tmp=tmp) for a in args)], {}))
+    results = run_many("experiments.paper", calls)
+    return {args: (out, r) for (args, _), out, r in zip(BAD_INPUT, outs, results, strict=True)}
+
+
+@pytest.mark.parametrize(("args", "expected"), BAD_INPUT)
+def test_bad_input_gets_one_line_and_exit_2(bad_runs, args, expected):
+    out, done = bad_runs[args]
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], done.stderr
-    assert not (tmp_path / "out").exists()
+    assert not out.exists()

@@ -15,7 +15,7 @@ from cartq_jax.hparams import Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import folder, pbt, search
-from tests._cli import kill_once_written, sweep
+from tests._cli import kill_once_written, run_many, sweep
 from tests._cli import rows as _rows
 from tests._pruner_replay import assert_pruned_as_optuna_replays, documented_pruner
 
@@ -311,19 +311,31 @@ def test_bad_input_gets_one_line_and_exit_2_before_anything_is_written(tmp_path,
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize(
-    "change, message",
-    [
-        (("interval = 20", "interval = 0"), "search.interval must be >= 1, got 0"),
-        (("interval = 20", "interval = 60"), "search.interval must be < run.max_episodes (60), got 60"),
-        (("interval = 20", "interval = 20\nquantile = 0.6"), "search.quantile must be <= 0.5, got 0.6"),
-    ],
-)  # fmt: skip
-def test_bad_pbt_settings_get_one_line_and_exit_2(tmp_path, change, message):
+BAD_PBT = [
+    (("interval = 20", "interval = 0"), "search.interval must be >= 1, got 0"),
+    (("interval = 20", "interval = 60"), "search.interval must be < run.max_episodes (60), got 60"),
+    (("interval = 20", "interval = 20\nquantile = 0.6"), "search.quantile must be <= 0.5, got 0.6"),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_pbt_runs(tmp_path_factory) -> dict:
+    """Every change of :data:`BAD_PBT` through the real command line, in one subprocess
+    (:func:`tests._cli.run_many`), each in a folder of its own: ``{change: (out, result)}``."""
+    outs, calls = [], []
+    for i, (change, _) in enumerate(BAD_PBT):
+        path = _config(tmp_path_factory.mktemp(f"pbt{i}"), "pbt", PBT)
+        path.write_text(path.read_text().replace(*change))
+        outs.append(path.parent / "out")
+        calls.append((["--no-progress", "--config", path, "--out", path.parent / "out"], {}))
+    results = run_many("experiments.sweep", calls)
+    return {change: (out, r) for (change, _), out, r in zip(BAD_PBT, outs, results, strict=True)}
+
+
+@pytest.mark.parametrize("change, message", BAD_PBT)
+def test_bad_pbt_settings_get_one_line_and_exit_2(bad_pbt_runs, change, message):
     """Through the real command line, as a user meets them."""
-    path = _config(tmp_path, "pbt", PBT)
-    path.write_text(path.read_text().replace(*change))
-    result = sweep("--config", path, "--out", tmp_path / "out")
+    out, result = bad_pbt_runs[change]
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and message in result.stderr, result.stderr
-    assert not (tmp_path / "out").exists()
+    assert not out.exists()

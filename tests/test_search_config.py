@@ -28,6 +28,7 @@ from cartq_jax.sweep.config import (
     with_run_overrides,
     with_search_overrides,
 )
+from tests._cli import run_many
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -362,39 +363,51 @@ def test_tuning_and_heldout_seeds_never_overlap():
 # ---------------------------------------------------------------------- CLI errors
 
 
-@pytest.mark.parametrize(
-    ("text", "flags", "expected"),
-    [
-        (
-            '[search]\nmethod = "hyperband"\n',
-            (),
-            'grid.toml:2: search.method: unknown method "hyperband"; valid: grid, halving',
-        ),
-        ("[search]\nreduction_factor = 1\n", (), "grid.toml:2: search.reduction_factor must be >= 2, got 1"),
-        (
-            '[run]\nmax_episodes = 1000\n\n[search]\nmethod = "halving"\nmin_episodes = 1000\n',
-            (),
-            "grid.toml:6: search.min_episodes must be < run.max_episodes (1000), got 1000",
-        ),
-        (
-            '[search]\nmethod = "halving"\nmin_episodes = 100\n',
-            ("--run.max-episodes", "100"),
-            "override: search.min_episodes must be < run.max_episodes (100), got 100",
-        ),
-        ("[search]\nbrackets = 0\n", (), "grid.toml:2: search.brackets must be >= 1, got 0"),
-        ("[search]\nheldout_seeds = 1\n", (), "grid.toml:2: search.heldout_seeds must be >= 2, got 1"),
-        ("", ("--search.method", "hyperband"), 'override: search.method: unknown method "hyperband"'),
-        ("", ("--search.reduction-factor", "1"), "override: search.reduction_factor must be >= 2, got 1"),
-        ("", ("--search.method", "halving", "--search.min-episodes", "20"), "override: search.min_episodes must be <"),
-        ("", ("--search.method", "race", "--search.min-seeds", "3"), "override: search.min_seeds must be <= max_seeds"),
-        ("", ("--search.min-seeds", "3"), "override: search.min_seeds is a race setting"),
-    ],
-)
-def test_cli_search_errors_get_one_line_and_exit_2(tmp_path, text, flags, expected):
-    path = tmp_path / "grid.toml"
-    path.write_text(text or TINY)  # TINY: 20 episodes
-    out = tmp_path / "r"
-    line = error_line(sweep("--config", path, "--out", out, *flags))
+CLI_SEARCH_ERRORS = [
+    (
+        '[search]\nmethod = "hyperband"\n',
+        (),
+        'grid.toml:2: search.method: unknown method "hyperband"; valid: grid, halving',
+    ),
+    ("[search]\nreduction_factor = 1\n", (), "grid.toml:2: search.reduction_factor must be >= 2, got 1"),
+    (
+        '[run]\nmax_episodes = 1000\n\n[search]\nmethod = "halving"\nmin_episodes = 1000\n',
+        (),
+        "grid.toml:6: search.min_episodes must be < run.max_episodes (1000), got 1000",
+    ),
+    (
+        '[search]\nmethod = "halving"\nmin_episodes = 100\n',
+        ("--run.max-episodes", "100"),
+        "override: search.min_episodes must be < run.max_episodes (100), got 100",
+    ),
+    ("[search]\nbrackets = 0\n", (), "grid.toml:2: search.brackets must be >= 1, got 0"),
+    ("[search]\nheldout_seeds = 1\n", (), "grid.toml:2: search.heldout_seeds must be >= 2, got 1"),
+    ("", ("--search.method", "hyperband"), 'override: search.method: unknown method "hyperband"'),
+    ("", ("--search.reduction-factor", "1"), "override: search.reduction_factor must be >= 2, got 1"),
+    ("", ("--search.method", "halving", "--search.min-episodes", "20"), "override: search.min_episodes must be <"),
+    ("", ("--search.method", "race", "--search.min-seeds", "3"), "override: search.min_seeds must be <= max_seeds"),
+    ("", ("--search.min-seeds", "3"), "override: search.min_seeds is a race setting"),
+]
+
+
+@pytest.fixture(scope="module")
+def cli_search_errors(tmp_path_factory) -> dict:
+    """Every command line of :data:`CLI_SEARCH_ERRORS`, in one subprocess (:func:`tests._cli.run_many`),
+    each with a folder of its own: ``{(text, flags): (out, result)}``."""
+    outs, calls = [], []
+    for i, (text, flags, _) in enumerate(CLI_SEARCH_ERRORS):
+        path = tmp_path_factory.mktemp(f"search{i}") / "grid.toml"
+        path.write_text(text or TINY)  # TINY: 20 episodes
+        outs.append(path.parent / "r")
+        calls.append((["--no-progress", "--config", path, "--out", path.parent / "r", *flags], {}))
+    results = run_many("experiments.sweep", calls)
+    return {(t, f): (out, r) for (t, f, _), out, r in zip(CLI_SEARCH_ERRORS, outs, results, strict=True)}
+
+
+@pytest.mark.parametrize(("text", "flags", "expected"), CLI_SEARCH_ERRORS)
+def test_cli_search_errors_get_one_line_and_exit_2(cli_search_errors, text, flags, expected):
+    out, result = cli_search_errors[text, flags]
+    line = error_line(result)
     assert expected in line, line
     assert not out.exists()
 

@@ -19,7 +19,7 @@ from PIL import Image
 
 import cartq_jax as cq
 from cartq_jax.sweep.config import load_config
-from tests._cli import resolved_config
+from tests._cli import resolved_config, run_many
 from tests.golden.hashes import folder_hashes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -242,32 +242,29 @@ def test_resume_after_kill_9_gives_identical_results(finished, tmp_path, resume_
     assert '"resumed": true' in (out / "metadata.json").read_text()
 
 
-@pytest.mark.parametrize(
-    ("text", "extra", "expected"),
-    [
-        ("[run]\nseeds = 2\n[grid]\nalpha = [0.1,\n", (), "grid.toml:4:14: TOML syntax error"),
-        ("[grid]\nalpah = [0.1]\n", (), "unknown key 'alpah'"),
-        ("[grid]\nalpha = [0.1, 1.5]\n", (), "grid.toml:2: grid.alpha[1]: alpha must be in (0, 1], got 1.5"),
-        ("[grid]\ngamma = []\n", (), "grid.gamma is empty"),
-        ("[run]\nseeds = 0\n", (), "run.seeds must be >= 1"),
-        (
-            "[grid]\nbins = [[1, 1, 6, 12]]\n",
-            ("--memory-budget-mb", "0.2", "--run.max-episodes", "100000"),
-            "more than the memory budget of 0.2 MiB",
-        ),
-        (
-            "[grid]\nbins = [[40, 40, 40, 40]]\n",
-            ("--memory-budget-mb", "1"),
-            "grid.toml:2: grid.discretizer[0]: bins give a Q-table",
-        ),
-        ("[run]\nseeds = 2\n", ("--compile-cache", "{grid}"), "grid.toml: cannot be used as a folder"),
-    ],
-)
-def test_bad_input_gets_one_line_and_exit_2(tmp_path, text, extra, expected):
-    grid = tmp_path / "grid.toml"
-    grid.write_text(text)
-    out = tmp_path / "out"
-    result = sweep("--config", grid, "--out", out, *(a.format(grid=grid) for a in extra))
+BAD_INPUT = [
+    ("[run]\nseeds = 2\n[grid]\nalpha = [0.1,\n", (), "grid.toml:4:14: TOML syntax error"),
+    ("[grid]\nalpah = [0.1]\n", (), "unknown key 'alpah'"),
+    ("[grid]\nalpha = [0.1, 1.5]\n", (), "grid.toml:2: grid.alpha[1]: alpha must be in (0, 1], got 1.5"),
+    ("[grid]\ngamma = []\n", (), "grid.gamma is empty"),
+    ("[run]\nseeds = 0\n", (), "run.seeds must be >= 1"),
+    (
+        "[grid]\nbins = [[1, 1, 6, 12]]\n",
+        ("--memory-budget-mb", "0.2", "--run.max-episodes", "100000"),
+        "more than the memory budget of 0.2 MiB",
+    ),
+    (
+        "[grid]\nbins = [[40, 40, 40, 40]]\n",
+        ("--memory-budget-mb", "1"),
+        "grid.toml:2: grid.discretizer[0]: bins give a Q-table",
+    ),
+    ("[run]\nseeds = 2\n", ("--compile-cache", "{grid}"), "grid.toml: cannot be used as a folder"),
+]
+
+
+@pytest.mark.parametrize(("text", "extra", "expected"), BAD_INPUT)
+def test_bad_input_gets_one_line_and_exit_2(bad_runs, text, extra, expected):
+    out, result = bad_runs[text, extra]
     assert result.returncode == 2, result.stderr
     assert "Traceback" not in result.stderr
     lines = result.stderr.strip().splitlines()
@@ -323,21 +320,21 @@ def test_two_process_jax_distributed_run_equals_one_process(finished, tmp_path):
     assert '"processes": 2' in (out / "metadata.json").read_text()
 
 
-@pytest.mark.parametrize(
-    ("flags", "expected"),
-    [
-        (("--num-processes", "2"), "need --coordinator-address"),
-        (("--coordinator-address", "localhost"), "must be HOST:PORT"),
-        (("--coordinator-address", "localhost:1234", "--num-processes", "2", "--process-id", "2"), "[0, 2)"),
-        (("--coordinator-address", "localhost:1234", "--num-processes", "2", "--workers", "2"), "--workers must be 1"),
-    ],
-)
-def test_bad_multi_process_flags_get_one_line_and_exit_2(tmp_path, flags, expected):
-    result = sweep("--config", _grid(tmp_path), "--out", tmp_path / "out", *flags)
+BAD_MULTI_PROCESS = [
+    (("--num-processes", "2"), "need --coordinator-address"),
+    (("--coordinator-address", "localhost"), "must be HOST:PORT"),
+    (("--coordinator-address", "localhost:1234", "--num-processes", "2", "--process-id", "2"), "[0, 2)"),
+    (("--coordinator-address", "localhost:1234", "--num-processes", "2", "--workers", "2"), "--workers must be 1"),
+]
+
+
+@pytest.mark.parametrize(("flags", "expected"), BAD_MULTI_PROCESS)
+def test_bad_multi_process_flags_get_one_line_and_exit_2(bad_runs, flags, expected):
+    out, result = bad_runs[flags]
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
-    assert not (tmp_path / "out").exists()
+    assert not out.exists()
 
 
 def test_results_equal_the_committed_golden_hashes(finished):
@@ -437,26 +434,47 @@ def test_help_documents_every_option():
         assert flag in done.stdout, flag
 
 
-@pytest.mark.parametrize(
-    ("args", "env", "expected"),
-    [
-        (("--resume",), {}, "resuming needs the results folder of the run to continue (--out DIR)"),
-        (("--resume", "--out", "{tmp}"), {}, "nothing to resume (no config.toml)"),
-        (("--workers", "0", "--out", "{tmp}/o"), {}, "--workers must be >= 1"),
-        (("--devices", "0", "--out", "{tmp}/o"), {}, "--devices must be >= 1"),
-        (("--memory-budget-mb", "0", "--out", "{tmp}/o"), {}, "--memory-budget-mb must be > 0"),
-        (("--out", "{tmp}/file.txt"), {}, "exists and is not a folder"),
-        (("--out", "{tmp}/o"), {"JAX_NUM_PROCESSES": "abc"}, "JAX_NUM_PROCESSES='abc' is not an integer"),
-    ],
-)
-def test_cli_input_errors_get_one_line_and_exit_2(tmp_path, args, env, expected):
-    (tmp_path / "file.txt").write_text("not a folder")
-    before = sorted(p.name for p in tmp_path.rglob("*"))
-    result = sweep(*(a.format(tmp=tmp_path) for a in args), env={**os.environ, **env})
+CLI_INPUT = [
+    (("--resume",), {}, "resuming needs the results folder of the run to continue (--out DIR)"),
+    (("--resume", "--out", "{tmp}"), {}, "nothing to resume (no config.toml)"),
+    (("--workers", "0", "--out", "{tmp}/o"), {}, "--workers must be >= 1"),
+    (("--devices", "0", "--out", "{tmp}/o"), {}, "--devices must be >= 1"),
+    (("--memory-budget-mb", "0", "--out", "{tmp}/o"), {}, "--memory-budget-mb must be > 0"),
+    (("--out", "{tmp}/file.txt"), {}, "exists and is not a folder"),
+    (("--out", "{tmp}/o"), {"JAX_NUM_PROCESSES": "abc"}, "JAX_NUM_PROCESSES='abc' is not an integer"),
+]
+
+
+@pytest.mark.parametrize(("args", "env", "expected"), CLI_INPUT)
+def test_cli_input_errors_get_one_line_and_exit_2(bad_runs, args, env, expected):
+    (tmp, before), result = bad_runs[args, tuple(env.items())]
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
-    assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written
+    assert sorted(p.name for p in tmp.rglob("*")) == before  # nothing written
+
+
+@pytest.fixture(scope="module")
+def bad_runs(tmp_path_factory) -> dict:
+    """Every bad command line above, in one subprocess (:func:`tests._cli.run_many`), each
+    in a folder of its own: ``{case: (what its test checks, result)}``."""
+    cases, calls = [], []
+    for i, (text, extra, _) in enumerate(BAD_INPUT):
+        grid = tmp_path_factory.mktemp(f"bad{i}") / "grid.toml"
+        grid.write_text(text)
+        cases.append(((text, extra), grid.parent / "out"))
+        calls.append((["--config", grid, "--out", grid.parent / "out", *(a.format(grid=grid) for a in extra)], {}))
+    for i, (flags, _) in enumerate(BAD_MULTI_PROCESS):
+        tmp = tmp_path_factory.mktemp(f"multi{i}")
+        cases.append((flags, tmp / "out"))
+        calls.append((["--config", _grid(tmp), "--out", tmp / "out", *flags], {}))
+    for i, (args, env, _) in enumerate(CLI_INPUT):
+        tmp = tmp_path_factory.mktemp(f"cli{i}")
+        (tmp / "file.txt").write_text("not a folder")
+        cases.append(((args, tuple(env.items())), (tmp, sorted(p.name for p in tmp.rglob("*")))))
+        calls.append(([a.format(tmp=tmp) for a in args], env))
+    results = run_many("experiments.sweep", [(["--no-progress", *args], env) for args, env in calls])
+    return {case: (checked, result) for (case, checked), result in zip(cases, results, strict=True)}
 
 
 def test_resume_of_a_finished_run_changes_nothing(finished):

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from cartq_jax import _files
+from cartq_jax import _files, _tables
 from cartq_jax._errors import InputError
 from cartq_jax.engine import distributed
 from cartq_jax.sweep import labels
@@ -410,9 +410,8 @@ def _winners(n: Comparison) -> list[str]:
         "the other algorithms for which the 95% CI of P(winner > algorithm), the probability that a seed of",
         "the winner scores higher than a seed of the other (Mann–Whitney), contains 0.5.",
         "",
-        "| representation | winner | final IQM | reached | runner-up | not distinguishable from the winner |",
-        "|---|---|---|---|---|---|",
     ]
+    rows = []
     seeds = _column(n.results.configs.loc[np.arange(len(n.final))], "n_success")
     for r, name in enumerate(n.representations):
         order = n.column_order(r)
@@ -433,8 +432,9 @@ def _winners(n: Comparison) -> list[str]:
             ]
         else:
             row += ["none", "n/a"]
-        lines.append("| " + " | ".join(row) + " |")
-    return [*lines, ""]
+        rows.append(row)
+    headers = ["representation", "winner", "final IQM", "reached", "runner-up", "not distinguishable from the winner"]
+    return [*lines, *_tables.markdown(headers, rows), ""]
 
 
 def _table(n: Comparison) -> list[str]:
@@ -446,10 +446,9 @@ def _table(n: Comparison) -> list[str]:
         "[95% CI]" + (" and its tuned hyperparameters" if n.tuned_axes else "") + "; **bold**: the best of "
         "each column.",
         "",
-        "| algorithm | " + " | ".join(n.representations) + " |",
-        "|---|" + "---|" * len(n.representations),
     ]
     best = {r: n.column_order(r)[0] for r in range(len(n.representations))}
+    rows = []
     for a, algorithm in enumerate(n.algorithms):
         cells = []
         for r in range(len(n.representations)):
@@ -459,7 +458,8 @@ def _table(n: Comparison) -> list[str]:
             text = (f"**{value}**" if best[r] == a else value) + f" [{i.low:.1f}–{i.high:.1f}]"
             note = n.note(c)
             cells.append(text + (f" ({note})" if note else ""))
-        lines.append(f"| {_code(algorithm)} | " + " | ".join(cells) + " |")
+        rows.append([_code(algorithm), *cells])
+    lines += _tables.markdown(["algorithm", *n.representations], rows)
     return [*lines, "", "![Algorithm × representation heatmap](plots/algorithm_heatmap.png)", ""]
 
 
@@ -511,19 +511,21 @@ def _efficiency(n: Comparison) -> list[str]:
         "half, averaged over representations), with a 95% CI from the same stratified bootstrap; the",
         "rank is by each algorithm's mean P(a > b) over the others.",
         "",
-        "| rank | algorithm | IQM of the mean return per episode | mean P(a > others) | "
-        + " | ".join(n.representations)
-        + " |",
-        "|---|---|---|---|" + "---|" * reps,
     ]
     from cartq_jax import stats
 
-    for rank, a in enumerate(n.ranking, 1):
-        per = [f"{float(stats.iqm(n.auc[int(n.cells[a, r])])):.1f}" for r in range(reps)]
-        mean_p = f"{n.average_improvement[a]:.2f}"
-        lines.append(
-            f"| {rank} | {_code(n.algorithms[a])} | {n.efficiency[a].text()} | {mean_p} | " + " | ".join(per) + " |"
-        )
+    rows = [
+        [
+            rank,
+            _code(n.algorithms[a]),
+            n.efficiency[a].text(),
+            f"{n.average_improvement[a]:.2f}",
+            *(f"{float(stats.iqm(n.auc[int(n.cells[a, r])])):.1f}" for r in range(reps)),
+        ]
+        for rank, a in enumerate(n.ranking, 1)
+    ]
+    headers = ["rank", "algorithm", "IQM of the mean return per episode", "mean P(a > others)", *n.representations]
+    lines += _tables.markdown(headers, rows)
     lines += [
         "",
         "(the last columns: IQM over the seeds on each representation alone)",

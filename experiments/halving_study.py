@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cartq_jax import _files, stats
+from cartq_jax import _files, _tables, stats
 from cartq_jax._errors import InputError
 from experiments import _cli, presets
 
@@ -312,12 +312,23 @@ def _race_lines(races: list[dict]) -> list[str]:
         "A group's pick is within the target when its IQM on the other seeds is at least the lower bound of the "
         "95% CI of the IQM of the configuration every seed ranks best, on those seeds.",
         "",
-        "| settings | picks within the best's CI | share of the grid's agent-steps, median [max] | stages, median |",
-        "|---|---:|---:|---:|",
-        *(
-            f"| {', '.join(f'{k} = {v}' for k, v in r['settings'].items())} | {r['within']} of {r['groups']} | "
-            f"{r['share_median']:.1%} [{r['share_max']:.1%}] | {r['stages_median']:g} |"
-            for r in races
+        *_tables.markdown(
+            [
+                "settings",
+                "picks within the best's CI",
+                "share of the grid's agent-steps, median [max]",
+                "stages, median",
+            ],
+            [
+                [
+                    ", ".join(f"{k} = {v}" for k, v in r["settings"].items()),
+                    f"{r['within']} of {r['groups']}",
+                    f"{r['share_median']:.1%} [{r['share_max']:.1%}]",
+                    f"{r['stages_median']:g}",
+                ]
+                for r in races
+            ],
+            "-rrr",
         ),
         "",
     ]
@@ -333,9 +344,11 @@ def _tau_lines(taus: list[dict]) -> list[str]:
         "Kendall's τ between the configurations' IQM over a group's seeds of each metric at episode k and their "
         "final IQM over every seed, averaged over the groups (1: the same order).",
         "",
-        "| episodes | auc (mean return so far) | rolling (mean of the last window) |",
-        "|---:|---:|---:|",
-        *(f"| {t['episodes']:,} | {t['auc']:.3f} | {t['rolling']:.3f} |" for t in taus),
+        *_tables.markdown(
+            ["episodes", "auc (mean return so far)", "rolling (mean of the last window)"],
+            [[f"{t['episodes']:,}", f"{t['auc']:.3f}", f"{t['rolling']:.3f}"] for t in taus],
+            "rrr",
+        ),
         "",
     ]
 
@@ -351,15 +364,28 @@ def _head_to_head(grid: dict, halv: dict, labels: list[str]) -> list[str]:
         f"Grid: {len(labels)} configurations x {TUNING_SEEDS} tuning seeds, {HELDOUT_SEEDS} held-out seeds "
         f"(seeds {TUNING_SEEDS} to {TUNING_SEEDS + HELDOUT_SEEDS - 1}).",
         "",
-        "| search | winner | held-out IQM [95% CI] | agent-steps (search) | share of the grid |",
-        "|---|---|---:|---:|---:|",
-        f"| grid | {labels[grid['winner']]} | {_ci_text(g)} | {grid['agent_steps_search']:,} | 100% |",
-        f"| halving | {labels[halv['winner']]} | {_ci_text(h)} | {halv['agent_steps_search']:,} | {share:.1%} |",
+        *_tables.markdown(
+            ["search", "winner", "held-out IQM [95% CI]", "agent-steps (search)", "share of the grid"],
+            [
+                ["grid", labels[grid["winner"]], _ci_text(g), f"{grid['agent_steps_search']:,}", "100%"],
+                ["halving", labels[halv["winner"]], _ci_text(h), f"{halv['agent_steps_search']:,}", f"{share:.1%}"],
+            ],
+            "--rrr",
+        ),
         "",
         f"Halving's winner {'lies' if within else 'does not lie'} within the grid best's held-out CI, "
         f"for {share:.1%} of the grid's agent-steps.",
         "",
     ]
+
+
+RUNG_HEADERS = (
+    "min_episodes",
+    "rung metric",
+    "share of the grid's agent-steps, median [range]",
+    "best dropped",
+    "pick's IQM on other seeds",
+)
 
 
 def _caveat_lines(caveat: dict, labels: list[str], rungs: list[dict]) -> list[str]:
@@ -386,21 +412,34 @@ def _caveat_lines(caveat: dict, labels: list[str], rungs: list[dict]) -> list[st
         "",
         "By first rung and rung metric (reduction factor as above), over the same groups:",
         "",
-        "| min_episodes | rung metric | share of the grid's agent-steps, median [range] | best dropped "
-        "| pick's IQM on other seeds |",
-        "|---:|---|---:|---:|---:|",
-        *(
-            f"| {x['min_episodes']} | {x['rung_metric']} | {x['share_median']:.1%} [{x['share_range'][0]:.1%}, "
-            f"{x['share_range'][1]:.1%}] | {x['dropped']} of {x['groups']} | {x['pick_iqm_median']:.1f} |"
-            for x in rungs
+        *_tables.markdown(
+            RUNG_HEADERS,
+            [
+                [
+                    x["min_episodes"],
+                    x["rung_metric"],
+                    f"{x['share_median']:.1%} [{x['share_range'][0]:.1%}, {x['share_range'][1]:.1%}]",
+                    f"{x['dropped']} of {x['groups']}",
+                    f"{x['pick_iqm_median']:.1f}",
+                ]
+                for x in rungs
+            ],
+            "r-rrr",
         ),
         "",
-        "| group | halving pick | grid pick | best dropped at rung | halving pick IQM (other seeds) |",
-        "|---:|---|---|---:|---:|",
-        *(
-            f"| {x['group']} | {x['halving_pick']} | {x['grid_pick']} | {x['best_dropped_at'] or ''} | "
-            f"{x['halving_pick_iqm_outside']:.1f} |"
-            for x in groups
+        *_tables.markdown(
+            ["group", "halving pick", "grid pick", "best dropped at rung", "halving pick IQM (other seeds)"],
+            [
+                [
+                    x["group"],
+                    x["halving_pick"],
+                    x["grid_pick"],
+                    x["best_dropped_at"] or "",
+                    f"{x['halving_pick_iqm_outside']:.1f}",
+                ]
+                for x in groups
+            ],
+            "r--rr",
         ),
         "",
     ]

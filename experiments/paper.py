@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from cartq_jax import _files
+from cartq_jax import _files, _tables
 from cartq_jax._errors import InputError
 from cartq_jax.engine import distributed
 from experiments import _cli, sweep
@@ -178,7 +178,7 @@ def write_paper_outputs(out: Path, compare: Path | None = None) -> None:
     # A key stream of its own (1 << 20 + seed), apart from training and the sweep's evaluation.
     paper_eval = _evaluate_tables(results, paper_rules, (1 << 20) + run.seed, episodes)
     header, rows = paper_rows(results, paper_eval)
-    _files.write_text(out / "paper.csv", "\n".join(",".join(map(str, r)) for r in [header, *rows]) + "\n")
+    _files.write_text(out / "paper.csv", _tables.csv_text(header, [[str(v) for v in r] for r in rows]))
     ds = results.dataset.isel(config=0)
     # A seed stops when it crosses; hold it at its final 100-episode mean after
     # that, so the curve is not the mean of the seeds that have not crossed yet.

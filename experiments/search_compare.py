@@ -37,7 +37,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime
-import io
 import json
 import math
 import sys
@@ -46,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from cartq_jax import _files
+from cartq_jax import _files, _tables
 from cartq_jax._errors import InputError
 from experiments import _cli
 
@@ -322,14 +321,9 @@ def run_all(args: Args, config, methods: tuple[str, ...], out: Path) -> tuple[li
 
 
 def _csv(rows: list[dict]) -> str:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(list(rows[0]))
-    for r in rows:
-        writer.writerow(
-            [str(v).lower() if isinstance(v, bool) else f"{v:.6g}" if isinstance(v, float) else v for v in r.values()]
-        )
-    return buffer.getvalue()
+    """``rows`` (dicts with the same keys) as CSV, floats to 6 significant digits."""
+    short = [[f"{v:.6g}" if isinstance(v, float) else v for v in r.values()] for r in rows]
+    return _tables.csv_text(list(rows[0]), short)
 
 
 def summarize(rows: list[dict], methods: tuple[str, ...]) -> list[dict]:
@@ -512,16 +506,20 @@ def _verdict(s: dict, rows: list[dict], target_share: float) -> str:
     return f"- **{s['method']}** {verdict} the target ({met}/{len(mine)} repeats){why}."
 
 
-def _run_row(r: dict) -> str:
+def _run_row(r: dict) -> list[Any]:
     """One run's row of the report's "Every run" table."""
-    label = str(r["winner_label"]).replace("|", "\\|")
-    return (
-        f"| {r['method']} | {r['repeat']} | {r['heldout_iqm']:.1f} [{r['heldout_iqm_ci_low']:.1f}, "
-        f"{r['heldout_iqm_ci_high']:.1f}] | [{r['grid_iqm_ci_low']:.1f}, {r['grid_iqm_ci_high']:.1f}] | "
-        f"{r['agent_steps_search']:,} | {_percent(r['share_of_grid'])} | {r['iqm_at_target_share']:.1f} | "
-        f"{r['trials']} | {label} | "
-        f"{'reference' if r['method'] == 'grid' else 'yes' if r['meets_target'] else 'no'} |"
-    )
+    return [
+        r["method"],
+        r["repeat"],
+        f"{r['heldout_iqm']:.1f} [{r['heldout_iqm_ci_low']:.1f}, {r['heldout_iqm_ci_high']:.1f}]",
+        f"[{r['grid_iqm_ci_low']:.1f}, {r['grid_iqm_ci_high']:.1f}]",
+        f"{r['agent_steps_search']:,}",
+        _percent(r["share_of_grid"]),
+        f"{r['iqm_at_target_share']:.1f}",
+        r["trials"],
+        r["winner_label"],
+        "reference" if r["method"] == "grid" else "yes" if r["meets_target"] else "no",
+    ]
 
 
 def report(
@@ -541,9 +539,7 @@ def report(
         "",
         _budget_text(args),
         "",
-        "| method | [search] |",
-        "|---|---|",
-        *(f"| {m} | {settings[m]} |" for m in methods),
+        *_tables.markdown(["method", "[search]"], [[m, settings[m]] for m in methods]),
         "",
         "## Summary",
         "",
@@ -552,28 +548,37 @@ def report(
         f"curve: the held-out IQM of the search's incumbent when it had spent {share:.0%} of the grid's "
         "agent-steps (a search that ran on keeps that point). The held-out IQM columns are the final winner's.",
         "",
-        "| method | held-out IQM, median [min, max] | agent-steps, mean share of the grid [min, max] "
-        "| within the grid's CI | meets the target | search wall time, mean |",
-        "|---|---:|---:|---:|---:|---:|",
     ]
-    for s in summary:
-        lines.append(
-            f"| {s['method']} | {s['heldout_iqm_median']:.1f} [{s['heldout_iqm_min']:.1f}, "
-            f"{s['heldout_iqm_max']:.1f}] | {_percent(s['share_mean'])} [{_percent(s['share_min'])}, "
-            f"{_percent(s['share_max'])}] | {s['within_grid_ci']} | {s['meets_target']} | "
-            f"{s['search_wall_s_mean']:.1f} s |"
-        )
+    headers = [
+        "method",
+        "held-out IQM, median [min, max]",
+        "agent-steps, mean share of the grid [min, max]",
+        "within the grid's CI",
+        "meets the target",
+        "search wall time, mean",
+    ]
+    summary_rows = [
+        [
+            s["method"],
+            f"{s['heldout_iqm_median']:.1f} [{s['heldout_iqm_min']:.1f}, {s['heldout_iqm_max']:.1f}]",
+            f"{_percent(s['share_mean'])} [{_percent(s['share_min'])}, {_percent(s['share_max'])}]",
+            s["within_grid_ci"],
+            s["meets_target"],
+            f"{s['search_wall_s_mean']:.1f} s",
+        ]
+        for s in summary
+    ]
+    lines += _tables.markdown(headers, summary_rows, "-rrrrr")
     lines += ["", "![anytime](plots/anytime.png)", "", "## Verdict", ""]
     lines += [_verdict(s, rows, share) for s in summary if s["method"] != "grid"]
     lines += [
         "",
         "## Every run",
         "",
-        "| method | repeat | held-out IQM [95% CI] | grid best's CI | agent-steps (search) | share of the grid "
-        f"| IQM at {share:.0%} | trials | winner | meets |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---|---|",
     ]
-    lines += [_run_row(r) for r in rows]
+    headers = ["method", "repeat", "held-out IQM [95% CI]", "grid best's CI", "agent-steps (search)"]
+    headers += ["share of the grid", f"IQM at {share:.0%}", "trials", "winner", "meets"]
+    lines += _tables.markdown(headers, [_run_row(r) for r in rows], "-rrrrrrr")
     lines += [
         "",
         "Held-out IQM: over the held-out seeds' final 100-episode mean return, with its 95% stratified bootstrap "

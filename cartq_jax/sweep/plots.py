@@ -387,7 +387,6 @@ def learning_curves_figure(
     return fig
 
 
-
 # -------------------------------------------------------------- sensitivity
 
 
@@ -531,7 +530,6 @@ def sensitivity_figure(
     title_text = _decorate_heatmap(fig, ax, image, layout, x_axis, y_axis, statistic, score_label, title)
     fit_title(fig, title_text)
     return fig
-
 
 
 # ------------------------------------------------------- episodes to threshold
@@ -700,7 +698,6 @@ def episodes_to_threshold_figure(
     return fig
 
 
-
 # ------------------------------------------------------------- comparisons
 
 
@@ -752,7 +749,6 @@ def comparison_curves_figure(
     bottom_legend(fig, legend_title, handles)
     fit_title(fig, title_text)
     return fig
-
 
 
 def _column_best(table: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -892,4 +888,3 @@ def comparison_heatmap_figure(
     fig.supxlabel(wrap(caption, int(fig.get_figwidth() * 17)), fontsize=8, color="0.3")
     fit_title(fig, title_text)
     return fig
-

@@ -11,9 +11,7 @@ the CSVs; :func:`cartq_jax.stats.episodes_or_nan` is the one conversion to NaN.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io as _io
 import json
 import platform
 import subprocess
@@ -25,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from cartq_jax import _files, stats
+from cartq_jax import _files, _tables, stats
 from cartq_jax._errors import InputError
 from cartq_jax.engine.batches import AgentResults, Timings
 from cartq_jax.stats import episodes_or_nan
@@ -49,27 +47,6 @@ def coordinate_values(configs: Sequence[dict[str, Any]]) -> dict[str, list]:
             values = ["" if v is None else labels_lib.describe_value(key, v) for v in values]
         columns[key] = values
     return columns
-
-
-def _csv_text(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    buffer = _io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(header)
-    for row in rows:
-        writer.writerow(["" if isinstance(v, (float, np.floating)) and np.isnan(v) else _fmt(v) for v in row])
-    return buffer.getvalue()
-
-
-def _fmt(value: Any) -> Any:
-    if isinstance(value, (bool, np.bool_)):
-        return str(bool(value)).lower()
-    if isinstance(value, np.floating):
-        return str(value)  # shortest repr in the value's own precision
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
 
 
 AGENT_VARIABLES = (
@@ -113,7 +90,7 @@ def write_summary(path: Path, configs, results: AgentResults, seeds: int) -> Pat
                     int(results.steps[a]),
                 ]
             )
-    return _files.write_text(path, _csv_text(header, rows))
+    return _files.write_text(path, _tables.csv_text(header, rows))
 
 
 def _int_or_nan(x: float) -> Any:
@@ -136,7 +113,7 @@ def write_stats(path: Path, configs, per_config: list[dict[str, float]]) -> Path
         [c, *(columns[k][c] for k in PARAMS), *(int(row[n]) if n in counts else row[n] for n in names)]
         for c, row in enumerate(per_config)
     ]
-    return _files.write_text(path, _csv_text(["config", *PARAMS, *names], rows))
+    return _files.write_text(path, _tables.csv_text(["config", *PARAMS, *names], rows))
 
 
 def write_dataset(path: Path, configs, results: AgentResults, run: RunConfig, attrs: dict) -> Path:

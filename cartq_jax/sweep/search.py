@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from cartq_jax import _files, stats
+from cartq_jax import _files, _tables, stats
 from cartq_jax.engine import classes, distributed
 from cartq_jax.engine.stream import has_checkpoint
 from cartq_jax.engine.workers import Overall, make_pool, stream_agents, train_agents
@@ -121,7 +121,7 @@ def search_table(scheduler: Any, configs: list[dict[str, Any]], labels: list[str
     rows = []
     for c, (values, extra) in enumerate(zip(configs, scheduler.rows(), strict=True)):
         row = {"config": c, "label": labels[c]}
-        row.update({k: results_lib._fmt(v) for k, v in values.items()})
+        row.update({k: _tables.cell(v) for k, v in values.items()})
         row.update(extra)
         rows.append(row)
     return rows
@@ -147,7 +147,7 @@ def _rounded(value: Any) -> Any:
 def _write_csv(path: Path, rows: list[dict]) -> str:
     """Write ``rows`` (dicts with the same keys) as a CSV file; returns its text."""
     header = list(rows[0])
-    text = results_lib._csv_text(header, [[r[h] for h in header] for r in rows])
+    text = _tables.csv_text(header, [[r[h] for h in header] for r in rows])
     _files.write_text(path, text)
     return text
 
@@ -421,7 +421,7 @@ def _finish_pbt(prepared, scheduler, outcome, agent_steps: int, timings, *, work
 def _write_pbt_tables(out: Path, config: SweepConfig, scheduler, schedule, held, finals: np.ndarray) -> None:
     """``lineage.csv``, ``schedule.csv``, ``search.csv`` (one row per member) and ``heldout.csv``."""
     encoding = scheduler.encoding
-    _write_csv(out / "lineage.csv", [{k: results_lib._fmt(v) for k, v in r.items()} for r in scheduler.lineage])
+    _write_csv(out / "lineage.csv", scheduler.lineage)
     _write_csv(out / "schedule.csv", [{"first_episode": e, **encoding.text(sample)} for e, sample in schedule])
     final_scores = scheduler.scores[-1]
     members = [
@@ -503,12 +503,12 @@ def _pbt_report(config, scheduler, winner, schedule, scores, agent_steps, heldou
         "",
         "## The winner's schedule",
         "",
-        "| from episode | " + " | ".join(k for k, _ in scheduler.encoding.columns) + " |",
-        "|---:|" + "---|" * len(scheduler.encoding.columns),
     ]
-    for episode, sample in schedule:
-        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in scheduler.encoding.text(sample).values()]
-        lines.append(f"| {episode} | " + " | ".join(cells) + " |")
+    rows = [
+        [episode, *(f"{v:.4g}" if isinstance(v, float) else v for v in scheduler.encoding.text(sample).values())]
+        for episode, sample in schedule
+    ]
+    lines += _tables.markdown(["from episode", *(k for k, _ in scheduler.encoding.columns)], rows, "r")
     exploits = sum(r["exploited"] for r in scheduler.lineage)
     lines += ["", f"{exploits} exploit steps over {len(scheduler.scores) - 1} generations (`lineage.csv`)."]
     return "\n".join(lines) + "\n"

@@ -37,6 +37,7 @@ import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
+from cartq_jax import _tables
 from cartq_jax._files import write_text
 from cartq_jax.sweep.plots import HIGHLIGHT_COLORS, bottom_legend, fit_title, new_figure, save
 
@@ -260,21 +261,6 @@ def _setting(value: Any) -> str:
     return str(value)
 
 
-def _cell(text: Any) -> str:
-    """Table cell text: pipes escaped (labels such as ``11·11·11·11|±2.4,...`` contain them), no line breaks."""
-    return str(text).replace("|", "\\|").replace("\n", " ")
-
-
-def _table(headers: Sequence[str], rows: Sequence[Sequence[Any]], right: Sequence[bool]) -> list[str]:
-    """A GitHub Markdown table; ``right`` marks right-aligned (numeric) columns."""
-    lines = [
-        "| " + " | ".join(_cell(h) for h in headers) + " |",
-        "|" + "|".join("---:" if r else ":---" for r in right) + "|",
-    ]
-    lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in rows]
-    return lines
-
-
 def _ci(value: float, ci: Sequence[float]) -> str:
     return _ci_text(value, ci[0], ci[1])
 
@@ -364,10 +350,10 @@ def _rungs(search: pd.DataFrame, rungs: Sequence[int], columns: Sequence[str], r
     return [
         "## Rungs",
         "",
-        *_table(
+        *_tables.markdown(
             ["rung", "episodes", "configurations reached", "stopped there", "best score", "best configuration"],
             rows,
-            [True, True, True, True, True, False],
+            "rrrrrl",
         ),
         "",
         "A configuration's score at a rung is the statistic over its tuning seeds of each seed's score once every "
@@ -405,7 +391,7 @@ def _stages(stages: Sequence[Mapping[str, Any]]) -> list[str]:
         "Each stage trains the configurations still in the race on the seeds shown, then tests them against "
         "the incumbent; those found worse leave the race.",
         "",
-        *_table(headers, rows, [True, True, True, True, True, True, True]),
+        *_tables.markdown(headers, rows, "rrrrrrr"),
         "",
     ]
 
@@ -422,7 +408,7 @@ def _incumbents(anytime: Sequence[Mapping[str, Any]]) -> list[str]:
         "",
         "The configuration the search held as its best after each amount of agent-steps, scored on the held-out seeds.",
         "",
-        *_table(["agent-steps", "config", "label", "held-out IQM [95% CI]"], rows, [True, True, False, True]),
+        *_tables.markdown(["agent-steps", "config", "label", "held-out IQM [95% CI]"], rows, "rrlr"),
         "",
     ]
 
@@ -478,7 +464,7 @@ def _every_config(search: pd.DataFrame, rungs: Sequence[int], columns: Sequence[
         "",
         note,
         "",
-        *_table(headers, rows, [True, False, True, False, True, True, *([True] * len(columns))]),
+        *_tables.markdown(headers, rows, "rlrlrr" + "r" * len(columns)),
         "",
     ]
 

@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 
 from cartq_jax import agent
-from cartq_jax._fp import rounded
+from cartq_jax._fp import after, rounded
 from cartq_jax.hparams import ALGORITHMS, EXPLORATIONS
 
 Q_LEARNING, SARSA, EXPECTED_SARSA, DOUBLE_Q = (ALGORITHMS.index(name) for name in ALGORITHMS)
@@ -391,9 +391,7 @@ def learn(
     target = t.target
     if traces:
         error = t.target - action_values_at(q_table, jnp.minimum(t.rows + offset, outside), t.action, learner.tilings)
-        # ``error * 0`` is exactly 0 (error is finite); it makes the update wait
-        # for the read above, so XLA does not copy the whole table to keep it.
-        target = target + error * 0.0
+        target = after(target, error)  # the update waits for the read above: no copy of the table
     q_table = td_update(q_table, masked(t.rows, newest_due), t.action, target, step_size, learner.tilings)
     if traces:
         ks = range(1, history)  # the older traced pairs, newest first

@@ -399,6 +399,44 @@ def draws_for(key: jax.Array, step: jax.Array, shapes: Shapes) -> tuple[Draws, j
     return draws, uniforms[2:6]
 
 
+class EpisodeEnd(NamedTuple):
+    """The bookkeeping of the episode a step may end (:func:`end_of_episode`); where
+    ``done`` is False every field keeps the state's value."""
+
+    leaving: jax.Array  # () float: the return leaving the rolling window (0 before it fills)
+    recent_sum: jax.Array  # () float: the sum of the window's returns after the step
+    finished: jax.Array  # () int32: episodes finished after the step
+    episodes_to_threshold: jax.Array  # () int32: the episode the threshold was first reached at, -1: not yet
+    steps_to_threshold: jax.Array  # () int32: the step it was first reached at, -1: not yet
+
+
+def end_of_episode(
+    state: TrainState, done: jax.Array, episode_return: jax.Array, hparams: HParams, shapes: Shapes
+) -> EpisodeEnd:
+    """Step 5's bookkeeping, for the reference and the engine alike: when ``done``,
+    the episode's return ``episode_return`` enters the rolling window of the last
+    ``shapes.window`` returns and the oldest leaves it; the threshold counts as
+    reached at the first episode whose window is full and averages at least
+    ``hparams.threshold``."""
+    episode = state.episode
+    leaving = jnp.where(episode >= shapes.window, state.records[episode - shapes.window, 0], 0.0)
+    recent_sum = jnp.where(done, state.recent_sum + episode_return - leaving, state.recent_sum)
+    finished = episode + done.astype(jnp.int32)
+    reached = (
+        done
+        & (finished >= shapes.window)
+        & (recent_sum >= hparams.threshold * shapes.window)
+        & (state.episodes_to_threshold < 0)
+    )
+    return EpisodeEnd(
+        leaving=leaving,
+        recent_sum=recent_sum,
+        finished=finished,
+        episodes_to_threshold=jnp.where(reached, finished, state.episodes_to_threshold),
+        steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),
+    )
+
+
 def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
     """One environment step of one agent (see the module docstring).
 
@@ -416,20 +454,11 @@ def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
 
     # The episode's end: record, roll the window, check the threshold, restart.
     done = moved.done
-    episode = state.episode
-    finished = episode + done.astype(jnp.int32)
-    # The return leaving the window (0 before the window fills).
-    leaving = jnp.where(episode >= shapes.window, state.records[episode - shapes.window, 0], 0.0)
-    recent_sum = jnp.where(done, state.recent_sum + episode_return - leaving, state.recent_sum)
-    reached = (
-        done
-        & (finished >= shapes.window)
-        & (recent_sum >= hparams.threshold * shapes.window)
-        & (state.episodes_to_threshold < 0)
-    )
+    ended = end_of_episode(state, done, episode_return, hparams, shapes)
+    finished = ended.finished
     length = moved.env_state.time.astype(episode_return.dtype)
     records = jnp.where(
-        done, state.records.at[episode].set(jnp.stack([episode_return, length]), mode="drop"), state.records
+        done, state.records.at[state.episode].set(jnp.stack([episode_return, length]), mode="drop"), state.records
     )
     start_obs, start = env.start_from_uniform(start_uniforms)
     new = dict(
@@ -442,9 +471,9 @@ def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
         episode=finished,
         episode_return=jnp.where(done, 0.0, episode_return),
         records=records,
-        recent_sum=recent_sum,
-        episodes_to_threshold=jnp.where(reached, finished, state.episodes_to_threshold),
-        steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),
+        recent_sum=ended.recent_sum,
+        episodes_to_threshold=ended.episodes_to_threshold,
+        steps_to_threshold=ended.steps_to_threshold,
         epsilon=jnp.where(done, schedules.value(hparams.epsilon, finished), state.epsilon),
         alpha=jnp.where(done, schedules.value(hparams.alpha, finished), state.alpha),
         temperature=jnp.where(done, schedules.value(hparams.temperature, finished), state.temperature),

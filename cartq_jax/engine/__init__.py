@@ -14,15 +14,13 @@ Importing this package changes nothing in the process: call
 the fast path of :func:`train_batch`; the CLIs and training processes do.
 """
 
+from cartq_jax._fp import MIN_AGENTS_PER_DEVICE, MIN_AGENTS_PER_DEVICE_METHODS, min_agents_per_device
 from cartq_jax.engine.step import (
     AGENT_AXIS,
-    MIN_AGENTS_PER_DEVICE,
-    MIN_AGENTS_PER_DEVICE_METHODS,
     active_batch,
     chunk_program,
     compile_chunk,
     init_batch,
-    min_agents_per_device,
     run,
     run_batch,
     train_batch,

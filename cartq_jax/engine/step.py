@@ -40,12 +40,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from cartq_jax import counter_rng, env, schedules
+from cartq_jax._fp import MIN_AGENTS_PER_DEVICE, after, min_agents_per_device
 from cartq_jax._struct import replace
 from cartq_jax.discretize import Discretizer
 from cartq_jax.engine import xla_cpu
 from cartq_jax.hparams import HParams, Shapes
 from cartq_jax.hparams import validate as validate_hparams
-from cartq_jax.trainer import Draws, TrainState, act_and_learn, discretizers, init, is_active, tiling_rows
+from cartq_jax.trainer import (
+    Draws,
+    TrainState,
+    act_and_learn,
+    discretizers,
+    end_of_episode,
+    init,
+    is_active,
+    tiling_rows,
+)
 
 
 class ScalarDiscretizer(NamedTuple):
@@ -199,22 +209,12 @@ def _end_episodes(stepped: TrainState, state: TrainState, done: jax.Array, start
     ``done`` is False): restart, record, roll the window, next ε, α and τ."""
     hparams, shapes = loop.hparams, loop.shapes
     start = env.start_from_uniform(_uniforms(start_words))[1]
-    episode = state.episode
     episode_return = stepped.episode_return
-    record = jnp.where(done, episode, shapes.max_episodes)
-    leaving = jnp.where(episode >= shapes.window, state.records[episode - shapes.window, 0], 0.0)
-    # ``leaving * 0`` is exactly 0 (leaving is finite); it makes the record
-    # write wait for the read above, so XLA does not copy the records.
-    recorded = episode_return + leaving * 0.0
+    record = jnp.where(done, state.episode, shapes.max_episodes)
+    ended = end_of_episode(state, done, episode_return, hparams, shapes)
+    recorded = after(episode_return, ended.leaving)  # the record write waits for the read: no copy of the records
     length = stepped.env_state.time.astype(recorded.dtype)
-    recent_sum = jnp.where(done, state.recent_sum + episode_return - leaving, state.recent_sum)
-    finished = episode + done.astype(jnp.int32)
-    reached = (
-        done
-        & (finished >= shapes.window)
-        & (recent_sum >= hparams.threshold * shapes.window)
-        & (state.episodes_to_threshold < 0)
-    )
+    finished = ended.finished
 
     def on_done(new, old):
         return jnp.where(done, new, old)
@@ -226,9 +226,9 @@ def _end_episodes(stepped: TrainState, state: TrainState, done: jax.Array, start
         episode=finished,
         episode_return=on_done(0.0, episode_return),
         records=state.records.at[record].set(jnp.stack([recorded, length]), mode="drop"),
-        recent_sum=recent_sum,
-        episodes_to_threshold=jnp.where(reached, finished, state.episodes_to_threshold),
-        steps_to_threshold=jnp.where(reached, state.step + 1, state.steps_to_threshold),
+        recent_sum=ended.recent_sum,
+        episodes_to_threshold=ended.episodes_to_threshold,
+        steps_to_threshold=ended.steps_to_threshold,
         epsilon=on_done(loop.epsilon.value(finished), state.epsilon),
         alpha=on_done(loop.alpha.value(finished), state.alpha),
         temperature=on_done(loop.temperature.value(finished), state.temperature),
@@ -293,29 +293,6 @@ is donated: its buffers (the tables above all) are reused for the result.
 For the CPU fast path compile :func:`chunk_program` (the same program with
 its static arguments bound) through :func:`compile_chunk`, as
 :func:`train_batch` does."""
-
-
-MIN_AGENTS_PER_DEVICE = 8
-"""Fewest agents per device a chunk is compiled for; smaller batches are padded
-with copies of an agent. With one agent XLA rewrites the record scatter into a
-dynamic-update-slice that copies the whole record array every step; with
-exactly two, the chunk compiled as one native loop gave the second agent other
-results than the reference (``tests/test_engine.py`` pins this); and a step
-costs about the same for 2 agents as for 8."""
-
-MIN_AGENTS_PER_DEVICE_METHODS = 16
-"""The same minimum for a batch that compiles in a new method (some
-:attr:`~cartq_jax.hparams.Shapes.features`, or tile coding): compiled for
-exactly 8 agents per device, such a chunk gave every agent other values than
-the reference (tile coding, Double Q, 3-step returns and shaping together;
-measured with 8, 12, 16, 24 and 32 agents, only 8 differed)."""
-
-
-def min_agents_per_device(shapes: Shapes) -> int:
-    """:data:`MIN_AGENTS_PER_DEVICE`, or :data:`MIN_AGENTS_PER_DEVICE_METHODS`
-    for a batch with new methods."""
-    plain = not shapes.features and shapes.tilings == 1
-    return MIN_AGENTS_PER_DEVICE if plain else MIN_AGENTS_PER_DEVICE_METHODS
 
 
 @jax.jit

@@ -522,6 +522,30 @@ def _run_row(r: dict) -> list[Any]:
     ]
 
 
+def _summary_table(summary: list[dict]) -> list[str]:
+    """The report's "Summary" table: one row per method."""
+    headers = [
+        "method",
+        "held-out IQM, median [min, max]",
+        "agent-steps, mean share of the grid [min, max]",
+        "within the grid's CI",
+        "meets the target",
+        "search wall time, mean",
+    ]
+    summary_rows = [
+        [
+            s["method"],
+            f"{s['heldout_iqm_median']:.1f} [{s['heldout_iqm_min']:.1f}, {s['heldout_iqm_max']:.1f}]",
+            f"{_percent(s['share_mean'])} [{_percent(s['share_min'])}, {_percent(s['share_max'])}]",
+            s["within_grid_ci"],
+            s["meets_target"],
+            f"{s['search_wall_s_mean']:.1f} s",
+        ]
+        for s in summary
+    ]
+    return _tables.markdown(headers, summary_rows, "-rrrrr")
+
+
 def report(
     out: Path, args: Args, config, methods: tuple[str, ...], rows: list[dict], summary: list[dict], settings: dict
 ) -> str:
@@ -549,26 +573,7 @@ def report(
         "agent-steps (a search that ran on keeps that point). The held-out IQM columns are the final winner's.",
         "",
     ]
-    headers = [
-        "method",
-        "held-out IQM, median [min, max]",
-        "agent-steps, mean share of the grid [min, max]",
-        "within the grid's CI",
-        "meets the target",
-        "search wall time, mean",
-    ]
-    summary_rows = [
-        [
-            s["method"],
-            f"{s['heldout_iqm_median']:.1f} [{s['heldout_iqm_min']:.1f}, {s['heldout_iqm_max']:.1f}]",
-            f"{_percent(s['share_mean'])} [{_percent(s['share_min'])}, {_percent(s['share_max'])}]",
-            s["within_grid_ci"],
-            s["meets_target"],
-            f"{s['search_wall_s_mean']:.1f} s",
-        ]
-        for s in summary
-    ]
-    lines += _tables.markdown(headers, summary_rows, "-rrrrr")
+    lines += _summary_table(summary)
     lines += ["", "![anytime](plots/anytime.png)", "", "## Verdict", ""]
     lines += [_verdict(s, rows, share) for s in summary if s["method"] != "grid"]
     lines += [

@@ -46,6 +46,22 @@ def run_many(module: str, calls, timeout: float = 300) -> list[subprocess.Comple
             for (args, _), r in zip(calls, results, strict=True)]  # fmt: skip
 
 
+def bad_out_runs(tmp_path_factory, module: str, cases) -> dict:
+    """``python -m MODULE --out TMP/out ARGS`` for each ``(args, ...)`` of ``cases`` through
+    :func:`run_many`, each in a folder ``TMP`` of its own (``{tmp}`` in an argument names it;
+    an ``--resume`` case finds ``TMP/out`` made, empty):
+    ``{args: (TMP/out, result)}``."""
+    outs, calls = [], []
+    for i, (args, *_) in enumerate(cases):
+        tmp = tmp_path_factory.mktemp(f"bad{i}")
+        if "--resume" in args:
+            (tmp / "out").mkdir()
+        outs.append(tmp / "out")
+        calls.append((["--out", tmp / "out", *(a.format(tmp=tmp) for a in args)], {}))
+    results = run_many(module, calls)
+    return {args: (out, r) for (args, *_), out, r in zip(cases, outs, results, strict=True)}
+
+
 def assert_one_error_line(module: str, args, expected: str) -> None:
     """``python -m MODULE ARGS`` exits 2 with the one line ``expected`` names, and no traceback."""
     result = subprocess.run(

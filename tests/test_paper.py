@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 import xarray as xr
 
-from tests._cli import run_many
+from tests._cli import bad_out_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 # A low threshold (24 on the 100-episode mean) that some seeds cross and some do not.
@@ -130,13 +130,7 @@ BAD_INPUT = [
 def bad_runs(tmp_path_factory) -> dict:
     """Every command line of :data:`BAD_INPUT` in one subprocess (:func:`tests._cli.run_many`),
     each with a folder of its own: ``{args: (out, result)}``."""
-    outs, calls = [], []
-    for i, (args, _) in enumerate(BAD_INPUT):
-        tmp = tmp_path_factory.mktemp(f"bad{i}")
-        outs.append(tmp / "out")
-        calls.append((["--out", tmp / "out", *(a.format(tmp=tmp) for a in args)], {}))
-    results = run_many("experiments.paper", calls)
-    return {args: (out, r) for (args, _), out, r in zip(BAD_INPUT, outs, results, strict=True)}
+    return bad_out_runs(tmp_path_factory, "experiments.paper", BAD_INPUT)
 
 
 @pytest.mark.parametrize(("args", "expected"), BAD_INPUT)

@@ -290,7 +290,10 @@ class SlotTrainer:
         self._compiling = _compiler().submit(build)
 
     def _compile_chunk(self, state: trainer.TrainState, hp: HParams):
+        """The chunk's executable, with the status read that follows every
+        chunk compiled too, so that neither is counted as training time."""
         per_device = self.size // len(self.devices)
+        _status(state, hp).block_until_ready()
         return step.compiled(self._chunk, (state, hp), lambda: step.compile_chunk(self._chunk, state, hp, per_device))
 
     # ------------------------------------------------------------ host <-> device

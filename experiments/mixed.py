@@ -13,7 +13,7 @@ Grids:
 * ``issue`` (default): {Q-learning, Double Q} x lambda {0, 0.8} x {1 x 1 x 6 x 12
   bins, 8 tilings of them}: 8 configurations, 8 seeds, 600 episodes, epsilon
   and alpha on the log schedule of ``experiments/configs/algorithms.toml``.
-* ``methods``: the benchmark's method rows (``experiments.benchmark.METHODS``)
+* ``methods``: the benchmark's method rows (``experiments.contenders.METHODS``)
   and its Q-learning agent, on the same schedules.
 """
 
@@ -40,7 +40,7 @@ LOG = {"schedule": "log", "minimum": 0.1, "divisor": 25}
 def grid(name: str) -> dict[str, dict[str, Any]]:
     """The configurations of a grid: name -> ``make_hparams`` keywords."""
     if name == "methods":
-        from experiments.benchmark import METHODS
+        from experiments.contenders import METHODS
 
         return {"q_learning": {}, **METHODS}
     out = {}

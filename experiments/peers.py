@@ -19,10 +19,11 @@ Per agent (the seed paper's setting):
   uniform(-0.05, 0.05).
 
 Contenders: :func:`paper_loop`, :func:`gymnasium_vector`, :func:`numba_serial`,
-:func:`numba_parallel`. Each returns a dict with ``agent_steps_per_s``,
+:func:`numba_parallel` and :func:`gymnax_cartpole` (gymnax's CartPole stepped by
+cartq_jax's own agent functions). Each returns a dict with ``agent_steps_per_s``,
 ``compile_s``, ``seconds``, ``episodes``, ``mean_return`` (plus ``agent_steps``,
-the number of learning transitions timed). gymnasium and numba are optional and
-imported lazily; this module never imports jax.
+the number of learning transitions timed). gymnasium, numba and gymnax are
+optional and imported lazily; only :func:`gymnax_cartpole` imports jax.
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ EPS_DECAY = 1e-5
 MAX_EPISODE_STEPS = 500
 RESET_LOW, RESET_HIGH = -0.05, 0.05
 
-CONTENDERS = ("paper-loop", "gymnasium-vector", "numba", "numba-parallel")
+CONTENDERS = ("paper-loop", "gymnasium-vector", "numba", "numba-parallel", "gymnax")
+"""Every contender here, in the order :data:`CONTENDER_FUNCS` and :data:`MODULES` list them."""
 
 
 NOT_INSTALLED = "not installed"
@@ -71,16 +73,19 @@ def import_problem(module: str) -> str | None:
     return None
 
 
+MODULES = {
+    "paper-loop": "gymnasium",
+    "gymnasium-vector": "gymnasium",
+    "numba": "numba",
+    "numba-parallel": "numba",
+    "gymnax": "gymnax",
+}
+"""The package each contender needs (and imports lazily)."""
+
+
 def available() -> dict[str, str | None]:
     """Per contender name: None if runnable, else why not (:func:`import_problem`)."""
-    gym = import_problem("gymnasium")
-    nb = import_problem("numba")
-    return {
-        "paper-loop": gym,
-        "gymnasium-vector": gym,
-        "numba": nb,
-        "numba-parallel": nb,
-    }
+    return {c: import_problem(m) for c, m in MODULES.items()}
 
 
 def agent_seeds(seed: int, agents: int) -> np.ndarray:
@@ -416,9 +421,144 @@ def numba_parallel(agents: int, steps: int, seed: int = 0) -> dict:
     return _numba_contender(agents, steps, seed, parallel=True)
 
 
+# --------------------------------------------------------------------------
+# 4. gymnax's CartPole-v1 with cartq_jax's agent functions, in JAX.
+# --------------------------------------------------------------------------
+
+
+class _GymnaxAgent:
+    """The paper's agent on gymnax's CartPole-v1, one agent's ``init`` and
+    ``step``, made of cartq_jax's agent, discretizer and schedule functions."""
+
+    def __init__(self):
+        import gymnax
+        import jax.numpy as jnp
+
+        from cartq_jax import schedules
+        from cartq_jax.discretize import PAPER_BINS, PAPER_BOUNDS, make_discretizer
+
+        self.env, self.env_params = gymnax.make("CartPole-v1")
+        self.float_dtype = jnp.result_type(float)
+        bins, bounds = jnp.asarray(PAPER_BINS, jnp.int32), jnp.asarray(PAPER_BOUNDS, self.float_dtype)
+        self.disc = make_discretizer(bins, bounds, max(PAPER_BINS) - 1)
+        self.epsilon = schedules.linear(1.0, 0.0, EPS_DECAY)
+
+    def row(self, obs):
+        from cartq_jax.discretize import state_index
+
+        return state_index(self.disc, obs)
+
+    def init(self, key, q_init) -> dict:
+        import jax
+        import jax.numpy as jnp
+
+        from cartq_jax import agent
+
+        reset_key, stream = jax.random.split(key)
+        obs, env_state = self.env.reset(reset_key, self.env_params)
+        env_state = jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), env_state)  # not weak
+        zero = jnp.zeros((), self.float_dtype)
+        return {
+            "q": agent.init_q_table(N_STATES, q_init),
+            "env": env_state,
+            "row": self.row(obs),
+            "key": stream,
+            "t": jnp.int32(0),
+            "episode": jnp.int32(0),
+            "ep_return": zero,
+            "return_sum": zero,
+        }
+
+    def step(self, c: dict) -> dict:
+        import jax
+        import jax.numpy as jnp
+
+        from cartq_jax import agent, schedules
+
+        action_key, env_key = jax.random.split(jax.random.fold_in(c["key"], c["t"]))
+        action = agent.epsilon_greedy(action_key, c["q"][c["row"]], schedules.value(self.epsilon, c["episode"]))
+        out = self.env.step(env_key, c["env"], action, self.env_params)
+        if len(out) == 6:  # gymnax >= 1.0: terminated, truncated, info["final_observation"]
+            obs, env_state, reward, terminated, truncated, info = out
+            next_obs, done = info["final_observation"], terminated | truncated
+        else:  # older gymnax: done only (time limit included), obs already reset
+            obs, env_state, reward, done, info = out
+            terminated, next_obs = done, obs  # the bootstrap is cut, so next_obs is unused
+        next_row = self.row(next_obs)
+        target = agent.td_target(c["q"][next_row], reward, terminated, GAMMA, False)
+        ep_return = c["ep_return"] + reward
+        return {
+            "q": agent.q_update(c["q"], c["row"], action, target, ALPHA),
+            "env": jax.tree.map(lambda new, old: new.astype(jnp.asarray(old).dtype), env_state, c["env"]),
+            "row": jnp.where(done, self.row(obs), next_row),
+            "key": c["key"],
+            "t": c["t"] + 1,
+            "episode": c["episode"] + done.astype(jnp.int32),
+            "ep_return": jnp.where(done, 0.0, ep_return),
+            "return_sum": c["return_sum"] + jnp.where(done, ep_return, 0.0),
+        }
+
+
+@functools.cache
+def _gymnax_program(agents: int, steps: int, seed: int):
+    """``(run, compile_s)``: ``run()`` trains fresh agents ``steps`` steps and
+    returns ``(seconds, steps, episodes, return_sums)`` per agent. A step-major
+    ``lax.scan`` of a vmapped step, every local device running its share of the
+    agents (``shard_map``; padded to a multiple of the devices), compiled once."""
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    gx, devices = _GymnaxAgent(), jax.devices()
+    padded = -(-agents // len(devices)) * len(devices)
+    mesh = Mesh(np.asarray(devices), ("agents",))
+    key_data = jax.random.key_data(jax.random.split(jax.random.key(seed), padded))
+
+    def scan(carry):
+        return jax.lax.scan(lambda c, _: (jax.vmap(gx.step)(c), None), carry, None, length=steps)[0]
+
+    mapped = jax.shard_map(scan, mesh=mesh, in_specs=P("agents"), out_specs=P("agents"), check_vma=False)
+    init_agents = jax.jit(jax.vmap(gx.init))
+
+    def init():
+        def put(tree):
+            return jax.device_put(tree, NamedSharding(mesh, P("agents")))
+
+        # Per-agent (batched) q_init, as in cartq_jax.init_batch: with an unbatched
+        # constant the first call copied every table instead of updating it in place.
+        return put(init_agents(put(jax.random.wrap_key_data(key_data)), put(jnp.zeros((padded,), gx.float_dtype))))
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(mapped, donate_argnums=0).lower(init()).compile()
+    compile_s = time.perf_counter() - t0
+
+    def run():
+        state = jax.block_until_ready(init())
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(compiled(state))
+        seconds = time.perf_counter() - t0
+        return seconds, *(np.asarray(state[k])[:agents] for k in ("t", "episode", "return_sum"))
+
+    return run, compile_s
+
+
+def gymnax_run(agents: int, steps: int, seed: int = 0):
+    """Run the gymnax workload; returns ``(seconds, steps, episodes, return_sums)``, per agent but the first."""
+    return _gymnax_program(agents, steps, seed)[0]()
+
+
+def gymnax_cartpole(agents: int, steps: int, seed: int = 0) -> dict:
+    """gymnax's ``CartPole-v1`` with cartq_jax's agent functions, vmapped and
+    sharded over every local device, with XLA's default settings."""
+    seconds, t, episodes, return_sums = gymnax_run(agents, steps, seed)
+    return _result(t.sum(), seconds, _gymnax_program(agents, steps, seed)[1], episodes.sum(), return_sums.sum())
+
+
 CONTENDER_FUNCS = {
     "paper-loop": paper_loop,
     "gymnasium-vector": gymnasium_vector,
     "numba": numba_serial,
     "numba-parallel": numba_parallel,
+    "gymnax": gymnax_cartpole,
 }

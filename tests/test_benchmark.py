@@ -1,6 +1,6 @@
-"""``python -m experiments.benchmark``: the smoke run end to end, the command
-line, the contenders' learning statistics against each other, and the pure
-helpers.
+"""``python -m experiments.benchmark`` and its contenders (:mod:`experiments.contenders`):
+the smoke run end to end, the command line, the contenders' learning
+statistics against each other, how ``T`` is chosen, and the pure helpers.
 
 No test asserts any timing: only that the run completes, that every
 contender runs (the ``dev`` extra installs every peer, so a skipped one is a
@@ -14,13 +14,14 @@ import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cartq_jax.engine import MIN_AGENTS_PER_DEVICE, MIN_AGENTS_PER_DEVICE_METHODS, xla_cpu
-from experiments import benchmark, peers
+from experiments import benchmark, contenders, peers
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RESULT_KEYS = {
@@ -34,10 +35,6 @@ RESULT_KEYS = {
     "status",
 }
 MACHINE_KEYS = {"cpu_model", "cores", "python", "jax", "numpy", "numba", "date"}
-RECORDS_BUDGET = 32 << 20
-"""The records budget the benchmark promises (``--help``): 32 MiB per process."""
-FEWEST_EPISODES = 20_000
-"""And at least this many episodes of records per agent."""
 
 
 def _run(args, timeout):
@@ -77,27 +74,29 @@ def test_quick_run(tmp_path):
     seen = {(r["contender"], r["agents"]) for r in rows}
     assert len(seen) == len(rows), "one row per (contender, N)"
     # The method rows run only at --method-agents (256 1024 by default), none of --quick's N.
-    assert seen == {(c, n) for c in benchmark.MAIN_CONTENDERS for n in benchmark.QUICK_AGENTS}
+    assert seen == {(c, n) for c in contenders.MAIN_CONTENDERS for n in benchmark.QUICK_AGENTS}
     _check_ran(rows)
+    cores = len(os.sched_getaffinity(0))
     for n in benchmark.QUICK_AGENTS:
         (ref,) = [r for r in rows if r["contender"] == "cartq_jax" and r["agents"] == n]
         assert ref["ratio_to_cartq_jax"] == 1.0
         assert ref["steps"] == benchmark.QUICK_STEPS
-        assert sum(p["agents"] for p in ref["processes"]) == n
-        assert ref["agent_steps"] == n * benchmark.QUICK_STEPS  # padding agents are not counted
+        # The sweep's path: a pinned worker per core (at most one per agent), each with its slots.
+        assert ref["workers"] == min(cores, n) and ref["slots_per_worker"] >= MIN_AGENTS_PER_DEVICE
+        assert ref["agent_steps"] == n * benchmark.QUICK_STEPS  # every agent's budget, padding not counted
     # The table is on screen: its header and one line per row.
     lines = proc.stdout.splitlines()
-    assert any(line.startswith("contender") and "agent-steps/s (M)" in line for line in lines), proc.stdout
-    for c in benchmark.MAIN_CONTENDERS:
-        assert sum(line.startswith(c + " ") for line in lines) == len(benchmark.QUICK_AGENTS), c
+    assert any(line.startswith("| contender |") and "agent-steps/s (M)" in line for line in lines), proc.stdout
+    for c in contenders.MAIN_CONTENDERS:
+        assert sum(line.startswith(f"| {c} |") for line in lines) == len(benchmark.QUICK_AGENTS), c
     assert benchmark.METHODS_TITLE not in proc.stdout
     assert proc.stdout.startswith("machine:")
 
 
 def test_method_row_against_q_learning(tmp_path):
-    """A method row runs like the cartq_jax row (pinned per-core processes, the
-    sweep's batches) with the method's agent, and its ratio is to cartq_jax's
-    Q-learning at the same N. N = 1 (one process each) keeps it quick."""
+    """A method row runs like the cartq_jax row (the sweep's path) with the
+    method's agent, and its ratio is to cartq_jax's Q-learning at the same N.
+    N = 1 (one worker each) keeps it quick."""
     out = tmp_path / "bench.json"
     argv = ["--contenders", "cartq_jax:traces16", "cartq_jax", "--agents", "1", "--method-agents", "1"]
     proc = _run([*argv, "--steps", "50", "--repeats", "1", "--json", str(out)], timeout=300)
@@ -106,14 +105,15 @@ def test_method_row_against_q_learning(tmp_path):
     assert set(rows) == {"cartq_jax", "cartq_jax:traces16"}
     ref, method = rows["cartq_jax"], rows["cartq_jax:traces16"]
     _check_ran([ref, method])
-    assert method["agents"] == ref["agents"] == 1 and method["steps"] == 50
+    assert method["agents"] == ref["agents"] == 1 and method["steps"] == 50 and method["agent_steps"] == 50
     assert method["ratio_to_cartq_jax"] == pytest.approx(method["agent_steps_per_s"] / ref["agent_steps_per_s"])
-    # Run the cartq_jax way, in its own processes.
-    assert [p["agents"] for p in method["processes"]] == [1]
-    # Same batching, padded to each program's minimum (16 agents for a program with new methods).
-    assert method["batches"] == ref["batches"] == 1
-    assert (ref["batch_agents"], method["batch_agents"]) == (MIN_AGENTS_PER_DEVICE, MIN_AGENTS_PER_DEVICE_METHODS)
-    # The processes trained and compiled the method's agent, Q-learning's for the reference.
+    # One worker each, its slots at each program's minimum (16 for a program with new methods).
+    assert method["workers"] == ref["workers"] == 1
+    assert (ref["slots_per_worker"], method["slots_per_worker"]) == (
+        MIN_AGENTS_PER_DEVICE,
+        MIN_AGENTS_PER_DEVICE_METHODS,
+    )
+    # The run trained and compiled the method's agent, Q-learning's for the reference.
     assert (method["method"], method["method_hparams"], method["target_ratio"]) == ("traces16", {"lambda_": 0.75}, 0.5)
     assert method["agent"]["lambda"] == 0.75 and method["agent"]["algorithm"] == "q_learning"
     assert method["shapes"]["features"] == ["traces"] and method["shapes"]["history"] == 16
@@ -122,10 +122,11 @@ def test_method_row_against_q_learning(tmp_path):
     # Its own block on screen, with the target beside the ratio.
     lines = proc.stdout.splitlines()
     block = lines[lines.index(benchmark.METHODS_TITLE) + 1 :]
-    assert block[0].split()[:2] == ["method", "N"] and "× vs Q-learning" in block[0] and "target" in block[0]
-    (line,) = [ln for ln in block if ln.startswith("cartq_jax:traces16 ")]
-    assert f"{method['ratio_to_cartq_jax']:.3f}" in line and ">= 0.50" in line
-    assert sum(ln.startswith("cartq_jax ") for ln in lines) == 1  # the reference row once, in the main table
+    header = next(ln for ln in block if ln.startswith("| method |"))
+    assert "× vs Q-learning" in header and "| target |" in header
+    (line,) = [ln for ln in block if ln.startswith("| cartq_jax:traces16 |")]
+    assert f"| {method['ratio_to_cartq_jax']:.3f} | >= 0.50" in line
+    assert sum(ln.startswith("| cartq_jax |") for ln in lines) == 1  # the reference row once, in the main table
 
 
 def test_paper_loop_skipped_above_limit(tmp_path):
@@ -145,7 +146,7 @@ def test_import_starts_nothing():
     """The parent process imports cartq_jax (for the one bad-input path) but
     starts no JAX backend and loads none of the peers' packages."""
     code = (
-        "import sys, experiments.benchmark\n"
+        "import sys, experiments.benchmark, experiments.contenders\n"
         "from jax._src import xla_bridge\n"
         "assert not xla_bridge.backends_are_initialized()\n"
         "loaded = [m for m in ('numba', 'gymnasium', 'gymnax') if m in sys.modules]\n"
@@ -157,9 +158,6 @@ def test_import_starts_nothing():
 # ------------------------------------------------------------ command line
 
 
-ALL_CONTENDERS = " ".join(benchmark.CONTENDERS)
-
-
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
@@ -169,17 +167,16 @@ ALL_CONTENDERS = " ".join(benchmark.CONTENDERS)
         (["--seconds", "-1.5"], "--seconds must be > 0"),
         (["--steps", "0"], "--steps must be >= 1"),
         (["--repeats", "0"], "--repeats must be >= 1"),
-        (["--max-episodes", "0"], "--max-episodes must be >= 1"),
         (["--devices", "0"], "--devices must be >= 1"),
         (["--child-timeout", "0"], "--child-timeout must be > 0"),
         (["--isolate", "agents"], "--isolate must be one of size contender"),
         (
             ["--contenders", "numba", "jaxx"],
-            "--contenders: unknown jaxx; choose from " + " ".join(benchmark.CONTENDERS),
+            "--contenders: unknown jaxx; choose from " + " ".join(contenders.CONTENDERS),
         ),
         (
             ["--contenders", "cartq_jax", "cartq_jax:sarsa2"],
-            "--contenders: unknown cartq_jax:sarsa2; choose from " + " ".join(benchmark.CONTENDERS),
+            "--contenders: unknown cartq_jax:sarsa2; choose from " + " ".join(contenders.CONTENDERS),
         ),
         (["--method-agents", "0"], "--method-agents must be >= 1, got 0"),
         (
@@ -213,7 +210,6 @@ def test_help_lists_every_flag():
         "--steps",
         "--repeats",
         "--devices",
-        "--max-episodes",
         "--paper-loop-max-agents",
         "--isolate",
         "--child-timeout",
@@ -226,12 +222,12 @@ def test_help_lists_every_flag():
 def test_defaults_and_quick():
     args = benchmark.parse_args([])
     assert args.agents == benchmark.DEFAULT_AGENTS
-    assert args.contenders == benchmark.CONTENDERS
+    assert args.contenders == contenders.CONTENDERS
     assert (args.steps, args.repeats, args.isolate, args.quick) == (None, 3, "size", False)
     assert args.devices == (os.cpu_count() or 1)
-    assert args.json is None and args.max_episodes is None
+    assert args.json is None
     # The method rows are in the default set, at 256 and 1024 agents only.
-    assert set(benchmark.METHOD_CONTENDERS) <= set(args.contenders)
+    assert set(contenders.METHOD_CONTENDERS) <= set(args.contenders)
     assert args.method_agents == benchmark.DEFAULT_METHOD_AGENTS == (256, 1024)
     assert benchmark.contender_sizes("cartq_jax:sarsa", args) == [256, 1024]
     assert benchmark.contender_sizes("cartq_jax", args) == list(benchmark.DEFAULT_AGENTS)
@@ -244,8 +240,8 @@ def test_defaults_and_quick():
     given = ["--quick", "--agents", "3", "--steps", "7", "--repeats", "2", "--isolate", "size", "--json", "x.json"]
     mixed = benchmark.parse_args(given)
     assert (mixed.agents, mixed.steps, mixed.repeats, mixed.isolate, mixed.json) == ((3,), 7, 2, "size", Path("x.json"))
-    picked = benchmark.parse_args(["--contenders", "numba", "gymnax", "--max-episodes", "500", "--seconds", "0.5"])
-    assert (picked.contenders, picked.max_episodes, picked.seconds) == (("numba", "gymnax"), 500, 0.5)
+    picked = benchmark.parse_args(["--contenders", "numba", "gymnax", "--seconds", "0.5"])
+    assert (picked.contenders, picked.seconds) == (("numba", "gymnax"), 0.5)
 
 
 # ----------------------------------------------------- subprocess set-up
@@ -275,6 +271,15 @@ def test_child_env_flags(monkeypatch):
         "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=5",
         "--xla_force_host_platform_device_count=1",
     ]
+    # The run's compilation cache goes to cartq_jax's children (and their workers) only.
+    for c in ("cartq_jax", "cartq_jax:tiles8", "cartq_jax-1device"):
+        env = benchmark.child_env(c, 1, "/tmp/cache")
+        assert (env["JAX_COMPILATION_CACHE_DIR"], env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]) == (
+            "/tmp/cache",
+            "0",
+        )
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    assert "JAX_COMPILATION_CACHE_DIR" not in benchmark.child_env("gymnax", 1, "/tmp/cache")
 
 
 def test_child_flags_after_importing_cartq_jax():
@@ -296,65 +301,61 @@ def test_child_flags_after_importing_cartq_jax():
 
 def test_unavailable_is_skipped_only_when_not_installed():
     missing = peers.import_problem("cartq_jax_no_such_package")
-    assert benchmark._unavailable("gymnax", 4, None, missing)["status"] == f"skipped: {missing}"
+    assert contenders._unavailable("gymnax", 4, None, missing)["status"] == f"skipped: {missing}"
     broken = "gymnax import failed: ImportError: cannot import name 'x'"
-    assert benchmark._unavailable("gymnax", 4, None, broken)["status"] == f"failed: {broken}"
+    assert contenders._unavailable("gymnax", 4, None, broken)["status"] == f"failed: {broken}"
 
 
 # ------------------------------------- the contenders' agents behave alike
 
 SAME_AGENT_AGENTS = 256
-SAME_AGENT_CAPACITY = 800
-"""cartq_jax's records in the comparison: its run is the longest T that
-:func:`benchmark.step_limits` allows with them, so it also checks that such a
-run does not use them up."""
+SAME_AGENT_STEPS = 4608
+"""Steps per agent of the comparison; cartq_jax's records hold
+``contenders.episodes_for`` of them, so the run also checks that those do
+not run out."""
 
 
 @pytest.fixture(scope="module")
 def same_agent_runs():
-    """Per-agent episode counts of the paper's agent, ``SAME_AGENT_AGENTS``
-    agents, ``T`` steps each, on cartq_jax's engine, on gymnax's CartPole and
-    in numba (Gymnasium's physics, ``tests/test_peers.py``)."""
-    steps = benchmark.step_limits("cartq_jax-1device", SAME_AGENT_CAPACITY)[1]
-    cartq = benchmark.run_jax_once("cartq_jax-1device", SAME_AGENT_AGENTS, steps, SAME_AGENT_CAPACITY)
-    gymnax = benchmark.run_jax_once("gymnax", SAME_AGENT_AGENTS, steps)
-    _, numba_episodes, numba_returns = peers.numba_run(SAME_AGENT_AGENTS, steps, benchmark.SEED)
-    return steps, {
-        "cartq_jax": cartq,
-        "gymnax": gymnax,
-        "numba": benchmark.Tally(np.full(SAME_AGENT_AGENTS, steps), numba_episodes, float(numba_returns.sum())),
+    """Per-agent steps and episode counts of the paper's agent, ``SAME_AGENT_AGENTS``
+    agents, ``SAME_AGENT_STEPS`` steps each, on cartq_jax's engine, on gymnax's
+    CartPole and in numba (Gymnasium's physics, ``tests/test_peers.py``):
+    ``(steps, episodes, return_sum)`` each."""
+    n, t = SAME_AGENT_AGENTS, SAME_AGENT_STEPS
+    cartq = contenders.one_device_workload(n, t).run()
+    _, gx_steps, gx_episodes, gx_returns = peers.gymnax_run(n, t, contenders.SEED)
+    _, numba_episodes, numba_returns = peers.numba_run(n, t, contenders.SEED)
+    return {
+        "cartq_jax": (cartq.steps, cartq.episodes, cartq.return_sum),
+        "gymnax": (gx_steps, gx_episodes, float(gx_returns.sum())),
+        "numba": (np.full(n, t), numba_episodes, float(numba_returns.sum())),
     }
 
 
 def test_every_agent_steps_t_times(same_agent_runs):
-    steps, tallies = same_agent_runs
-    for name, tally in tallies.items():
-        np.testing.assert_array_equal(tally.steps, steps, err_msg=name)
-        assert tally.episodes.shape == (SAME_AGENT_AGENTS,), name
-    cartq = tallies["cartq_jax"]
-    assert not cartq.exhausted
-    assert cartq.episodes.max() < SAME_AGENT_CAPACITY
+    for name, (steps, episodes, _) in same_agent_runs.items():
+        np.testing.assert_array_equal(steps, SAME_AGENT_STEPS, err_msg=name)
+        assert episodes.shape == (SAME_AGENT_AGENTS,), name
+    assert same_agent_runs["cartq_jax"][1].max() < contenders.episodes_for(SAME_AGENT_STEPS)
 
 
 def test_same_agent_same_episode_statistics(same_agent_runs):
     """At ε ≈ 1 the agents act almost at random, so over the same steps their
     episode counts must agree: the difference of the means within 5 standard
     errors (from the sample spread of the counts)."""
-    _, tallies = same_agent_runs
-    for (a, ta), (b, tb) in itertools.combinations(tallies.items(), 2):
-        ea, eb = ta.episodes.astype(float), tb.episodes.astype(float)
+    for (a, (_, ea, _)), (b, (_, eb, _)) in itertools.combinations(same_agent_runs.items(), 2):
+        ea, eb = ea.astype(float), eb.astype(float)
         se = math.sqrt(ea.var(ddof=1) / len(ea) + eb.var(ddof=1) / len(eb))
         assert se > 0
         z = (ea.mean() - eb.mean()) / se
         assert abs(z) < 5, f"{a} {ea.mean():.2f} ± {ea.std(ddof=1):.2f} vs {b} {eb.mean():.2f} ± {eb.std(ddof=1):.2f}"
-    for name, tally in tallies.items():
+    for name, (_, episodes, return_sum) in same_agent_runs.items():
         # CartPole-v1 pays 1 per step: the finished episodes' returns are their lengths.
-        mean_length = tally.return_sum / tally.episodes.sum()
-        assert np.isclose(mean_length * tally.episodes.sum(), tally.return_sum), name
+        mean_length = return_sum / episodes.sum()
         assert 15 < mean_length < 30, (name, mean_length)  # a random policy's episodes last about 22 steps
 
 
-# ------------------------------------------------------------ pure helpers
+# ------------------------------------------------------------ choosing T
 
 
 @pytest.mark.parametrize(
@@ -362,90 +363,80 @@ def test_same_agent_same_episode_statistics(same_agent_runs):
     [(0.0, 0), (0.4, 0), (1.0, 1), (7.6, 8), (12.0, 12), (123.0, 120), (1_049_999.0, 1_000_000), (float("nan"), 0)],
 )
 def test_round_significant(x, expected):
-    assert benchmark.round_significant(x) == expected
+    assert contenders.round_significant(x) == expected
 
 
 def test_choose_steps():
     # 1.5 s at 10M agent-steps/s over 16 agents: 937500 -> two significant digits.
-    assert benchmark.choose_steps(1e7, 16, 1.5, min_steps=1, max_steps=10**9) == 940_000
-    assert benchmark.choose_steps(1e7, 4096, 1.0, min_steps=200, max_steps=10**9) == 2400
+    assert contenders.choose_steps(1e7, 16, 1.5, min_steps=1, max_steps=10**9) == 940_000
+    assert contenders.choose_steps(1e7, 4096, 1.0, min_steps=200, max_steps=10**9) == 2400
     # Clipped at both ends.
-    assert benchmark.choose_steps(1e3, 4096, 1.0, min_steps=200, max_steps=20_000) == 200
-    assert benchmark.choose_steps(1e9, 1, 3.0, min_steps=200, max_steps=20_000) == 20_000
+    assert contenders.choose_steps(1e3, 4096, 1.0, min_steps=200, max_steps=20_000) == 200
+    assert contenders.choose_steps(1e9, 1, 3.0, min_steps=200, max_steps=20_000) == 20_000
     # Unknown rate: the minimum.
     for rate in (0.0, -1.0, math.nan, math.inf):
-        assert benchmark.choose_steps(rate, 4, 1.0, min_steps=300, max_steps=10**6) == 300
+        assert contenders.choose_steps(rate, 4, 1.0, min_steps=300, max_steps=10**6) == 300
     with pytest.raises(ValueError):
-        benchmark.choose_steps(1e6, 0, 1.0)
+        contenders.choose_steps(1e6, 0, 1.0)
     with pytest.raises(ValueError):
-        benchmark.choose_steps(1e6, 1, 1.0, min_steps=10, max_steps=5)
+        contenders.choose_steps(1e6, 1, 1.0, min_steps=10, max_steps=5)
 
 
 def test_choose_steps_hits_target():
     for rate in (3e4, 1e6, 2.5e7):
         for agents in (1, 16, 1024):
-            t = benchmark.choose_steps(rate, agents, 2.0, min_steps=1, max_steps=10**12)
-            assert 1.8 <= benchmark.estimate_seconds(agents, t, rate) <= 2.2 or t == 1
+            t = contenders.choose_steps(rate, agents, 2.0, min_steps=1, max_steps=10**12)
+            assert 1.8 <= contenders.estimate_seconds(agents, t, rate) <= 2.2 or t == 1
 
 
-def test_pilot_and_correction_steps():
-    assert benchmark.pilot_steps("cartq_jax", 1) == benchmark.PILOT_AGENT_STEPS
-    assert benchmark.pilot_steps("cartq_jax", 10**6) == benchmark.PILOT_MIN_STEPS
-    assert benchmark.pilot_steps("paper-loop", 1) == benchmark.PILOT_MAX_STEPS_SLOW
-    # A long-enough pilot stops; a short one grows by 2x..16x, capped.
-    assert benchmark.next_pilot_steps(100, 0.3, 0.25, 10**6) is None
-    assert benchmark.next_pilot_steps(100, 0.2, 0.25, 10**6) == 200
-    assert benchmark.next_pilot_steps(100, 0.0001, 0.25, 10**6) == 1600
-    assert benchmark.next_pilot_steps(100, 0.0, 0.25, 150) == 150
-    assert benchmark.next_pilot_steps(150, 0.0, 0.25, 150) is None
-    # Close to the target: no correction; far off: rescaled; blocked by limits: none.
-    assert benchmark.corrected_steps(1000, 1.2, 1.5, 1, 10**6) is None
-    assert benchmark.corrected_steps(1000, 0.1, 1.5, 1, 10**6) == 15_000
-    assert benchmark.corrected_steps(1000, 10.0, 1.5, 1, 10**6) == 150
-    assert benchmark.corrected_steps(200, 0.01, 1.5, 1, 200) is None
+def test_step_limits_pilots_and_corrections():
+    from cartq_jax.sweep.config import RunConfig
+
+    # The streamed rows train at least one of the sweep's default chunks per agent.
+    assert contenders.step_limits("cartq_jax")[0] == contenders.STREAMED_MIN_STEPS == RunConfig().chunk_steps
+    assert contenders.step_limits("cartq_jax:tiles8") == contenders.step_limits("cartq_jax")
+    assert contenders.step_limits("cartq_jax-1device") == (contenders.MIN_STEPS, contenders.MAX_STEPS)
+    assert contenders.step_limits("paper-loop") == (contenders.MIN_STEPS, contenders.SLOW_MAX_STEPS)
+    # A pilot of PILOT_AGENT_STEPS agent-steps, within the limits.
+    assert contenders.pilot_steps("cartq_jax-1device", 1) == contenders.PILOT_AGENT_STEPS
+    assert contenders.pilot_steps("cartq_jax-1device", 10**6) == contenders.MIN_STEPS
+    assert contenders.pilot_steps("paper-loop", 1) == contenders.SLOW_MAX_STEPS
+    assert contenders.pilot_steps("cartq_jax", 4096) == contenders.STREAMED_MIN_STEPS
+    # Close to the target: no correction; far off: rescaled; blocked by the limits: none.
+    assert contenders.corrected_steps(1000, 1.2, 1.5, (1, 10**6)) is None
+    assert contenders.corrected_steps(1000, 0.1, 1.5, (1, 10**6)) == 15_000
+    assert contenders.corrected_steps(1000, 10.0, 1.5, (1, 10**6)) == 150
+    assert contenders.corrected_steps(200, 0.01, 1.5, (1, 200)) is None
 
 
-def test_timed_runs_start_over_at_a_corrected_t():
-    prepared = []
+def test_measure_calibrates_then_corrects_once(monkeypatch):
+    """:func:`contenders.measure` with a contender that reports 10,000
+    agent-steps/s, but whose pilot misjudges its rate by 10x: the pilot (run
+    by ``autorange`` until 0.2 s of wall time) sets T, the first timed run is
+    far off and sets T once more, and then the repeats run."""
+    built = []
 
-    def prepare(t):  # a contender that runs 10,000 steps a second
-        prepared.append(t)
-        return (lambda: benchmark.Run(t / 10_000, t, 1, 1.0)), 0.5
+    def fake(contender, agents, steps):
+        rate = 1e5 if not built else 1e4  # the pilot (built first) reads 10x too fast
+        built.append(steps)
 
-    timed = benchmark._timed_runs(prepare, 1000, 3, 1.5, (1, 10**6))
-    assert prepared == [1000, 15_000]  # the first run took 0.1 s: rebuilt once for 1.5 s
-    assert timed.steps == 15_000 and len(timed.runs) == 3 and timed.compile_s == 0.5
-    assert [r.seconds for r in timed.runs] == [1.5] * 3
-    # A fixed T (no target) is never corrected.
-    prepared.clear()
-    assert benchmark._timed_runs(prepare, 1000, 2, None, (1, 10**6)).steps == 1000
-    assert prepared == [1000]
+        def run():
+            time.sleep(0.03)
+            return contenders.Run(agents * steps / rate, np.full(agents, steps), np.ones(agents), 20.0 * agents)
 
+        return contenders.Workload(run, compile_s=0.5, info={"fake": True})
 
-def _record_bytes_per_episode() -> float:
-    """Bytes of one episode's records in cartq_jax's training state, from the state itself."""
-    import jax
-
-    import cartq_jax
-    from cartq_jax import trainer
-
-    hp = cartq_jax.make_hparams(max_episodes=1000)
-    shapes = cartq_jax.Shapes.for_batch(cartq_jax.stack([hp]))
-    state = jax.eval_shape(lambda key: trainer.init(key, hp, shapes), jax.random.key(0))
-    return state.records.size * state.records.dtype.itemsize / shapes.max_episodes
-
-
-def test_records_capacity_keeps_its_budget():
-    per_episode = _record_bytes_per_episode()
-    for agents in (1, 2, 8, 16, 100, 256, 1024, 4096, 10**5):
-        capacity = benchmark.records_capacity(agents)
-        assert capacity >= FEWEST_EPISODES, agents
-        if capacity > FEWEST_EPISODES:  # above the floor, the budget holds every agent's records
-            assert agents * capacity * per_episode <= RECORDS_BUDGET, agents
-    # Few agents get room for long runs; --max-episodes wins.
-    for agents in (1, 8, 16):
-        assert benchmark.step_limits("cartq_jax", benchmark.records_capacity(agents))[1] >= 1_000_000, agents
-    assert benchmark.records_capacity(8, 123) == 123
+    monkeypatch.setattr(contenders, "workload", fake)
+    row = contenders.measure("cartq_jax-1device", 4, {"steps": None, "seconds": 1.5, "repeats": 3})
+    pilot = contenders.pilot_steps("cartq_jax-1device", 4)
+    assert built == [pilot, 38_000, 3_800]  # 1.5 s x 1e5 / 4 = 37,500; then from the first run's 15.2 s
+    assert row["steps"] == 3_800 and len(row["repeats_s"]) == 3 and row["repeats_s"][0] == pytest.approx(1.52)
+    assert row["agent_steps_per_s"] == pytest.approx(1e4) and row["compile_s"] == 0.5 and row["fake"]
+    assert row["agent_steps"] == 4 * 3_800 and row["mean_return"] == 20.0
+    # A fixed T is never calibrated or corrected.
+    built.clear()
+    assert contenders.measure("cartq_jax-1device", 4, {"steps": 500, "seconds": 1.5, "repeats": 2})["steps"] == 500
+    assert built == [500]
 
 
 def _episode_length(env, start, actions) -> int:
@@ -458,11 +449,11 @@ def _episode_length(env, start, actions) -> int:
     return len(actions)
 
 
-def test_step_limits_cannot_exhaust_the_records():
-    """cartq_jax's T cap from the physics, not from the module's own formula:
+def test_records_hold_every_episode():
+    """The records' size from the physics, not from the module's own formula:
     no episode from CartPole's start box (±0.05) is shorter than the shortest
     of pushing one way from each corner, so ``T`` steps finish at most
-    ``T // shortest`` episodes, fewer than the records hold."""
+    ``T // shortest`` episodes, fewer than :func:`contenders.episodes_for` holds."""
     from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
     env = CartPoleEnv()
@@ -473,13 +464,11 @@ def test_step_limits_cannot_exhaust_the_records():
     for _ in range(300):  # no random start and policy does better
         start, actions = rng.uniform(-0.05, 0.05, 4), rng.integers(0, 2, 500).tolist()
         assert _episode_length(env, start, actions) >= shortest
-    for capacity in (100, 1000, FEWEST_EPISODES, *(benchmark.records_capacity(n) for n in (1, 16, 256))):
-        lo, hi = benchmark.step_limits("cartq_jax", capacity)
-        assert lo == benchmark.MIN_STEPS and lo <= hi <= benchmark.MAX_STEPS
-        assert hi // shortest < capacity, capacity
-        assert benchmark.step_limits("cartq_jax-1device", capacity) == (lo, hi)
-    assert benchmark.step_limits("paper-loop", 1) == (benchmark.MIN_STEPS, benchmark.SLOW_MAX_STEPS)
-    assert benchmark.step_limits("numba", 1) == (benchmark.MIN_STEPS, benchmark.MAX_STEPS)
+    for steps in (1, 200, 4608, 10**5, contenders.MAX_STEPS):
+        assert steps // shortest < contenders.episodes_for(steps), steps
+
+
+# ------------------------------------------------------------ rows and methods
 
 
 def test_add_ratios():
@@ -507,32 +496,33 @@ EXPECTED_METHODS = {
 }
 
 
-@pytest.mark.parametrize("method", [*benchmark.METHODS, None])
-def test_method_programs_train_the_method(method):
-    """Each method row's program (built, not compiled) trains that method's agent."""
-    program = benchmark.cartq_jax_program(8, 10, 100, sweep_batches=True, method=method)
+@pytest.mark.parametrize("method", [*contenders.METHODS, None])
+def test_method_hparams_are_the_method(method):
+    """Each method row's agent, and the shapes its program compiles, are that method's."""
+    import cartq_jax
+
+    stacked = cartq_jax.stack([contenders.method_hparams(method, 1000)])
+    info = contenders.agent_info(stacked, cartq_jax.Shapes.for_batch(stacked))
     if method is None:
         agent, shapes = ("q_learning", 1, 0.0, 1, [11] * 4, False), ([], 1, 0, 11**4)
     else:
         agent, shapes = EXPECTED_METHODS[method]
-    info = program.info
     keys = ("algorithm", "n_step", "lambda", "tilings", "bins", "explicit_edges")
     assert tuple(info["agent"][k] for k in keys) == agent
     assert tuple(info["shapes"][k] for k in ("features", "tables", "history", "num_states")) == shapes
     assert info["shapes"]["tilings"] == agent[3]
-    assert info["method"] == method
 
 
 def test_methods_and_targets():
-    assert set(benchmark.METHODS) == set(EXPECTED_METHODS)
-    assert tuple(f"cartq_jax:{m}" for m in EXPECTED_METHODS) == benchmark.METHOD_CONTENDERS
-    assert set(benchmark.METHOD_TARGETS) <= set(benchmark.METHODS)
-    assert benchmark.METHOD_TARGETS["sarsa"] == benchmark.METHOD_TARGETS["double_q"] == 0.85
-    assert (benchmark.METHOD_TARGETS["n_step16"], benchmark.METHOD_TARGETS["traces16"]) == (0.6, 0.5)
-    assert (benchmark.METHOD_TARGETS["tiles8"], benchmark.METHOD_TARGETS["traces16_tiles8"]) == (0.4, 0.15)
-    assert [benchmark.method_of(c) for c in ("cartq_jax:tiles8", "cartq_jax", "numba")] == ["tiles8", None, None]
-    with pytest.raises(benchmark.InputError, match="unknown method nope"):
-        benchmark.method_hparams("nope", 100)
+    assert set(contenders.METHODS) == set(EXPECTED_METHODS)
+    assert tuple(f"cartq_jax:{m}" for m in EXPECTED_METHODS) == contenders.METHOD_CONTENDERS
+    assert set(contenders.METHOD_TARGETS) <= set(contenders.METHODS)
+    assert contenders.METHOD_TARGETS["sarsa"] == contenders.METHOD_TARGETS["double_q"] == 0.85
+    assert (contenders.METHOD_TARGETS["n_step16"], contenders.METHOD_TARGETS["traces16"]) == (0.6, 0.5)
+    assert (contenders.METHOD_TARGETS["tiles8"], contenders.METHOD_TARGETS["traces16_tiles8"]) == (0.4, 0.15)
+    assert [contenders.method_of(c) for c in ("cartq_jax:tiles8", "cartq_jax", "numba")] == ["tiles8", None, None]
+    with pytest.raises(contenders.InputError, match="unknown method nope"):
+        contenders.method_hparams("nope", 100)
 
 
 def test_method_ratios_are_to_cartq_jax_at_the_same_n():
@@ -552,48 +542,21 @@ def test_method_ratios_are_to_cartq_jax_at_the_same_n():
     assert benchmark.format_target({**rows[2], "ratio_to_cartq_jax": 0.9}) == ">= 0.85 (met)"
 
 
-def test_combine_per_core():
-    def row(agents, rate, rss):
-        return {
-            "contender": "cartq_jax-1device",
-            "agents": agents,
-            "steps": 100,
-            "agent_steps_per_s": rate,
-            "compile_s": rate / 10,
-            "peak_rss_mb": rss,
-            "agent_steps": agents * 100,
-            "episodes": agents * 4,
-            "max_episodes": 500,
-            "batches": 1,
-            "batch_agents": 8,
-        }
-
-    combined = benchmark.combine_per_core(5, [row(3, 2.0, 100.0), row(2, 3.0, 50.0)])
-    assert combined["contender"] == "cartq_jax" and combined["agents"] == 5
-    assert combined["agent_steps_per_s"] == 5.0 and combined["compile_s"] == 0.3
-    assert (combined["peak_rss_mb"], combined["agent_steps"], combined["episodes"]) == (150.0, 500, 20)
-    assert [p["agents"] for p in combined["processes"]] == [3, 2]
-    method = benchmark.combine_per_core(5, [row(3, 2.0, 100.0), row(2, 3.0, 50.0)], "cartq_jax:double_q")
-    assert (method["contender"], method["agents"], method["agent_steps_per_s"]) == ("cartq_jax:double_q", 5, 5.0)
-    assert (method["method_hparams"], method["target_ratio"]) == ({"algorithm": "double_q"}, 0.85)
-    assert "make_hparams(algorithm='double_q')" in method["where"]
-
-
 def test_format_table_and_json_safe():
     rows = [
         {"contender": "cartq_jax", "agents": 16, "steps": 1000, "agent_steps_per_s": 2.5e6, "compile_s": 1.234},
-        benchmark.skipped("paper-loop", 4096, 10, "too slow (est. 1e+03 s)"),
+        contenders.skipped("paper-loop", 4096, 10, "too slow (est. 1e+03 s)"),
     ]
     rows[0].update(peak_rss_mb=321.0, ratio_to_cartq_jax=1.0, status="ok")
     table = benchmark.format_table(rows).splitlines()
-    assert table[0].split()[:3] == ["contender", "N", "T"]
-    assert "2.500" in table[2] and "1.000" in table[2] and "1.23" in table[2] and "321" in table[2]
-    assert table[3].startswith("paper-loop") and table[3].endswith("skipped: too slow (est. 1e+03 s)")
+    assert table[0].startswith("| contender | N | T |")
+    assert table[2] == "| cartq_jax | 16 | 1000 | 2.500 | 1.000 | 1.23 | 321 | ok |"
+    assert table[3] == "| paper-loop | 4096 | 10 | - | - | - | - | skipped: too slow (est. 1e+03 s) |"
     assert benchmark.METHODS_TITLE not in table  # no method rows, no methods block
     method = {**rows[0], "contender": "cartq_jax:tiles8", "ratio_to_cartq_jax": 0.5}
     both = benchmark.format_table([*rows, method]).splitlines()
     assert both[:4] == table
-    assert both[4:6] == ["", benchmark.METHODS_TITLE]
-    assert both[6].split()[:2] == ["method", "N"] and "× vs Q-learning" in both[6]
-    assert both[8].startswith("cartq_jax:tiles8") and "0.500  >= 0.40 (met)" in both[8]
-    assert benchmark.json_safe({"a": [math.nan, 1.0, math.inf], "b": "x"}) == {"a": [None, 1.0, None], "b": "x"}
+    assert both[4:7] == ["", benchmark.METHODS_TITLE, ""]
+    assert both[7].startswith("| method | N |") and "| × vs Q-learning | target |" in both[7]
+    assert both[9] == "| cartq_jax:tiles8 | 16 | 1000 | 2.500 | 0.500 | >= 0.40 (met) | 1.23 | 321 | ok |"
+    assert contenders.json_safe({"a": [math.nan, 1.0, math.inf], "b": "x"}) == {"a": [None, 1.0, None], "b": "x"}

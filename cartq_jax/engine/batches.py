@@ -1,9 +1,6 @@
 """What a run of many agents shares: its settings, per-agent results and
-timings, the memory-budget planner, and the training state as host arrays
-keyed by field path (checkpoints).
-
-Batches here are the benchmark's (:func:`make_plan`, :func:`bucket`); a
-sweep streams its agents through fixed slots instead
+timings, the memory-budget message, and the training state as host arrays
+keyed by field path (checkpoints). Agents train streamed through fixed slots
 (:mod:`cartq_jax.engine.stream`).
 """
 
@@ -18,8 +15,8 @@ import numpy as np
 
 from cartq_jax import trainer
 from cartq_jax._errors import InputError
-from cartq_jax.engine import distributed, step, xla_cpu
-from cartq_jax.hparams import HParams, Shapes, make_hparams, stack
+from cartq_jax.engine import distributed
+from cartq_jax.hparams import Shapes, make_hparams
 
 
 class BudgetError(InputError):
@@ -133,63 +130,6 @@ def over_budget(bytes_per_agent: int, budget_bytes: int) -> str:
     )
 
 
-def plan_batch_size(num_agents: int, bytes_per_agent: int, budget_bytes: int, devices: int) -> int:
-    """Largest batch (a multiple of ``devices``, at most all agents, rounded
-    up to a multiple of ``devices``) whose training state fits the budget.
-
-    Raises:
-        BudgetError: if not even one agent fits.
-    """
-    fit = budget_bytes // max(bytes_per_agent, 1)
-    if fit < 1:
-        raise BudgetError(over_budget(bytes_per_agent, budget_bytes))
-    padded_all = -(-num_agents // devices) * devices
-    return int(min(padded_all, max(devices, fit // devices * devices)))
-
-
-@dataclasses.dataclass(frozen=True)
-class Plan:
-    """How the agents are cut into batches.
-
-    Attributes:
-        batches: Agent indices of each batch; agents are dealt out in turn
-            (agent ``i`` goes to batch ``i % len(batches)``), so every batch
-            holds a mix of configurations and the batches take similar time.
-        shapes: Static array sizes shared by every batch.
-        batch_size: Upper bound on agents per batch (before device padding).
-    """
-
-    batches: tuple[np.ndarray, ...]
-    shapes: Shapes
-    batch_size: int
-
-
-def make_plan(
-    hparams: Sequence[HParams],
-    window: int,
-    memory_budget_bytes: int,
-    devices: int,
-    workers: int,
-    max_per_device: int | None = None,
-) -> Plan:
-    """Batches that fit the memory budget, at least one per worker process,
-    and at most ``max_per_device`` agents per device (no limit if None)."""
-    num_agents = len(hparams)
-    shapes = Shapes.for_batch(stack(hparams), window=window)
-    fit = plan_batch_size(num_agents, shapes.bytes_per_agent(), memory_budget_bytes, devices)
-    batch_size = min(fit, -(-num_agents // max(workers, 1)))
-    if max_per_device is not None:
-        batch_size = min(batch_size, max_per_device * devices)
-    num_batches = -(-num_agents // batch_size)
-    batches = tuple(np.arange(b, num_agents, num_batches) for b in range(num_batches))
-    return Plan(batches=batches, shapes=shapes, batch_size=batch_size)
-
-
-def default_max_per_device() -> int | None:
-    """:data:`~cartq_jax.engine.xla_cpu.MAX_BATCH_AGENTS` on CPU, no cap elsewhere."""
-    return xla_cpu.MAX_BATCH_AGENTS if jax.default_backend() == "cpu" else None
-
-
 # ------------------------------------------------------------------ checkpoints
 
 
@@ -232,19 +172,3 @@ def state_from_arrays(arrays: dict[str, np.ndarray], like: trainer.TrainState) -
         for path, ref in zip(field_paths(like), leaves, strict=True)
     ]
     return jax.tree.unflatten(treedef, restored)
-
-
-# --------------------------------------------------------------------- training
-
-
-def bucket(active: int, batch: int, devices: int, minimum: int = step.MIN_AGENTS_PER_DEVICE) -> int:
-    """Agents to compile for: ``batch`` (padded to the devices, and to
-    ``minimum`` per device: :func:`cartq_jax.engine.step.min_agents_per_device`
-    of the batch's shapes), divided by 4 until ``active`` would no longer
-    fit, but not below that minimum, so a batch compiles at most a handful of
-    programs (seconds each) as its agents finish."""
-    smallest = minimum * devices
-    size = max(-(-batch // devices) * devices, smallest)
-    while size // 4 >= active and size // 4 >= smallest:
-        size = -(-(size // 4) // devices) * devices
-    return size

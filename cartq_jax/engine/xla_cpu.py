@@ -36,10 +36,6 @@ SMALL_LOOP_FLAG = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_th
 MAX_SMALL_LOOP_AGENTS = 256
 """Most agents per device for which a chunk is compiled as one native loop."""
 
-MAX_BATCH_AGENTS = 128
-"""Most agents per CPU device in one batch of a sweep; more train as further
-batches, one after another, each compiled as one native loop."""
-
 
 def with_small_loops(flags: str) -> str:
     """``XLA_FLAGS`` with :data:`SMALL_LOOP_FLAG` added, unless the user already

@@ -282,6 +282,9 @@ def test_run_override_is_applied_before_the_cross_check(tmp_path):
     assert with_run_overrides(config, max_episodes=200).run.max_episodes == 200
     with pytest.raises(ConfigError, match=r"grid\.toml:6: search\.min_episodes must be < run\.max_episodes \(100\)"):
         with_run_overrides(config, seeds=3)  # the file's own values, at the file's line
+    path.write_text("# rewritten since: the line is the one parsed\n")
+    with pytest.raises(ConfigError, match=r"grid\.toml:6: search\.min_episodes"):
+        with_run_overrides(config, seeds=3)
 
 
 def test_search_changes():

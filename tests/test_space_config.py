@@ -162,7 +162,8 @@ def test_configs_without_space_parse_as_before(name):
     config = config_lib.load_config(path)
     assert config.space == {}
     old = SweepConfig(run=config.run, grid=config.grid, varied=config.varied, search=config.search)
-    assert config == old and dataclasses.fields(SweepConfig)[-2].name == "space"
+    fields = [f.name for f in dataclasses.fields(SweepConfig)]
+    assert config == old and fields[:5] == ["run", "grid", "varied", "search", "space"]
     text = to_toml(config)
     assert "[space]" not in text and parse_config(text) == config
 
@@ -640,9 +641,14 @@ def test_validate_space_names_the_space_key(tmp_path, body, expected):
     with pytest.raises(InputError) as info:
         validate_space(config, 2**20)
     assert str(info.value) == f"{path}:{expected}"
-    # Without the file: no line.
+    # The line was found when the file was parsed, not by reading it again: a file
+    # gone since keeps it, and a config that knows no lines names the file alone.
+    path.unlink()
     with pytest.raises(InputError) as info:
         validate_space(dataclasses.replace(config, source="gone.toml"), 2**20)
+    assert str(info.value) == f"gone.toml:{expected}"
+    with pytest.raises(InputError) as info:
+        validate_space(dataclasses.replace(config, source="gone.toml", lines={}), 2**20)
     assert str(info.value) == "gone.toml: " + expected.split(": ", 1)[1]
 
 

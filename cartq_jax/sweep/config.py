@@ -572,36 +572,46 @@ _SPACE_METHODS = ("optuna", "pbt")
 
 def _search_problem(
     run: RunConfig, search: SearchConfig, space: dict[str, Dimension], grid: dict[str, tuple[Any, ...]]
-) -> str | None:
-    """What is wrong between ``[search]`` and ``[run]``, ``[space]`` or ``[grid]`` (one line, starting with
-    the key that :func:`_search_line` looks up), or None."""
+) -> tuple[str, str] | None:
+    """What is wrong between ``[search]`` and ``[run]``, ``[space]`` or ``[grid]``, as ``(key, message)``:
+    the dotted key whose line the message belongs to, and one line starting with it; None if nothing is."""
     method = search.method
     if space and method not in (*_SPACE_METHODS, "race"):
-        return f'[space] needs search.method = "optuna", "pbt" or "race", got {_show(method)}'
+        return "space", f'[space] needs search.method = "optuna", "pbt" or "race", got {_show(method)}'
     if method in _SPACE_METHODS and not space:
-        return f"search.method = {_show(method)} needs a [space] table"
+        return "search.method", f"search.method = {_show(method)} needs a [space] table"
     if method != "race":
         for name in (*RACE_DEFAULTS, "max_seeds"):
             if getattr(search, name) is not None:
-                return f'search.{name} is a race setting: give it with search.method = "race", not {_show(method)}'
+                advice = f'give it with search.method = "race", not {_show(method)}'
+                return f"search.{name}", f"search.{name} is a race setting: {advice}"
     else:
         race = race_settings(run, search)
         if race["max_seeds"] > run.seeds:
-            return f"search.max_seeds must be <= run.seeds ({run.seeds}), got {race['max_seeds']}"
+            return "search.max_seeds", f"search.max_seeds must be <= run.seeds ({run.seeds}), got {race['max_seeds']}"
         if race["min_seeds"] > race["max_seeds"]:
-            return f"search.min_seeds must be <= max_seeds ({race['max_seeds']}), got {race['min_seeds']}"
+            limit = race["max_seeds"]
+            return "search.min_seeds", f"search.min_seeds must be <= max_seeds ({limit}), got {race['min_seeds']}"
         if space and race["episode_rungs"]:
-            return "search.episode_rungs must be false for a race over [space], which races over seeds alone"
+            return (
+                "search.episode_rungs",
+                "search.episode_rungs must be false for a race over [space], which races over seeds alone",
+            )
     pruned = method == "halving" or (method == "optuna" and search.pruner != "none")
     pruned = pruned or (method == "race" and bool(search.episode_rungs))
     if pruned and not search.min_episodes < run.max_episodes:
-        return f"search.min_episodes must be < run.max_episodes ({run.max_episodes}), got {search.min_episodes}"
+        limit = f"run.max_episodes ({run.max_episodes})"
+        return "search.min_episodes", f"search.min_episodes must be < {limit}, got {search.min_episodes}"
     if method == "pbt" and not search.interval < run.max_episodes:
-        return f"search.interval must be < run.max_episodes ({run.max_episodes}), got {search.interval}"
+        return (
+            "search.interval",
+            f"search.interval must be < run.max_episodes ({run.max_episodes}), got {search.interval}",
+        )
     for axis, values in grid.items() if space else ():
         if len(values) > 1 and axis not in space:  # [space] overrides its axes
             advice = f"with search.method = {_show(method)} give one, or search it in [space]"
-            return f"grid.{_grid_name(axis, values)} has {len(values)} values; {advice}"
+            key = f"grid.{_grid_name(axis, values)}"
+            return key, f"{key} has {len(values)} values; {advice}"
     return None
 
 
@@ -610,18 +620,6 @@ def _grid_name(axis: str, values: tuple[Any, ...]) -> str:
     their product (the one that varies), else the axis."""
     product = _product(values) if axis == "discretizer" else None
     return axis if product is None else "bins" if len(product[0]) > 1 else "bounds"
-
-
-def _search_line(text: str, problem: str) -> int | None:
-    """The line of the key that ``problem`` (of :func:`_search_problem`) starts with, e.g.
-    ``search.min_episodes`` or ``grid.gamma``, else of its table."""
-    key = problem.split(" ", 1)[0].strip("[]")
-    discretizer = ("grid.discretizer", "grid.bins", "grid.bounds")
-    for target in (*(discretizer if key in discretizer else (key,)), key.split(".")[0]):
-        line = _find_line(text, target)
-        if line:
-            return line
-    return None
 
 
 def search_changes(saved: SearchConfig, given: SearchConfig) -> str:
@@ -867,6 +865,9 @@ class SweepConfig:
             without ``[space]``.
         source: where the config came from (file path or ``"<string>"``); not
             compared by ``==``.
+        lines: the line of every table and key of the file, by dotted path
+            (:func:`_key_lines`, empty for a config not parsed from text): error
+            messages name ``source:line`` from it; not compared by ``==``.
     """
 
     run: RunConfig
@@ -875,6 +876,7 @@ class SweepConfig:
     search: SearchConfig = SearchConfig()
     space: dict[str, Dimension] = dataclasses.field(default_factory=dict)
     source: str = dataclasses.field(default="<string>", compare=False)
+    lines: dict[str, int] = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @property
     def num_configs(self) -> int:
@@ -907,20 +909,15 @@ def grid_entry(config: SweepConfig, field: str, values: dict[str, Any]) -> str |
 def place(config: SweepConfig, entry: str | None) -> str:
     """``source:line`` of a grid entry such as ``"grid.gamma[1]"`` (or a
     ``[space]`` key such as ``"space.gamma"``) in the file the config came
-    from, or just ``source`` where the line is unknown."""
-    if entry is None:
-        return config.source
-    try:
-        text = Path(config.source).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError):
-        return config.source
-    target = entry.split("[", 1)[0]
-    line = _find_line(text, target)
-    if line is None and target == "grid.discretizer":
-        line = _find_line(text, "grid.bins") or _find_line(text, "grid.bounds")
-    if line is None and target in ("space.bins", "space.discretizer"):
-        line = _find_line(text, "space.discretizer" if target == "space.bins" else "space.bins")
+    from (:attr:`SweepConfig.lines`), or just ``source`` where the line is unknown."""
+    line = None if entry is None else _line(config.lines, entry.split("[", 1)[0])
     return f"{config.source}:{line}" if line else config.source
+
+
+def _located(config: SweepConfig, key: str, message: str) -> str:
+    """``message`` prefixed by the ``source:line`` of ``key``, or of its table where the key is not in the file."""
+    line = _line(config.lines, key) or _line(config.lines, key.split(".")[0])
+    return f"{config.source}:{line}: {message}" if line else f"{config.source}: {message}"
 
 
 # ------------------------------------------------------------------------ parsing
@@ -969,25 +966,45 @@ def _dotted(text: str) -> str:
     return ".".join(part.strip().strip("\"'").strip() for part in text.split("."))
 
 
-def _find_line(text: str, target: str) -> int | None:
-    """Line (1-based) where dotted key ``target`` (or its table header) is defined.
+def _key_lines(text: str) -> dict[str, int]:
+    """The line (1-based) of every table header and key of TOML ``text``, by dotted path
+    (``"grid"``, ``"grid.gamma"``, ``"space.alpha.low"``), the first where one repeats,
+    in file order: computed once when a file is parsed (:attr:`SweepConfig.lines`).
 
-    A cheap scan, not a TOML parser: good for ordinary files, may miss odd ones.
+    A scan of the lines, not a TOML parser: it finds what ordinary files hold
+    (headers and ``key = value`` lines), not keys inside inline tables or arrays.
     """
+    lines: dict[str, int] = {}
     header = ""
     for lineno, line in enumerate(text.splitlines(), 1):
         match = _HEADER_RE.match(line)
         if match:
             header = _dotted(match.group(1))
-            if header == target or header.startswith(target + "."):
-                return lineno
+            lines.setdefault(header, lineno)
             continue
         match = _KEY_RE.match(line)
         if match:
             key = _dotted(match.group(1))
-            full = f"{header}.{key}" if header else key
-            if full == target or full.startswith(target + "."):
-                return lineno
+            lines.setdefault(f"{header}.{key}" if header else key, lineno)
+    return lines
+
+
+_LINE_ALIASES = {
+    "grid.discretizer": ("grid.bins", "grid.bounds"),
+    "grid.bins": ("grid.discretizer", "grid.bounds"),
+    "grid.bounds": ("grid.discretizer", "grid.bins"),
+    "space.bins": ("space.discretizer",),
+    "space.discretizer": ("space.bins",),
+}
+"""Keys that give the same axis: where one is not in the file, the line of another is the place."""
+
+
+def _line(lines: dict[str, int], key: str) -> int | None:
+    """The line of dotted ``key`` (or the first key under it, or of an alias) in :func:`_key_lines`' map."""
+    for target in (key, *_LINE_ALIASES.get(key, ())):
+        for path, line in lines.items():
+            if path == target or path.startswith(target + "."):
+                return line
     return None
 
 
@@ -1033,9 +1050,10 @@ def parse_config(text: str, source: str = "<string>", *, check_search: bool = Tr
         ConfigError: with a one-line message naming ``source`` and the place.
     """
     data = _load_toml(text, source)
+    lines = _key_lines(text)
 
     def error(message: str, target: str) -> ConfigError:
-        line = _find_line(text, target)
+        line = _line(lines, target)
         return ConfigError((f"{source}:{line}: {message}" if line else f"{source}: {message}").replace("\n", " "))
 
     sections = ("run", "grid", "search", "space")
@@ -1073,11 +1091,10 @@ def parse_config(text: str, source: str = "<string>", *, check_search: bool = Tr
     space, problem = _space(parsed.space, config.grid)
     if problem:
         raise error(problem, "space.bins")
-    config = dataclasses.replace(config, space=space)
+    config = dataclasses.replace(config, space=space, lines=lines)
     problem = _search_problem(config.run, config.search, space, config.grid) if check_search else None
     if problem:
-        line = _search_line(text, problem)
-        raise ConfigError(f"{source}:{line}: {problem}" if line else f"{source}: {problem}")
+        raise ConfigError(_located(config, *problem))
     return config
 
 
@@ -1145,12 +1162,8 @@ def with_overrides(
     problem = _search_problem(new_run, new_search, config.space, config.grid)
     if problem:
         if problem != _search_problem(config.run, config.search, config.space, config.grid):
-            raise ConfigError(f"override: {problem}")
-        try:
-            line = _search_line(Path(config.source).read_text(encoding="utf-8"), problem)
-        except (OSError, UnicodeDecodeError):
-            line = None
-        raise ConfigError(f"{config.source}:{line}: {problem}" if line else f"{config.source}: {problem}")
+            raise ConfigError(f"override: {problem[1]}")
+        raise ConfigError(_located(config, *problem))
     return dataclasses.replace(config, run=new_run, search=new_search)
 
 

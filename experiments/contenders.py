@@ -8,7 +8,7 @@ repeated by :meth:`timeit.Timer.autorange`, then one correction from the first
 timed run), times ``--repeats`` runs and returns the result row;
 :func:`child_entry` is the subprocess's entry point. The JAX contenders'
 per-episode records hold every episode ``T`` steps can end (:func:`episodes_for`).
-Importing this module imports neither JAX nor any peer's package.
+Importing this module starts no JAX backend and imports no peer's package.
 """
 
 from __future__ import annotations
@@ -23,10 +23,15 @@ import time
 import timeit
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cartq_jax._errors import InputError
 from cartq_jax.discretize import BOXES_162_EDGES
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from cartq_jax.hparams import HParams, Shapes
 
 _COARSE_BOUNDS = ((-4.8, 4.8), (-0.5, 0.5), (-0.418879, 0.418879), (-0.872665, 0.872665))
 METHODS: dict[str, dict[str, Any]] = {
@@ -202,8 +207,8 @@ class Run:
     """
 
     seconds: float
-    steps: Any
-    episodes: Any
+    steps: np.ndarray
+    episodes: np.ndarray
     return_sum: float
     compile_s: float = 0.0
 
@@ -233,7 +238,7 @@ def _peak_rss_mb(who: int = resource.RUSAGE_SELF) -> float:
     return rss / (2**20 if sys.platform == "darwin" else 2**10)
 
 
-def method_hparams(method: str | None, steps: int, **budget):
+def method_hparams(method: str | None, steps: int, **budget: int) -> HParams:
     """One agent's :class:`cartq_jax.HParams`: the paper's Q-learning agent
     (``method`` None) or ``METHODS[method]``, records for :func:`episodes_for`
     ``steps``, checked by :func:`cartq_jax.validate`."""
@@ -246,7 +251,7 @@ def method_hparams(method: str | None, steps: int, **budget):
     return hp
 
 
-def agent_info(hparams, shapes) -> dict[str, Any]:
+def agent_info(hparams: HParams, shapes: Shapes) -> dict[str, Any]:
     """What a cartq_jax run trained, read back from its stacked ``hparams``
     (first agent) and the ``shapes`` it compiled."""
     import numpy as np
@@ -275,7 +280,7 @@ def agent_info(hparams, shapes) -> dict[str, Any]:
     }
 
 
-def _train_keys(agents: int):
+def _train_keys(agents: int) -> tuple[np.ndarray, np.ndarray]:
     """The agents' training keys as a sweep of one configuration with ``agents`` seeds has them."""
     from cartq_jax.sweep import agents as agents_lib
 

@@ -551,8 +551,9 @@ def gymnax_run(agents: int, steps: int, seed: int = 0):
 def gymnax_cartpole(agents: int, steps: int, seed: int = 0) -> dict:
     """gymnax's ``CartPole-v1`` with cartq_jax's agent functions, vmapped and
     sharded over every local device, with XLA's default settings."""
-    seconds, t, episodes, return_sums = gymnax_run(agents, steps, seed)
-    return _result(t.sum(), seconds, _gymnax_program(agents, steps, seed)[1], episodes.sum(), return_sums.sum())
+    run, compile_s = _gymnax_program(agents, steps, seed)
+    seconds, t, episodes, return_sums = run()
+    return _result(t.sum(), seconds, compile_s, episodes.sum(), return_sums.sum())
 
 
 CONTENDER_FUNCS = {

@@ -310,25 +310,20 @@ class Encoding:
 
     @classmethod
     def of(cls, space: dict[str, Any]) -> Encoding:
-        from cartq_jax.sweep.config import Choices, Range, ScheduleSpace
+        """The encoding of ``space`` as :func:`~cartq_jax.sweep.config.space_params` flattens it."""
+        from cartq_jax.sweep.config import Choices
 
         columns, kinds, lows, highs, logs, counts = [], [], [], [], [], []
-
-        def add(name, dim, kind, low, high, log, count):
-            columns.append((name, dim))
-            kinds.append(kind), lows.append(low), highs.append(high), logs.append(log), counts.append(count)
-
         for name, dim in space.items():
-            if isinstance(dim, Range):
-                add(name, dim, INTEGER if dim.integer else CONTINUOUS, dim.low, dim.high, dim.log, 1)
-            elif isinstance(dim, Choices):
+            columns.append((name, dim))
+            if isinstance(dim, Choices):
                 # The representation shapes the Q-table: members keep theirs.
-                kind = FIXED if name in SHAPING_KEYS else ORDINAL
-                add(name, dim, kind, 0.0, len(dim.values) - 1.0, False, len(dim.values))
-            elif isinstance(dim, ScheduleSpace):
-                for pname, p in dim.params:
-                    if isinstance(p, Range):
-                        add(f"{name}.{pname}", p, INTEGER if p.integer else CONTINUOUS, p.low, p.high, p.log, 1)
+                kinds.append(FIXED if name in SHAPING_KEYS else ORDINAL)
+                lows.append(0.0), highs.append(len(dim.values) - 1.0), logs.append(False)
+                counts.append(len(dim.values))
+            else:
+                kinds.append(INTEGER if dim.integer else CONTINUOUS)
+                lows.append(dim.low), highs.append(dim.high), logs.append(dim.log), counts.append(1)
         return cls(tuple(columns), make_dims(kinds, lows, highs, logs, counts))
 
     def sample(self, row: np.ndarray) -> dict[str, Any]:
@@ -400,7 +395,9 @@ class PBTScheduler(SeedGroups):
     def __init__(self, config, build):
         s, run = config.search, config.run
         super().__init__(run.seeds, s.metric, METRICS[s.metric])
-        self.encoding = Encoding.of(config.space)
+        from cartq_jax.sweep.config import space_params
+
+        self.encoding = Encoding.of(space_params(config))
         self.build = build
         self.members = s.trials
         self.quantile, self.resample_probability = s.quantile, s.resample_probability

@@ -51,7 +51,7 @@ from cartq_jax import _files
 from cartq_jax.engine.scheduler import SeedGroups, Stop, Work
 from cartq_jax.hparams import HParams
 from cartq_jax.sweep import halving
-from cartq_jax.sweep.config import Choices, Range, ScheduleSpace, SweepConfig
+from cartq_jax.sweep.config import Choices, Range, SweepConfig, space_params
 
 if TYPE_CHECKING:  # Optuna is imported when a search starts, not with cartq_jax
     import optuna
@@ -115,29 +115,19 @@ def _choice_label(value: Any) -> Any:
     return json.dumps(value, separators=(",", ":"))
 
 
-def suggest(trial: optuna.trial.Trial, space: dict[str, Any]) -> dict[str, Any]:
-    """Draw one configuration from ``space`` through Optuna's define-by-run
-    calls; returns the sample :func:`cartq_jax.sweep.config.space_values` takes
-    (a choice's own value, not its label)."""
+def suggest(trial: optuna.trial.Trial, space: dict[str, Range | Choices]) -> dict[str, Any]:
+    """Draw one configuration of ``space`` (:func:`cartq_jax.sweep.config.space_params`' flat form)
+    through Optuna's define-by-run calls; returns the sample :func:`cartq_jax.sweep.config.space_values`
+    takes (a choice's own value, not its label)."""
     sample: dict[str, Any] = {}
-
-    def draw(name: str, dim: Range) -> float | int:
-        if dim.integer:
-            return int(trial.suggest_int(name, int(dim.low), int(dim.high), log=dim.log))
-        return float(trial.suggest_float(name, dim.low, dim.high, log=dim.log))
-
     for name, dim in space.items():
-        if isinstance(dim, Range):
-            sample[name] = draw(name, dim)
-        elif isinstance(dim, Choices):
+        if isinstance(dim, Choices):
             labels = [_choice_label(v) for v in dim.values]
             sample[name] = dim.values[labels.index(trial.suggest_categorical(name, labels))]
-        elif isinstance(dim, ScheduleSpace):
-            for pname, p in dim.params:
-                if isinstance(p, Range):
-                    sample[f"{name}.{pname}"] = draw(f"{name}.{pname}", p)
-        else:  # pragma: no cover - config.py makes only these
-            raise TypeError(f"space.{name}: {type(dim).__name__}")
+        elif dim.integer:
+            sample[name] = int(trial.suggest_int(name, int(dim.low), int(dim.high), log=dim.log))
+        else:
+            sample[name] = float(trial.suggest_float(name, dim.low, dim.high, log=dim.log))
     return sample
 
 
@@ -238,7 +228,7 @@ class OptunaScheduler(SeedGroups):
         optuna = _optuna()
         s, run = config.search, config.run
         super().__init__(run.seeds, s.metric, halving.METRICS[s.metric], s.rung_metric)
-        self.space, self.build, self.study_path = config.space, build, study_path
+        self.space, self.build, self.study_path = space_params(config), build, study_path
         self.trials_wanted = s.trials
         self.budget = s.agent_steps
         self.max_episodes = run.max_episodes

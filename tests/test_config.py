@@ -640,7 +640,7 @@ def test_grid_entry():
 def test_every_run_field_has_a_docstring():
     import ast
 
-    import cartq_jax.sweep.config as module
+    import cartq_jax.sweep.config.schema as module
 
     tree = ast.parse(inspect.getsource(module))
     (cls,) = [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "RunConfig"]

@@ -317,7 +317,9 @@ def test_every_search_field_has_a_docstring():
     import ast
     import inspect
 
-    tree = ast.parse(inspect.getsource(config_lib))
+    from cartq_jax.sweep.config import schema
+
+    tree = ast.parse(inspect.getsource(schema))
     (cls,) = [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "SearchConfig"]
     documented = {
         node.target.id  # type: ignore[union-attr]

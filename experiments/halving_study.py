@@ -92,29 +92,25 @@ class Args:
 
 
 def _configs(args: Args):
+    """The study's three sweeps, each checked as a grid file is (``with_overrides``; a bad
+    ``--min-episodes`` is one line starting ``override:``)."""
     from cartq_jax.sweep import config as config_lib
-    from cartq_jax.sweep.config import load_config
 
-    base = load_config(args.config) if args.config else presets.load_preset("default")
-    run = dataclasses.replace(base.run, seeds=TUNING_SEEDS)
-    grid = dataclasses.replace(
-        base, run=run, search=config_lib.SearchConfig(method="grid", heldout_seeds=HELDOUT_SEEDS)
+    base = config_lib.load_config(args.config) if args.config else presets.load_preset("default")
+    base = dataclasses.replace(base, search=config_lib.SearchConfig())
+    grid = config_lib.with_overrides(
+        base, run={"seeds": TUNING_SEEDS}, search={"method": "grid", "heldout_seeds": HELDOUT_SEEDS}
     )
-    halving = dataclasses.replace(
+    halving = config_lib.with_overrides(
         grid,
-        search=config_lib.SearchConfig(
-            method="halving",
-            min_episodes=args.min_episodes,
-            reduction_factor=args.reduction_factor,
-            heldout_seeds=HELDOUT_SEEDS,
-        ),
+        search={
+            "method": "halving",
+            "min_episodes": args.min_episodes,
+            "reduction_factor": args.reduction_factor,
+        },
     )
-    caveat_run = dataclasses.replace(
-        base.run, seeds=args.caveat_seeds, first_seed=TUNING_SEEDS + HELDOUT_SEEDS, eval_episodes=0
-    )
-    caveat = dataclasses.replace(base, run=caveat_run, search=config_lib.SearchConfig())
-    for c in (grid, halving, caveat):
-        config_lib.parse_config(config_lib.to_toml(c))  # the same checks as a grid file
+    caveat_run = {"seeds": args.caveat_seeds, "first_seed": TUNING_SEEDS + HELDOUT_SEEDS, "eval_episodes": 0}
+    caveat = config_lib.with_overrides(base, run=caveat_run)
     return grid, halving, caveat
 
 

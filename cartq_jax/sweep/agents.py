@@ -11,6 +11,8 @@ hyperparameters.
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 from typing import Any
 
 import jax
@@ -19,37 +21,27 @@ import numpy as np
 from cartq_jax import hparams as hparams_lib
 from cartq_jax._errors import InputError
 from cartq_jax.env import EnvParams
-from cartq_jax.hparams import HParams
+from cartq_jax.hparams import HParams, make_hparams
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep.config import RunConfig, SweepConfig
+
+_AGENT_PARAMS = tuple(name for name in config_lib.PARAMS if name not in config_lib.ENV_PARAMS)
+"""The configuration keys that are :func:`~cartq_jax.hparams.make_hparams` arguments (the rest are the rules')."""
+
+_RUN_PARAMS = tuple(
+    field.name for field in dataclasses.fields(RunConfig) if field.name in inspect.signature(make_hparams).parameters
+)
+"""The ``[run]`` fields that are :func:`~cartq_jax.hparams.make_hparams` arguments (the episode budget, the
+step budget, the threshold and whether it stops training)."""
 
 
 def hparams_for(config: dict[str, Any], run: RunConfig) -> HParams:
     """One agent's hyperparameters from an expanded configuration dict."""
     env = EnvParams(**{k: config[k] for k in config_lib.ENV_PARAMS}, max_steps_in_episode=run.max_episode_steps)
-    return hparams_lib.make_hparams(
-        alpha=config["alpha"],
-        epsilon=config["epsilon"],
-        gamma=config["gamma"],
-        bins=config["bins"],
-        bounds=hparams_lib.PAPER_BOUNDS if config["bounds"] is None else config["bounds"],
-        bootstrap_terminal=config["bootstrap_terminal"],
-        q_init=config["q_init"],
-        algorithm=config["algorithm"],
-        n_step=config["n_step"],
-        lambda_=config["lambda_"],
-        exploration=config["exploration"],
-        temperature=config["temperature"],
-        tilings=config["tilings"],
-        edges=config["edges"],
-        shaping_x=config["shaping_x"],
-        shaping_theta=config["shaping_theta"],
-        env=env,
-        max_episodes=run.max_episodes,
-        total_steps=run.total_steps,
-        threshold=run.threshold,
-        stop_on_threshold=run.stop_on_threshold,
-    )
+    agent = {name: config[name] for name in _AGENT_PARAMS}
+    if agent["bounds"] is None:  # explicit edges: make_hparams reads no bounds
+        agent["bounds"] = hparams_lib.PAPER_BOUNDS
+    return make_hparams(**agent, **{name: getattr(run, name) for name in _RUN_PARAMS}, env=env)
 
 
 def agent_keys(master_seed: int, num_configs: int, seeds: int, first_seed: int = 0) -> tuple[jax.Array, jax.Array]:

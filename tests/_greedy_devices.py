@@ -25,7 +25,7 @@ hp, shapes, tables, keys = _trained()
 eval_keys = np.asarray(jax.random.key_data(keys))
 trainer = stream.SlotTrainer(shapes, 100, hp, eval_keys, eval_keys, 16, episodes)
 agents = np.arange(len(tables))
-means, stds = trainer.evaluate(agents, tables)
+means, stds, _ = trainer.evaluate(agents, tables)
 reference = jax.jit(functools.partial(evaluate_batch, shapes=shapes, num_episodes=episodes, env_params=env.EnvParams()))
 returns, lengths = jax.device_get(reference(keys, tables, hp))
 print(

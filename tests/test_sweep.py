@@ -418,7 +418,12 @@ def test_default_run_with_no_arguments_names_its_folder(tmp_path):
         assert isinstance(meta[field], kind), field
     assert meta["agent_steps"] == int(results.dataset["steps"].sum())
     assert meta["agent_steps_per_s"] > 0 and meta["timings_s"]["train"] > 0
-    assert set(meta["timings_s"]) == {"compile", "train", "eval"}
+    assert set(meta["timings_s"]) == {"compile", "train", "eval", "eval_compile", "plots"}
+    # Evaluation's own seconds and steps: every greedy step counted once (a return is a length).
+    steps = float(results.dataset.eval_mean.astype("float64").sum()) * 100
+    assert meta["eval_agent_steps"] == pytest.approx(steps, rel=1e-5)
+    rate = meta["eval_agent_steps"] / meta["timings_s"]["eval"]
+    assert meta["eval_agent_steps_per_s"] == pytest.approx(rate, rel=1e-2)
     ds = results.dataset
     assert ((ds.eval_mean >= 8) & (ds.eval_mean <= 500)).all()  # CartPole-v1: 8 to 500 steps
     assert ((ds.eval_std >= 0) & (ds.eval_std <= 250)).all()

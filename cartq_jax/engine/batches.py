@@ -107,12 +107,27 @@ class AgentResults:
 
 @dataclasses.dataclass
 class Timings:
-    """Wall-clock seconds and work done."""
+    """Wall-clock seconds and work done.
+
+    Attributes:
+        compile_s, train_s: The slowest executor's seconds waiting for training
+            programs, and training (the rounds' bookkeeping included).
+        eval_s, eval_compile_s: The slowest executor's seconds in greedy
+            evaluation, and waiting for its program (compiled, or loaded from
+            the compilation cache).
+        plots_s: The seconds the parent drew the plots, while the workers
+            evaluated.
+        agent_steps, eval_agent_steps: Environment steps of training, and of
+            greedy evaluation.
+    """
 
     compile_s: float = 0.0
     train_s: float = 0.0
     eval_s: float = 0.0
+    eval_compile_s: float = 0.0
+    plots_s: float = 0.0
     agent_steps: int = 0
+    eval_agent_steps: int = 0
     batches: int = 0
     batch_size: int = 0
     resumed: bool = False
@@ -120,6 +135,10 @@ class Timings:
     @property
     def agent_steps_per_s(self) -> float:
         return self.agent_steps / self.train_s if self.train_s > 0 else float("nan")
+
+    @property
+    def eval_agent_steps_per_s(self) -> float:
+        return self.eval_agent_steps / self.eval_s if self.eval_s > 0 else float("nan")
 
 
 def over_budget(bytes_per_agent: int, budget_bytes: int) -> str:

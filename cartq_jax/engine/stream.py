@@ -414,15 +414,18 @@ class SlotTrainer:
             pad = pad + pad  # the sum of both tables' untouched rows
         return classes_lib.to_union(policy, self.shapes, self.union, pad)
 
-    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
         """Greedy returns of ``agents`` (at most :data:`~cartq_jax.engine.greedy.GROUP`)
         with tables ``policies`` under the official CartPole-v1 rules, with
-        their evaluation keys: mean and std per agent.
+        their evaluation keys: mean and std per agent, and the seconds spent,
+        ``{"compile": ..., "eval": ...}`` (the program compiles, or loads from
+        the compilation cache, on the first call; the rest is evaluating).
 
         The agents are split over the devices, and each device plays its
         share with the one-device program of ``GROUP`` rows (the rows past its
         share are not played), so an agent's returns are the same on any
         number of devices and processes."""
+        started = time.perf_counter()
         n, devices = len(agents), len(self.devices)
         if not 0 < n <= greedy.GROUP:
             raise ValueError(f"evaluate: 1 to {greedy.GROUP} agents at a time, got {n}")
@@ -437,16 +440,19 @@ class SlotTrainer:
             self._put(take(self.hparams, agents[rows])),
             self._put(count),
         )
-        returns = distributed.to_host(self._evaluate_shards(args))
+        seconds = {"compile": 0.0}
+        returns = distributed.to_host(self._evaluate_shards(args, seconds))
         returns = returns.reshape(devices, greedy.GROUP, -1)
         returns = np.concatenate([returns[d, : count[d]] for d in range(devices)])
-        return returns.mean(axis=1), returns.std(axis=1)
+        seconds["eval"] = time.perf_counter() - started - seconds["compile"]
+        return returns.mean(axis=1), returns.std(axis=1), seconds
 
-    def _evaluate_shards(self, args: tuple) -> jax.Array:
+    def _evaluate_shards(self, args: tuple, seconds: dict[str, float]) -> jax.Array:
         """The one-device program run by each of this process's devices on its
         own rows of ``args`` (global arrays over the run's devices); returns
-        (devices * GROUP, episodes) as one global array. Each device needs an
-        executable of its own; they compile side by side."""
+        (devices * GROUP, episodes) as one global array, and adds the seconds
+        spent getting the executables to ``seconds["compile"]``. Each device
+        needs an executable of its own; they compile side by side."""
         leaves, tree = jax.tree.flatten(args)
         options = xla_cpu.chunk_compiler_options(greedy.lanes(), jax.default_backend())
         shares = []
@@ -457,11 +463,13 @@ class SlotTrainer:
         def executable(share: tuple):
             return step.compiled(self._evaluate, share, lambda: self._evaluate.lower(*share).compile(options))
 
+        started = time.perf_counter()
         if len(shares) == 1:
             executables = [executable(shares[0])]
         else:
             with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
                 executables = list(pool.map(executable, shares))
+        seconds["compile"] += time.perf_counter() - started
         outs = [run(*share)[0] for run, share in zip(executables, shares, strict=True)]
         return jax.make_array_from_single_device_arrays((leaves[0].shape[0], outs[0].shape[1]), self.sharding, outs)
 
@@ -554,7 +562,7 @@ class Programs:
         progress = np.concatenate(progress) if progress else np.zeros((0, 3), np.int64)
         return Round(stopped, progress, shots, train_s, compile_s)
 
-    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         return self.evaluator.evaluate(agents, policies)
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import os
 import queue as queue_lib
 import signal
@@ -105,7 +104,7 @@ def stream_agents(
     on_progress: Callable[[stream.Progress], None] | None = None,
     evaluate: bool = True,
     meanwhile: Callable[[stream.Outcome], None] | None = None,
-) -> tuple[stream.Outcome, dict[int, tuple[float, float]], float]:
+) -> tuple[stream.Outcome, dict[int, tuple[float, float]], dict[str, float]]:
     """Train what ``scheduler`` hands out, then evaluate every complete agent.
 
     Args:
@@ -123,9 +122,12 @@ def stream_agents(
             workers evaluate (e.g. to draw plots that need no evaluation).
 
     Returns:
-        ``(outcome, evaluations, eval_s)``: the stream's outcome, each
+        ``(outcome, evaluations, seconds)``: the stream's outcome, each
         complete agent's greedy ``(mean, std)`` (NaN without evaluation
-        episodes) and the seconds evaluating took.
+        episodes), and ``seconds``: ``"eval"`` and ``"compile"``, the slowest
+        executor's seconds evaluating and waiting for the evaluation program
+        (as ``outcome.train_s`` and ``outcome.compile_s`` are training's), and
+        ``"meanwhile"``, the seconds ``meanwhile`` took.
     """
     settings = pool.settings
     layout = shapes if isinstance(shapes, classes.Layout) else classes.Layout.single(shapes, len(keys[0]))
@@ -142,23 +144,34 @@ def stream_agents(
             resume=resume,
             report=on_progress,
         )
-        t0 = time.perf_counter()
-        hook = None if meanwhile is None else functools.partial(meanwhile, outcome)
+        seconds = {"eval": 0.0, "compile": 0.0, "meanwhile": 0.0}
         agents = np.asarray(sorted(outcome.finished), np.int64)
         evaluations = {int(a): (np.nan, np.nan) for a in agents}
+
+        def hook() -> None:
+            if meanwhile is not None:
+                t0 = time.perf_counter()
+                meanwhile(outcome)
+                seconds["meanwhile"] = time.perf_counter() - t0
+
         if evaluate and settings.eval_episodes > 0 and len(agents):
-            evaluations.update(_evaluate(executors, agents, outcome.finished, hook))
-        elif hook is not None:
+            found, spent = _evaluate(executors, agents, outcome.finished, hook)
+            evaluations.update(found)
+            seconds.update(spent)
+        else:
             hook()
-        eval_s = time.perf_counter() - t0
-    return outcome, evaluations, eval_s
+    return outcome, evaluations, seconds
 
 
-def _evaluate(executors, agents: np.ndarray, finished: dict, meanwhile: Callable[[], None] | None) -> dict:
+def _evaluate(
+    executors, agents: np.ndarray, finished: dict, meanwhile: Callable[[], None]
+) -> tuple[dict, dict[str, float]]:
     """Greedy evaluation of ``agents`` in groups of at most :data:`greedy.GROUP`,
     dealt over the executors, every group one program of the same size; all
     groups are queued first, so ``meanwhile`` (e.g. drawing the plots) runs
-    in this process while the workers evaluate."""
+    in this process while the workers evaluate. Returns each agent's
+    ``(mean, std)`` and the slowest executor's seconds evaluating and
+    compiling the evaluation program (``{"eval": ..., "compile": ...}``)."""
     groups = -(-len(agents) // greedy.GROUP)
     groups = -(-groups // len(executors)) * len(executors)
     # Groups of agents of like final training means (how long their episodes
@@ -171,13 +184,13 @@ def _evaluate(executors, agents: np.ndarray, finished: dict, meanwhile: Callable
             executor = executors[i % len(executors)]
             executor.send_evaluate(part, np.stack([finished[a].policy for a in part]))
             sent.append((part, executor))
-    if meanwhile is not None:
-        meanwhile()
-    out = {}
+    meanwhile()
+    out, busy = {}, {id(e): {"eval": 0.0, "compile": 0.0} for e in executors}
     for part, executor in sent:
-        means, stds = executor.receive_evaluate()
+        means, stds, seconds = executor.receive_evaluate()
+        busy[id(executor)] = {k: v + seconds[k] for k, v in busy[id(executor)].items()}
         out.update({int(a): (m, s) for a, m, s in zip(part, means, stds, strict=True)})
-    return out
+    return out, {k: max(b[k] for b in busy.values()) for k in ("eval", "compile")}
 
 
 def results_of(outcome: stream.Outcome, evaluations: dict, agents: np.ndarray, keep_q_tables: bool) -> AgentResults:
@@ -259,7 +272,7 @@ def train_agents(
             nan = {int(a): (np.nan, np.nan) for a in everyone}
             while_evaluating(results_of(outcome, nan, everyone, settings.keep_q_tables))
 
-    outcome, evaluations, eval_s = stream_agents(
+    outcome, evaluations, seconds = stream_agents(
         Scheduler(stacked.max_episodes),
         stacked,
         keys,
@@ -270,7 +283,8 @@ def train_agents(
         on_progress=report,
         meanwhile=meanwhile,
     )
-    timings.compile_s, timings.train_s, timings.eval_s = outcome.compile_s, outcome.train_s, eval_s
+    timings.compile_s, timings.train_s = outcome.compile_s, outcome.train_s
+    timings.eval_s, timings.eval_compile_s, timings.plots_s = seconds["eval"], seconds["compile"], seconds["meanwhile"]
     if not distributed.is_coordinator():
         return None, timings, shapes
     results = results_of(outcome, evaluations, everyone, settings.keep_q_tables)
@@ -281,6 +295,8 @@ def train_agents(
         tables = [outcome.finished[int(a)].policy for a in chosen]
         results.q_tables = np.stack(tables) if tables else np.zeros((0, *like.shape), like.dtype)
     timings.agent_steps = int(results.steps.sum())
+    # Greedy episodes run under the official rules, one reward per step: the returns are the lengths.
+    timings.eval_agent_steps = round(float(np.nansum(results.eval_mean.astype(np.float64))) * settings.eval_episodes)
     return results, timings, shapes
 
 

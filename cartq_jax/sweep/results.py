@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import platform
 import subprocess
 import zipfile
@@ -341,9 +342,14 @@ def metadata(run: RunConfig, timings: Timings, devices: list, num_configs: int, 
             "compile": round(timings.compile_s, 3),
             "train": round(timings.train_s, 3),
             "eval": round(timings.eval_s, 3),
+            "eval_compile": round(timings.eval_compile_s, 3),
+            "plots": round(timings.plots_s, 3),
         },
         "agent_steps": timings.agent_steps,
         "agent_steps_per_s": round(timings.agent_steps_per_s, 1),
+        "eval_agent_steps": timings.eval_agent_steps,
+        # None without evaluation (eval_episodes = 0): JSON has no NaN.
+        "eval_agent_steps_per_s": round(rate, 1) if math.isfinite(rate := timings.eval_agent_steps_per_s) else None,
         "jax_backend": jax.default_backend(),
         **extra,
     }

@@ -301,7 +301,7 @@ class SweepConfig:
         source: where the config came from (file path or ``"<string>"``); not
             compared by ``==``.
         lines: the line of every table and key of the file, by dotted path
-            (:func:`_key_lines`, empty for a config not parsed from text): error
+            (:func:`.text._key_lines`, empty for a config not parsed from text): error
             messages name ``source:line`` from it; not compared by ``==``.
     """
 

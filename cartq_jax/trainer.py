@@ -32,6 +32,8 @@ Q-table (``shapes.num_states * 2`` floats) and the per-episode records
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -39,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cartq_jax import agent, counter_rng, env, learning, schedules
+from cartq_jax._fp import after
 from cartq_jax._struct import pytree_dataclass, replace
 from cartq_jax.discretize import Discretizer, make_discretizer, state_index, tile_offsets
 from cartq_jax.hparams import HParams, Shapes
@@ -437,6 +440,61 @@ def end_of_episode(
     )
 
 
+def restart(
+    stepped: TrainState,
+    state: TrainState,
+    done: jax.Array,
+    start: env.EnvState,
+    rows_of: Callable[[tuple[jax.Array, ...]], jax.Array],
+    schedule_values: tuple[Callable[[jax.Array], jax.Array], ...],
+    hparams: HParams,
+    shapes: Shapes,
+) -> TrainState:
+    """Step 5, for the reference and the engine alike: ``stepped`` (the state
+    after step 4) with the episode ``done`` ended, unchanged where it is not.
+    The episode's return and length are recorded, the rolling window and the
+    threshold move (:func:`end_of_episode`), the environment restarts from
+    ``start`` (its table rows ``rows_of(env.state_values(start))``), and ε, α
+    and τ take their next episode's values (``schedule_values``: ε's, α's and
+    τ's value at an episode count).
+
+    ``state`` is the state before the step (its records, window and episode
+    count). Past the end of the records the write is dropped: an agent stops
+    once its episode budget is spent."""
+    episode_return = stepped.episode_return
+    record = jnp.where(done, state.episode, shapes.max_episodes)
+    ended = end_of_episode(state, done, episode_return, hparams, shapes)
+    recorded = after(episode_return, ended.leaving)  # the record write waits for the read: no copy of the records
+    length = stepped.env_state.time.astype(recorded.dtype)
+    finished = ended.finished
+    epsilon, alpha, temperature = schedule_values
+
+    def on_done(new, old):
+        return jnp.where(done, new, old)
+
+    return replace(
+        stepped,
+        env_state=env.reset_where(done, start, stepped.env_state),
+        state_row=on_done(rows_of(env.state_values(start)), stepped.state_row),
+        episode=finished,
+        episode_return=on_done(0.0, episode_return),
+        records=state.records.at[record].set(jnp.stack([recorded, length]), mode="drop"),
+        recent_sum=ended.recent_sum,
+        episodes_to_threshold=ended.episodes_to_threshold,
+        steps_to_threshold=ended.steps_to_threshold,
+        epsilon=on_done(epsilon(finished), state.epsilon),
+        alpha=on_done(alpha(finished), state.alpha),
+        temperature=on_done(temperature(finished), state.temperature),
+    )
+
+
+_STEPPED = (
+    "q_table", "buffer", "env_state", "state_row", "next_action", "step", "episode", "episode_return", "records",
+    "recent_sum", "episodes_to_threshold", "steps_to_threshold", "epsilon", "alpha", "temperature",
+)  # fmt: skip
+"""The fields a step changes (all but the key)."""
+
+
 def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
     """One environment step of one agent (see the module docstring).
 
@@ -450,38 +508,23 @@ def step(state: TrainState, hparams: HParams, shapes: Shapes) -> TrainState:
         return state_rows(discs, jnp.stack(obs), hparams, shapes)
 
     moved = act_and_learn(state, hparams, shapes, draws, rows_of, active)
-    episode_return = state.episode_return + moved.reward
-
-    # The episode's end: record, roll the window, check the threshold, restart.
-    done = moved.done
-    ended = end_of_episode(state, done, episode_return, hparams, shapes)
-    finished = ended.finished
-    length = moved.env_state.time.astype(episode_return.dtype)
-    records = jnp.where(
-        done, state.records.at[state.episode].set(jnp.stack([episode_return, length]), mode="drop"), state.records
-    )
-    start_obs, start = env.start_from_uniform(start_uniforms)
-    new = dict(
+    stepped = replace(
+        state,
         q_table=moved.q_table,
         buffer=moved.buffer,
-        env_state=env.reset_where(done, start, moved.env_state),
-        state_row=jnp.where(done, state_rows(discs, start_obs, hparams, shapes), moved.next_rows),
+        env_state=moved.env_state,
+        state_row=moved.next_rows,
         next_action=moved.next_action,
         step=state.step + 1,
-        episode=finished,
-        episode_return=jnp.where(done, 0.0, episode_return),
-        records=records,
-        recent_sum=ended.recent_sum,
-        episodes_to_threshold=ended.episodes_to_threshold,
-        steps_to_threshold=ended.steps_to_threshold,
-        epsilon=jnp.where(done, schedules.value(hparams.epsilon, finished), state.epsilon),
-        alpha=jnp.where(done, schedules.value(hparams.alpha, finished), state.alpha),
-        temperature=jnp.where(done, schedules.value(hparams.temperature, finished), state.temperature),
+        episode_return=state.episode_return + moved.reward,
     )
+    start = env.start_from_uniform(start_uniforms)[1]
+    values = tuple(functools.partial(schedules.value, s) for s in (hparams.epsilon, hparams.alpha, hparams.temperature))
+    new = restart(stepped, state, moved.done, start, rows_of, values, hparams, shapes)
     # An inactive agent keeps every field; the key never changes.
     keep = {
-        name: jax.tree.map(lambda n, o: jnp.where(active, n, o), value, getattr(state, name))
-        for name, value in new.items()
+        name: jax.tree.map(lambda n, o: jnp.where(active, n, o), getattr(new, name), getattr(state, name))
+        for name in _STEPPED
     }
     return replace(state, **keep)
 

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cartq_jax import counter_rng, env, schedules
-from cartq_jax._fp import MIN_AGENTS_PER_DEVICE, after, min_agents_per_device
+from cartq_jax._fp import MIN_AGENTS_PER_DEVICE, min_agents_per_device
 from cartq_jax._struct import replace
 from cartq_jax.discretize import Discretizer
 from cartq_jax.engine import xla_cpu
@@ -51,9 +51,9 @@ from cartq_jax.trainer import (
     TrainState,
     act_and_learn,
     discretizers,
-    end_of_episode,
     init,
     is_active,
+    restart,
     tiling_rows,
 )
 
@@ -206,33 +206,11 @@ def _step(state: TrainState, loop: _Loop, axis_name: str | None) -> TrainState:
 
 def _end_episodes(stepped: TrainState, state: TrainState, done: jax.Array, start_words, loop: _Loop) -> TrainState:
     """``stepped`` with the episode that ``done`` ended (unchanged where
-    ``done`` is False): restart, record, roll the window, next ε, α and τ."""
-    hparams, shapes = loop.hparams, loop.shapes
+    ``done`` is False): :func:`cartq_jax.trainer.restart`, from the start
+    state of ``start_words``, with the per-lane scalar schedules."""
     start = env.start_from_uniform(_uniforms(start_words))[1]
-    episode_return = stepped.episode_return
-    record = jnp.where(done, state.episode, shapes.max_episodes)
-    ended = end_of_episode(state, done, episode_return, hparams, shapes)
-    recorded = after(episode_return, ended.leaving)  # the record write waits for the read: no copy of the records
-    length = stepped.env_state.time.astype(recorded.dtype)
-    finished = ended.finished
-
-    def on_done(new, old):
-        return jnp.where(done, new, old)
-
-    return replace(
-        stepped,
-        env_state=env.reset_where(done, start, stepped.env_state),
-        state_row=on_done(loop.rows(env.state_values(start)), stepped.state_row),
-        episode=finished,
-        episode_return=on_done(0.0, episode_return),
-        records=state.records.at[record].set(jnp.stack([recorded, length]), mode="drop"),
-        recent_sum=ended.recent_sum,
-        episodes_to_threshold=ended.episodes_to_threshold,
-        steps_to_threshold=ended.steps_to_threshold,
-        epsilon=on_done(loop.epsilon.value(finished), state.epsilon),
-        alpha=on_done(loop.alpha.value(finished), state.alpha),
-        temperature=on_done(loop.temperature.value(finished), state.temperature),
-    )
+    values = (loop.epsilon.value, loop.alpha.value, loop.temperature.value)
+    return restart(stepped, state, done, start, loop.rows, values, loop.hparams, loop.shapes)
 
 
 def _always(hparams: HParams, axis_name: str) -> jax.Array:

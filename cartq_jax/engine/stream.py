@@ -562,7 +562,7 @@ class Programs:
         progress = np.concatenate(progress) if progress else np.zeros((0, 3), np.int64)
         return Round(stopped, progress, shots, train_s, compile_s)
 
-    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
         return self.evaluator.evaluate(agents, policies)
 
 

@@ -17,7 +17,8 @@ A training step, for an agent with state ``s`` (table row ``state_row``):
    cut on termination (unless ``bootstrap_terminal``), not on truncation.
 5. If the episode ended: record its return and length, move the rolling
    window and the threshold bookkeeping on, restart from the start state of
-   this step's draw, and take ε and α for the next episode.
+   this step's draw, and take ε and α for the next episode (:func:`restart`,
+   which the engine calls too).
 
 An agent runs until it spends its episode or step budget, or (with
 ``stop_on_threshold``) reaches its threshold; from then on its state no longer

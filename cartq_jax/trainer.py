@@ -33,6 +33,7 @@ Q-table (``shapes.num_states * 2`` floats) and the per-episode records
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from typing import NamedTuple
@@ -489,10 +490,7 @@ def restart(
     )
 
 
-_STEPPED = (
-    "q_table", "buffer", "env_state", "state_row", "next_action", "step", "episode", "episode_return", "records",
-    "recent_sum", "episodes_to_threshold", "steps_to_threshold", "epsilon", "alpha", "temperature",
-)  # fmt: skip
+_STEPPED = tuple(f.name for f in dataclasses.fields(TrainState) if f.name != "key")
 """The fields a step changes (all but the key)."""
 
 

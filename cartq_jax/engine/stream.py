@@ -440,19 +440,18 @@ class SlotTrainer:
             self._put(take(self.hparams, agents[rows])),
             self._put(count),
         )
-        seconds = {"compile": 0.0}
-        returns = distributed.to_host(self._evaluate_shards(args, seconds))
-        returns = returns.reshape(devices, greedy.GROUP, -1)
+        returns, compile_s = self._evaluate_shards(args)
+        returns = distributed.to_host(returns).reshape(devices, greedy.GROUP, -1)
         returns = np.concatenate([returns[d, : count[d]] for d in range(devices)])
-        seconds["eval"] = time.perf_counter() - started - seconds["compile"]
+        seconds = {"compile": compile_s, "eval": time.perf_counter() - started - compile_s}
         return returns.mean(axis=1), returns.std(axis=1), seconds
 
-    def _evaluate_shards(self, args: tuple, seconds: dict[str, float]) -> jax.Array:
+    def _evaluate_shards(self, args: tuple) -> tuple[jax.Array, float]:
         """The one-device program run by each of this process's devices on its
         own rows of ``args`` (global arrays over the run's devices); returns
-        (devices * GROUP, episodes) as one global array, and adds the seconds
-        spent getting the executables to ``seconds["compile"]``. Each device
-        needs an executable of its own; they compile side by side."""
+        (devices * GROUP, episodes) as one global array, and the seconds spent
+        getting the executables. Each device needs an executable of its own;
+        they compile side by side."""
         leaves, tree = jax.tree.flatten(args)
         options = xla_cpu.chunk_compiler_options(greedy.lanes(), jax.default_backend())
         shares = []
@@ -469,9 +468,10 @@ class SlotTrainer:
         else:
             with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
                 executables = list(pool.map(executable, shares))
-        seconds["compile"] += time.perf_counter() - started
+        compile_s = time.perf_counter() - started
         outs = [run(*share)[0] for run, share in zip(executables, shares, strict=True)]
-        return jax.make_array_from_single_device_arrays((leaves[0].shape[0], outs[0].shape[1]), self.sharding, outs)
+        shape = (leaves[0].shape[0], outs[0].shape[1])
+        return jax.make_array_from_single_device_arrays(shape, self.sharding, outs), compile_s
 
 
 def _evaluate_device(keys, q_tables, hparams, count, *, shapes: Shapes, num_episodes: int, lanes: int):

@@ -14,6 +14,7 @@ one pinned process per core avoids that. Results are identical either way.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import os
@@ -185,10 +186,10 @@ def _evaluate(
             executor.send_evaluate(part, np.stack([finished[a].policy for a in part]))
             sent.append((part, executor))
     meanwhile()
-    out, busy = {}, {id(e): {"eval": 0.0, "compile": 0.0} for e in executors}
+    out, busy = {}, {id(e): collections.Counter() for e in executors}
     for part, executor in sent:
         means, stds, seconds = executor.receive_evaluate()
-        busy[id(executor)] = {k: v + seconds[k] for k, v in busy[id(executor)].items()}
+        busy[id(executor)].update(seconds)
         out.update({int(a): (m, s) for a, m, s in zip(part, means, stds, strict=True)})
     return out, {k: max(b[k] for b in busy.values()) for k in ("eval", "compile")}
 

@@ -1,6 +1,8 @@
 """Test-wide settings: fail on any PRNG key reuse (here and in every subprocess); one persistent compilation
 cache for the whole session (pytest-xdist workers and the CLI subprocesses
-inherit it), never the user's own, removed when the session ends."""
+inherit it), never the user's own, removed when the session ends; and each
+module's shared fixtures built once, on one xdist worker (see
+:func:`pytest_collection_modifyitems`)."""
 
 import os
 import shutil
@@ -17,12 +19,35 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ["JAX_DEBUG_KEY_REUSE"] = "true"
 
 import jax  # noqa: E402  (after the cache folder is set)
+import pytest  # noqa: E402
 
 import cartq_jax  # noqa: E402
 
 cartq_jax.configure()  # the engine's fast path in the test processes, as the CLIs have it
 
 jax.config.update("jax_debug_key_reuse", True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Send every test that uses one of its module's module-scoped fixtures to one xdist worker.
+
+    A module fixture is built once per worker that runs a test needing it. Under xdist's default
+    ``load`` distribution a module's tests are spread over both workers, so each expensive fixture
+    (a recorded training run, a whole sweep in a subprocess) was built twice. With ``--dist
+    loadgroup`` (``pyproject.toml``'s ``addopts``) the tests of one ``xdist_group`` run on one
+    worker, and every other test is still spread one by one.
+    """
+    for item in items:
+        defs = getattr(item, "_fixtureinfo", None)
+        if defs is None:
+            continue
+        shared = [
+            name
+            for name in item.fixturenames
+            if (fixture := defs.name2fixturedefs.get(name)) and fixture[-1].scope == "module"
+        ]
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -270,6 +270,25 @@ def test_a_full_disk_ends_in_one_line_and_resume_completes_the_folder(short_refe
     _assert_resumes_to(out, reference)
 
 
+def test_a_full_disk_while_a_checkpoint_is_written_ends_in_one_line(short_reference, tmp_path):
+    # Checkpoints are written by a background thread while training goes on: its error still ends
+    # the run in one line, with its workers, and leaves no temporary file behind.
+    grid, reference = short_reference
+    out = tmp_path / "full"
+    argv = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out]
+    env = {**os.environ, _files.FULL_DISK_HOOK: "stream.npz"}
+    result = subprocess.run(
+        [*map(str, argv), "--workers", "2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 1, result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {out / 'checkpoint' / 'stream.npz'}: no space left on the device"), last
+    assert last.endswith("free some space and continue with --resume") and "Traceback" not in result.stderr
+    assert sorted(p.name for p in (out / "checkpoint").iterdir()) == []
+    assert not (out / "results.nc").exists() and not (out / "summary.csv").exists()
+    _assert_resumes_to(out, reference)
+
+
 def test_a_run_that_cannot_fit_on_the_disk_is_refused_at_once(tmp_path):
     import math
 

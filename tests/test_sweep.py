@@ -500,7 +500,9 @@ def test_a_checkpoint_of_other_agents_is_refused(finished, tmp_path):
     path = out / "checkpoint" / stream.CHECKPOINT_FILE
     ten = cq.hparams.stack([cq.make_hparams(max_episodes=120)] * 10)  # 10 of 12 agents
     layout = stream.Classes.of_layout(classes.Layout.single(shapes, 10))
-    stream._Run(Scheduler(np.full(10, 120)), [], ten, layout).save(path, [])
+    run = stream._Run(Scheduler(np.full(10, 120)), [], ten, layout)
+    with run.writing():
+        run.save(path, [])
     result = sweep("--resume", "--out", out)
     assert result.returncode == 2, result.stderr
     assert "do not cover this run's 12" in result.stderr and "Traceback" not in result.stderr

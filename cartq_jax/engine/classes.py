@@ -28,6 +28,7 @@ import jax
 import numpy as np
 
 from cartq_jax.hparams import HParams, Shapes, take
+from cartq_jax.learning import DOUBLE_Q
 
 STEP_COST = {
     "base": 1.0,
@@ -75,6 +76,29 @@ class Layout:
     def single(cls, shapes: Shapes, num_agents: int) -> Layout:
         """Every agent in one program of ``shapes`` (today's union program)."""
         return cls((shapes,), np.zeros(num_agents, np.int64), shapes)
+
+    def union_policies(self, agents: np.ndarray, policies: list[np.ndarray], hparams: HParams) -> np.ndarray:
+        """``agents``' policy tables, each from its class's layout to the union's, stacked in one
+        array (:func:`to_union`, written in place: no table is copied twice).
+
+        Args:
+            agents: The agents, shape (n,).
+            policies: Their tables, each (class tilings * class num_states, 2).
+            hparams: Every agent's hyperparameters, stacked: the rows no step
+                touched hold ``q_init`` (twice it in Double Q's summed tables).
+
+        Returns:
+            Shape (n, union.tilings * union.num_states, 2).
+        """
+        dtype = policies[0].dtype if policies else np.float32
+        out = np.empty((len(agents), self.union.tilings * self.union.num_states, 2), dtype)
+        for i, (agent, policy) in enumerate(zip(agents, policies, strict=True)):
+            shapes = self.classes[int(self.of[agent])]
+            pad = np.asarray(hparams.q_init[agent], dtype)
+            if shapes.uses("double_q") and int(hparams.algorithm[agent]) == DOUBLE_Q:
+                pad = pad + pad  # the sum of both tables' untouched rows
+            to_union(policy, shapes, self.union, pad, out=out[i])
+        return out
 
     def agents(self, c: int) -> np.ndarray:
         """The agents of class ``c``, in index order."""
@@ -192,7 +216,9 @@ def _own(hp: HParams, union: Shapes) -> Shapes:
     )
 
 
-def to_union(policy: np.ndarray, shapes: Shapes, union: Shapes, padding: float) -> np.ndarray:
+def to_union(
+    policy: np.ndarray, shapes: Shapes, union: Shapes, padding: float, out: np.ndarray | None = None
+) -> np.ndarray:
     """A policy table of a class's layout in the union layout.
 
     Args:
@@ -200,14 +226,18 @@ def to_union(policy: np.ndarray, shapes: Shapes, union: Shapes, padding: float) 
         shapes, union: The class's and the run's shapes.
         padding: The value of a row no step touched (``q_init``, twice it for
             Double Q's summed tables).
+        out: Where to write it (a new array if None).
 
     Returns:
         Shape (union.tilings * union.num_states, 2): tiling ``t``'s rows at
         ``t * union.num_states``, every other row ``padding``.
     """
+    if out is None:
+        out = np.empty((union.tilings * union.num_states, policy.shape[-1]), policy.dtype)
     if shapes.num_states == union.num_states and shapes.tilings == union.tilings:
-        return policy
-    out = np.full((union.tilings * union.num_states, policy.shape[-1]), padding, policy.dtype)
+        out[...] = policy
+        return out
+    out[...] = padding
     rows = min(shapes.num_states, union.num_states)
     for t in range(shapes.tilings):
         dst, src = t * union.num_states, t * shapes.num_states

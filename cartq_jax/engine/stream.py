@@ -26,7 +26,8 @@ makes on it, is the same on every run of the same layout.
 
 The driver checkpoints the whole run (the scheduler's state, paused agents, the
 slots' contents, finished agents' results) in one atomic file at the end of
-the first round past every ``checkpoint_seconds``; :func:`drive` with
+the first round past every ``checkpoint_seconds``, written by a background
+thread while the next round trains; :func:`drive` with
 ``resume`` continues from it, slot for slot. A SIGINT or SIGTERM while it
 trains ends the run after one more round that is checkpointed
 (:class:`~cartq_jax._errors.Interrupted`), so a preempted job loses no work.
@@ -53,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from cartq_jax import _files, learning, trainer
+from cartq_jax import _files, trainer
 from cartq_jax._errors import Interrupted
 from cartq_jax.engine import classes as classes_lib
 from cartq_jax.engine import distributed, greedy, step, xla_cpu
@@ -84,7 +85,7 @@ class Finished:
     episodes_to_threshold: int
     steps_to_threshold: int
     final_mean: float
-    policy: np.ndarray  # (tilings * num_states, 2)
+    policy: np.ndarray  # (tilings * num_states, 2) of its class (Outcome.policies: the union's)
 
 
 @dataclasses.dataclass
@@ -239,8 +240,6 @@ class SlotTrainer:
         slots_per_device: Slots per device, at least
             :func:`cartq_jax.engine.step.min_agents_per_device` of ``shapes``.
         eval_episodes: Greedy episodes per agent in :meth:`evaluate`, >= 1.
-        union: The run's union shapes (default ``shapes``): reported policy
-            tables come in its layout (:func:`cartq_jax.engine.classes.to_union`).
     """
 
     def __init__(
@@ -252,10 +251,8 @@ class SlotTrainer:
         eval_keys: np.ndarray,
         slots_per_device: int,
         eval_episodes: int,
-        union: Shapes | None = None,
     ):
         self.shapes, self.hparams, self.train_keys, self.eval_keys = shapes, hparams, train_keys, eval_keys
-        self.union = shapes if union is None else union
         self.devices = jax.devices()
         self.size = slots_per_device * len(self.devices)
         self.sharding = NamedSharding(Mesh(np.asarray(self.devices), ("agents",)), PartitionSpec("agents"))
@@ -382,7 +379,7 @@ class SlotTrainer:
             means, policies, done = distributed.to_host(self._summaries(self.state, self.hp_dev, budget))
             for slot in stopping:
                 state = {p: host[p][slot].copy() for p in self.paths}
-                policy = self._union_policy(int(self.agent[slot]), np.array(policies[slot]))
+                policy = np.array(policies[slot])
                 stopped.append(Stopped(int(slot), state, float(means[slot]), policy, bool(done[slot])))
         shots = None
         if snapshot:
@@ -404,15 +401,6 @@ class SlotTrainer:
         still = self.busy()
         progress = np.stack([self.agent[still], episodes[still], steps[still]], axis=1)
         return Round(stopped, progress, shots, self.train_s, self.compile_s)
-
-    def _union_policy(self, agent: int, policy: np.ndarray) -> np.ndarray:
-        """``agent``'s policy table in the union layout."""
-        if self.union == self.shapes:
-            return policy
-        pad = np.asarray(self.hparams.q_init[agent], policy.dtype)
-        if self.shapes.uses("double_q") and int(self.hparams.algorithm[agent]) == learning.DOUBLE_Q:
-            pad = pad + pad  # the sum of both tables' untouched rows
-        return classes_lib.to_union(policy, self.shapes, self.union, pad)
 
     def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
         """Greedy returns of ``agents`` (at most :data:`~cartq_jax.engine.greedy.GROUP`)
@@ -510,8 +498,7 @@ class Programs:
     ):
         args = (chunk_steps, hparams, train_keys, eval_keys)
         self.trainers = [
-            SlotTrainer(s, *args, n, eval_episodes, union=layout.union)
-            for s, n in zip(layout.classes, slots_per_device, strict=True)
+            SlotTrainer(s, *args, n, eval_episodes) for s, n in zip(layout.classes, slots_per_device, strict=True)
         ]
         sizes = [t.size for t in self.trainers]
         self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
@@ -626,9 +613,10 @@ ROUND_SECONDS = 0.5
 """Seconds a round lasts while no new work can come (otherwise one chunk)."""
 
 CHECKPOINT_FILE = "stream.npz"
-CHECKPOINT_FORMAT = 7
+CHECKPOINT_FORMAT = 8
 """Version of the checkpoint file; 6: the scheduler's state pickled (:meth:`.Scheduler.checkpoint`); 7: each
-stop's mean return (:attr:`.Stop.mean_return`)."""
+stop's mean return (:attr:`.Stop.mean_return`); 8: complete agents by class, each policy table in its
+class's layout."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -645,20 +633,34 @@ class Classes:
     of: np.ndarray  # (agents,) int64
     paths: tuple[tuple[str, ...], ...]
     layouts: tuple[tuple[str, ...], ...]
+    layout: classes_lib.Layout
 
     @classmethod
     def of_layout(cls, layout: classes_lib.Layout) -> Classes:
         paths = tuple(tuple(field_paths(state_shapes(s))) for s in layout.classes)
-        return cls(np.asarray(layout.of, np.int64), paths, tuple(tuple(state_layout(s)) for s in layout.classes))
+        layouts = tuple(tuple(state_layout(s)) for s in layout.classes)
+        return cls(np.asarray(layout.of, np.int64), paths, layouts, layout)
 
 
 @dataclasses.dataclass
 class Outcome:
-    """What a streamed run leaves: complete agents' results, and timings."""
+    """What a streamed run leaves: complete agents' results, and timings.
+
+    Each complete agent's policy table is kept in its own class's layout (in
+    checkpoints too: a sweep of coarse agents and a few 11^4 ones keeps the
+    coarse ones small); :meth:`policies` gives them in the run's union layout.
+    """
 
     finished: dict[int, Finished]
     train_s: float
     compile_s: float
+    layout: classes_lib.Layout
+    hparams: HParams  # every agent's, stacked, NumPy leaves
+
+    def policies(self, agents: np.ndarray) -> np.ndarray:
+        """The complete ``agents``' policy tables in the union layout: (len(agents), union rows, 2)."""
+        tables = [self.finished[int(a)].policy for a in agents]
+        return self.layout.union_policies(np.asarray(agents, np.int64), tables, self.hparams)
 
 
 def _stack_states(states: Sequence[State], paths: Sequence[str], prefix: str) -> dict[str, np.ndarray]:
@@ -719,6 +721,8 @@ class _Run:
         self.occupant = [np.full(e.size, -1, np.int64) for e in executors]
         self.home: list[tuple[int, int, Work, State]] = []  # checkpointed slots, back where they were
         self.waiting: list[tuple[Work, State | None]] = []  # work whose class had no free slot
+        self._writer: concurrent.futures.ThreadPoolExecutor | None = None  # checkpoints' background writer
+        self._writing: concurrent.futures.Future | None = None  # the checkpoint being written
 
     def busy(self) -> int:
         return sum(int((o >= 0).sum()) for o in self.occupant)
@@ -812,16 +816,46 @@ class _Run:
     # -------------------------------------------------------------- checkpoints
 
     def save(self, path: Path, rounds: Sequence[Round]) -> None:
-        """The whole run in one atomic file: slots' contents from ``rounds``' snapshots."""
+        """Start writing the whole run to one atomic file: slots' contents from ``rounds``' snapshots.
+
+        The arrays are copied here, and a background thread writes and verifies them while the next
+        rounds train (a checkpoint of a large sweep is gigabytes, seconds the workers would idle).
+        One write at a time: this first waits for the previous one (:meth:`flush`).
+        """
+        self.flush()
+        assert self._writer is not None, "checkpoints are written inside writing()"
+        self._writing = self._writer.submit(_files.write_checkpoint, path, self._checkpoint_arrays(rounds))
+
+    def flush(self) -> None:
+        """Wait for the checkpoint being written; its error (a full disk) is raised here."""
+        writing, self._writing = self._writing, None
+        if writing is not None:
+            writing.result()
+
+    @contextlib.contextmanager
+    def writing(self) -> Iterator[None]:
+        """The background writer of :meth:`save`. Every checkpoint started inside is on disk on
+        leaving: its error is raised on a normal exit, and waited out silently behind another
+        exception (which then says what went wrong)."""
+        with concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cartq-checkpoint") as writer:
+            self._writer = writer
+            try:
+                yield
+                self.flush()
+            finally:  # leaving the executor waits for a write still running
+                self._writer = self._writing = None
+
+    def _checkpoint_arrays(self, rounds: Sequence[Round]) -> dict[str, np.ndarray]:
+        """Copies of everything a checkpoint holds, so that training on does not change them."""
         held = [(e, *shot) for e, r in enumerate(rounds) for shot in (r.snapshot or [])]
         held += [(-1, -1, w.agent, w.limit, s) for w, s in self.waiting if s is not None]
-        arrays = _hparams_arrays(self.hparams)
-        done = sorted(self.finished)
-        if done:
-            arrays["finished/agent"] = np.asarray(done, np.int64)
-            for f in dataclasses.fields(Finished):
-                arrays[f"finished/{f.name}"] = np.stack([np.asarray(getattr(self.finished[a], f.name)) for a in done])
+        arrays = {name: leaf.copy() for name, leaf in _hparams_arrays(self.hparams).items()}
         for c, paths in enumerate(self.classes.paths):
+            done = sorted(a for a in self.finished if self.classes.of[a] == c)
+            arrays[f"finished{c}:agent"] = np.asarray(done, np.int64)
+            for f in dataclasses.fields(Finished) if done else ():
+                values = [np.asarray(getattr(self.finished[a], f.name)) for a in done]
+                arrays[f"finished{c}/{f.name}"] = np.stack(values)
             mine = sorted(a for a in self.paused if self.classes.of[a] == c)
             arrays[f"paused{c}:agent"] = np.asarray(mine, np.int64)
             arrays.update(_stack_states([self.paused[a] for a in mine], paths, f"paused{c}"))
@@ -835,7 +869,7 @@ class _Run:
         ).reshape(-1, 6)
         arrays["scheduler"] = np.frombuffer(self.scheduler.checkpoint(), np.uint8)
         arrays["meta"] = np.frombuffer(json.dumps(self._meta()).encode(), np.uint8)
-        _files.write_checkpoint(path, arrays)
+        return arrays
 
     def _meta(self) -> dict:
         return {
@@ -867,14 +901,13 @@ class _Run:
         for name, leaf in _hparams_arrays(self.hparams).items():
             if name in arrays:
                 np.copyto(leaf, arrays[name])
-        if "finished/agent" in arrays:
-            names = [f.name for f in dataclasses.fields(Finished)]
-            for i, a in enumerate(arrays["finished/agent"]):
-                values = {n: arrays[f"finished/{n}"][i] for n in names}
-                scalar = {n: values[n].item() for n in names if values[n].ndim == 0}
-                self.finished[int(a)] = Finished(**{**values, **scalar})
+        names = [f.name for f in dataclasses.fields(Finished)]
         held = []
         for c in range(len(self.classes.paths)):
+            for i, a in enumerate(arrays[f"finished{c}:agent"]):
+                values = {n: arrays[f"finished{c}/{n}"][i] for n in names}
+                scalar = {n: values[n].item() for n in names if values[n].ndim == 0}
+                self.finished[int(a)] = Finished(**{**values, **scalar})
             agents = arrays[f"paused{c}:agent"]
             for a, state in zip(agents, _unstack(arrays, f"paused{c}", len(agents)), strict=True):
                 self.paused[int(a)] = state
@@ -1006,7 +1039,7 @@ def drive(
     ledger = _Ledger(np.asarray(hparams.max_episodes), run.stops)
     saved_at = time.monotonic()
     rounds: list[Round] = []
-    with _signals_deferred() as caught:
+    with _signals_deferred() as caught, run.writing():
         while True:
             # A signal ends the run after a round that snapshots every slot and is checkpointed.
             stopping = distributed.agree(bool(caught))
@@ -1029,14 +1062,14 @@ def drive(
             if due:
                 saved_at = time.monotonic()
             if stopping:
+                run.flush()  # the checkpoint is on disk (or its error raised) before the run ends
                 raise Interrupted(caught[0] if caught else signal.SIGTERM, *ledger.totals())
             if run.over():
                 if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
                     run.save(path, [])
                 break
-    return Outcome(
-        run.finished, max((r.train_s for r in rounds), default=0.0), max((r.compile_s for r in rounds), default=0.0)
-    )
+    train_s, compile_s = (max((getattr(r, f) for r in rounds), default=0.0) for f in ("train_s", "compile_s"))
+    return Outcome(run.finished, train_s, compile_s, classes.layout, hparams)
 
 
 COPIED_FIELDS = ("q_table", "env_state", "state_row", "next_action", "buffer", "epsilon", "alpha", "temperature")

@@ -156,7 +156,7 @@ def stream_agents(
                 seconds["meanwhile"] = time.perf_counter() - t0
 
         if evaluate and settings.eval_episodes > 0 and len(agents):
-            found, spent = _evaluate(executors, agents, outcome.finished, hook)
+            found, spent = _evaluate(executors, agents, outcome, hook)
             evaluations.update(found)
             seconds.update(spent)
         else:
@@ -165,7 +165,7 @@ def stream_agents(
 
 
 def _evaluate(
-    executors, agents: np.ndarray, finished: dict, meanwhile: Callable[[], None]
+    executors, agents: np.ndarray, outcome: stream.Outcome, meanwhile: Callable[[], None]
 ) -> tuple[dict, dict[str, float]]:
     """Greedy evaluation of ``agents`` in groups of at most :data:`greedy.GROUP`,
     dealt over the executors, every group one program of the same size; all
@@ -178,12 +178,12 @@ def _evaluate(
     # Groups of agents of like final training means (how long their episodes
     # last), dealt in turn, give every executor a like share of the steps.
     # An agent's evaluation does not depend on its group (engine.greedy).
-    agents = agents[np.argsort([finished[a].final_mean for a in agents], kind="stable")]
+    agents = agents[np.argsort([outcome.finished[a].final_mean for a in agents], kind="stable")]
     sent = []
     for i, part in enumerate(np.array_split(agents, groups)):
         if len(part):
             executor = executors[i % len(executors)]
-            executor.send_evaluate(part, np.stack([finished[a].policy for a in part]))
+            executor.send_evaluate(part, outcome.policies(part))
             sent.append((part, executor))
     meanwhile()
     out, busy = {}, {id(e): collections.Counter() for e in executors}
@@ -208,7 +208,7 @@ def results_of(outcome: stream.Outcome, evaluations: dict, agents: np.ndarray, k
         final_mean=np.asarray([f.final_mean for f in done], records.dtype),
         eval_mean=np.asarray([evaluations[int(a)][0] for a in agents]),
         eval_std=np.asarray([evaluations[int(a)][1] for a in agents]),
-        q_tables=np.stack([f.policy for f in done]) if keep_q_tables else None,
+        q_tables=outcome.policies(agents) if keep_q_tables else None,
     )
 
 
@@ -292,9 +292,7 @@ def train_agents(
     if tables_of is not None and not settings.keep_q_tables:
         chosen = np.asarray(tables_of(results), np.int64).reshape(-1)
         results.q_table_agents = chosen
-        like = next(iter(outcome.finished.values())).policy
-        tables = [outcome.finished[int(a)].policy for a in chosen]
-        results.q_tables = np.stack(tables) if tables else np.zeros((0, *like.shape), like.dtype)
+        results.q_tables = outcome.policies(chosen)
     timings.agent_steps = int(results.steps.sum())
     # Greedy episodes run under the official rules, one reward per step: the returns are the lengths.
     timings.eval_agent_steps = round(float(np.nansum(results.eval_mean.astype(np.float64))) * settings.eval_episodes)

@@ -496,6 +496,7 @@ class Programs:
         slots_per_device: Sequence[int],
         eval_episodes: int,
     ):
+        self.layout, self.hparams = layout, hparams
         args = (chunk_steps, hparams, train_keys, eval_keys)
         self.trainers = [
             SlotTrainer(s, *args, n, eval_episodes) for s, n in zip(layout.classes, slots_per_device, strict=True)
@@ -549,8 +550,14 @@ class Programs:
         progress = np.concatenate(progress) if progress else np.zeros((0, 3), np.int64)
         return Round(stopped, progress, shots, train_s, compile_s)
 
-    def evaluate(self, agents: np.ndarray, policies: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-        return self.evaluator.evaluate(agents, policies)
+    def evaluate(
+        self, agents: np.ndarray, policies: Sequence[np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """:meth:`SlotTrainer.evaluate` of ``agents`` (at most :data:`~cartq_jax.engine.greedy.GROUP`)
+        with ``policies``, each in its own class's layout: they are widened to the evaluator's union
+        layout here, so that only the compact tables cross the pipe to a worker. Greedy play reads
+        an agent's own tilings and rows only, so the padding (from this process's table) is never read."""
+        return self.evaluator.evaluate(agents, self.layout.union_policies(agents, policies, self.hparams))
 
 
 class Executor(Protocol):
@@ -563,7 +570,7 @@ class Executor(Protocol):
 
     def receive(self) -> Round: ...
 
-    def send_evaluate(self, agents: np.ndarray, policies: np.ndarray) -> None: ...
+    def send_evaluate(self, agents: np.ndarray, policies: Sequence[np.ndarray]) -> None: ...
 
     def receive_evaluate(self) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -575,7 +582,7 @@ class LocalExecutor:
     def __init__(self, trainer_: Programs):
         self.trainer, self.size, self.slot_class = trainer_, trainer_.size, trainer_.slot_class
         self._round: Round | None = None
-        self._evaluations: list[tuple[np.ndarray, np.ndarray]] = []
+        self._evaluations: list[tuple[np.ndarray, Sequence[np.ndarray]]] = []
 
     def send(self, placed, snapshot, seconds) -> None:
         self.trainer.load(placed)

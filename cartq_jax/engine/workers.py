@@ -183,7 +183,7 @@ def _evaluate(
     for i, part in enumerate(np.array_split(agents, groups)):
         if len(part):
             executor = executors[i % len(executors)]
-            executor.send_evaluate(part, outcome.policies(part))
+            executor.send_evaluate(part, [outcome.finished[a].policy for a in part])
             sent.append((part, executor))
     meanwhile()
     out, busy = {}, {id(e): collections.Counter() for e in executors}

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -77,7 +79,9 @@ class Layout:
         """Every agent in one program of ``shapes`` (today's union program)."""
         return cls((shapes,), np.zeros(num_agents, np.int64), shapes)
 
-    def union_policies(self, agents: np.ndarray, policies: list[np.ndarray], hparams: HParams) -> np.ndarray:
+    def union_policies(
+        self, agents: np.ndarray, policies: Sequence[np.ndarray], hparams: HParams, dtype: Any = None
+    ) -> np.ndarray:
         """``agents``' policy tables, each from its class's layout to the union's, stacked in one
         array (:func:`to_union`, written in place: no table is copied twice).
 
@@ -86,11 +90,12 @@ class Layout:
             policies: Their tables, each (class tilings * class num_states, 2).
             hparams: Every agent's hyperparameters, stacked: the rows no step
                 touched hold ``q_init`` (twice it in Double Q's summed tables).
+            dtype: The tables' dtype (default: the first table's; give it for none).
 
         Returns:
             Shape (n, union.tilings * union.num_states, 2).
         """
-        dtype = policies[0].dtype if policies else np.float32
+        dtype = policies[0].dtype if dtype is None else dtype
         out = np.empty((len(agents), self.union.tilings * self.union.num_states, 2), dtype)
         for i, (agent, policy) in enumerate(zip(agents, policies, strict=True)):
             shapes = self.classes[int(self.of[agent])]

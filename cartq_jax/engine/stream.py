@@ -667,7 +667,8 @@ class Outcome:
     def policies(self, agents: np.ndarray) -> np.ndarray:
         """The complete ``agents``' policy tables in the union layout: (len(agents), union rows, 2)."""
         tables = [self.finished[int(a)].policy for a in agents]
-        return self.layout.union_policies(np.asarray(agents, np.int64), tables, self.hparams)
+        dtype = next(iter(self.finished.values())).policy.dtype if self.finished else np.float32
+        return self.layout.union_policies(np.asarray(agents, np.int64), tables, self.hparams, dtype)
 
 
 def _stack_states(states: Sequence[State], paths: Sequence[str], prefix: str) -> dict[str, np.ndarray]:

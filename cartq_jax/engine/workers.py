@@ -156,7 +156,7 @@ def stream_agents(
                 seconds["meanwhile"] = time.perf_counter() - t0
 
         if evaluate and settings.eval_episodes > 0 and len(agents):
-            found, spent = _evaluate(executors, agents, outcome, hook)
+            found, spent = _evaluate(executors, agents, outcome.finished, hook)
             evaluations.update(found)
             seconds.update(spent)
         else:
@@ -165,7 +165,7 @@ def stream_agents(
 
 
 def _evaluate(
-    executors, agents: np.ndarray, outcome: stream.Outcome, meanwhile: Callable[[], None]
+    executors, agents: np.ndarray, finished: dict, meanwhile: Callable[[], None]
 ) -> tuple[dict, dict[str, float]]:
     """Greedy evaluation of ``agents`` in groups of at most :data:`greedy.GROUP`,
     dealt over the executors, every group one program of the same size; all
@@ -178,12 +178,12 @@ def _evaluate(
     # Groups of agents of like final training means (how long their episodes
     # last), dealt in turn, give every executor a like share of the steps.
     # An agent's evaluation does not depend on its group (engine.greedy).
-    agents = agents[np.argsort([outcome.finished[a].final_mean for a in agents], kind="stable")]
+    agents = agents[np.argsort([finished[a].final_mean for a in agents], kind="stable")]
     sent = []
     for i, part in enumerate(np.array_split(agents, groups)):
         if len(part):
             executor = executors[i % len(executors)]
-            executor.send_evaluate(part, [outcome.finished[a].policy for a in part])
+            executor.send_evaluate(part, [finished[a].policy for a in part])
             sent.append((part, executor))
     meanwhile()
     out, busy = {}, {id(e): collections.Counter() for e in executors}

@@ -41,12 +41,8 @@ def pytest_collection_modifyitems(config, items):
         defs = getattr(item, "_fixtureinfo", None)
         if defs is None:
             continue
-        shared = [
-            name
-            for name in item.fixturenames
-            if (fixture := defs.name2fixturedefs.get(name)) and fixture[-1].scope == "module"
-        ]
-        if shared:
+        fixtures = (defs.name2fixturedefs.get(name) for name in item.fixturenames)
+        if any(fixture and fixture[-1].scope == "module" for fixture in fixtures):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
 
 

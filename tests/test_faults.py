@@ -284,7 +284,7 @@ def test_a_full_disk_while_a_checkpoint_is_written_ends_in_one_line(short_refere
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith(f"error: {out / 'checkpoint' / 'stream.npz'}: no space left on the device"), last
     assert last.endswith("free some space and continue with --resume") and "Traceback" not in result.stderr
-    assert sorted(p.name for p in (out / "checkpoint").iterdir()) == []
+    assert list((out / "checkpoint").iterdir()) == []
     assert not (out / "results.nc").exists() and not (out / "summary.csv").exists()
     _assert_resumes_to(out, reference)
 

@@ -1076,7 +1076,8 @@ def drive(
                 if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end
                     run.save(path, [])
                 break
-    train_s, compile_s = (max((getattr(r, f) for r in rounds), default=0.0) for f in ("train_s", "compile_s"))
+    train_s = max((r.train_s for r in rounds), default=0.0)
+    compile_s = max((r.compile_s for r in rounds), default=0.0)
     return Outcome(run.finished, train_s, compile_s, classes.layout, hparams)
 
 

@@ -501,7 +501,7 @@ def test_a_checkpoint_of_other_agents_is_refused(finished, tmp_path):
     ten = cq.hparams.stack([cq.make_hparams(max_episodes=120)] * 10)  # 10 of 12 agents
     layout = stream.Classes.of_layout(classes.Layout.single(shapes, 10))
     run = stream._Run(Scheduler(np.full(10, 120)), [], ten, layout)
-    with run.writing():
+    with stream.CheckpointWriter() as run.writer:
         run.save(path, [])
     result = sweep("--resume", "--out", out)
     assert result.returncode == 2, result.stderr

@@ -41,6 +41,7 @@ import dataclasses
 import functools
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -52,7 +53,7 @@ from typing import Any, NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 
 from cartq_jax import _files, trainer
 from cartq_jax._errors import Interrupted
@@ -175,6 +176,23 @@ def _compiler() -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cartq-compile")
 
 
+@functools.cache
+def _idle_compiler() -> concurrent.futures.ThreadPoolExecutor:
+    """Compiles programs needed only later (:meth:`SlotTrainer.prepare_evaluation`) in a thread of
+    the lowest CPU priority: on a core it shares with training, it runs while training waits (on
+    the driver, between rounds), and takes little from a chunk."""
+    return concurrent.futures.ThreadPoolExecutor(
+        max_workers=1, thread_name_prefix="cartq-compile-idle", initializer=_lowest_priority
+    )
+
+
+def _lowest_priority() -> None:
+    """Nice 19 for the calling thread alone (Linux: a thread id is a process id to setpriority)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+
+
 class _Programs(NamedTuple):
     """One shape class's jitted programs, each running the single-device
     program on every device's own agents (``shard_map``)."""
@@ -262,6 +280,7 @@ class SlotTrainer:
         self._evaluate = _evaluation_program(evaluation, max(eval_episodes, 1), greedy.lanes())
         self._compiled = None
         self._compiling: concurrent.futures.Future | None = None
+        self._evaluation: concurrent.futures.Future | None = None  # the evaluation executables
         self.like = state_shapes(shapes)
         self.paths = field_paths(self.like)
         # Empty slots hold agent 0 with no budget: frozen, never reported.
@@ -434,30 +453,59 @@ class SlotTrainer:
         seconds = {"compile": compile_s, "eval": time.perf_counter() - started - compile_s}
         return returns.mean(axis=1), returns.std(axis=1), seconds
 
-    def _evaluate_shards(self, args: tuple) -> tuple[jax.Array, float]:
-        """The one-device program run by each of this process's devices on its
-        own rows of ``args`` (global arrays over the run's devices); returns
-        (devices * GROUP, episodes) as one global array, and the seconds spent
-        getting the executables. Each device needs an executable of its own;
-        they compile side by side."""
-        leaves, tree = jax.tree.flatten(args)
+    def prepare_evaluation(self, after: Sequence[concurrent.futures.Future] = ()) -> None:
+        """Compile the evaluation program (or load it from the compilation cache) in a background
+        thread of the lowest priority, once the ``after`` compiles are done: it is ready when
+        training ends, built from the time training left (:func:`_idle_compiler`). Not in a
+        multi-process run, whose processes must launch the same programs in the same order."""
+        if self._evaluation is not None or distributed.multi_process():
+            return
+
+        def build():
+            concurrent.futures.wait(after)
+            return self._evaluation_executables()
+
+        self._evaluation = _idle_compiler().submit(build)
+
+    def _evaluation_executables(self) -> dict[Any, Any]:
+        """Each of this process's devices' executable of the one-device evaluation program, for
+        :data:`~cartq_jax.engine.greedy.GROUP` tables of this trainer's layout (compiled once per
+        process, :func:`~cartq_jax.engine.step.compiled`). Each device needs its own; they compile
+        side by side."""
         options = xla_cpu.chunk_compiler_options(greedy.lanes(), jax.default_backend())
-        shares = []
-        for index in range(len(leaves[0].addressable_shards)):
-            keys, tables, hp, count = jax.tree.unflatten(tree, [x.addressable_shards[index].data for x in leaves])
-            shares.append((jax.random.wrap_key_data(keys), tables, hp, count))
+        group = greedy.GROUP
+        keys = jax.eval_shape(jax.random.wrap_key_data, jax.ShapeDtypeStruct((group, 2), np.uint32))
+        tables = jax.ShapeDtypeStruct((group, self.shapes.tilings * self.shapes.num_states, 2), self.like.q_table.dtype)
+        hp = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct((group, *np.shape(x)[1:]), jax.dtypes.canonicalize_dtype(x.dtype)),
+            self.hparams,
+        )
+        share = (keys, tables, hp, jax.ShapeDtypeStruct((1,), np.int32))
 
-        def executable(share: tuple):
-            return step.compiled(self._evaluate, share, lambda: self._evaluate.lower(*share).compile(options))
+        def executable(device):
+            on = SingleDeviceSharding(device)
+            like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on), share)
+            return step.compiled(self._evaluate, like, lambda: self._evaluate.lower(*like).compile(options))
 
+        devices = sorted(self.sharding.addressable_devices, key=lambda d: d.id)
+        if len(devices) == 1:
+            return {devices[0]: executable(devices[0])}
+        with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
+            return dict(zip(devices, pool.map(executable, devices), strict=True))
+
+    def _evaluate_shards(self, args: tuple) -> tuple[jax.Array, float]:
+        """The one-device program run by each of this process's devices on its own rows of
+        ``args`` (global arrays over the run's devices); returns (devices * GROUP, episodes) as
+        one global array, and the seconds spent getting the executables (waiting for
+        :meth:`prepare_evaluation`'s, or building them)."""
         started = time.perf_counter()
-        if len(shares) == 1:
-            executables = [executable(shares[0])]
-        else:
-            with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
-                executables = list(pool.map(executable, shares))
+        executables = self._evaluation.result() if self._evaluation is not None else self._evaluation_executables()
         compile_s = time.perf_counter() - started
-        outs = [run(*share)[0] for run, share in zip(executables, shares, strict=True)]
+        leaves, tree = jax.tree.flatten(args)
+        outs = []
+        for index, shard in enumerate(leaves[0].addressable_shards):
+            keys, tables, hp, count = jax.tree.unflatten(tree, [x.addressable_shards[index].data for x in leaves])
+            outs.append(executables[shard.device](jax.random.wrap_key_data(keys), tables, hp, count)[0])
         shape = (leaves[0].shape[0], outs[0].shape[1])
         return jax.make_array_from_single_device_arrays(shape, self.sharding, outs), compile_s
 
@@ -477,7 +525,9 @@ class Programs:
     order, each for an equal share of the round's seconds; a class whose
     slots are empty costs nothing, so its time goes to the others. After
     :meth:`start_compiling`, each class's chunk program compiles in a
-    background thread, so later classes compile while the first ones train.
+    background thread, so later classes compile while the first ones train;
+    after the first round, the evaluation program compiles in the time
+    training leaves (:meth:`SlotTrainer.prepare_evaluation`).
 
     Args:
         layout: The run's classes.
@@ -496,7 +546,7 @@ class Programs:
         slots_per_device: Sequence[int],
         eval_episodes: int,
     ):
-        self.layout, self.hparams = layout, hparams
+        self.layout, self.hparams, self.eval_episodes = layout, hparams, eval_episodes
         args = (chunk_steps, hparams, train_keys, eval_keys)
         self.trainers = [
             SlotTrainer(s, *args, n, eval_episodes) for s, n in zip(layout.classes, slots_per_device, strict=True)
@@ -516,14 +566,13 @@ class Programs:
         ``workers`` classes rotated by ``w``: on a cold compilation cache the
         workers compile different programs at once, and each then finds the
         others' in the cache."""
-        if len(self.trainers) < 2:
-            return
-        order = []
-        for start in range(0, len(self.trainers), workers):
-            block = list(range(start, min(start + workers, len(self.trainers))))
-            order += block[worker % len(block) :] + block[: worker % len(block)]
-        for c in order:
-            self.trainers[c].compile_in_background()
+        if len(self.trainers) > 1:
+            order = []
+            for start in range(0, len(self.trainers), workers):
+                block = list(range(start, min(start + workers, len(self.trainers))))
+                order += block[worker % len(block) :] + block[: worker % len(block)]
+            for c in order:
+                self.trainers[c].compile_in_background()
 
     def load(self, placed: Sequence[tuple[int, Work, State | None]]) -> None:
         mine: list[list] = [[] for _ in self.trainers]
@@ -545,6 +594,8 @@ class Programs:
             progress.append(r.progress)
             if snapshot:
                 shots += [(slot + int(offset), *rest) for slot, *rest in r.snapshot]
+        if self.eval_episodes > 0:  # after the first round: its programs come first
+            self.evaluator.prepare_evaluation(after=[t._compiling for t in self.trainers if t._compiling is not None])
         train_s = sum(t.train_s for t in self.trainers)
         compile_s = sum(t.compile_s for t in self.trainers)
         progress = np.concatenate(progress) if progress else np.zeros((0, 3), np.int64)
@@ -716,6 +767,42 @@ class _Ledger:
         )
 
 
+class CheckpointWriter:
+    """Writes checkpoints in a background thread, one at a time: a large sweep's checkpoint is
+    gigabytes, seconds the workers would otherwise idle. A context manager: every checkpoint
+    started inside is on disk on leaving; its error (a full disk) is raised on a normal exit, and
+    waited out silently behind another exception (which then says what went wrong)."""
+
+    def __init__(self) -> None:
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._writing: concurrent.futures.Future | None = None  # the checkpoint being written
+
+    def __enter__(self) -> CheckpointWriter:
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cartq-checkpoint")
+        return self
+
+    def __exit__(self, exc_type, exc, traceback) -> None:
+        try:
+            if exc_type is None:
+                self.flush()
+        finally:  # shutting the pool down waits for a write still running
+            self._pool.shutdown(wait=True)
+            self._pool = self._writing = None
+
+    def write(self, path: Path, arrays: dict[str, np.ndarray]) -> None:
+        """Start writing ``arrays`` to ``path`` (:func:`cartq_jax._files.write_checkpoint`), once the
+        previous checkpoint is on disk (:meth:`flush`)."""
+        self.flush()
+        assert self._pool is not None, "checkpoints are written inside the writer's with block"
+        self._writing = self._pool.submit(_files.write_checkpoint, path, arrays)
+
+    def flush(self) -> None:
+        """Wait for the checkpoint being written; its error (a full disk) is raised here."""
+        writing, self._writing = self._writing, None
+        if writing is not None:
+            writing.result()
+
+
 class _Run:
     """A streamed run's state on the driver: complete and paused agents,
     every stop so far, each slot's occupant and the work waiting for a slot
@@ -729,8 +816,7 @@ class _Run:
         self.occupant = [np.full(e.size, -1, np.int64) for e in executors]
         self.home: list[tuple[int, int, Work, State]] = []  # checkpointed slots, back where they were
         self.waiting: list[tuple[Work, State | None]] = []  # work whose class had no free slot
-        self._writer: concurrent.futures.ThreadPoolExecutor | None = None  # checkpoints' background writer
-        self._writing: concurrent.futures.Future | None = None  # the checkpoint being written
+        self.writer: CheckpointWriter | None = None  # writes the checkpoints (set by drive)
 
     def busy(self) -> int:
         return sum(int((o >= 0).sum()) for o in self.occupant)
@@ -824,34 +910,10 @@ class _Run:
     # -------------------------------------------------------------- checkpoints
 
     def save(self, path: Path, rounds: Sequence[Round]) -> None:
-        """Start writing the whole run to one atomic file: slots' contents from ``rounds``' snapshots.
-
-        The arrays are copied here, and a background thread writes and verifies them while the next
-        rounds train (a checkpoint of a large sweep is gigabytes, seconds the workers would idle).
-        One write at a time: this first waits for the previous one (:meth:`flush`).
-        """
-        self.flush()
-        assert self._writer is not None, "checkpoints are written inside writing()"
-        self._writing = self._writer.submit(_files.write_checkpoint, path, self._checkpoint_arrays(rounds))
-
-    def flush(self) -> None:
-        """Wait for the checkpoint being written; its error (a full disk) is raised here."""
-        writing, self._writing = self._writing, None
-        if writing is not None:
-            writing.result()
-
-    @contextlib.contextmanager
-    def writing(self) -> Iterator[None]:
-        """The background writer of :meth:`save`. Every checkpoint started inside is on disk on
-        leaving: its error is raised on a normal exit, and waited out silently behind another
-        exception (which then says what went wrong)."""
-        with concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cartq-checkpoint") as writer:
-            self._writer = writer
-            try:
-                yield
-                self.flush()
-            finally:  # leaving the executor waits for a write still running
-                self._writer = self._writing = None
+        """Start writing the whole run to one atomic file (:class:`CheckpointWriter`): slots' contents
+        from ``rounds``' snapshots, everything copied here, so that training on changes nothing in it."""
+        assert self.writer is not None, "checkpoints are written by drive's CheckpointWriter"
+        self.writer.write(path, self._checkpoint_arrays(rounds))
 
     def _checkpoint_arrays(self, rounds: Sequence[Round]) -> dict[str, np.ndarray]:
         """Copies of everything a checkpoint holds, so that training on does not change them."""
@@ -1007,6 +1069,7 @@ def drive(
     checkpoint_seconds: float,
     resume: bool,
     report: Callable[[Progress], None] | None = None,
+    writer: CheckpointWriter | None = None,
 ) -> Outcome:
     """Train what ``scheduler`` hands out on ``executors`` until it is done.
 
@@ -1025,6 +1088,9 @@ def drive(
         checkpoint_seconds: Wall-clock seconds between checkpoints.
         resume: Continue from the checkpoint in ``checkpoint_dir``, if any.
         report: Called after every round.
+        writer: Writes the checkpoints, inside the caller's ``with`` block: the last one (of the
+            finished run) may still be written when this returns, e.g. while the agents are
+            evaluated. None: a writer of this call, so every checkpoint is on disk on return.
 
     Returns:
         Every complete agent's results, and timings.
@@ -1047,7 +1113,10 @@ def drive(
     ledger = _Ledger(np.asarray(hparams.max_episodes), run.stops)
     saved_at = time.monotonic()
     rounds: list[Round] = []
-    with _signals_deferred() as caught, run.writing():
+    with (
+        _signals_deferred() as caught,
+        CheckpointWriter() if writer is None else contextlib.nullcontext(writer) as run.writer,
+    ):
         while True:
             # A signal ends the run after a round that snapshots every slot and is checkpointed.
             stopping = distributed.agree(bool(caught))
@@ -1070,7 +1139,7 @@ def drive(
             if due:
                 saved_at = time.monotonic()
             if stopping:
-                run.flush()  # the checkpoint is on disk (or its error raised) before the run ends
+                run.writer.flush()  # the checkpoint is on disk (or its error raised) before the run ends
                 raise Interrupted(caught[0] if caught else signal.SIGTERM, *ledger.totals())
             if run.over():
                 if path is not None and distributed.is_coordinator():  # a resume now skips straight to the end

@@ -134,7 +134,8 @@ def stream_agents(
     layout = shapes if isinstance(shapes, classes.Layout) else classes.Layout.single(shapes, len(keys[0]))
     slots = pool.slots_of(len(layout.classes))
     args = (layout, settings.chunk_steps, hparams, keys[0], keys[1], slots, settings.eval_episodes)
-    with _executors(pool.workers, args) as executors:
+    # The checkpoint of the finished run is written while the agents are evaluated.
+    with _executors(pool.workers, args) as executors, stream.CheckpointWriter() as writer:
         outcome = stream.drive(
             scheduler,
             executors,
@@ -144,6 +145,7 @@ def stream_agents(
             checkpoint_seconds=settings.checkpoint_seconds,
             resume=resume,
             report=on_progress,
+            writer=writer,
         )
         seconds = {"eval": 0.0, "compile": 0.0, "meanwhile": 0.0}
         agents = np.asarray(sorted(outcome.finished), np.int64)

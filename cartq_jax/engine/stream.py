@@ -186,6 +186,13 @@ def _idle_compiler() -> concurrent.futures.ThreadPoolExecutor:
     )
 
 
+def stop_compiling() -> None:
+    """Drop the background compiles not started yet and wait for the running ones, before a
+    process ends: a compile cut short may leave a partial entry in the compilation cache."""
+    for pool in (_compiler(), _idle_compiler()):
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _lowest_priority() -> None:
     """Nice 19 for the calling thread alone (Linux: a thread id is a process id to setpriority)."""
     if sys.platform.startswith("linux"):

@@ -455,7 +455,7 @@ def _worker_main(worker, workers, core, inbox, outbox) -> None:
         while True:
             kind, payload = inbox.get()
             if kind == "stop":
-                return
+                break
             if kind == "round":
                 slot_trainer.load(payload[0])
                 outbox.put(("round", slot_trainer.run(payload[1], payload[2])))
@@ -464,3 +464,12 @@ def _worker_main(worker, workers, core, inbox, outbox) -> None:
     except BaseException:
         outbox.put(("error", f"worker {worker} failed:\n{traceback.format_exc()}"))
         raise
+    # Done: exit without tearing the interpreter down, which with JAX's
+    # backends takes most of a second the driver would wait for; nothing in
+    # this process needs it (the replies are sent, the streams flushed).
+    stream.stop_compiling()
+    outbox.close()
+    outbox.join_thread()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

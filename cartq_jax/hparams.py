@@ -286,31 +286,11 @@ def make_hparams(
             raise HParamsError(field, None, f"{field} must be one of {', '.join(names)}; got {name!r}")
         return np.asarray(names.index(name), dtype=np.int32)
 
-    edge_table = np.full((len(PAPER_BINS), MAX_EXPLICIT_EDGES), np.nan)
+    edge_table = _edge_table(edges)
     if edges is not None:
-        if len(edges) != len(PAPER_BINS) or any(len(e) > MAX_EXPLICIT_EDGES for e in edges):
-            raise HParamsError(
-                "edges", None, f"edges must be {len(PAPER_BINS)} lists of at most {MAX_EXPLICIT_EDGES} numbers"
-            )
-        for d, dim_edges in enumerate(edges):
-            edge_table[d, : len(dim_edges)] = dim_edges
         bins = [len(e) + 1 for e in edges]
-
     if epsilon is None:
         epsilon = schedules.linear(1.0, 0.0, 1e-5)
-
-    env = EnvParams(
-        **{
-            f.name: (
-                np.asarray(getattr(env, f.name), dtype=np.int32)
-                if f.name == "max_steps_in_episode"
-                else np.asarray(getattr(env, f.name), dtype=bool)
-                if f.name in ("semi_implicit", "sutton_barto_reward")
-                else _float(getattr(env, f.name))
-            )
-            for f in dataclasses.fields(EnvParams)
-        }
-    )
     return HParams(
         alpha=schedule(alpha),
         epsilon=schedule(epsilon),
@@ -329,12 +309,39 @@ def make_hparams(
         edges=_float(edge_table),
         shaping_x=_float(shaping_x),
         shaping_theta=_float(shaping_theta),
-        env=env,
+        env=_env_arrays(env),
         max_episodes=np.asarray(max_episodes, dtype=np.int32),
         total_steps=np.asarray(NO_STEP_BUDGET if total_steps is None else total_steps, dtype=np.int32),
         threshold=_float(threshold),
         stop_on_threshold=np.asarray(stop_on_threshold, dtype=bool),
     )
+
+
+def _edge_table(edges: Sequence[Sequence[float]] | None) -> np.ndarray:
+    """``edges`` (4 sequences, or None) as a (4, MAX_EXPLICIT_EDGES) table, NaN past each one's end."""
+    table = np.full((len(PAPER_BINS), MAX_EXPLICIT_EDGES), np.nan)
+    if edges is None:
+        return table
+    if len(edges) != len(PAPER_BINS) or any(len(e) > MAX_EXPLICIT_EDGES for e in edges):
+        raise HParamsError(
+            "edges", None, f"edges must be {len(PAPER_BINS)} lists of at most {MAX_EXPLICIT_EDGES} numbers"
+        )
+    for d, dim_edges in enumerate(edges):
+        table[d, : len(dim_edges)] = dim_edges
+    return table
+
+
+def _env_arrays(env: EnvParams) -> EnvParams:
+    """``env`` with NumPy leaves of fixed dtypes: the step limit int32, the two switches bool, the rest float."""
+    flags = ("semi_implicit", "sutton_barto_reward")
+
+    def leaf(name: str) -> np.ndarray:
+        value = getattr(env, name)
+        if name == "max_steps_in_episode":
+            return np.asarray(value, dtype=np.int32)
+        return np.asarray(value, dtype=bool) if name in flags else _float(value)
+
+    return EnvParams(**{f.name: leaf(f.name) for f in dataclasses.fields(EnvParams)})
 
 
 def stack(agents: Sequence[HParams]) -> HParams:

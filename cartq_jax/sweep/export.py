@@ -320,23 +320,23 @@ def export_wandb(
                     reinit="create_new",
                     settings=settings,
                 )
-                recorded = np.flatnonzero(lengths[c, s] > 0)
-                for e in recorded:
-                    wb.log(
-                        {
-                            "return": float(returns[c, s, e]),
-                            "length": int(lengths[c, s, e]),
-                            "rolling_mean": float(smoothed[c, s, e]),
-                        },
-                        step=int(e) + 1,
-                    )
-                scalars += 3 * len(recorded)
-                for name in AGENT_SUMMARY:
-                    value = ds[name].values[c, s].item()
-                    wb.summary[name] = None if name.endswith("_threshold") and value < 0 else value
+                scalars += _log_agent(wb, ds, returns[c, s], lengths[c, s], smoothed[c, s], (c, s))
                 wb.finish()
                 runs += 1
     return Exported(out, runs, scalars, time.perf_counter() - started)
+
+
+def _log_agent(wb, ds, returns: np.ndarray, lengths: np.ndarray, smoothed: np.ndarray, agent: tuple[int, int]) -> int:
+    """One agent's recorded episodes (shapes (episodes,)) as W&B steps 1, 2, ..., and its summary;
+    returns the scalars logged."""
+    recorded = np.flatnonzero(lengths > 0)
+    for e in recorded:
+        row = {"return": float(returns[e]), "length": int(lengths[e]), "rolling_mean": float(smoothed[e])}
+        wb.log(row, step=int(e) + 1)
+    for name in AGENT_SUMMARY:
+        value = ds[name].values[agent].item()
+        wb.summary[name] = None if name.endswith("_threshold") and value < 0 else value
+    return 3 * len(recorded)
 
 
 def exportable(path: str | Path) -> tuple[Results, str | None]:

@@ -802,6 +802,33 @@ def _comparison_cells(
                 top -= h
 
 
+def _checked_cells(
+    values: NDArray[np.float64],
+    row_labels: Sequence[str],
+    column_labels: Sequence[str],
+    low: ArrayLike | None,
+    high: ArrayLike | None,
+    notes: Sequence[Sequence[str]] | None,
+) -> list[NDArray[np.float64] | None]:
+    """:func:`comparison_heatmap_figure`'s inputs checked against the table's shape; ``[low, high]`` as arrays.
+
+    Raises:
+        ValueError: a table that is not 2-D, or labels, bounds or notes of another shape.
+    """
+    if values.ndim != 2:
+        raise ValueError(f"table must be (rows, columns), got shape {values.shape}")
+    ny, nx = values.shape
+    if len(row_labels) != ny or len(column_labels) != nx:
+        raise ValueError(f"{len(row_labels)} x {len(column_labels)} labels for a {ny} x {nx} table")
+    bounds = [None if b is None else np.asarray(b, dtype=np.float64) for b in (low, high)]
+    for b in bounds:
+        if b is not None and b.shape != values.shape:
+            raise ValueError(f"low/high must have the table's shape {values.shape}, got {b.shape}")
+    if notes is not None and (len(notes) != ny or any(len(row) != nx for row in notes)):
+        raise ValueError(f"notes must be {ny} lists of {nx} strings")
+    return bounds
+
+
 def comparison_heatmap_figure(
     table: ArrayLike,
     row_labels: Sequence[str],
@@ -843,17 +870,8 @@ def comparison_heatmap_figure(
         A 120 dpi figure on an Agg canvas, laid out, sized to the table.
     """
     values = np.asarray(table, dtype=np.float64)
-    if values.ndim != 2:
-        raise ValueError(f"table must be (rows, columns), got shape {values.shape}")
+    bounds = _checked_cells(values, row_labels, column_labels, low, high, notes)
     ny, nx = values.shape
-    if len(row_labels) != ny or len(column_labels) != nx:
-        raise ValueError(f"{len(row_labels)} x {len(column_labels)} labels for a {ny} x {nx} table")
-    bounds = [None if b is None else np.asarray(b, dtype=np.float64) for b in (low, high)]
-    for b in bounds:
-        if b is not None and b.shape != values.shape:
-            raise ValueError(f"low/high must have the table's shape {values.shape}, got {b.shape}")
-    if notes is not None and (len(notes) != ny or any(len(row) != nx for row in notes)):
-        raise ValueError(f"notes must be {ny} lists of {nx} strings")
     layout = _heatmap_layout([str(v) for v in column_labels], [str(v) for v in row_labels])
     lines = 1 + (low is not None) + 2 * (notes is not None)
     height = min(max(3.6, (0.3 + 0.27 * lines) * ny + 2.6), 16.0)

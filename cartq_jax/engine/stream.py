@@ -41,7 +41,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import signal
 import sys
 import threading
@@ -176,28 +175,10 @@ def _compiler() -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cartq-compile")
 
 
-@functools.cache
-def _idle_compiler() -> concurrent.futures.ThreadPoolExecutor:
-    """Compiles programs needed only later (:meth:`SlotTrainer.prepare_evaluation`) in a thread of
-    the lowest CPU priority: on a core it shares with training, it runs while training waits (on
-    the driver, between rounds), and takes little from a chunk."""
-    return concurrent.futures.ThreadPoolExecutor(
-        max_workers=1, thread_name_prefix="cartq-compile-idle", initializer=_lowest_priority
-    )
-
-
 def stop_compiling() -> None:
-    """Drop the background compiles not started yet and wait for the running ones, before a
+    """Drop the background compiles not started yet and wait for the running one, before a
     process ends: a compile cut short may leave a partial entry in the compilation cache."""
-    for pool in (_compiler(), _idle_compiler()):
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _lowest_priority() -> None:
-    """Nice 19 for the calling thread alone (Linux: a thread id is a process id to setpriority)."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    _compiler().shutdown(wait=True, cancel_futures=True)
 
 
 class _Programs(NamedTuple):
@@ -460,19 +441,13 @@ class SlotTrainer:
         seconds = {"compile": compile_s, "eval": time.perf_counter() - started - compile_s}
         return returns.mean(axis=1), returns.std(axis=1), seconds
 
-    def prepare_evaluation(self, after: Sequence[concurrent.futures.Future] = ()) -> None:
-        """Compile the evaluation program (or load it from the compilation cache) in a background
-        thread of the lowest priority, once the ``after`` compiles are done: it is ready when
-        training ends, built from the time training left (:func:`_idle_compiler`). Not in a
-        multi-process run, whose processes must launch the same programs in the same order."""
-        if self._evaluation is not None or distributed.multi_process():
-            return
-
-        def build():
-            concurrent.futures.wait(after)
-            return self._evaluation_executables()
-
-        self._evaluation = _idle_compiler().submit(build)
+    def compile_evaluation_in_background(self) -> None:
+        """Compile the evaluation program (or load it from the compilation cache) in the
+        background thread of :meth:`compile_in_background`, after the chunk programs queued
+        before it, so that evaluation starts as soon as training ends. Not in a multi-process
+        run (see there)."""
+        if self._evaluation is None and not distributed.multi_process():
+            self._evaluation = _compiler().submit(self._evaluation_executables)
 
     def _evaluation_executables(self) -> dict[Any, Any]:
         """Each of this process's devices' executable of the one-device evaluation program, for
@@ -504,7 +479,7 @@ class SlotTrainer:
         """The one-device program run by each of this process's devices on its own rows of
         ``args`` (global arrays over the run's devices); returns (devices * GROUP, episodes) as
         one global array, and the seconds spent getting the executables (waiting for
-        :meth:`prepare_evaluation`'s, or building them)."""
+        :meth:`compile_evaluation_in_background`'s, or building them)."""
         started = time.perf_counter()
         executables = self._evaluation.result() if self._evaluation is not None else self._evaluation_executables()
         compile_s = time.perf_counter() - started
@@ -532,9 +507,8 @@ class Programs:
     order, each for an equal share of the round's seconds; a class whose
     slots are empty costs nothing, so its time goes to the others. After
     :meth:`start_compiling`, each class's chunk program compiles in a
-    background thread, so later classes compile while the first ones train;
-    after the first round, the evaluation program compiles in the time
-    training leaves (:meth:`SlotTrainer.prepare_evaluation`).
+    background thread, so later classes compile while the first ones train,
+    and then the evaluation program.
 
     Args:
         layout: The run's classes.
@@ -569,10 +543,11 @@ class Programs:
 
     def start_compiling(self, worker: int = 0, workers: int = 1) -> None:
         """With more than one class, compile every class's program in the
-        background. Worker ``w`` of ``workers`` takes each block of
-        ``workers`` classes rotated by ``w``: on a cold compilation cache the
-        workers compile different programs at once, and each then finds the
-        others' in the cache."""
+        background, then the evaluation program (if the run evaluates).
+        Worker ``w`` of ``workers`` takes each block of ``workers`` classes
+        rotated by ``w``: on a cold compilation cache the workers compile
+        different programs at once, and each then finds the others' in the
+        cache."""
         if len(self.trainers) > 1:
             order = []
             for start in range(0, len(self.trainers), workers):
@@ -580,6 +555,8 @@ class Programs:
                 order += block[worker % len(block) :] + block[: worker % len(block)]
             for c in order:
                 self.trainers[c].compile_in_background()
+            if self.eval_episodes > 0:
+                self.evaluator.compile_evaluation_in_background()
 
     def load(self, placed: Sequence[tuple[int, Work, State | None]]) -> None:
         mine: list[list] = [[] for _ in self.trainers]
@@ -601,8 +578,6 @@ class Programs:
             progress.append(r.progress)
             if snapshot:
                 shots += [(slot + int(offset), *rest) for slot, *rest in r.snapshot]
-        if self.eval_episodes > 0:  # after the first round: its programs come first
-            self.evaluator.prepare_evaluation(after=[t._compiling for t in self.trainers if t._compiling is not None])
         train_s = sum(t.train_s for t in self.trainers)
         compile_s = sum(t.compile_s for t in self.trainers)
         progress = np.concatenate(progress) if progress else np.zeros((0, 3), np.int64)

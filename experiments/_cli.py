@@ -5,6 +5,7 @@ JAX starts (CPU devices, the compilation cache, joining a cluster)."""
 from __future__ import annotations
 
 import functools
+import gc
 import os
 import signal
 import sys
@@ -32,6 +33,9 @@ def entry_point(main: Callable[[list[str]], int]) -> Callable[[list[str] | None]
         from cartq_jax.engine import xla_cpu
 
         xla_cpu.configure()  # before JAX starts: the engine's fast path (no-op once JAX runs)
+        as_program = argv is None  # ``python -m``: the process is the command's own
+        if as_program:
+            _freeze_heap()
         before = signal.getsignal(signal.SIGTERM)
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, _raise_interrupted)
@@ -52,8 +56,28 @@ def entry_point(main: Callable[[list[str]], int]) -> Callable[[list[str] | None]
         finally:
             if threading.current_thread() is threading.main_thread():
                 signal.signal(signal.SIGTERM, before)
+            if as_program:
+                _freeze_heap()
 
     return wrapped
+
+
+def _freeze_heap() -> None:
+    """Move every object alive now out of the garbage collector's sight
+    (``gc.freeze()``), in a process that is the command's own.
+
+    JAX, NumPy and the rest import hundreds of thousands of objects that live
+    as long as the process. The collector walks all of them in every full
+    collection, and several times more while the interpreter tears itself
+    down: most of a second after the command is done, in every run
+    (``docs/performance.md``, "Where a sweep's time goes"). So a command run as
+    ``python -m`` freezes what it imported before it starts and what is alive
+    when it ends. Nothing is left unfinished: the teardown still runs every
+    ``atexit`` handler, joins every thread and frees every object; only cycles
+    among frozen objects are left to the process's end. A command called from
+    Python (``main(argv)``) freezes nothing, since its caller goes on.
+    """
+    gc.freeze()
 
 
 def _raise_interrupted(signum: int, _frame) -> None:

@@ -277,6 +277,19 @@ def test_missing_config_file(tmp_path):
     assert result.returncode == 2 and "nope.toml" in result.stderr and "Traceback" not in result.stderr
 
 
+def test_a_command_called_from_python_leaves_the_callers_collector_alone(tmp_path, capsys):
+    # Run as a program, a command freezes the collector's heap (experiments._cli._freeze_heap);
+    # called from Python, it must not: the caller's process goes on, and frozen cycles are never freed.
+    import gc
+
+    from experiments import sweep as sweep_cli
+
+    frozen = gc.get_freeze_count()
+    assert sweep_cli.main(["--no-progress", "--config", str(tmp_path / "nope.toml")]) == 2
+    assert "nope.toml" in capsys.readouterr().err
+    assert gc.get_freeze_count() == frozen
+
+
 def _free_port() -> int:
     import socket
 

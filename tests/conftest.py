@@ -4,6 +4,7 @@ inherit it), never the user's own, removed when the session ends; and each
 module's shared fixtures built once, on one xdist worker (see
 :func:`pytest_collection_modifyitems`)."""
 
+import gc
 import os
 import shutil
 import tempfile
@@ -44,6 +45,15 @@ def pytest_collection_modifyitems(config, items):
         fixtures = (defs.name2fixturedefs.get(name) for name in item.fixturenames)
         if any(fixture and fixture[-1].scope == "module" for fixture in fixtures):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
+def pytest_collection_finish(session):
+    """Freeze the collector's heap once every test module is imported, as a
+    command run as a program does (``experiments._cli._freeze_heap``): the
+    modules live as long as the test process, and every full collection in
+    its in-process training runs would walk them again."""
+    gc.collect()
+    gc.freeze()
 
 
 def pytest_sessionfinish(session, exitstatus):

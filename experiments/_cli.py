@@ -72,10 +72,11 @@ def _freeze_heap() -> None:
     down: most of a second after the command is done, in every run
     (``docs/performance.md``, "Where a sweep's time goes"). So a command run as
     ``python -m`` freezes what it imported before it starts and what is alive
-    when it ends. Nothing is left unfinished: the teardown still runs every
-    ``atexit`` handler, joins every thread and frees every object; only cycles
-    among frozen objects are left to the process's end. A command called from
-    Python (``main(argv)``) freezes nothing, since its caller goes on.
+    when it ends. Nothing is skipped: the teardown still runs every ``atexit``
+    handler and joins every thread, and objects are freed as their references
+    go; only cycles among frozen objects are left for the process's end. A
+    command called from Python (``main(argv)``) freezes nothing, since its
+    caller goes on.
     """
     gc.freeze()
 

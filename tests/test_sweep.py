@@ -284,10 +284,10 @@ def test_a_command_called_from_python_leaves_the_callers_collector_alone(tmp_pat
 
     from experiments import sweep as sweep_cli
 
-    frozen = gc.get_freeze_count()
+    witness = [tmp_path]  # made before the call; gc.get_objects() leaves frozen objects out
     assert sweep_cli.main(["--no-progress", "--config", str(tmp_path / "nope.toml")]) == 2
     assert "nope.toml" in capsys.readouterr().err
-    assert gc.get_freeze_count() == frozen
+    assert any(obj is witness for obj in gc.get_objects())
 
 
 def _free_port() -> int:

@@ -12,6 +12,7 @@ import xarray as xr
 import cartq_jax as cq
 from cartq_jax.engine import classes
 from cartq_jax.engine.batches import BudgetError
+from cartq_jax.engine.stream import compile_order
 from cartq_jax.hparams import trace_length
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
@@ -179,6 +180,20 @@ def test_layouts_number_classes_by_their_first_agent():
     assert list(layout.of) == [0, 1, 0]
     assert [list(layout.agents(c)) for c in range(2)] == [[0, 2], [1]]
     assert dataclasses.replace(layout.classes[0], tilings=1, features=frozenset()) == layout.classes[1]
+
+
+def test_on_a_cold_cache_the_workers_compile_different_classes_first():
+    """``compile_order``: each worker compiles every class once; worker ``w``
+    starts each block of ``workers`` classes at its own, so two workers on a cold
+    cache never compile the same program at once; one worker (or a warm cache,
+    where ``Programs.start_compiling`` passes ``workers`` 1) keeps class order."""
+    later = [1, 2, 3, 4, 5]
+    orders = [compile_order(later, w, 2) for w in range(2)]
+    assert orders == [[1, 2, 3, 4, 5], [2, 1, 4, 3, 5]]
+    assert all(sorted(order) == later for order in orders)
+    assert all(a != b for a, b in zip(*orders, strict=True) if (a, b) != (5, 5))
+    assert compile_order(later, 1, 1) == later
+    assert compile_order(later, 2, 3) == [3, 1, 2, 4, 5]  # the short last block rotates by 2 % 2
 
 
 @pytest.mark.parametrize(

@@ -35,6 +35,7 @@ trains ends the run after one more round that is checkpointed
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import contextlib
 import dataclasses
@@ -181,6 +182,38 @@ def stop_compiling() -> None:
     _compiler().shutdown(wait=True, cancel_futures=True)
 
 
+def _fulfil(promise: concurrent.futures.Future, fn: Callable[[], Any]) -> None:
+    """``fn()``'s result (or its exception) into ``promise``, a future handed out before the work was queued."""
+    if promise.set_running_or_notify_cancel():
+        try:
+            promise.set_result(fn())
+        except BaseException as exc:  # raised where the result is awaited
+            promise.set_exception(exc)
+
+
+_CACHE_MISS = "/jax/compilation_cache/cache_misses"  # a program compiled and written to the cache
+
+
+@functools.cache
+def _cache_events() -> collections.Counter:
+    """How often each of JAX's monitoring events has happened in this process since the first call."""
+    counts: collections.Counter = collections.Counter()
+    jax.monitoring.register_event_listener(lambda event, **_: counts.update((event,)))
+    return counts
+
+
+def compile_order(classes: Sequence[int], worker: int, workers: int) -> list[int]:
+    """``classes`` in the order worker ``worker`` of ``workers`` compiles them:
+    each block of ``workers`` consecutive classes rotated by ``worker``, so that
+    on a cold compilation cache the workers compile different programs at once
+    (``workers`` 1: as given)."""
+    order: list[int] = []
+    for start in range(0, len(classes), workers):
+        block = list(classes[start : start + workers])
+        order += block[worker % len(block) :] + block[: worker % len(block)]
+    return order
+
+
 class _Programs(NamedTuple):
     """One shape class's jitted programs, each running the single-device
     program on every device's own agents (``shard_map``)."""
@@ -283,15 +316,27 @@ class SlotTrainer:
         """Compile the chunk program in a background thread (one at a time,
         in call order); :meth:`run` waits for it. Not in a multi-process
         run, whose processes must launch the same programs in the same order."""
+        if self.promise_compile():
+            self.queue_compile()
+
+    def promise_compile(self) -> bool:
+        """From now on :meth:`run` waits for a background compile of the chunk
+        program, which :meth:`queue_compile` queues (later, once the order of
+        the queue is chosen). False if there is none to wait for: compiled or
+        promised already, or a multi-process run (see :meth:`compile_in_background`)."""
         if self._compiled is not None or self._compiling is not None or distributed.multi_process():
-            return
+            return False
+        self._compiling = concurrent.futures.Future()
+        return True
 
-        def build():
-            hp = self._put(self.hp_host)
-            state = self._init(self._put(self.key_host), hp)
-            return self._compile_chunk(state, hp)
+    def queue_compile(self) -> None:
+        """Queue the promised compile (:meth:`promise_compile`) in the background thread."""
+        _compiler().submit(_fulfil, self._compiling, self._build)
 
-        self._compiling = _compiler().submit(build)
+    def _build(self):
+        hp = self._put(self.hp_host)
+        state = self._init(self._put(self.key_host), hp)
+        return self._compile_chunk(state, hp)
 
     def _compile_chunk(self, state: trainer.TrainState, hp: HParams):
         """The chunk's executable, with the status read that follows every
@@ -441,13 +486,19 @@ class SlotTrainer:
         seconds = {"compile": compile_s, "eval": time.perf_counter() - started - compile_s}
         return returns.mean(axis=1), returns.std(axis=1), seconds
 
-    def compile_evaluation_in_background(self) -> None:
-        """Compile the evaluation program (or load it from the compilation cache) in the
-        background thread of :meth:`compile_in_background`, after the chunk programs queued
-        before it, so that evaluation starts as soon as training ends. Not in a multi-process
-        run (see there)."""
-        if self._evaluation is None and not distributed.multi_process():
-            self._evaluation = _compiler().submit(self._evaluation_executables)
+    def promise_evaluation(self) -> bool:
+        """From now on :meth:`evaluate` waits for the evaluation program (compiled, or loaded
+        from the compilation cache) from the background thread of :meth:`compile_in_background`,
+        which :meth:`queue_evaluation` queues after the chunk programs, so that evaluation starts
+        as soon as training ends. False if promised already, or in a multi-process run (see there)."""
+        if self._evaluation is not None or distributed.multi_process():
+            return False
+        self._evaluation = concurrent.futures.Future()
+        return True
+
+    def queue_evaluation(self) -> None:
+        """Queue the promised evaluation program (:meth:`promise_evaluation`)."""
+        _compiler().submit(_fulfil, self._evaluation, self._evaluation_executables)
 
     def _evaluation_executables(self) -> dict[Any, Any]:
         """Each of this process's devices' executable of the one-device evaluation program, for
@@ -479,7 +530,7 @@ class SlotTrainer:
         """The one-device program run by each of this process's devices on its own rows of
         ``args`` (global arrays over the run's devices); returns (devices * GROUP, episodes) as
         one global array, and the seconds spent getting the executables (waiting for
-        :meth:`compile_evaluation_in_background`'s, or building them)."""
+        :meth:`promise_evaluation`'s, or building them)."""
         started = time.perf_counter()
         executables = self._evaluation.result() if self._evaluation is not None else self._evaluation_executables()
         compile_s = time.perf_counter() - started
@@ -544,19 +595,30 @@ class Programs:
     def start_compiling(self, worker: int = 0, workers: int = 1) -> None:
         """With more than one class, compile every class's program in the
         background, then the evaluation program (if the run evaluates).
-        Worker ``w`` of ``workers`` takes each block of ``workers`` classes
-        rotated by ``w``: on a cold compilation cache the workers compile
-        different programs at once, and each then finds the others' in the
-        cache."""
-        if len(self.trainers) > 1:
-            order = []
-            for start in range(0, len(self.trainers), workers):
-                block = list(range(start, min(start + workers, len(self.trainers))))
-                order += block[worker % len(block) :] + block[: worker % len(block)]
-            for c in order:
-                self.trainers[c].compile_in_background()
-            if self.eval_episodes > 0:
-                self.evaluator.compile_evaluation_in_background()
+
+        Class 0's program, which every round trains first, comes first. The
+        order of the others is chosen on the compile thread once it is loaded
+        (:func:`compile_order`): if it came from the compilation cache (or no
+        cache is in use), in class order, the order in which a round needs
+        them, since each worker loads every program itself; if it had to be
+        compiled (a cold cache), worker ``w`` of ``workers`` takes each block
+        of ``workers`` classes rotated by ``w``, so that the workers compile
+        different programs at once and each then finds the others' in the cache."""
+        if len(self.trainers) == 1:
+            return
+        later = [c for c in range(1, len(self.trainers)) if self.trainers[c].promise_compile()]
+        evaluates = self.eval_episodes > 0 and self.evaluator.promise_evaluation()
+        misses = _cache_events()[_CACHE_MISS]
+        self.trainers[0].compile_in_background()
+
+        def queue_later() -> None:
+            cold = _cache_events()[_CACHE_MISS] > misses
+            for c in compile_order(later, worker, workers if cold else 1):
+                self.trainers[c].queue_compile()
+            if evaluates:
+                self.evaluator.queue_evaluation()
+
+        _compiler().submit(queue_later)
 
     def load(self, placed: Sequence[tuple[int, Work, State | None]]) -> None:
         mine: list[list] = [[] for _ in self.trainers]

@@ -604,7 +604,7 @@ class Programs:
         compiled (a cold cache), worker ``w`` of ``workers`` takes each block
         of ``workers`` classes rotated by ``w``, so that the workers compile
         different programs at once and each then finds the others' in the cache."""
-        if len(self.trainers) == 1:
+        if len(self.trainers) == 1 or distributed.multi_process():  # see SlotTrainer.compile_in_background
             return
         later = [c for c in range(1, len(self.trainers)) if self.trainers[c].promise_compile()]
         evaluates = self.eval_episodes > 0 and self.evaluator.promise_evaluation()

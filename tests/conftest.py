@@ -9,6 +9,27 @@ import os
 import shutil
 import tempfile
 
+
+def _pin_to_a_share_of_the_cores() -> None:
+    """Pin this pytest-xdist worker to its own share of the usable cores (worker ``i`` of ``n``
+    takes every ``n``-th core from the ``i``-th), before JAX starts.
+
+    The CLI and notebook subprocesses inherit the share, so on 2 cores with ``-n 2`` each worker's
+    runs train in their own process on one core (``default_workers`` counts the usable cores), and
+    XLA sizes its thread pool to that core. Unpinned, every CLI run spawned a worker process per
+    core and the two test workers' runs fought over both cores. Runs that name ``--workers 2``
+    still start two worker processes, both on the share's one core: the results do not depend on
+    the layout, which the layout tests check.
+    """
+    worker, count = os.environ.get("PYTEST_XDIST_WORKER"), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if worker is None or not hasattr(os, "sched_setaffinity"):
+        return
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) >= count > 1:
+        os.sched_setaffinity(0, cores[int(worker.removeprefix("gw")) :: count])
+
+
+_pin_to_a_share_of_the_cores()
 _OWN_CACHE = "CARTQ_JAX_TEST_COMPILE_CACHE" not in os.environ  # the controller makes it, workers inherit it
 if _OWN_CACHE:
     os.environ["CARTQ_JAX_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="cartq-jax-test-cache-")

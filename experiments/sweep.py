@@ -103,6 +103,13 @@ def given_search(argv: list[str], args: Args, config: SweepConfig) -> SearchConf
     return config.search if args.config is not None or flagged else None
 
 
+def given_run(argv: list[str], args: Args, config: SweepConfig) -> RunConfig | None:
+    """The ``[run]`` the user asked for, None if they gave neither ``--config``
+    nor a ``--run.*`` or ``--seeds`` flag (the preset's is nobody's choice)."""
+    flagged = any(arg.startswith(("--run.", "--seeds")) for arg in argv)
+    return config.run if args.config is not None or flagged else None
+
+
 def start_process(args: Args) -> distributed.Cluster:
     """Before JAX starts: the run's processes, CPU devices, compilation cache;
     then join the cluster (multi-process runs)."""
@@ -184,13 +191,14 @@ def main(argv: list[str]) -> int:
     from cartq_jax.sweep import run as run_lib
 
     args, config = parse_args(argv)
-    search = given_search(argv, args, config)
+    search, run = given_search(argv, args, config), given_run(argv, args, config)
     start_process(args)
     out = args.out
     name = args.config.stem if args.config else "default"
     if distributed.agree(args.resume and out is not None and run_lib.is_complete(out)):
-        if search is not None:  # raises for a changed [search]; writes nothing
-            run_lib.prepare(config, out, name=name, resume=True, memory_budget_mb=args.memory_budget_mb, search=search)
+        if search is not None or run is not None:  # raises for a changed [search] or [run]; writes nothing
+            budget = args.memory_budget_mb
+            run_lib.prepare(config, out, name=name, resume=True, memory_budget_mb=budget, search=search, run=run)
         print(f"{out}: already complete; nothing to resume", file=sys.stderr)
         return 0
     prepared = run_lib.prepare(
@@ -201,6 +209,7 @@ def main(argv: list[str]) -> int:
         overwrite=args.overwrite,
         memory_budget_mb=args.memory_budget_mb,
         search=search,
+        run=run,
     )
     try:
         results = train(args, prepared)

@@ -15,6 +15,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+NO_MORE_CHECKPOINTS = ("--run.checkpoint-seconds", "1e9")
+"""Flags for a resume that need not checkpoint again. The kill tests' grids set ``checkpoint_seconds = 0``,
+so that a checkpoint is there to kill at; a resume with it writes one after every chunk, and the kill tests
+check the results, which checkpoints never change (``RESUME_RUN_SETTINGS``)."""
+
+
 def sweep(*args) -> subprocess.CompletedProcess:
     """``python -m experiments.sweep --no-progress ARGS`` from the repository root."""
     return subprocess.run(

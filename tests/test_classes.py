@@ -30,7 +30,7 @@ max_episodes = 120
 window = 10
 eval_episodes = 2
 chunk_steps = 100
-checkpoint_seconds = 0
+checkpoint_seconds = CHECKPOINT
 save_q_tables = true
 
 [grid]
@@ -43,9 +43,11 @@ discretizer = [DISCRETIZERS]
 _COARSE_TOML = "bins = [1, 1, 6, 12], bounds = [[-4.8, 4.8], [-0.5, 0.5], [-0.418879, 0.418879], [-0.872665, 0.872665]]"
 
 
-def _mixed(lambdas=("0.0", "0.5"), tilings=(1, 2)) -> str:
+def _mixed(lambdas=("0.0", "0.5"), tilings=(1, 2), checkpoint=30) -> str:
+    """The grid; ``checkpoint=0`` (a checkpoint after every chunk) for a run to kill."""
     reps = ", ".join("{" + _COARSE_TOML + (f", tilings = {t}" if t > 1 else "") + "}" for t in tilings)
-    return MIXED.replace("LAMBDAS", ", ".join(lambdas)).replace("DISCRETIZERS", reps)
+    text = MIXED.replace("LAMBDAS", ", ".join(lambdas)).replace("DISCRETIZERS", reps)
+    return text.replace("CHECKPOINT", str(checkpoint))
 
 
 def _layout(*agents: dict, window: int = 100) -> classes.Layout:
@@ -149,7 +151,7 @@ def test_resume_after_kill_9_during_a_mixed_sweep_gives_identical_files(mixed_ru
     # The reference is the module's run: one executor in this process; the killed run has two
     # worker processes and resumes on one (results depend on neither).
     grid = tmp_path / "mixed.toml"
-    grid.write_text(_mixed())
+    grid.write_text(_mixed(checkpoint=0))
     reference, out = mixed_run, tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 2)
     assert not (out / "summary.csv").exists()
@@ -157,7 +159,8 @@ def test_resume_after_kill_9_during_a_mixed_sweep_gives_identical_files(mixed_ru
     assert result.returncode == 0, result.stderr
     for name in ("summary.csv", "stats.csv", "q_tables.npz"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
-    assert resolved_config(out / "config.toml") == resolved_config(reference / "config.toml")
+    saved = resolved_config(reference / "config.toml").replace("checkpoint_seconds = 30.0", "checkpoint_seconds = 0.0")
+    assert resolved_config(out / "config.toml") == saved
     a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
     xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
     assert '"resumed": true' in (out / "metadata.json").read_text()

@@ -15,7 +15,7 @@ from cartq_jax.hparams import Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import folder, pbt, search
-from tests._cli import kill_once_written, run_many, sweep
+from tests._cli import NO_MORE_CHECKPOINTS, kill_once_written, run_many, sweep
 from tests._cli import rows as _rows
 from tests._pruner_replay import assert_pruned_as_optuna_replays, documented_pruner
 
@@ -27,7 +27,7 @@ max_episodes = 60
 window = 10
 threshold = 50.0
 chunk_steps = {chunk}
-checkpoint_seconds = 0
+checkpoint_seconds = {checkpoint}
 
 [search]
 method = "{method}"
@@ -51,9 +51,10 @@ OPTUNA = 'sampler = "tpe"\ntrials = 8\npruner = "halving"'
 PBT = "trials = 8\ninterval = 20"
 
 
-def _config(tmp_path: Path, method: str, extra: str, chunk: int = 400, name: str = "space.toml") -> Path:
+def _config(tmp_path: Path, method: str, extra: str, chunk: int = 400, name: str = "space.toml", checkpoint=30) -> Path:
+    """The config file; ``checkpoint=0`` (a checkpoint after every chunk) for a run to kill."""
     path = tmp_path / name
-    path.write_text(SPACE.format(method=method, extra=extra, chunk=chunk))
+    path.write_text(SPACE.format(method=method, extra=extra, chunk=chunk, checkpoint=checkpoint))
     return path
 
 
@@ -130,7 +131,7 @@ def test_samplers_are_seeded_and_differ(tmp_path):
 def test_an_optuna_search_resumed_after_kill_9_reopens_the_same_study(tpe, tmp_path):
     """A second run of the same command, killed and resumed, asks for the
     same trials and makes the same decisions as the first."""
-    config = _config(tmp_path, "optuna", OPTUNA, chunk=40)
+    config = _config(tmp_path, "optuna", OPTUNA, chunk=40, checkpoint=0)
     reference = tpe
     out = tmp_path / "killed"
     kill_once_written(out / "study.db", "--config", config, "--out", out, "--workers", 1)
@@ -237,10 +238,10 @@ def test_a_constant_schedule_replays_as_plain_training(tmp_path):
 
 
 def test_pbt_resumed_after_kill_9_gives_identical_files(population, tmp_path):
-    config = _config(tmp_path, "pbt", PBT, chunk=40)
+    config = _config(tmp_path, "pbt", PBT, chunk=40, checkpoint=0)
     out = tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", config, "--out", out, "--workers", 1, settle=0.5)
-    result = sweep("--resume", "--out", out)
+    result = sweep("--resume", "--out", out, *NO_MORE_CHECKPOINTS)
     assert result.returncode == 0, result.stderr
     # Chunk size does not change a run (tests/test_stream.py), so the module's run is the reference.
     for name in ("lineage.csv", "schedule.csv", "search.csv", "heldout.csv"):

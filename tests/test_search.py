@@ -13,7 +13,7 @@ from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import halving
 from cartq_jax.sweep.config import load_config
 from tests import _oracles as oracle
-from tests._cli import kill_once_written, sweep
+from tests._cli import NO_MORE_CHECKPOINTS, kill_once_written, sweep
 from tests._cli import rows as _rows
 
 # 6 configurations of coarse bins (they learn in tens of episodes) x 8 tuning seeds: enough for the
@@ -28,7 +28,7 @@ window = 10
 threshold = 70.0
 eval_episodes = 3
 chunk_steps = {chunk}
-checkpoint_seconds = 0
+checkpoint_seconds = {checkpoint}
 
 [search]
 method = "{method}"
@@ -49,9 +49,10 @@ discretizer = [
 """
 
 
-def _grid(tmp_path: Path, method="halving", chunk=300, extra="", name="grid.toml") -> Path:
+def _grid(tmp_path: Path, method="halving", chunk=300, extra="", name="grid.toml", checkpoint=30) -> Path:
+    """The grid file; ``checkpoint=0`` (a checkpoint after every chunk) for a run to kill."""
     path = tmp_path / name
-    path.write_text(GRID.format(method=method, chunk=chunk, extra=extra))
+    path.write_text(GRID.format(method=method, chunk=chunk, extra=extra, checkpoint=checkpoint))
     return path
 
 
@@ -197,16 +198,18 @@ def test_a_search_does_not_depend_on_workers_or_chunks(searched, tmp_path, layou
 def test_a_search_resumed_after_kill_9_gives_identical_files(searched, tmp_path):
     # The reference is the search run straight through (chunks of 300 steps): its files do not depend
     # on the chunk size (the test above), and chunks of 50 give the checkpoints time to be killed.
-    grid = _grid(tmp_path, chunk=50)
+    grid = _grid(tmp_path, chunk=50, checkpoint=0)
     out = tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 1)
     assert not (out / "search.csv").exists()
-    result = sweep("--resume", "--out", out)
+    result = sweep("--resume", "--out", out, *NO_MORE_CHECKPOINTS)
     assert result.returncode == 0, result.stderr
     for name in SEARCH_FILES:
         assert (out / name).read_bytes() == (searched / name).read_bytes(), name
     want = load_config(searched / "best.toml")
-    want = dataclasses.replace(want, run=dataclasses.replace(want.run, chunk_steps=50))
+    # The resumed run wrote best.toml, with the checkpoint interval it was given.
+    run = dataclasses.replace(want.run, chunk_steps=50, checkpoint_seconds=float(NO_MORE_CHECKPOINTS[1]))
+    want = dataclasses.replace(want, run=run)
     assert load_config(out / "best.toml") == want
 
 
@@ -404,11 +407,11 @@ def test_the_race_tests_agree_with_the_oracles_on_tied_scores():
 
 def test_a_race_resumed_after_kill_9_on_another_layout_gives_identical_files(raced, tmp_path):
     # Killed in chunks of 50 steps on one worker, resumed on two: the files equal the straight run's.
-    grid = _grid(tmp_path, method="race", chunk=50, extra=RACE)
+    grid = _grid(tmp_path, method="race", chunk=50, extra=RACE, checkpoint=0)
     out = tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 1)
     assert not (out / "search.csv").exists()
-    result = sweep("--resume", "--out", out, "--workers", 2)
+    result = sweep("--resume", "--out", out, "--workers", 2, *NO_MORE_CHECKPOINTS)
     assert result.returncode == 0, result.stderr
     for name in SEARCH_FILES:
         assert (out / name).read_bytes() == (raced / name).read_bytes(), name

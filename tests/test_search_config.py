@@ -478,6 +478,28 @@ def test_python_resume_with_a_changed_search_is_refused(saved, tmp_path):
     assert _contents(saved) == before
 
 
+def test_a_resume_with_a_changed_run_is_refused_but_may_checkpoint_otherwise(saved):
+    """A ``--run.*`` flag on ``--resume`` was once dropped without a word: it is refused in one line,
+    but for ``checkpoint_seconds``, which changes when the run writes checkpoints, not its results."""
+    from cartq_jax.sweep import run as run_lib
+
+    before = _contents(saved)
+    line = error_line(sweep("--resume", "--out", saved, "--run.max-episodes", "30", "--seeds", "3"))
+    assert line == (
+        f"error: {saved}: --resume with a changed [run] (seeds: 2 -> 3, max_episodes: 20 -> 30); "
+        "resume with the saved settings or pass --overwrite"
+    )
+    config = config_lib.load_config(saved / "config.toml")
+    longer = config_lib.with_run_overrides(config, max_episodes=30)
+    with pytest.raises(InputError, match=r"changed \[run\] \(max_episodes: 20 -> 30\)"):
+        run_lib.run_sweep(longer, saved, resume=True)
+    rarely = config_lib.with_run_overrides(config, checkpoint_seconds=1e9)
+    prepared = run_lib.prepare(rarely, saved, name="t", resume=True, search=config.search, run=rarely.run)
+    run_lib.release(prepared.out)
+    assert prepared.config.run == rarely.run != config.run
+    assert _contents(saved) == before  # nothing written, config.toml included
+
+
 def test_cli_resume_without_config_or_flags_uses_the_saved_search(tmp_path):
     """The CLI's default preset has the default [search], unlike the saved run's: no error, the saved run
     trains (a plain grid with a non-default [search], so the test needs no halving engine)."""

@@ -19,7 +19,7 @@ from PIL import Image
 
 import cartq_jax as cq
 from cartq_jax.sweep.config import load_config
-from tests._cli import resolved_config, run_many
+from tests._cli import NO_MORE_CHECKPOINTS, resolved_config, run_many
 from tests.golden.hashes import folder_hashes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +34,7 @@ window = 10
 threshold = 70.0
 eval_episodes = 4
 chunk_steps = {chunk}
-checkpoint_seconds = 0
+checkpoint_seconds = {checkpoint}
 save_q_tables = true
 
 [grid]
@@ -60,9 +60,10 @@ def sweep(*args, **kwargs) -> subprocess.CompletedProcess:
     )
 
 
-def _grid(tmp_path: Path, chunk: int = 500, name: str = "grid.toml") -> Path:
+def _grid(tmp_path: Path, chunk: int = 500, name: str = "grid.toml", checkpoint: float = 30) -> Path:
+    """The grid file; ``checkpoint=0`` (a checkpoint after every chunk) for a run to kill."""
     path = tmp_path / name
-    path.write_text(GRID.format(chunk=chunk))
+    path.write_text(GRID.format(chunk=chunk, checkpoint=checkpoint))
     return path
 
 
@@ -130,7 +131,7 @@ def test_every_output_file_is_written_and_consistent(finished):
         (173, ("--workers", 1, "--devices", 1)),
         (1000, ("--workers", 1, "--devices", 2)),
         (300, ("--workers", 2)),
-        (200, ("--workers", 2, "--run.checkpoint-seconds", "1e9")),  # progress without checkpoints
+        (200, ("--workers", 2, "--run.checkpoint-seconds", "0")),  # a checkpoint after every chunk
     ],
 )
 def test_results_do_not_depend_on_devices_processes_or_chunk_size(finished, tmp_path, chunk, layout):
@@ -200,7 +201,7 @@ def test_checkpoints_of_another_state_layout_are_refused_on_resume(finished, tmp
 def test_resume_after_kill_9_gives_identical_results(finished, tmp_path, resume_processes):
     # The reference is `finished` (chunks of 500 steps, another layout): results depend on neither
     # (test_results_do_not_depend_on_devices_processes_or_chunk_size); chunks of 100 give time to kill.
-    grid = _grid(tmp_path, chunk=100)
+    grid = _grid(tmp_path, chunk=100, checkpoint=0)
     reference = finished
     out = tmp_path / "killed"
     proc = subprocess.Popen(
@@ -231,11 +232,12 @@ def test_resume_after_kill_9_gives_identical_results(finished, tmp_path, resume_
         result = sweep("--resume", "--out", out)
         assert result.returncode == 0, result.stderr
     else:  # process 0 reads the checkpoint and sends it to process 1
-        for p in _multi_process(2, "--resume", "--out", out):
+        for p in _multi_process(2, "--resume", "--out", out, *NO_MORE_CHECKPOINTS):
             assert p.returncode == 0, p.stderr[-3000:]
     for name in ("summary.csv", "stats.csv", "q_tables.npz"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
     config = resolved_config(reference / "config.toml").replace("chunk_steps = 500", "chunk_steps = 100")
+    config = config.replace("checkpoint_seconds = 30.0", "checkpoint_seconds = 0.0")
     assert resolved_config(out / "config.toml") == config
     a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(reference / "results.nc")
     xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())

@@ -74,11 +74,13 @@ def _resolve_output(
     resume: bool,
     overwrite: bool,
     search: SearchConfig | None = None,
+    run: RunConfig | None = None,
 ):
     """The results folder and the config to run (the saved one when resuming); writes nothing.
 
-    ``search``: the ``[search]`` the caller asked for (None: not given); resuming
-    a run saved with another one is an error."""
+    ``search``, ``run``: the ``[search]`` and ``[run]`` the caller asked for (None: not given);
+    resuming a run saved with another is an error, except in
+    :data:`~cartq_jax.sweep.config.RESUME_RUN_SETTINGS`, which the resumed run takes."""
     if out is not None and out.is_dir():
         _files.check_unlocked(out)  # a running sweep's folder, first: whatever else it holds
     if resume:
@@ -94,6 +96,14 @@ def _resolve_output(
                 f"{out}: --resume with a changed [search] ({changes}); "
                 "resume with the saved settings or pass --overwrite"
             )
+        changes = "" if run is None else config_lib.run_changes(saved_config.run, run)
+        if changes:
+            raise InputError(
+                f"{out}: --resume with a changed [run] ({changes}); resume with the saved settings or pass --overwrite"
+            )
+        if run is not None:
+            kept = {name: getattr(run, name) for name in config_lib.RESUME_RUN_SETTINGS}
+            saved_config = dataclasses.replace(saved_config, run=dataclasses.replace(saved_config.run, **kept))
         if search is not None and not config.space and config_lib.expand(config) != config_lib.expand(saved_config):
             given, had = config.num_configs, saved_config.num_configs
             raise InputError(
@@ -143,6 +153,7 @@ def prepare(
     overwrite: bool = False,
     memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
     search: SearchConfig | None = None,
+    run: RunConfig | None = None,
 ) -> Prepared:
     """Check everything, then initialise the results folder (clear replaced
     results, save the resolved config) and lock it for this run until
@@ -150,19 +161,20 @@ def prepare(
     or the process ends. In a multi-process run process 0 does this and the
     others receive its folder and config (or its error).
 
-    ``search``: the ``[search]`` the user gave explicitly (a grid file or
-    ``--search.*`` flags), None if none; with ``resume``, one that differs
-    from the saved run's is an error.
+    ``search``, ``run``: the ``[search]`` and ``[run]`` the user gave explicitly (a grid file,
+    ``--search.*`` or ``--run.*`` flags), None if none; with ``resume``, one that differs from
+    the saved run's is an error, except for when it writes checkpoints
+    (:data:`~cartq_jax.sweep.config.RESUME_RUN_SETTINGS`).
 
     Raises:
         InputError: bad input, before anything is written.
     """
     if not distributed.multi_process():
-        return _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search)
+        return _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search, run)
     prepared, message, failure = None, {}, None
     if distributed.is_coordinator():
         try:
-            prepared = _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search)
+            prepared = _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search, run)
             message = {"out": str(prepared.out), "config": config_lib.to_toml(prepared.config), "source": config.source}
         except Exception as exc:  # every process must hear of it, or the others wait forever
             failure, message = exc, {"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
@@ -179,12 +191,12 @@ def prepare(
     return Prepared(Path(message["out"]), config, configs, agents, budget, resume)
 
 
-def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search=None) -> Prepared:
+def _prepare_here(config, out, name, resume, overwrite, memory_budget_mb, search=None, run=None) -> Prepared:
     if not memory_budget_mb > 0:
         raise InputError(f"--memory-budget-mb must be > 0, got {memory_budget_mb}")
     budget = int(memory_budget_mb * 2**20)
     out_given = out
-    out, config = _resolve_output(config, None if out is None else Path(out), name, resume, overwrite, search)
+    out, config = _resolve_output(config, None if out is None else Path(out), name, resume, overwrite, search, run)
     configs, agents = agents_lib.build_agents(config, budget)
     _check_space(out, _check_budget(config, agents, budget), config.run.seeds)
     if config.space:  # every value [space] can give, before anything is written

@@ -119,7 +119,8 @@ def run_sweep(
         out: Results folder; default ``results/<grid name>-<UTC time>``.
         resume: Continue the run in ``out`` from its last checkpoint (its
             saved ``config.toml`` is used); a finished run is just read back.
-            ``config``'s ``[search]`` must be the saved run's.
+            ``config``'s ``[search]`` and ``[run]`` must be the saved run's, but
+            for ``checkpoint_seconds``, which the resumed run takes.
         overwrite: Replace the results already in ``out``.
         workers: Training processes, each pinned to one CPU core; default one
             per core on a CPU host, 1 elsewhere.
@@ -148,7 +149,7 @@ def run_sweep(
     if resume and out is not None and distributed.agree(is_complete(Path(out))):
         if not distributed.is_coordinator():
             return None
-        _resolve_output(config, Path(out), name, resume, overwrite, config.search)  # the same [search]
+        _resolve_output(config, Path(out), name, resume, overwrite, config.search, config.run)  # the same ones
         return results_lib.open_any(out)
     prepared = prepare(
         config,
@@ -158,5 +159,6 @@ def run_sweep(
         overwrite=overwrite,
         memory_budget_mb=memory_budget_mb,
         search=config.search if resume else None,
+        run=config.run if resume else None,
     )
     return train_prepared(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)

@@ -52,11 +52,13 @@ from __future__ import annotations
 
 from cartq_jax.sweep.config.emit import to_toml
 from cartq_jax.sweep.config.parse import (
+    RESUME_RUN_SETTINGS,
     expand,
     grid_entry,
     load_config,
     parse_config,
     place,
+    run_changes,
     search_changes,
     with_overrides,
     with_run_overrides,
@@ -106,6 +108,7 @@ __all__ = [
     "RACE_DEFAULTS",
     "RACE_TESTS",
     "REPRESENTATION_PRESETS",
+    "RESUME_RUN_SETTINGS",
     "RUNG_METRICS",
     "SAMPLERS",
     "SCHEDULES",
@@ -128,6 +131,7 @@ __all__ = [
     "place",
     "race_settings",
     "representation_preset",
+    "run_changes",
     "search_changes",
     "space_entry",
     "space_params",

@@ -94,11 +94,25 @@ def _grid_name(axis: str, values: tuple[Any, ...]) -> str:
 def search_changes(saved: SearchConfig, given: SearchConfig) -> str:
     """How ``given`` differs from ``saved``, e.g. ``"method: halving -> grid"``; empty when they search
     alike (an unset ``heldout_seeds`` equals its :func:`heldout_count`)."""
+    same_count = heldout_count(saved) == heldout_count(given)
+    return _changes(saved, given, _SEARCH_FIELDS, lambda name: name == "heldout_seeds" and same_count)
+
+
+RESUME_RUN_SETTINGS = ("checkpoint_seconds",)
+"""The ``[run]`` fields a resumed run may change: when it writes checkpoints, never what it computes."""
+
+
+def run_changes(saved: RunConfig, given: RunConfig) -> str:
+    """How ``given`` differs from ``saved`` in the fields a resume must keep (all but
+    :data:`RESUME_RUN_SETTINGS`), e.g. ``"max_episodes: 90 -> 50"``; empty when none does."""
+    return _changes(saved, given, _RUN_FIELDS, lambda name: name in RESUME_RUN_SETTINGS)
+
+
+def _changes(saved, given, names: tuple[str, ...], alike) -> str:
     changes = []
-    for name in _SEARCH_FIELDS:
+    for name in names:
         before, after = getattr(saved, name), getattr(given, name)
-        same = before == after or (name == "heldout_seeds" and heldout_count(saved) == heldout_count(given))
-        if not same:
+        if before != after and not alike(name):
             changes.append(f"{name}: {_plain(before)} -> {_plain(after)}")
     return ", ".join(changes)
 

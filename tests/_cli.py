@@ -15,10 +15,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-NO_MORE_CHECKPOINTS = ("--run.checkpoint-seconds", "1e9")
-"""Flags for a resume that need not checkpoint again. The kill tests' grids set ``checkpoint_seconds = 0``,
-so that a checkpoint is there to kill at; a resume with it writes one after every chunk, and the kill tests
-check the results, which checkpoints never change (``RESUME_RUN_SETTINGS``)."""
+FINAL_CHECKPOINT_ONLY = ("--run.checkpoint-seconds", "1e9")
+"""Flags for a run that needs no checkpoint but its last (written when training ends, or on a signal).
+The grids of runs to kill or signal set ``checkpoint_seconds = 0``, so that a checkpoint is there to
+stop at; with it a run writes one after every chunk, and each round lasts one chunk. References and
+resumes skip that: results never depend on it (``RESUME_RUN_SETTINGS``)."""
 
 
 def sweep(*args) -> subprocess.CompletedProcess:

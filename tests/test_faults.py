@@ -15,7 +15,7 @@ import pytest
 import xarray as xr
 
 from cartq_jax import _files
-from tests._cli import ROOT, assert_nothing_left, kill_once_written, sweep
+from tests._cli import FINAL_CHECKPOINT_ONLY, ROOT, assert_nothing_left, kill_once_written, sweep
 
 GRID = """
 [run]
@@ -63,11 +63,13 @@ def test_a_checkpoint_whose_bytes_changed_fails_its_checksum(tmp_path):
 
 
 def _reference(tmp_path_factory, text: str, workers: int) -> tuple[Path, Path]:
-    """A grid file of ``text`` and its folder, trained straight through."""
+    """A grid file of ``text`` and its folder, trained straight through (without the file's
+    checkpoint after every chunk, which is there for the runs to stop; results never depend on it)."""
     tmp = tmp_path_factory.mktemp("reference")
     grid = tmp / "grid.toml"
     grid.write_text(text)
-    assert sweep("--config", grid, "--out", tmp / "reference", "--workers", workers).returncode == 0
+    args = ("--config", grid, "--out", tmp / "reference", "--workers", workers, *FINAL_CHECKPOINT_ONLY)
+    assert sweep(*args).returncode == 0
     return grid, tmp / "reference"
 
 
@@ -150,7 +152,7 @@ def long_reference(tmp_path_factory) -> tuple[Path, Path]:
 
 
 def _assert_resumes_to(out: Path, reference: Path) -> None:
-    result = sweep("--resume", "--out", out, "--workers", 1)  # another layout of executors
+    result = sweep("--resume", "--out", out, "--workers", 1, *FINAL_CHECKPOINT_ONLY)  # another layout of executors
     assert result.returncode == 0, result.stderr
     _assert_same_files(out, reference)
 
@@ -313,6 +315,7 @@ def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_refer
     # (training catches the signal itself, writing does not). In CI an earlier test in this
     # pytest worker has left SIGINT ignored, so the child is started with a handler in place.
     command = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out]
+    command += FINAL_CHECKPOINT_ONLY  # training ends with a checkpoint whatever the interval: the one resumed
     before = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         proc = subprocess.Popen(

@@ -15,7 +15,7 @@ from cartq_jax.hparams import Shapes, stack
 from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import folder, pbt, search
-from tests._cli import NO_MORE_CHECKPOINTS, kill_once_written, run_many, sweep
+from tests._cli import FINAL_CHECKPOINT_ONLY, kill_once_written, run_many, sweep
 from tests._cli import rows as _rows
 from tests._pruner_replay import assert_pruned_as_optuna_replays, documented_pruner
 
@@ -241,7 +241,7 @@ def test_pbt_resumed_after_kill_9_gives_identical_files(population, tmp_path):
     config = _config(tmp_path, "pbt", PBT, chunk=40, checkpoint=0)
     out = tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", config, "--out", out, "--workers", 1, settle=0.5)
-    result = sweep("--resume", "--out", out, *NO_MORE_CHECKPOINTS)
+    result = sweep("--resume", "--out", out, *FINAL_CHECKPOINT_ONLY)
     assert result.returncode == 0, result.stderr
     # Chunk size does not change a run (tests/test_stream.py), so the module's run is the reference.
     for name in ("lineage.csv", "schedule.csv", "search.csv", "heldout.csv"):

@@ -13,7 +13,7 @@ from cartq_jax.sweep import agents as agents_lib
 from cartq_jax.sweep import halving
 from cartq_jax.sweep.config import load_config
 from tests import _oracles as oracle
-from tests._cli import NO_MORE_CHECKPOINTS, kill_once_written, sweep
+from tests._cli import FINAL_CHECKPOINT_ONLY, kill_once_written, sweep
 from tests._cli import rows as _rows
 
 # 6 configurations of coarse bins (they learn in tens of episodes) x 8 tuning seeds: enough for the
@@ -202,13 +202,13 @@ def test_a_search_resumed_after_kill_9_gives_identical_files(searched, tmp_path)
     out = tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 1)
     assert not (out / "search.csv").exists()
-    result = sweep("--resume", "--out", out, *NO_MORE_CHECKPOINTS)
+    result = sweep("--resume", "--out", out, *FINAL_CHECKPOINT_ONLY)
     assert result.returncode == 0, result.stderr
     for name in SEARCH_FILES:
         assert (out / name).read_bytes() == (searched / name).read_bytes(), name
     want = load_config(searched / "best.toml")
     # The resumed run wrote best.toml, with the checkpoint interval it was given.
-    run = dataclasses.replace(want.run, chunk_steps=50, checkpoint_seconds=float(NO_MORE_CHECKPOINTS[1]))
+    run = dataclasses.replace(want.run, chunk_steps=50, checkpoint_seconds=float(FINAL_CHECKPOINT_ONLY[1]))
     want = dataclasses.replace(want, run=run)
     assert load_config(out / "best.toml") == want
 
@@ -411,7 +411,7 @@ def test_a_race_resumed_after_kill_9_on_another_layout_gives_identical_files(rac
     out = tmp_path / "killed"
     kill_once_written(out / "checkpoint" / "stream.npz", "--config", grid, "--out", out, "--workers", 1)
     assert not (out / "search.csv").exists()
-    result = sweep("--resume", "--out", out, "--workers", 2, *NO_MORE_CHECKPOINTS)
+    result = sweep("--resume", "--out", out, "--workers", 2, *FINAL_CHECKPOINT_ONLY)
     assert result.returncode == 0, result.stderr
     for name in SEARCH_FILES:
         assert (out / name).read_bytes() == (raced / name).read_bytes(), name

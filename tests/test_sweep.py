@@ -19,7 +19,7 @@ from PIL import Image
 
 import cartq_jax as cq
 from cartq_jax.sweep.config import load_config
-from tests._cli import NO_MORE_CHECKPOINTS, resolved_config, run_many
+from tests._cli import FINAL_CHECKPOINT_ONLY, resolved_config, run_many
 from tests.golden.hashes import folder_hashes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -232,7 +232,7 @@ def test_resume_after_kill_9_gives_identical_results(finished, tmp_path, resume_
         result = sweep("--resume", "--out", out)
         assert result.returncode == 0, result.stderr
     else:  # process 0 reads the checkpoint and sends it to process 1
-        for p in _multi_process(2, "--resume", "--out", out, *NO_MORE_CHECKPOINTS):
+        for p in _multi_process(2, "--resume", "--out", out, *FINAL_CHECKPOINT_ONLY):
             assert p.returncode == 0, p.stderr[-3000:]
     for name in ("summary.csv", "stats.csv", "q_tables.npz"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name

@@ -1,4 +1,5 @@
-"""Test-wide settings: fail on any PRNG key reuse (here and in every subprocess); one persistent compilation
+"""Test-wide settings: each pytest-xdist worker (and every subprocess it starts) on its own share of
+the cores (:func:`_pin_to_a_share_of_the_cores`); fail on any PRNG key reuse (here and in every subprocess); one persistent compilation
 cache for the whole session (pytest-xdist workers and the CLI subprocesses
 inherit it), never the user's own, removed when the session ends; and each
 module's shared fixtures built once, on one xdist worker (see
@@ -21,12 +22,13 @@ def _pin_to_a_share_of_the_cores() -> None:
     still start two worker processes, both on the share's one core: the results do not depend on
     the layout, which the layout tests check.
     """
-    worker, count = os.environ.get("PYTEST_XDIST_WORKER"), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
-    if worker is None or not hasattr(os, "sched_setaffinity"):
+    index = os.environ.get("PYTEST_XDIST_WORKER", "").removeprefix("gw")  # gw0, gw1, ...
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if not index.isdigit() or not hasattr(os, "sched_setaffinity"):
         return
     cores = sorted(os.sched_getaffinity(0))
     if len(cores) >= count > 1:
-        os.sched_setaffinity(0, cores[int(worker.removeprefix("gw")) :: count])
+        os.sched_setaffinity(0, cores[int(index) :: count])
 
 
 _pin_to_a_share_of_the_cores()

@@ -424,7 +424,6 @@ seeds = 4
 max_episodes = 40
 window = 10
 eval_episodes = 0
-checkpoint_seconds = 0
 
 [search]
 method = "race"

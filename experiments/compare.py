@@ -71,6 +71,8 @@ def main(argv: list[str]) -> int:
         resume=args.resume,
         overwrite=args.overwrite,
         memory_budget_mb=args.memory_budget_mb,
+        search=sweep.given_search(argv, args, config),
+        run=sweep.given_run(argv, args, config),
     )
     if not (args.resume and run_lib.is_complete(prepared.out)):
         if args.overwrite:  # a report of the replaced results must not outlive them

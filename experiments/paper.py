@@ -68,6 +68,7 @@ def main(argv: list[str]) -> int:
     if args.compare is not None and not (args.compare / "stats.csv").is_file():
         raise InputError(f"--compare {args.compare}: not a results folder (no stats.csv)")
     sweep.start_process(args)
+    given = sweep.given_run(argv, args, config) is not None
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, save_q_tables=True))
     paper = run_lib.prepare(
         config,
@@ -76,6 +77,7 @@ def main(argv: list[str]) -> int:
         resume=args.resume,
         overwrite=args.overwrite,
         memory_budget_mb=args.memory_budget_mb,
+        run=config.run if given else None,
     )
     official_args = dataclasses.replace(args, out=paper.out / "official", overwrite=args.overwrite or not args.resume)
     official = run_lib.prepare(

@@ -254,6 +254,10 @@ def test_resume_of_a_finished_run_only_rewrites_the_report(run):
     assert "trained" not in done.stderr  # nothing trained again
     after = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
     assert after == before  # the same report and plots, byte for byte
+    changed = compare("--resume", "--out", run, "--run.max-episodes", "7")  # refused, as experiments.sweep does
+    assert changed.returncode == 2 and changed.stderr.count("\n") == 1, changed.stderr
+    assert "--resume with a changed [run] (max_episodes: " in changed.stderr and " -> 7)" in changed.stderr
+    assert {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
 
 
 BAD_INPUT = [

@@ -107,6 +107,10 @@ def test_resume_of_a_finished_paper_run_gives_the_same_files(compared, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*.csv")} == before
     assert (out / "report.md").read_text().count("The best configuration of") == 1
+    changed = paper("--resume", "--out", out, "--run.max-episodes", "7")  # refused, as experiments.sweep does
+    assert changed.returncode == 2 and changed.stderr.count("\n") == 1, changed.stderr
+    assert "--resume with a changed [run] (max_episodes: " in changed.stderr and " -> 7)" in changed.stderr
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*.csv")} == before
 
 
 def test_without_compare_the_report_says_how_to_add_it(tmp_path):

@@ -56,6 +56,23 @@ MAX_EPISODE_STEPS = 1 << 24
 """Largest ``env.max_steps_in_episode``: episode lengths are recorded as
 float32, which holds every integer up to here exactly."""
 
+LIMITS: dict[str, tuple[float | None, float | None]] = {
+    "gamma": (0.0, 1.0),
+    "lambda_": (0.0, 1.0),
+    "n_step": (1, MAX_N_STEP),
+    "tilings": (1, MAX_TILINGS),
+    "bins": (1, None),
+    "max_episodes": (1, None),
+    "total_steps": (1, None),
+    "env.max_steps_in_episode": (1, MAX_EPISODE_STEPS),
+    "shaping_x": (0.0, None),
+    "shaping_theta": (0.0, None),
+}
+"""The closed ranges ``(low, high)`` of the numeric fields (None: no bound;
+``bins`` in every dimension). The one copy of these rules: :func:`validate`
+checks them, and the sweep config's types carry them as ``Field(ge=low,
+le=high)``, so that a bad value in a file is named at its own entry."""
+
 
 @pytree_dataclass
 class HParams:
@@ -381,6 +398,16 @@ def _check(name: str, values, ok, allowed: str) -> None:
         raise HParamsError(name, agent, f"{name} must be {allowed}, got {got.item()!r}{suffix}")
 
 
+def _check_limits(name: str, values, qualifier: str = "") -> None:
+    """``values`` lie in ``LIMITS[name]``: ``in 1..16`` for integer ranges, ``in [0, 1]``, or ``>= 1``."""
+    low, high = LIMITS[name]
+    if high is None:
+        _check(name, values, lambda v: v >= low, f">= {low:g}{qualifier}")
+        return
+    allowed = f"in {low}..{high}" if isinstance(low, int) else f"in [{low:g}, {high:g}]"
+    _check(name, values, lambda v: (v >= low) & (v <= high), allowed + qualifier)
+
+
 def _check_schedule(name: str, s: Schedule, lo_open: bool, upper: float | None = 1.0) -> None:
     kind = np.asarray(s.kind)
     p = np.asarray(s.p)  # (..., 3)
@@ -449,17 +476,18 @@ def validate(hparams: HParams, *, max_table_bytes: int = MAX_TABLE_BYTES) -> Non
     """
     _check_schedule("alpha", hparams.alpha, lo_open=True)
     _check_schedule("epsilon", hparams.epsilon, lo_open=False)
-    _check("gamma", hparams.gamma, lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+    _check_limits("gamma", hparams.gamma)
     bins = _check_bins_and_bounds(hparams)
-    _check("max_episodes", hparams.max_episodes, lambda v: v >= 1, ">= 1")
-    _check("total_steps", hparams.total_steps, lambda v: v >= 1, ">= 1")
+    _check_limits("max_episodes", hparams.max_episodes)
+    _check_limits("total_steps", hparams.total_steps)
     _check_env(hparams.env)
     _check_table_size(bins, max_table_bytes)
     _check("q_init", hparams.q_init, np.isfinite, "finite")
     _check_methods(hparams)
     _check_tilings(hparams)
     for name in ("shaping_x", "shaping_theta"):
-        _check(name, getattr(hparams, name), lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+        _check(name, getattr(hparams, name), np.isfinite, "finite")
+        _check_limits(name, getattr(hparams, name))
     _check("threshold", hparams.threshold, lambda v: ~np.isnan(v), "a number")
 
 
@@ -468,7 +496,7 @@ def _check_bins_and_bounds(hparams: HParams) -> np.ndarray:
     bins = np.asarray(hparams.bins)
     if bins.shape[-1:] != (4,):
         raise HParamsError("bins", None, f"bins must have 4 entries (one per observation), got shape {bins.shape}")
-    _check("bins", bins.reshape(-1, 4).min(axis=1), lambda v: v >= 1, ">= 1 in every dimension")
+    _check_limits("bins", bins.reshape(-1, 4).min(axis=1), " in every dimension")
     bounds = np.asarray(hparams.bounds)
     if bounds.shape[-2:] != (4, 2):
         raise HParamsError("bounds", None, f"bounds must be 4 (low, high) pairs, got shape {bounds.shape}")
@@ -487,12 +515,7 @@ def _check_bins_and_bounds(hparams: HParams) -> np.ndarray:
 
 def _check_env(env: EnvParams) -> None:
     """The rules: a step cap in range, finite and positive physics."""
-    _check(
-        "env.max_steps_in_episode",
-        env.max_steps_in_episode,
-        lambda v: (v >= 1) & (v <= MAX_EPISODE_STEPS),
-        f"in 1..{MAX_EPISODE_STEPS}",
-    )
+    _check_limits("env.max_steps_in_episode", env.max_steps_in_episode)
     for name in ("gravity", "masscart", "masspole", "length", "force_mag", "tau"):
         _check(f"env.{name}", getattr(env, name), np.isfinite, "finite")
     for name in ("masscart", "length", "tau"):
@@ -517,8 +540,8 @@ def _check_table_size(bins: np.ndarray, max_table_bytes: int) -> None:
 def _check_methods(hparams: HParams) -> None:
     """The algorithm, multi-step and exploration fields, and their combinations."""
     _check("algorithm", hparams.algorithm, lambda v: (v >= 0) & (v < len(ALGORITHMS)), f"0..{len(ALGORITHMS) - 1}")
-    _check("n_step", hparams.n_step, lambda v: (v >= 1) & (v <= MAX_N_STEP), f"in 1..{MAX_N_STEP}")
-    _check("lambda_", hparams.lambda_, lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+    _check_limits("n_step", hparams.n_step)
+    _check_limits("lambda_", hparams.lambda_)
     both = (np.asarray(hparams.n_step) > 1) & (np.asarray(hparams.lambda_) > 0)
     if np.any(both):
         agent, where = _first(both, np.ndim(both) > 0)
@@ -547,7 +570,7 @@ def _check_methods(hparams: HParams) -> None:
 
 def _check_tilings(hparams: HParams) -> None:
     """Tile coding's count, on linspace bins only; explicit edges."""
-    _check("tilings", hparams.tilings, lambda v: (v >= 1) & (v <= MAX_TILINGS), f"in 1..{MAX_TILINGS}")
+    _check_limits("tilings", hparams.tilings)
     tiled_edges = (np.asarray(hparams.tilings) > 1) & np.asarray(hparams.explicit_edges)
     if np.any(tiled_edges):
         agent, where = _first(tiled_edges, np.ndim(tiled_edges) > 0)

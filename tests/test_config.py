@@ -13,7 +13,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+import cartq_jax as cq
 from cartq_jax import InputError
+from cartq_jax import hparams as hparams_lib
 from cartq_jax.sweep.config import (
     AXES,
     ENV_PARAMS,
@@ -612,12 +614,64 @@ def test_with_run_overrides_errors(fields, needle):
     assert "\n" not in str(info.value)
 
 
+# ------------------------------------------------------------------------- ranges
+
+# Where each field of ``LIMITS`` is written in a sweep file, and the value's own entry there.
+_RANGED = {
+    "gamma": ("[grid]\ngamma = [{v}]\n", "grid.gamma[0]"),
+    "lambda_": ("[grid]\nlambda_ = [{v}]\n", "grid.lambda_[0]"),
+    "shaping_x": ("[grid]\nshaping_x = [{v}]\n", "grid.shaping_x[0]"),
+    "shaping_theta": ("[grid]\nshaping_theta = [{v}]\n", "grid.shaping_theta[0]"),
+    "n_step": ("[grid]\nn_step = [{v}]\n", "grid.n_step[0]"),
+    "bins": ("[grid]\nbins = [[{v}, 1, 1, 1]]\n", "grid.bins[0][0]"),
+    "tilings": (
+        "[grid]\ndiscretizer = [{{bins = [2, 2, 2, 2], bounds = [[-1, 1], [-1, 1], [-1, 1], [-1, 1]], "
+        "tilings = {v}}}]\n",
+        "grid.discretizer[0].tilings",
+    ),
+    "max_episodes": ("[run]\nmax_episodes = {v}\n", "run.max_episodes"),
+    "total_steps": ("[run]\ntotal_steps = {v}\n", "run.total_steps"),
+    "env.max_steps_in_episode": ("[run]\nmax_episode_steps = {v}\n", "run.max_episode_steps"),
+}
+
+
+def _hparams_with(field: str, value) -> cq.HParams:
+    if field == "bins":
+        return cq.make_hparams(bins=(value, 1, 1, 1))
+    if field == "env.max_steps_in_episode":
+        return cq.make_hparams(env=cq.EnvParams(max_steps_in_episode=value))
+    return cq.make_hparams(**{field: value})
+
+
+@pytest.mark.parametrize("field", sorted(hparams_lib.LIMITS))
+def test_one_table_of_ranges_serves_validate_and_the_sweep_file(field):
+    """Each range of ``LIMITS`` is ``validate``'s rule and the sweep file's: a value just past either
+    end is refused by both, the file's at its own entry; the ends themselves are read from a file, and
+    the low end passes validate (``lambda_ = 1`` would fail its rule with gamma, traces too long)."""
+    assert set(_RANGED) == set(hparams_lib.LIMITS)
+    low, high = hparams_lib.LIMITS[field]
+    text, entry = _RANGED[field]
+    step, show = (1, str) if isinstance(low, int) else (0.5, "{:g}".format)
+    ends = [(low - step, f">= {show(low)}")] + ([] if high is None else [(high + step, f"<= {show(high)}")])
+    for bad, rule in ends:
+        with pytest.raises(hparams_lib.HParamsError, match=f"^{field} must be ") as info:
+            hparams_lib.validate(_hparams_with(field, bad))
+        assert info.value.field == field
+        with pytest.raises(ConfigError) as info:
+            parse_config(text.format(v=bad), source="sweep.toml")
+        assert str(info.value) == f"sweep.toml:2: {entry} must be {rule}, got {bad}"
+    hparams_lib.validate(_hparams_with(field, low))
+    for good in (low, high):
+        if good is not None:
+            parse_config(text.format(v=good))
+
+
 # ---------------------------------------------------------------------- grid_entry
 
 
 def test_grid_entry():
     text = (
-        "[grid]\ngamma = [0.9, 1.5]\nalpha = [0.1, {schedule = 'linear', start = 1, end = 0, step = -1}]\n"
+        "[grid]\ngamma = [0.9, 0.95]\nalpha = [0.1, {schedule = 'linear', start = 1, end = 0, step = -1}]\n"
         "length = [0.5, -1]\nbins = [[2, 2, 2, 2], [3, 3, 3, 3]]\n"
     )
     config = parse_config(text)
@@ -727,8 +781,8 @@ def test_boxes162_trains_as_162_rows():
         ),
         ("n_step = [1, 17]", "sweep.toml:2: grid.n_step[1] must be <= 16, got 17"),
         ("n_step = [0]", "grid.n_step[0] must be >= 1, got 0"),
-        ("lambda_ = [0.0, 1.5]", "sweep.toml:2: grid.lambda_[1]: lambda_ must be in [0, 1], got 1.5"),
-        ("lambda_ = [-0.1]", "grid.lambda_[0]: lambda_ must be in [0, 1], got -0.1"),
+        ("lambda_ = [0.0, 1.5]", "sweep.toml:2: grid.lambda_[1] must be <= 1, got 1.5"),
+        ("lambda_ = [-0.1]", "grid.lambda_[0] must be >= 0, got -0.1"),
         (
             "n_step = [3]\nlambda_ = [0.5]",
             "sweep.toml:3: grid.lambda_[0]: lambda_ must be 0 with n_step > 1",
@@ -753,7 +807,7 @@ def test_boxes162_trains_as_162_rows():
             "grid.discretizer[0].tilings must be <= 32, got 33",
         ),
         ("temperature = [0.0]", "sweep.toml:2: grid.temperature[0]: temperature must be finite and > 0, got 0.0"),
-        ("shaping_theta = [-1.0]", "grid.shaping_theta[0]: shaping_theta must be finite and >= 0, got -1.0"),
+        ("shaping_theta = [-1.0]", "grid.shaping_theta[0] must be >= 0, got -1.0"),
     ],
 )
 def test_algorithm_axis_errors_are_one_line_naming_the_entry(tmp_path, grid, expected):

@@ -295,7 +295,7 @@ def test_a_copy_gives_the_agent_the_others_tables():
         (("pruner = \"halving\"", "pruner = \"median\""), 'unknown pruner "median"; valid: none, halving, hyperband'),
         (("method = \"optuna\"", "method = \"grid\""), 'needs search.method = "optuna", "pbt" or "race", got "grid"'),
         (("gamma = {low = 0.9, high = 1.0}", "gamma = {low = 1.0, high = 0.9}"), "space.gamma: low must be < high"),
-        (("high = 1.0}", "high = 1.5}"), "space.gamma: gamma must be in [0, 1]"),
+        (("high = 1.0}", "high = 1.5}"), "space.gamma.high must be <= 1, got 1.5"),
         (("alpha = {low = 0.05,", "alpha = {low = 0.0,"), "space.alpha: log = true needs low > 0, got 0.0"),
         (("gamma = {low", "gama = {low"), "[space] unknown key 'gama' (did you mean 'gamma'?)"),
         (("trials = 8", "trials = 0"), "search.trials must be >= 1, got 0"),

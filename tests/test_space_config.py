@@ -618,7 +618,7 @@ def test_validate_space_returns_one_hparams_per_probe():
 @pytest.mark.parametrize(
     ("body", "expected"),
     [
-        ("\ngamma = {low = 0.9, high = 1.5}\n", "6: space.gamma: gamma must be in [0, 1], got 1.5"),
+        ("\nmasspole = {low = -0.5, high = 0.5}\n", "6: space.masspole: env.masspole must be >= 0, got -0.5"),
         (
             'alpha = {schedule = "log", minimum = {low = 0.05, high = 1.5}, divisor = 25}\n',
             "5: space.alpha: alpha.minimum must be in (0, 1], got 1.5",
@@ -654,7 +654,7 @@ def test_validate_space_names_the_space_key(tmp_path, body, expected):
 
 def test_validate_space_names_the_grid_when_its_values_fail(tmp_path):
     path = tmp_path / "sweep.toml"
-    path.write_text("[grid]\ngamma = [1.5]\n" + OPTUNA + "alpha = {low = 0.1, high = 0.5}\n")
+    path.write_text("[grid]\nlength = [-0.5]\n" + OPTUNA + "alpha = {low = 0.1, high = 0.5}\n")
     with pytest.raises(InputError) as info:
         validate_space(config_lib.load_config(path), 2**30)
-    assert str(info.value) == f"{path}:2: grid.gamma[0]: gamma must be in [0, 1], got 1.5"
+    assert str(info.value) == f"{path}:2: grid.length[0]: env.length must be > 0, got -0.5"

@@ -18,11 +18,7 @@ from pydantic import BeforeValidator, ConfigDict, Field, TypeAdapter, create_mod
 
 from cartq_jax import schedules
 from cartq_jax.engine import scheduler as _scheduler
-from cartq_jax.hparams import (
-    MAX_EPISODE_STEPS,
-    Shapes,
-    make_hparams,
-)
+from cartq_jax.hparams import Shapes, make_hparams
 from cartq_jax.sweep.config.values import (
     _AXIS_TYPES,
     _ENV,
@@ -35,6 +31,7 @@ from cartq_jax.sweep.config.values import (
     _Flag,
     _Int,
     _invalid,
+    _limited,
     _name_of,
     _Number,
     _Schedule,
@@ -65,11 +62,11 @@ class RunConfig:
     first_seed: Annotated[_Int, Field(ge=0, le=2**32 - 1)] = 0
     """Index of the first seed: the agents use seeds first_seed .. first_seed + seeds - 1 (held-out retraining
     starts after the tuning seeds, so the two never overlap)."""
-    max_episodes: Annotated[_Int, Field(ge=1)] = _HPARAMS["max_episodes"].default
+    max_episodes: Annotated[_Int, _limited("max_episodes")] = _HPARAMS["max_episodes"].default
     """Episode budget per agent (>= 1); also sizes the per-episode record arrays."""
-    total_steps: Annotated[_Int, Field(ge=1)] | None = _HPARAMS["total_steps"].default
+    total_steps: Annotated[_Int, _limited("total_steps")] | None = _HPARAMS["total_steps"].default
     """Optional env-step budget per agent (>= 1); None means no step budget."""
-    max_episode_steps: Annotated[_Int, Field(ge=1, le=MAX_EPISODE_STEPS)] = _ENV["max_steps_in_episode"].default
+    max_episode_steps: Annotated[_Int, _limited("env.max_steps_in_episode")] = _ENV["max_steps_in_episode"].default
     """Episode truncation length in env steps (1 to 2**24)."""
     threshold: _Number = _HPARAMS["threshold"].default
     """Solved threshold on the rolling mean return over the last `window` episodes."""

@@ -30,9 +30,8 @@ from cartq_jax.env import OBS_DIM, EnvParams
 from cartq_jax.hparams import (
     ALGORITHMS,
     EXPLORATIONS,
+    LIMITS,
     MAX_EXPLICIT_EDGES,
-    MAX_N_STEP,
-    MAX_TILINGS,
     make_hparams,
 )
 from cartq_jax.sweep.config.text import _show, _suggest
@@ -93,6 +92,12 @@ _Number = Annotated[float, Strict(), AllowInfNan(False)]
 _Flag = Annotated[bool, Strict()]
 
 
+def _limited(field: str) -> Any:
+    """The range of :data:`cartq_jax.hparams.LIMITS` for ``field`` (dotted, as validate names it)."""
+    low, high = LIMITS[field]
+    return Field(ge=low, le=high)
+
+
 def _sized(n: int, what: str) -> BeforeValidator:
     """Accepts only a list of ``n`` items (reported as 'expected {what}')."""
 
@@ -110,7 +115,7 @@ def _ordered(pair: tuple[float, float]) -> tuple[float, float]:
     return pair
 
 
-_Bins = Annotated[tuple[Annotated[_Int, Field(ge=1)], ...], _sized(OBS_DIM, f"{OBS_DIM} integers")]
+_Bins = Annotated[tuple[Annotated[_Int, _limited("bins")], ...], _sized(OBS_DIM, f"{OBS_DIM} integers")]
 _Pair = Annotated[tuple[_Number, _Number], _sized(2, "a [low, high] pair"), AfterValidator(_ordered)]
 _Bounds = Annotated[tuple[_Pair, ...], _sized(OBS_DIM, f"{OBS_DIM} [low, high] pairs")]
 
@@ -194,7 +199,7 @@ class _Discretizer(_Table):
 
     bins: _Bins | None = None
     bounds: _Bounds | None = None
-    tilings: Annotated[_Int, Field(ge=1, le=MAX_TILINGS)] = 1
+    tilings: Annotated[_Int, _limited("tilings")] = 1
     edges: Annotated[_Edges | None, AfterValidator(_increasing)] = None
 
     @model_validator(mode="after")
@@ -234,8 +239,6 @@ _AXIS_TYPES: dict[str, Any] = {
     "temperature": _Schedule,
     "algorithm": Annotated[str, BeforeValidator(_name_of("algorithm", ALGORITHMS))],
     "exploration": Annotated[str, BeforeValidator(_name_of("exploration", EXPLORATIONS))],
-    "n_step": Annotated[_Int, Field(ge=1, le=MAX_N_STEP)],
-    "tilings": Annotated[_Int, Field(ge=1, le=MAX_TILINGS)],
     "edges": Any,
     "bins": _Bins,
     "bounds": _Bounds,
@@ -245,7 +248,11 @@ _AXIS_TYPES: dict[str, Any] = {
 
 
 def _axis_type(name: str) -> Any:
-    return _AXIS_TYPES.get(name) or {float: _Number, bool: _Flag, int: _Int}[_HINTS[name]]
+    """A grid value's type: its own, or its hint's, within its :data:`~cartq_jax.hparams.LIMITS`."""
+    if name in _AXIS_TYPES:
+        return _AXIS_TYPES[name]
+    plain = {float: _Number, bool: _Flag, int: _Int}[_HINTS[name]]
+    return Annotated[plain, _limited(name)] if name in LIMITS else plain
 
 
 def _distinct(key: str, table: str = "grid") -> AfterValidator:

@@ -42,9 +42,9 @@ The rlax comparisons run at XLA's default ISA and compare to 1e-12 (rounding
 only: rlax orders its sums its own way, and FMA may fuse). The cliff MDP is
 stochastic learning: its tolerances are stated at the test.
 
-The file takes about 60 s on two cores: 15-20 s for the subprocess (two
-training programs compiled, ~4,000 jitted steps), 8 s for the cliff MDP, the
-rest small compiles of rlax's and cartq_jax's functions.
+Most of the file's time is the subprocess: four training programs compiled
+(the one with 64-step traces the longest) and ~13,000 jitted steps; then the
+cliff MDP, and small compiles of rlax's and cartq_jax's functions.
 """
 
 from __future__ import annotations
@@ -539,7 +539,9 @@ def recorded(tmp_path_factory) -> dict[str, dict[str, np.ndarray]]:
     out = tmp_path_factory.mktemp("algorithms") / "runs.npz"
     sub_env = {
         **os.environ,
-        "XLA_FLAGS": "--xla_cpu_max_isa=AVX",  # no FMA: every rounding is Python's
+        # No FMA: every rounding is Python's. LLVM's optimisations are off too: they cannot change an IEEE
+        # result without FMA, and compiling the 64-step traces takes 12% less time without them.
+        "XLA_FLAGS": "--xla_cpu_max_isa=AVX --xla_backend_optimization_level=0",
         "JAX_PLATFORMS": "cpu",
         "JAX_ENABLE_X64": "1",
         "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),

@@ -30,16 +30,17 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
-from matplotlib.axes import Axes
-from matplotlib.figure import Figure
 
 from cartq_jax import _tables
 from cartq_jax._files import write_text
-from cartq_jax.sweep.plots import HIGHLIGHT_COLORS, bottom_legend, fit_title, new_figure, save
+
+if TYPE_CHECKING:  # matplotlib is imported to draw, not to write a report
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["plot_anytime", "write_report"]
 
@@ -136,6 +137,8 @@ def _anytime_figure(
     title: str = "Best held-out score so far",
 ) -> Figure:
     """The figure of :func:`plot_anytime`, laid out, without writing it."""
+    from cartq_jax.sweep.plots import HIGHLIGHT_COLORS, bottom_legend, fit_title, new_figure
+
     checked = [_check_curve(c, i) for i, c in enumerate(curves)]
     if not checked and reference is None:
         raise ValueError("plot_anytime needs at least one curve or a reference")
@@ -210,6 +213,8 @@ def plot_anytime(
             empty, or its agent-steps are not increasing; or there is neither a
             curve nor a reference.
     """
+    from cartq_jax.sweep.plots import save
+
     return save(_anytime_figure(curves, reference, title), path)
 
 

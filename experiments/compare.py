@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tyro
 
 from cartq_jax import _files, _tables
 from cartq_jax._errors import InputError
@@ -52,7 +51,6 @@ class Args(sweep.Args):
 
     config: Path | None = None
     """TOML grid file that varies algorithm and discretizer; default: experiments/configs/algorithms.toml."""
-    plots: tyro.conf.Suppress[bool] = True  # report.md is built on its figures: no --no-plots
 
 
 @_cli.entry_point

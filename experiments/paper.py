@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tyro
 
 from cartq_jax import _files, _tables
 from cartq_jax._errors import InputError
@@ -46,7 +45,6 @@ class Args(sweep.Args):
     compare: Path | None = None
     """A default sweep's results folder to compare the paper's agent with in report.md; default: the newest
     results/default-* folder, if any."""
-    plots: tyro.conf.Suppress[bool] = True  # report.md is built on its figure: no --no-plots
 
 
 def _official(config):

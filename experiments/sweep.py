@@ -49,8 +49,6 @@ class Args:
     """CPU devices per training process, agents sharded over them with jax.sharding; default 1."""
     progress: bool = True
     """Show a progress bar on stderr."""
-    plots: bool = True
-    """Draw the figures of plots/; --no-plots writes every other file as usual, and imports no matplotlib."""
     compile_cache: Path | None = None
     """Folder of JAX's persistent compilation cache, which later runs of the same programs load instead of
     compiling; default: $JAX_COMPILATION_CACHE_DIR, else $XDG_CACHE_HOME/cartq_jax/jax (~/.cache/...)."""
@@ -165,7 +163,6 @@ def train(args: Args, prepared):
             slots=args.slots,
             on_progress=bar,
             log=lambda line: print(line, file=sys.stderr),
-            plots=args.plots,
         )
     finally:
         bar.close()

@@ -22,25 +22,10 @@ stop at; with it a run writes one after every chunk, and each round lasts one ch
 resumes skip that: results never depend on it (``RESUME_RUN_SETTINGS``)."""
 
 
-def sweep_command(*args) -> list[str]:
-    """``python -m experiments.sweep --no-progress [--no-plots] ARGS``: ``--no-plots`` unless ARGS ask for
-    ``--plots``. The tests that read the figures say so; the others skip drawing them, and their results
-    do not depend on it (``test_sweep.py``'s layout test compares runs without figures to one with them)."""
-    argv = [str(a) for a in args]
-    return [
-        sys.executable,
-        "-m",
-        "experiments.sweep",
-        "--no-progress",
-        *([] if "--plots" in argv else ["--no-plots"]),
-        *argv,
-    ]
-
-
 def sweep(*args) -> subprocess.CompletedProcess:
-    """:func:`sweep_command` run from the repository root."""
+    """``python -m experiments.sweep --no-progress ARGS`` from the repository root."""
     return subprocess.run(
-        sweep_command(*args),
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
 
@@ -109,7 +94,7 @@ def kill_once_written(marker: Path, *args, settle: float = 0.3) -> None:
     SIGKILL; fails if the run ended first, or if any of its processes (its
     workers) outlives it."""
     proc = subprocess.Popen(
-        sweep_command(*args),
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
     )  # fmt: skip
     deadline = time.time() + 120

@@ -124,7 +124,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
 def mixed_run(tmp_path_factory) -> Path:
     """The four-class grid, swept in this process on one executor."""
     out = tmp_path_factory.mktemp("mixed") / "mixed"
-    run_lib.run_sweep(config_lib.parse_config(_mixed()), out, workers=1, plots=False)
+    run_lib.run_sweep(config_lib.parse_config(_mixed()), out, workers=1)
     return out
 
 
@@ -137,7 +137,7 @@ def test_every_agent_of_a_mixed_sweep_trains_as_its_configuration_swept_alone(mi
     for tilings in (1, 2):  # the grid's order: the discretizer axis, then lambda_
         for lam in ("0.0", "0.5"):
             alone = tmp_path / f"{lam}-{tilings}"
-            run_lib.run_sweep(config_lib.parse_config(_mixed((lam,), (tilings,))), alone, workers=1, plots=False)
+            run_lib.run_sweep(config_lib.parse_config(_mixed((lam,), (tilings,))), alone, workers=1)
             expected += _rows(alone / "summary.csv")
             with np.load(alone / "q_tables.npz") as f:
                 tables.append(f["q_0"])

@@ -15,7 +15,7 @@ import pytest
 import xarray as xr
 
 from cartq_jax import _files
-from tests._cli import FINAL_CHECKPOINT_ONLY, ROOT, assert_nothing_left, kill_once_written, sweep, sweep_command
+from tests._cli import FINAL_CHECKPOINT_ONLY, ROOT, assert_nothing_left, kill_once_written, sweep
 
 GRID = """
 [run]
@@ -135,7 +135,7 @@ def _workers(driver: int) -> list[int]:
 def _training(grid: Path, out: Path) -> subprocess.Popen:
     """``experiments.sweep`` on 2 workers in its own process group, once it trains (a checkpoint is written)."""
     proc = subprocess.Popen(
-        sweep_command("--config", grid, "--out", out, "--workers", "2"),
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out, "--workers", "2"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
     deadline = time.time() + 120
@@ -241,7 +241,7 @@ def test_default_folders_of_runs_started_at_once_are_distinct(tmp_path):
     grid = tmp_path / "grid.toml"
     grid.write_text(GRID.replace("max_episodes = 150", "max_episodes = 20"))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    argv = sweep_command("--config", grid, "--workers", "1")
+    argv = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--workers", "1"]
     procs = [
         subprocess.Popen(list(map(str, argv)), cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
         for _ in range(2)
@@ -259,7 +259,7 @@ def test_a_full_disk_ends_in_one_line_and_resume_completes_the_folder(short_refe
     # The disk fills while results.nc is written (a test hook of _files: no tmpfs needed).
     grid, reference = short_reference
     out = tmp_path / "full"
-    argv = sweep_command("--config", grid, "--out", out)
+    argv = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out]
     env = {**os.environ, _files.FULL_DISK_HOOK: "results.nc"}
     result = subprocess.run(list(map(str, argv)), cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 1, result.stderr
@@ -277,7 +277,7 @@ def test_a_full_disk_while_a_checkpoint_is_written_ends_in_one_line(short_refere
     # the run in one line, with its workers, and leaves no temporary file behind.
     grid, reference = short_reference
     out = tmp_path / "full"
-    argv = sweep_command("--config", grid, "--out", out)
+    argv = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out]
     env = {**os.environ, _files.FULL_DISK_HOOK: "stream.npz"}
     result = subprocess.run(
         [*map(str, argv), "--workers", "2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
@@ -314,7 +314,7 @@ def test_a_signal_while_results_are_written_leaves_a_resumable_folder(long_refer
     # A child inherits an ignored SIGINT, and then Python installs no KeyboardInterrupt for it
     # (training catches the signal itself, writing does not). In CI an earlier test in this
     # pytest worker has left SIGINT ignored, so the child is started with a handler in place.
-    command = sweep_command("--config", grid, "--out", out)
+    command = [sys.executable, "-m", "experiments.sweep", "--no-progress", "--config", grid, "--out", out]
     command += FINAL_CHECKPOINT_ONLY  # training ends with a checkpoint whatever the interval: the one resumed
     before = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:

@@ -66,7 +66,7 @@ def _study(out: Path):
 def tpe(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("tpe")
     out = tmp / "tpe"
-    result = sweep("--config", _config(tmp, "optuna", OPTUNA, chunk=40), "--out", out, "--workers", 1, "--plots")
+    result = sweep("--config", _config(tmp, "optuna", OPTUNA, chunk=40), "--out", out, "--workers", 1)
     assert result.returncode == 0, result.stderr
     return out
 

@@ -63,7 +63,7 @@ SEARCH_FILES = ("search.csv", "anytime.csv", "heldout/summary.csv", "heldout/sta
 def searched(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("search")
     out = tmp / "halving"
-    result = sweep("--config", _grid(tmp), "--out", out, "--workers", 1, "--plots")
+    result = sweep("--config", _grid(tmp), "--out", out, "--workers", 1)
     assert result.returncode == 0, result.stderr
     meta = cq.open_search(out).metadata
     assert f"winner: configuration {meta['winner']}, held-out IQM {meta['heldout']['iqm']:.1f}" in result.stdout
@@ -83,7 +83,6 @@ def full_grid(tmp_path_factory) -> Path:
 def test_a_search_writes_every_file(searched):
     for name in (*SEARCH_FILES, "best.toml", "config.toml", "metadata.json", "report.md", "plots/anytime.png"):
         assert (searched / name).exists(), name
-    assert (searched / "heldout" / "plots" / "learning_curves.png").exists()
     assert not (searched / "checkpoint").exists()
     rows = _rows(searched / "search.csv")
     assert [int(r["config"]) for r in rows] == list(range(6))
@@ -189,9 +188,8 @@ def test_held_out_seeds_never_overlap_tuning_seeds_and_best_toml_reruns_them(sea
 @pytest.mark.parametrize("layout", [("--workers", 2), ("--workers", 1, "--run.chunk-steps", 77)])
 def test_a_search_does_not_depend_on_workers_or_chunks(searched, tmp_path, layout):
     out = tmp_path / "other"
-    result = sweep("--config", searched / "config.toml", "--out", out, *layout)  # --no-plots, too
+    result = sweep("--config", searched / "config.toml", "--out", out, *layout)
     assert result.returncode == 0, result.stderr
-    assert not (out / "plots").exists() and not (out / "heldout" / "plots").exists()
     for name in SEARCH_FILES:
         assert (out / name).read_bytes() == (searched / name).read_bytes(), name
     assert load_config(out / "best.toml").grid == load_config(searched / "best.toml").grid

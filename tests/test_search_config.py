@@ -4,6 +4,7 @@ overrides, the CLI's ``--search.*`` flags (as subprocesses) and resuming with a 
 import dataclasses
 import itertools
 import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -27,7 +28,7 @@ from cartq_jax.sweep.config import (
     with_run_overrides,
     with_search_overrides,
 )
-from tests._cli import run_many, sweep_command
+from tests._cli import run_many
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,7 +50,7 @@ HALVING = '\n[search]\nmethod = "halving"\nmin_episodes = 5\nreduction_factor = 
 
 def sweep(*args) -> subprocess.CompletedProcess:
     return subprocess.run(
-        sweep_command(*args),
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -93,7 +93,7 @@ def hyperband(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("hyperband")
     path = tmp / "optuna.toml"
     path.write_text(OPTUNA.format(pruner="hyperband"))
-    cq.run_sweep(path, tmp / "out", workers=1, plots=False)
+    cq.run_sweep(path, tmp / "out", workers=1)
     return tmp / "out"
 
 
@@ -232,7 +232,7 @@ def _run_pbt(tmp: Path, members: int, resample: float) -> PBTRun:
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(workers, "_executors", recording)
-        cq.run_sweep(path, tmp / "out", workers=1, plots=False)
+        cq.run_sweep(path, tmp / "out", workers=1)
     return PBTRun(tmp / "out", members, resample, logs[0])
 
 

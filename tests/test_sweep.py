@@ -19,7 +19,7 @@ from PIL import Image
 
 import cartq_jax as cq
 from cartq_jax.sweep.config import load_config
-from tests._cli import FINAL_CHECKPOINT_ONLY, resolved_config, run_many, sweep_command
+from tests._cli import FINAL_CHECKPOINT_ONLY, resolved_config, run_many
 from tests.golden.hashes import folder_hashes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +51,7 @@ discretizer = [
 
 def sweep(*args, **kwargs) -> subprocess.CompletedProcess:
     return subprocess.run(
-        sweep_command(*args),
+        [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -76,7 +76,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
 def finished(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("sweep")
     out = tmp / "results"
-    result = sweep("--config", _grid(tmp), "--out", out, "--workers", 1, "--devices", 2, "--plots")
+    result = sweep("--config", _grid(tmp), "--out", out, "--workers", 1, "--devices", 2)
     assert result.returncode == 0, result.stderr
     assert str(out) in result.stderr  # the folder is named on screen
     return out
@@ -136,9 +136,8 @@ def test_every_output_file_is_written_and_consistent(finished):
 )
 def test_results_do_not_depend_on_devices_processes_or_chunk_size(finished, tmp_path, chunk, layout):
     out = tmp_path / "other-layout"
-    result = sweep("--config", _grid(tmp_path, chunk=chunk), "--out", out, *layout)  # --no-plots, too
+    result = sweep("--config", _grid(tmp_path, chunk=chunk), "--out", out, *layout)
     assert result.returncode == 0, result.stderr
-    assert not (out / "plots").exists() and (finished / "plots").is_dir()
     for name in ("summary.csv", "stats.csv", "q_tables.npz"):
         assert (out / name).read_bytes() == (finished / name).read_bytes(), name
     a, b = xr.open_dataset(out / "results.nc"), xr.open_dataset(finished / "results.nc")
@@ -304,7 +303,7 @@ def _free_port() -> int:
 def _multi_process(n: int, *args) -> list[subprocess.CompletedProcess]:
     """The sweep CLI as ``n`` processes on localhost joined by jax.distributed."""
     address = f"127.0.0.1:{_free_port()}"
-    common = sweep_command(*args)
+    common = [sys.executable, "-m", "experiments.sweep", "--no-progress", *map(str, args)]
     procs = [
         subprocess.Popen(
             [*common, "--coordinator-address", address, "--num-processes", str(n), "--process-id", str(i)],

@@ -43,8 +43,6 @@ class Prepared:
         agents: Per-agent hyperparameters, configuration-major.
         budget_bytes: Memory for one batch's training state.
         resume: Whether training continues from the folder's checkpoints.
-        plots: Whether training draws the figures of ``plots/`` (every other
-            file is written either way).
     """
 
     out: Path
@@ -53,7 +51,6 @@ class Prepared:
     agents: list[HParams]
     budget_bytes: int
     resume: bool = False
-    plots: bool = True
 
 
 def default_out(name: str) -> Path:

@@ -9,7 +9,6 @@ held-out retraining).
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import time
@@ -65,9 +64,9 @@ def train_grid(
         workers=workers,
         slots=slots,
         on_progress=on_progress,
-        while_evaluating=None
-        if not prepared.plots
-        else lambda trained: results_lib.write_plots(out, prepared.configs, prepared.config.varied, trained, run),
+        while_evaluating=lambda trained: results_lib.write_plots(
+            out, prepared.configs, prepared.config.varied, trained, run
+        ),
         tables_of=best_tables,
     )
     if results is None:
@@ -78,16 +77,14 @@ def train_grid(
     return results_lib.open_results(out)
 
 
-def run_folder(config: SweepConfig, out: Path, *, workers: int, plots: bool = True) -> Results | None:
+def run_folder(config: SweepConfig, out: Path, *, workers: int) -> Results | None:
     """Run a plain grid in ``out``: from scratch, from its checkpoint if it
-    has one, or just read back if it is finished (``plots``: as
-    :attr:`Prepared.plots`)."""
+    has one, or just read back if it is finished."""
     if distributed.agree(folder_lib.is_complete(out)):
         return results_lib.open_results(out) if distributed.is_coordinator() else None
     resume = (out / "config.toml").exists()
     search = config.search if resume else None  # resuming: the saved run's [search] and grid
     prepared = folder_lib.prepare(config, out, name=out.name, resume=resume, search=search)
-    prepared = dataclasses.replace(prepared, plots=plots)
     try:
         return train_grid(prepared, workers=workers)
     finally:

@@ -11,7 +11,6 @@ below it imports it.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
@@ -76,14 +75,12 @@ def train_prepared(
     slots: int | None = None,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
-    plots: bool = True,
 ) -> Results | SearchResults | None:
     """Train, evaluate and write every output file of a prepared sweep; the
     folder read back: a grid's :class:`Results` (with held-out seeds too), a
     search's :class:`SearchResults` (None on processes other than 0 of a
-    multi-process run). ``plots=False`` draws no figure (no ``plots/``)."""
+    multi-process run)."""
     check_workers(workers)
-    prepared = dataclasses.replace(prepared, plots=plots)
     workers = default_workers() if workers is None else workers
     if log:
         _announce(prepared, workers, log)
@@ -113,7 +110,6 @@ def run_sweep(
     memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
     on_progress: Callable[[Overall], None] | None = None,
     log: Callable[[str], None] | None = None,
-    plots: bool = True,
 ) -> Results | SearchResults | None:
     """Train a sweep and write its results folder; one call from Python.
 
@@ -134,8 +130,6 @@ def run_sweep(
         on_progress: Called after every chunk with the run's
             :class:`~cartq_jax.engine.workers.Overall` progress.
         log: Called with one-line messages (what runs where).
-        plots: Draw the figures of ``plots/``; False writes every other file
-            as usual, and no matplotlib is imported.
 
     Returns:
         The results folder read back: a grid's
@@ -167,4 +161,4 @@ def run_sweep(
         search=config.search if resume else None,
         run=config.run if resume else None,
     )
-    return train_prepared(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log, plots=plots)
+    return train_prepared(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)

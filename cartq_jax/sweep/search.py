@@ -349,14 +349,13 @@ def _anytime_row(config: int, label: str, agent_steps: int, scores: dict[str, An
     }
 
 
-def _write_anytime(out: Path, method: str, anytime: list[dict[str, Any]], plots: bool) -> None:
-    """``anytime.csv`` and (``plots``) ``plots/anytime.png``."""
-    _write_csv(out / "anytime.csv", anytime)
-    if plots:
-        from cartq_jax.sweep import search_report
+def _write_anytime(out: Path, method: str, anytime: list[dict[str, Any]]) -> None:
+    """``anytime.csv`` and ``plots/anytime.png``."""
+    from cartq_jax.sweep import search_report
 
-        curve = {"label": method, **{k: [a[k] for a in anytime] for k in ANYTIME_COLUMNS}}
-        search_report.plot_anytime(out / "plots" / "anytime.png", [curve])
+    _write_csv(out / "anytime.csv", anytime)
+    curve = {"label": method, **{k: [a[k] for a in anytime] for k in ANYTIME_COLUMNS}}
+    search_report.plot_anytime(out / "plots" / "anytime.png", [curve])
 
 
 def _write_metadata(prepared, base: dict | None, configs: int, steps: tuple[int, int], ending: dict, workers: int):
@@ -410,7 +409,7 @@ def _finish_pbt(prepared, scheduler, outcome, agent_steps: int, timings, *, work
     heldout_steps = int(sum(f.step for f in held.finished.values()))
     _write_pbt_tables(out, config, scheduler, schedule, held, finals)
     _write_pbt_dataset(out / "results.nc", config, scheduler, outcome, finals)
-    _write_anytime(out, "pbt", [_anytime_row(winner, f"member {winner}", agent_steps, scores)], prepared.plots)
+    _write_anytime(out, "pbt", [_anytime_row(winner, f"member {winner}", agent_steps, scores)])
     wall_s = time.perf_counter() - started
     report = _pbt_report(config, scheduler, winner, schedule, scores, agent_steps, heldout_steps)
     _files.write_text(out / "report.md", report)
@@ -547,7 +546,7 @@ def _retrain_winner(prepared, searched: Searched, *, workers: int, log) -> tuple
         label = searched.labels[winner]
         log(f"winner: [{winner}] {label}; retraining on {best.run.seeds} held-out seeds -> {out / 'heldout'}")
     t0 = time.perf_counter()
-    heldout = grid_lib.run_folder(best, out / "heldout", workers=workers, plots=prepared.plots)
+    heldout = grid_lib.run_folder(best, out / "heldout", workers=workers)
     final = heldout.dataset["final_mean"].values.reshape(-1).astype(float)
     scores = heldout_scores(final, config.run.seed)
     scores["success_rate"] = float(heldout.configs.loc[0, "success_rate"])
@@ -587,7 +586,7 @@ def _finish(prepared, searched: Searched, *, workers: int, log: Callable[[str], 
     others[winner] = scores
     anytime = _anytime(searched, others)
     timings = {**searched.timings, "heldout": heldout_s, "incumbents": time.perf_counter() - t0}
-    _write_anytime(out, config.search.method, anytime, prepared.plots)
+    _write_anytime(out, config.search.method, anytime)
     steps = (searched.agent_steps, int(heldout.metadata["agent_steps"]) + other_steps)
     if searched.settle is not None:
         timings.update(searched.settle())

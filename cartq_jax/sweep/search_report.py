@@ -30,17 +30,16 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
 from cartq_jax import _tables
 from cartq_jax._files import write_text
-
-if TYPE_CHECKING:  # matplotlib is imported to draw, not to write a report
-    from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
+from cartq_jax.sweep.plots import HIGHLIGHT_COLORS, bottom_legend, fit_title, new_figure, save
 
 __all__ = ["plot_anytime", "write_report"]
 
@@ -137,8 +136,6 @@ def _anytime_figure(
     title: str = "Best held-out score so far",
 ) -> Figure:
     """The figure of :func:`plot_anytime`, laid out, without writing it."""
-    from cartq_jax.sweep.plots import HIGHLIGHT_COLORS, bottom_legend, fit_title, new_figure
-
     checked = [_check_curve(c, i) for i, c in enumerate(curves)]
     if not checked and reference is None:
         raise ValueError("plot_anytime needs at least one curve or a reference")
@@ -213,8 +210,6 @@ def plot_anytime(
             empty, or its agent-steps are not increasing; or there is neither a
             curve nor a reference.
     """
-    from cartq_jax.sweep.plots import save
-
     return save(_anytime_figure(curves, reference, title), path)
 
 

@@ -539,8 +539,8 @@ def recorded(tmp_path_factory) -> dict[str, dict[str, np.ndarray]]:
     out = tmp_path_factory.mktemp("algorithms") / "runs.npz"
     sub_env = {
         **os.environ,
-        # No FMA: every rounding is Python's. LLVM's optimisations are off too: they cannot change an IEEE
-        # result without FMA, and compiling the 64-step traces takes 12% less time without them.
+        # No FMA: every rounding is Python's. LLVM's optimisations are off too: without FMA they cannot
+        # change an IEEE result, and the program with 64-step traces compiles faster without them.
         "XLA_FLAGS": "--xla_cpu_max_isa=AVX --xla_backend_optimization_level=0",
         "JAX_PLATFORMS": "cpu",
         "JAX_ENABLE_X64": "1",

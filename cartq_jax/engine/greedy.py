@@ -10,10 +10,11 @@ Every return and length here equals the reference's, bit for bit
   of *lanes* play the pairs in order: a lane whose episode ends takes the
   next pair not yet started, so the steps run are the episodes' own lengths
   plus one tail of at most one episode per lane.
-* **Per-lane scalars.** Each lane keeps its agent's bin edges and strides as
-  (lanes,) arrays (:class:`~cartq_jax.engine.step.ScalarDiscretizer`), so
+* **Per-lane scalars.** The lanes' bin edges and strides are rows of two
+  arrays with a column per lane (:class:`_PackedDiscretizers`), read as
+  (lanes,) vectors (:class:`~cartq_jax.engine.step.ScalarDiscretizer`), so
   the discretizer vectorizes across lanes instead of looping over a short
-  per-lane axis of edges.
+  per-lane axis of edges, and a lane takes its next agent's with one gather.
 * **Episode-end work on demand.** Recording an episode and taking the next
   pair (its start state, drawn for every pair before the loop, and its
   agent's edges) run in a ``lax.cond``, only on steps where some lane's
@@ -33,6 +34,7 @@ import jax.numpy as jnp
 
 from cartq_jax import agent as agent_lib
 from cartq_jax import env
+from cartq_jax.discretize import Discretizer
 from cartq_jax.engine.step import ScalarDiscretizer
 from cartq_jax.hparams import HParams, Shapes
 from cartq_jax.trainer import discretizers, tiling_rows
@@ -67,10 +69,49 @@ def evaluation_shapes(shapes: Shapes) -> Shapes:
                   tilings=shapes.tilings)  # fmt: skip
 
 
-def _lane_rows(discs: tuple[ScalarDiscretizer, ...], tilings: jax.Array, state: env.EnvState, shapes: Shapes):
+class _PackedDiscretizers(NamedTuple):
+    """Every tiling's discretizer of one agent per column, packed into two arrays.
+
+    A lane that takes a new pair takes its agent's column with one gather per
+    array, and the loop carries two arrays, where a :class:`ScalarDiscretizer`
+    per lane would carry a leaf per edge (44 per tiling for 4 dimensions of 11
+    edges), each gathered and selected apart at every episode's end: XLA then
+    compiled a much larger loop (``docs/performance.md``).
+    """
+
+    edges: jax.Array  # (tilings * dims * max_edges, columns): edges[(t * dims + d) * max_edges + j]
+    strides: jax.Array  # (tilings * dims, columns) int32: strides[t * dims + d]
+
+    @classmethod
+    def of(cls, discs: list[Discretizer]) -> _PackedDiscretizers:
+        """From :func:`~cartq_jax.trainer.discretizers`' list (one per tiling), vmapped over
+        the agents (leaves (agents, ...))."""
+        edges = jnp.concatenate([d.edges.reshape(d.edges.shape[0], -1) for d in discs], axis=1)
+        strides = jnp.concatenate([d.strides for d in discs], axis=1)
+        return cls(edges.T, strides.T)
+
+    def take(self, columns: jax.Array) -> _PackedDiscretizers:
+        """The columns ``columns`` (an int array of agents), in that order."""
+        return _PackedDiscretizers(self.edges[:, columns], self.strides[:, columns])
+
+    def scalar(self, shapes: Shapes) -> tuple[ScalarDiscretizer, ...]:
+        """One :class:`ScalarDiscretizer` per tiling (``shapes.tilings``), its
+        leaves the rows of these arrays: (columns,) each."""
+        dims, m = self.strides.shape[0] // shapes.tilings, shapes.max_edges
+        return tuple(
+            ScalarDiscretizer(
+                edges=tuple(tuple(self.edges[(t * dims + d) * m + j] for j in range(m)) for d in range(dims)),
+                strides=tuple(self.strides[t * dims + d] for d in range(dims)),
+            )
+            for t in range(shapes.tilings)
+        )
+
+
+def _lane_rows(discs: _PackedDiscretizers, tilings: jax.Array, state: env.EnvState, shapes: Shapes):
     """The (lanes, tilings) table rows of each lane's state."""
     obs = env.state_values(state)
-    return jax.vmap(lambda d, t, o: tiling_rows([disc.row(o) for disc in d], t, shapes))(discs, tilings, obs)
+    scalar = discs.scalar(shapes)
+    return jax.vmap(lambda d, t, o: tiling_rows([disc.row(o) for disc in d], t, shapes))(scalar, tilings, obs)
 
 
 def _greedy(q_tables: jax.Array, agent: jax.Array, rows: jax.Array, tilings: jax.Array) -> jax.Array:
@@ -129,7 +170,7 @@ def evaluate_lanes(
     episode_keys = jax.vmap(lambda k: jax.random.split(k, num_episodes))(keys).reshape(-1)  # (pairs,)
     pairs_of = _Pairs(
         starts=jax.vmap(lambda k: env.reset(k, env_params)[1])(episode_keys),  # every pair's, at once
-        discs=jax.vmap(lambda h: tuple(ScalarDiscretizer.of(d) for d in discretizers(h, shapes)))(hparams),
+        discs=_PackedDiscretizers.of(jax.vmap(lambda h: discretizers(h, shapes))(hparams)),
         tilings=hparams.tilings,
         jobs=jobs * num_episodes,  # the first ``count`` agents' pairs
         num_episodes=num_episodes,
@@ -154,7 +195,7 @@ class _Start(NamedTuple):
 
     agent: jax.Array  # (lanes,) int32
     state: env.EnvState  # (lanes,) leaves
-    discs: tuple[ScalarDiscretizer, ...]  # (lanes,) leaves, one per tiling
+    discs: _PackedDiscretizers  # (..., lanes)
     tilings: jax.Array  # (lanes,) int32
 
 
@@ -165,7 +206,7 @@ class _Lanes(NamedTuple):
     taken: jax.Array  # () int32: pairs handed out so far
     agent: jax.Array
     state: env.EnvState
-    discs: tuple[ScalarDiscretizer, ...]
+    discs: _PackedDiscretizers
     tilings: jax.Array
     total: jax.Array  # (lanes,): the running episode's return
     returns: jax.Array  # (pairs,)
@@ -176,7 +217,7 @@ class _Pairs(NamedTuple):
     """The (agent, episode) pairs to play, agent-major, and the agents' data."""
 
     starts: env.EnvState  # (pairs,) leaves: each pair's start state
-    discs: tuple[ScalarDiscretizer, ...]  # (agents,) leaves
+    discs: _PackedDiscretizers  # (..., agents)
     tilings: jax.Array  # (agents,)
     jobs: jax.Array  # () int32: pairs to play (the first ones)
     num_episodes: int
@@ -188,8 +229,7 @@ class _Pairs(NamedTuple):
         job = jnp.clip(job, 0, jnp.maximum(self.jobs - 1, 0))
         agent = job // self.num_episodes
         state = jax.tree.map(lambda leaf: leaf[job], self.starts)
-        discs = jax.tree.map(lambda leaf: leaf[agent], self.discs)
-        return _Start(agent, state, discs, self.tilings[agent])
+        return _Start(agent, state, self.discs.take(agent), self.tilings[agent])
 
 
 def _lane_step(carry: _Lanes, *, q_tables: jax.Array, pairs_of: _Pairs, shapes: Shapes) -> _Lanes:
@@ -210,7 +250,7 @@ def _lane_step(carry: _Lanes, *, q_tables: jax.Array, pairs_of: _Pairs, shapes: 
         next_job = jnp.where(done, carry.taken + jnp.cumsum(done.astype(jnp.int32)) - 1, carry.job)
         new = pairs_of.start(next_job)
         kept = _Start(carry.agent, carry.state, carry.discs, carry.tilings)
-        start = jax.tree.map(lambda a, b: jnp.where(done, a, b), new, kept)
+        start = jax.tree.map(lambda a, b: jnp.where(done, a, b), new, kept)  # (..., lanes) leaves: broadcasts
         return carry._replace(
             job=next_job,
             taken=carry.taken + jnp.sum(done.astype(jnp.int32)),

@@ -14,7 +14,8 @@ Every return and length here equals the reference's, bit for bit
   arrays with a column per lane (:class:`_PackedDiscretizers`), read as
   (lanes,) vectors (:class:`~cartq_jax.engine.step.ScalarDiscretizer`), so
   the discretizer vectorizes across lanes instead of looping over a short
-  per-lane axis of edges, and a lane takes its next agent's with one gather.
+  per-lane axis of edges, and a lane that starts a new pair takes its
+  agent's column with one gather per array.
 * **Episode-end work on demand.** Recording an episode and taking the next
   pair (its start state, drawn for every pair before the loop, and its
   agent's edges) run in a ``lax.cond``, only on steps where some lane's
@@ -74,9 +75,10 @@ class _PackedDiscretizers(NamedTuple):
 
     A lane that takes a new pair takes its agent's column with one gather per
     array, and the loop carries two arrays, where a :class:`ScalarDiscretizer`
-    per lane would carry a leaf per edge (44 per tiling for 4 dimensions of 11
-    edges), each gathered and selected apart at every episode's end: XLA then
-    compiled a much larger loop (``docs/performance.md``).
+    per lane would carry a leaf per edge and stride (48 per tiling: 4
+    dimensions of 11 edges, and 4 strides), each gathered and selected apart
+    at every episode's end: XLA then compiled a much larger loop
+    (``docs/performance.md``).
     """
 
     edges: jax.Array  # (tilings * dims * max_edges, columns): edges[(t * dims + d) * max_edges + j]
@@ -250,7 +252,8 @@ def _lane_step(carry: _Lanes, *, q_tables: jax.Array, pairs_of: _Pairs, shapes: 
         next_job = jnp.where(done, carry.taken + jnp.cumsum(done.astype(jnp.int32)) - 1, carry.job)
         new = pairs_of.start(next_job)
         kept = _Start(carry.agent, carry.state, carry.discs, carry.tilings)
-        start = jax.tree.map(lambda a, b: jnp.where(done, a, b), new, kept)  # (..., lanes) leaves: broadcasts
+        # ``done`` (lanes,) broadcasts over the packed discretizers' leading axis.
+        start = jax.tree.map(lambda a, b: jnp.where(done, a, b), new, kept)
         return carry._replace(
             job=next_job,
             taken=carry.taken + jnp.sum(done.astype(jnp.int32)),

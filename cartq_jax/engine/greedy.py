@@ -81,38 +81,33 @@ class _PackedDiscretizers(NamedTuple):
     (``docs/performance.md``).
     """
 
-    edges: jax.Array  # (tilings * dims * max_edges, columns): edges[(t * dims + d) * max_edges + j]
-    strides: jax.Array  # (tilings * dims, columns) int32: strides[t * dims + d]
+    edges: jax.Array  # (tilings, dims, max_edges, columns)
+    strides: jax.Array  # (tilings, dims, columns) int32
 
     @classmethod
     def of(cls, discs: list[Discretizer]) -> _PackedDiscretizers:
         """From :func:`~cartq_jax.trainer.discretizers`' list (one per tiling), vmapped over
         the agents (leaves (agents, ...))."""
-        edges = jnp.concatenate([d.edges.reshape(d.edges.shape[0], -1) for d in discs], axis=1)
-        strides = jnp.concatenate([d.strides for d in discs], axis=1)
-        return cls(edges.T, strides.T)
+        edges = jnp.stack([d.edges for d in discs], axis=1)  # (agents, tilings, dims, max_edges)
+        strides = jnp.stack([d.strides for d in discs], axis=1)  # (agents, tilings, dims)
+        return cls(jnp.moveaxis(edges, 0, -1), jnp.moveaxis(strides, 0, -1))
 
     def take(self, columns: jax.Array) -> _PackedDiscretizers:
         """The columns ``columns`` (an int array of agents), in that order."""
-        return _PackedDiscretizers(self.edges[:, columns], self.strides[:, columns])
+        return _PackedDiscretizers(self.edges[..., columns], self.strides[..., columns])
 
-    def scalar(self, shapes: Shapes) -> tuple[ScalarDiscretizer, ...]:
-        """One :class:`ScalarDiscretizer` per tiling (``shapes.tilings``), its
-        leaves the rows of these arrays: (columns,) each."""
-        dims, m = self.strides.shape[0] // shapes.tilings, shapes.max_edges
+    def scalar(self) -> tuple[ScalarDiscretizer, ...]:
+        """One :class:`ScalarDiscretizer` per tiling, each edge and stride a (columns,) row."""
         return tuple(
-            ScalarDiscretizer(
-                edges=tuple(tuple(self.edges[(t * dims + d) * m + j] for j in range(m)) for d in range(dims)),
-                strides=tuple(self.strides[t * dims + d] for d in range(dims)),
-            )
-            for t in range(shapes.tilings)
+            ScalarDiscretizer(edges=tuple(tuple(row) for row in edges), strides=tuple(strides))
+            for edges, strides in zip(self.edges, self.strides, strict=True)
         )
 
 
 def _lane_rows(discs: _PackedDiscretizers, tilings: jax.Array, state: env.EnvState, shapes: Shapes):
     """The (lanes, tilings) table rows of each lane's state."""
     obs = env.state_values(state)
-    scalar = discs.scalar(shapes)
+    scalar = discs.scalar()
     return jax.vmap(lambda d, t, o: tiling_rows([disc.row(o) for disc in d], t, shapes))(scalar, tilings, obs)
 
 
@@ -252,7 +247,7 @@ def _lane_step(carry: _Lanes, *, q_tables: jax.Array, pairs_of: _Pairs, shapes: 
         next_job = jnp.where(done, carry.taken + jnp.cumsum(done.astype(jnp.int32)) - 1, carry.job)
         new = pairs_of.start(next_job)
         kept = _Start(carry.agent, carry.state, carry.discs, carry.tilings)
-        # ``done`` (lanes,) broadcasts over the packed discretizers' leading axis.
+        # ``done`` (lanes,) broadcasts over the packed discretizers' leading axes.
         start = jax.tree.map(lambda a, b: jnp.where(done, a, b), new, kept)
         return carry._replace(
             job=next_job,

@@ -450,9 +450,12 @@ def main(argv: list[str]) -> int:
         raise InputError(f"--caveat-seeds must be a multiple of {GROUP} and >= {2 * GROUP}, got {args.caveat_seeds}")
     grid, halving, caveat = _configs(args)
     _cli.set_compile_cache(_cli.compile_cache_dir(None, False))
-    _run(grid, args.out / "grid", args)
-    _run(halving, args.out / "halving", args)
-    _run(caveat, args.out / "caveat", args)
+    from cartq_jax.engine.workers import keep_workers
+
+    with keep_workers():  # the three runs train on one set of worker processes
+        _run(grid, args.out / "grid", args)
+        _run(halving, args.out / "halving", args)
+        _run(caveat, args.out / "caveat", args)
     from cartq_jax.sweep.results import open_results
 
     labels = open_results(args.out / "caveat").labels()

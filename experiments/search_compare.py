@@ -287,7 +287,15 @@ def row(method: str, repeat: int, folder: Path, meta: dict, grid: dict, target_s
 
 
 def run_all(args: Args, config, methods: tuple[str, ...], out: Path) -> tuple[list[dict], dict]:
-    """Every (method, repeat) run; the ``compare.csv`` rows and each run's anytime curve and search agent-steps."""
+    """Every (method, repeat) run, on one set of worker processes; the ``compare.csv`` rows and each
+    run's anytime curve and search agent-steps."""
+    from cartq_jax.engine.workers import keep_workers
+
+    with keep_workers():
+        return _run_all(args, config, methods, out)
+
+
+def _run_all(args: Args, config, methods: tuple[str, ...], out: Path) -> tuple[list[dict], dict]:
     rows, curves = [], {}
     for repeat in range(args.repeats):
         grid_dir = out / "grid" / f"repeat-{repeat}"

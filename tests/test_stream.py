@@ -129,3 +129,47 @@ def test_a_checkpoint_resumes_slot_for_slot(reference, tmp_path):
     results = workers.results_of(outcome, {a: (np.nan, np.nan) for a in range(24)}, np.arange(24), True)
     np.testing.assert_array_equal(results.returns, np.asarray(state.returns))
     np.testing.assert_array_equal(results.q_tables, np.asarray(state.q_table))
+
+
+class FailingScheduler(PausingScheduler):
+    """Fails once its first agent stops: a run that ends on an error."""
+
+    def on_result(self, stop):
+        raise RuntimeError("planted")
+
+
+def test_kept_workers_serve_run_after_run_and_a_failed_run_stops_them(reference):
+    # A search trains three times (the search, then the winner and the incumbents on held-out
+    # seeds); inside keep_workers the runs share their worker processes instead of each starting two.
+    import multiprocessing
+
+    agents, keys, state = reference
+    half = (keys[0][:12], keys[1][:12])
+
+    def workers_alive():
+        return {p.pid for p in multiprocessing.active_children()}
+
+    during = []  # the live worker processes at each round
+
+    with workers.keep_workers():
+        for subset, run_keys in ((agents, keys), (agents[:12], half)):
+            results, _, _ = workers.train_agents(
+                subset, run_keys, SETTINGS, None, window=10, memory_budget_bytes=1 << 30, resume=False, workers=2,
+                slots=8, on_progress=lambda _: during.append(workers_alive()),
+            )  # fmt: skip
+            n = len(subset)  # every agent's results are its own, as in the one-batch reference
+            np.testing.assert_array_equal(results.returns, np.asarray(state.returns)[:n])
+            rows = results.q_tables.shape[1]  # the first 12 agents' table is the smaller one
+            np.testing.assert_array_equal(results.q_tables, np.asarray(state.q_table)[:n, :rows])
+            if n == 24:
+                kept = workers_alive()
+                assert len(kept) == 2  # idle between the runs
+        assert during[-1] == workers_alive() == kept  # the second run trained on the first run's processes
+        stacked = cq.stack(agents)
+        pool = workers.Pool(workers=2, slots_per_device=8, settings=SETTINGS)
+        with pytest.raises(RuntimeError, match="planted"):
+            workers.stream_agents(
+                FailingScheduler(np.asarray(stacked.max_episodes), []), stacked, keys,
+                cq.Shapes.for_batch(stacked, window=10), pool, None, resume=False, evaluate=False,
+            )  # fmt: skip
+        assert not workers_alive()  # a failed run's workers (the kept ones) are stopped, not kept

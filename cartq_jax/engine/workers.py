@@ -9,7 +9,9 @@ process holds its own slots (one program per shape class,
 :mod:`cartq_jax.engine.classes`), pinned to its own CPU core with one CPU device,
 and this process drives them in lockstep rounds over queues: XLA:CPU hands a
 hot loop's many small kernels between the cores of a shared thread pool, and
-one pinned process per core avoids that. Results are identical either way.
+one pinned process per core avoids that. Inside :func:`keep_workers` (every
+sweep and search holds it) one run's worker processes serve the next.
+Results are identical either way.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -335,48 +338,110 @@ def _overall(on_progress: Callable[[Overall], None], total: int) -> Callable[[st
     return report
 
 
+@dataclasses.dataclass(frozen=True)
+class _Process:
+    """A started worker process and its two queues."""
+
+    process: Any
+    inbox: Any
+    outbox: Any
+
+
+_kept: dict[int, list[_Process]] | None = None
+"""Inside :func:`keep_workers`: the idle worker processes, by count; None outside it."""
+
+
 @contextlib.contextmanager
-def _executors(workers: int, args: tuple):
-    """The executors of a run: this process, or ``workers`` pinned processes."""
-    if workers <= 1:
-        programs = stream.Programs(*args)
-        programs.start_compiling()
-        yield [stream.LocalExecutor(programs)]
+def keep_workers():
+    """Within it, the streamed runs of this process reuse their worker processes.
+
+    A search trains three times (the search, the winner and the incumbents on
+    held-out seeds), and each run would start its workers again: a Python
+    interpreter, JAX and the engine imported, every program traced. Inside
+    this context a run that ends normally leaves its workers idle, and the
+    next run with as many workers sends them its programs; a run that ends on
+    an error, a signal or a lost worker stops its workers as before. The
+    workers are stopped when the context ends. Nested contexts are one.
+    Results do not depend on it: a worker builds a new
+    :class:`~cartq_jax.engine.stream.Programs` for every run."""
+    global _kept
+    if _kept is not None:
+        yield
         return
+    _kept = {}
+    try:
+        yield
+    finally:
+        kept, _kept = _kept, None
+        for processes in kept.values():
+            _stop(processes)
+
+
+def _start(workers: int) -> list[_Process]:
+    """``workers`` worker processes, worker ``w`` pinned to the ``w``-th usable core (mod their number)."""
     import multiprocessing
 
     context = multiprocessing.get_context("spawn")
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    remotes = []
+    started = []
     for w in range(workers):
         core = cores[w % len(cores)] if cores else None
         inbox, outbox = context.Queue(), context.Queue()
         # The process gets only small arguments: spawn blocks the parent
         # while the child unpickles them; the rest follows over its inbox.
         process = context.Process(target=_worker_main, args=(w, workers, core, inbox, outbox), daemon=True)
-        remotes.append(RemoteExecutor(w, process, inbox, outbox, args[5]))  # one device per worker
+        started.append(_Process(process, inbox, outbox))
     with _main_module_hidden():
-        for r in remotes:
-            r.process.start()
+        for p in started:
+            p.process.start()
+    return started
+
+
+def _stop(processes: list[_Process]) -> None:
+    """Stop worker processes: a stop message, then SIGKILL for any still alive after 10 s."""
+    for p in processes:
+        with contextlib.suppress(ValueError, OSError):  # a queue closed by a lost worker
+            p.inbox.put(("stop", None))
+    for p in processes:
+        p.process.join(timeout=10)
+        if p.process.is_alive():
+            p.process.kill()
+            p.process.join()
+
+
+@contextlib.contextmanager
+def _executors(workers: int, args: tuple):
+    """The executors of a run: this process, or ``workers`` pinned processes
+    (kept ones, inside :func:`keep_workers`)."""
+    if workers <= 1:
+        programs = stream.Programs(*args)
+        programs.start_compiling()
+        yield [stream.LocalExecutor(programs)]
+        return
+    processes = _kept.pop(workers, None) if _kept is not None else None
+    if processes is None or not all(p.process.is_alive() for p in processes):
+        if processes is not None:
+            _stop(processes)
+        processes = _start(workers)
+    remotes = [RemoteExecutor(w, p, args[5]) for w, p in enumerate(processes)]  # one device per worker
     for r in remotes:
         r.inbox.put(("init", args))
+    ended = False
     try:
         yield remotes
+        ended = True
     finally:  # also when the driver stops on a signal or a lost worker
-        for r in remotes:
-            r.inbox.put(("stop", None))
-        for r in remotes:
-            r.process.join(timeout=10)
-            if r.process.is_alive():
-                r.process.kill()
-                r.process.join()
+        if ended and _kept is not None and workers not in _kept:
+            _kept[workers] = processes  # every reply received: idle, ready for the next run
+        else:
+            _stop(processes)
 
 
 class RemoteExecutor:
     """A :class:`~cartq_jax.engine.stream.Programs` in a worker process."""
 
-    def __init__(self, worker: int, process, inbox, outbox, slots: Sequence[int]):
-        self.worker, self.process, self.inbox, self.outbox = worker, process, inbox, outbox
+    def __init__(self, worker: int, started: _Process, slots: Sequence[int]):
+        self.worker, self.process, self.inbox, self.outbox = worker, started.process, started.inbox, started.outbox
         self.size = int(sum(slots))
         self.slot_class = np.repeat(np.arange(len(slots)), slots)
 
@@ -435,7 +500,7 @@ def _main_module_hidden():
 
 def _worker_main(worker, workers, core, inbox, outbox) -> None:
     """Entry point of a worker process: pinned to one core, one CPU device,
-    one :class:`~cartq_jax.engine.stream.Programs` driven by the parent."""
+    one :class:`~cartq_jax.engine.stream.Programs` per run, driven by the parent."""
     import ctypes
 
     # Die with the parent (e.g. on kill -9), never train on as an orphan.
@@ -449,14 +514,15 @@ def _worker_main(worker, workers, core, inbox, outbox) -> None:
         os.sched_setaffinity(0, {core})
     try:
         xla_cpu.configure_worker()  # before JAX starts: one CPU device, the small-loop flag
-        kind, args = inbox.get()
-        slot_trainer = stream.Programs(*args)
-        slot_trainer.start_compiling(worker, workers)
         while True:
             kind, payload = inbox.get()
             if kind == "stop":
                 break
-            if kind == "round":
+            if kind == "init":  # a run's programs (inside keep_workers, one run after another)
+                slot_trainer = None  # the last run's slots are freed before the next run's are made
+                slot_trainer = stream.Programs(*payload)
+                slot_trainer.start_compiling(worker, workers)
+            elif kind == "round":
                 slot_trainer.load(payload[0])
                 outbox.put(("round", slot_trainer.run(payload[1], payload[2])))
             elif kind == "evaluate":

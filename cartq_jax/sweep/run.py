@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from cartq_jax.engine import distributed
-from cartq_jax.engine.workers import Overall
+from cartq_jax.engine.workers import Overall, keep_workers
 from cartq_jax.sweep import config as config_lib
 from cartq_jax.sweep import grid as grid_lib
 from cartq_jax.sweep import results as results_lib
@@ -85,16 +85,17 @@ def train_prepared(
     if log:
         _announce(prepared, workers, log)
     try:
-        if prepared.config.search.method != "grid":
-            return search_lib.run_search(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)
-        heldout = config_lib.heldout_count(prepared.config.search) > 0
-        results = grid_lib.train_grid(
-            prepared, workers=workers, slots=slots, on_progress=on_progress, keep_checkpoint=heldout
-        )
-        if results is None or not heldout:
-            return results
-        search_lib.finish_grid(prepared, results, workers=workers, log=log)
-        return results_lib.open_results(prepared.out)
+        with keep_workers():  # a search's and a held-out retraining's runs share the worker processes
+            if prepared.config.search.method != "grid":
+                return search_lib.run_search(prepared, workers=workers, slots=slots, on_progress=on_progress, log=log)
+            heldout = config_lib.heldout_count(prepared.config.search) > 0
+            results = grid_lib.train_grid(
+                prepared, workers=workers, slots=slots, on_progress=on_progress, keep_checkpoint=heldout
+            )
+            if results is None or not heldout:
+                return results
+            search_lib.finish_grid(prepared, results, workers=workers, log=log)
+            return results_lib.open_results(prepared.out)
     finally:
         release(prepared.out)
 

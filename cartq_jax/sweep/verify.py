@@ -263,9 +263,12 @@ def verify(
 
         wanted = -(-sum(len(plan.chosen) for plan in plans) // DEFAULT_SLOTS_PER_DEVICE)
         workers = max(1, min(default_workers(), wanted))
-    retrained = _retrain(plans, workers)
-    checks = [_compare(plan, results, tilings) for plan, (results, tilings) in zip(plans, retrained, strict=True)]
-    checks += [_verify_rungs(plan, workers) for plan in rung_checks]
+    from cartq_jax.engine.workers import keep_workers
+
+    with keep_workers():  # one set of worker processes for every retraining
+        retrained = _retrain(plans, workers)
+        checks = [_compare(plan, results, tilings) for plan, (results, tilings) in zip(plans, retrained, strict=True)]
+        checks += [_verify_rungs(plan, workers) for plan in rung_checks]
     return Verification(
         checks=checks,
         machine=machine_differences(meta.get("machine")),

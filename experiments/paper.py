@@ -88,10 +88,13 @@ def main(argv: list[str]) -> int:
         overwrite=official_args.overwrite,
         memory_budget_mb=args.memory_budget_mb,
     )
-    for run_args, prepared in [(args, paper), (official_args, official)]:
-        if not (run_args.resume and run_lib.is_complete(prepared.out)):
-            sweep.print_best(sweep.train(run_args, prepared), top=1)
-            print(f"results: {prepared.out}", file=sys.stderr)
+    from cartq_jax.engine.workers import keep_workers
+
+    with keep_workers():  # the official-rules run trains on the paper run's worker processes
+        for run_args, prepared in [(args, paper), (official_args, official)]:
+            if not (run_args.resume and run_lib.is_complete(prepared.out)):
+                sweep.print_best(sweep.train(run_args, prepared), top=1)
+                print(f"results: {prepared.out}", file=sys.stderr)
     write_paper_outputs(paper.out, args.compare or newest_default_sweep())
     print(f"report: {paper.out / 'report.md'}", file=sys.stderr)
     return 0

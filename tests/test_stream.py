@@ -144,7 +144,8 @@ def test_kept_workers_serve_run_after_run_and_a_failed_run_stops_them(reference)
     import multiprocessing
 
     agents, keys, state = reference
-    half = (keys[0][:12], keys[1][:12])
+    later = (keys[0][12:], keys[1][12:])  # the last 12 agents: the same programs as all 24's
+    settings = dataclasses.replace(SETTINGS, eval_episodes=0)  # training alone: no evaluation program to compile
 
     def workers_alive():
         return {p.pid for p in multiprocessing.active_children()}
@@ -152,21 +153,20 @@ def test_kept_workers_serve_run_after_run_and_a_failed_run_stops_them(reference)
     during = []  # the live worker processes at each round
 
     with workers.keep_workers():
-        for subset, run_keys in ((agents, keys), (agents[:12], half)):
+        for subset, run_keys in ((agents, keys), (agents[12:], later)):
             results, _, _ = workers.train_agents(
-                subset, run_keys, SETTINGS, None, window=10, memory_budget_bytes=1 << 30, resume=False, workers=2,
+                subset, run_keys, settings, None, window=10, memory_budget_bytes=1 << 30, resume=False, workers=2,
                 slots=8, on_progress=lambda _: during.append(workers_alive()),
             )  # fmt: skip
             n = len(subset)  # every agent's results are its own, as in the one-batch reference
-            np.testing.assert_array_equal(results.returns, np.asarray(state.returns)[:n])
-            rows = results.q_tables.shape[1]  # the first 12 agents' table is the smaller one
-            np.testing.assert_array_equal(results.q_tables, np.asarray(state.q_table)[:n, :rows])
+            np.testing.assert_array_equal(results.returns, np.asarray(state.returns)[-n:])
+            np.testing.assert_array_equal(results.q_tables, np.asarray(state.q_table)[-n:])
             if n == 24:
                 kept = workers_alive()
                 assert len(kept) == 2  # idle between the runs
         assert during[-1] == workers_alive() == kept  # the second run trained on the first run's processes
         stacked = cq.stack(agents)
-        pool = workers.Pool(workers=2, slots_per_device=8, settings=SETTINGS)
+        pool = workers.Pool(workers=2, slots_per_device=8, settings=settings)
         with pytest.raises(RuntimeError, match="planted"):
             workers.stream_agents(
                 FailingScheduler(np.asarray(stacked.max_episodes), []), stacked, keys,

@@ -287,15 +287,7 @@ def row(method: str, repeat: int, folder: Path, meta: dict, grid: dict, target_s
 
 
 def run_all(args: Args, config, methods: tuple[str, ...], out: Path) -> tuple[list[dict], dict]:
-    """Every (method, repeat) run, on one set of worker processes; the ``compare.csv`` rows and each
-    run's anytime curve and search agent-steps."""
-    from cartq_jax.engine.workers import keep_workers
-
-    with keep_workers():
-        return _run_all(args, config, methods, out)
-
-
-def _run_all(args: Args, config, methods: tuple[str, ...], out: Path) -> tuple[list[dict], dict]:
+    """Every (method, repeat) run; the ``compare.csv`` rows and each run's anytime curve and search agent-steps."""
     rows, curves = [], {}
     for repeat in range(args.repeats):
         grid_dir = out / "grid" / f"repeat-{repeat}"
@@ -636,7 +628,10 @@ def main(argv: list[str]) -> int:
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
     _cli.set_compile_cache(_cli.compile_cache_dir(None, False))
-    rows, curves = run_all(args, config, methods, out)
+    from cartq_jax.engine.workers import keep_workers
+
+    with keep_workers():  # every run trains on one set of worker processes
+        rows, curves = run_all(args, config, methods, out)
     from cartq_jax.sweep import config as config_lib
 
     settings = {}

@@ -101,9 +101,6 @@ class AgentResults:
             fields["q_tables"] = self.q_tables[[i for _, i in kept]]
         return AgentResults(**fields)
 
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
-
 
 @dataclasses.dataclass
 class Timings:

@@ -1,7 +1,8 @@
 """Test-wide settings: each pytest-xdist worker (and every subprocess it starts) on its own share
 of the cores (:func:`_pin_to_a_share_of_the_cores`); fail on any PRNG key reuse (here and in every
 subprocess); one persistent compilation cache for the whole session (pytest-xdist workers and the
-CLI subprocesses inherit it), never the user's own, removed when the session ends; and each
+CLI subprocesses inherit it), never the user's own, removed when the session ends unless
+``$CARTQ_JAX_TEST_COMPILE_CACHE`` names a folder to keep (docs/testing.md); and each
 module's shared fixtures built once, on one xdist worker (see
 :func:`pytest_collection_modifyitems`)."""
 
